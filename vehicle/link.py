@@ -1,0 +1,1119 @@
+"""The vehicle link: an asyncio object over MAVSDK 4 that flies Vantage plans.
+
+Nothing else in Vantage imports mavsdk. Positions cross this border in map ENU
+(:mod:`vehicle.frames`); inside, the link speaks PX4's local NED. Every command raises
+one :mod:`vehicle.errors` type naming the step and the reason; link loss is detected
+from telemetry silence (``link_timeout``, 1 s by default) and reported as an event.
+
+Example
+-------
+::
+
+    async with VehicleLink(home_enu=(0.0, 0.0, 0.0)) as link:
+        await link.connect("udpin://127.0.0.1:14540")
+        await link.wait_ready()
+        await link.arm()
+        await link.takeoff(1.5)
+        await link.fly(path_enu, poi=poi_enu, speed=0.5)
+        await link.hold()
+        await link.return_along_path()
+        await link.land()
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .errors import (
+    Collision,
+    CommandDenied,
+    CommandTimeout,
+    CommandUnsupported,
+    ConnectError,
+    FlightAborted,
+    LinkLost,
+    NotReady,
+    UrlError,
+    VehicleError,
+)
+from .frames import GeoOrigin, LocalFrame, geodetic_to_ned, ned_to_geodetic
+
+__all__ = [
+    "Telemetry",
+    "Readiness",
+    "VehicleEvent",
+    "Progress",
+    "LinkDown",
+    "LinkUp",
+    "StatusMessage",
+    "ModeChange",
+    "FlightResult",
+    "VehicleLink",
+    "check_url",
+]
+
+log = logging.getLogger(__name__)
+
+_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
+
+
+# -- what the link reports --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """One snapshot of the vehicle, in the map frame.
+
+    Attributes
+    ----------
+    time : float
+        ``time.monotonic()`` of the snapshot, seconds.
+    position_enu, velocity_enu : tuple of float or None
+        Map ENU metres and metres per second; ``None`` until the vehicle reports them.
+    position_ok : bool
+        Whether the vehicle's local position estimate is valid and fresh (< 1 s old).
+    yaw_enu : float or None
+        Heading, radians counter-clockwise from East.
+    mode : str
+        Flight mode, lower case: ``"hold"``, ``"offboard"``, ``"takeoff"``, ``"land"``,
+        ``"return_to_launch"``, ``"mission"``, ...
+    armed, in_air : bool
+    battery : float or None
+        Remaining charge, fraction 0..1.
+    tether_length : float or None
+        Taut tether length in metres, when the vehicle reports it (``TETH_LEN``).
+    tether_contacts : int or None
+        Tether contact points (``TETH_CP``).
+    tether_at_limit : bool
+        The vehicle reports the tether at its maximum length (``TETH_LIM``).
+    link_alive : bool
+        Telemetry arrived within the link timeout.
+    """
+
+    time: float = 0.0
+    position_enu: tuple[float, float, float] | None = None
+    velocity_enu: tuple[float, float, float] | None = None
+    position_ok: bool = False
+    yaw_enu: float | None = None
+    mode: str = "unknown"
+    armed: bool = False
+    in_air: bool = False
+    battery: float | None = None
+    tether_length: float | None = None
+    tether_contacts: int | None = None
+    tether_at_limit: bool = False
+    link_alive: bool = False
+
+
+@dataclass(frozen=True)
+class Readiness:
+    """What the vehicle's health report says (MAVSDK ``Health``)."""
+
+    armable: bool
+    local_position_ok: bool
+    home_position_ok: bool
+
+    @property
+    def ready(self) -> bool:
+        return self.armable and self.local_position_ok
+
+    def problems(self) -> list[str]:
+        out = []
+        if not self.armable:
+            out.append("pre-arm checks failing")
+        if not self.local_position_ok:
+            out.append("no valid local position")
+        return out
+
+
+@dataclass(frozen=True)
+class VehicleEvent:
+    """Base of the events :meth:`VehicleLink.events` yields; ``time`` is monotonic s."""
+
+    time: float
+    text: str
+
+
+@dataclass(frozen=True)
+class Progress(VehicleEvent):
+    """Waypoint ``index`` (1-based) of ``total`` reached, at ``position_enu``."""
+
+    index: int = 0
+    total: int = 0
+    position_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class LinkDown(VehicleEvent):
+    """Telemetry has been silent for ``silence`` seconds."""
+
+    silence: float = 0.0
+
+
+@dataclass(frozen=True)
+class LinkUp(VehicleEvent):
+    """Telemetry is arriving again (or for the first time)."""
+
+
+@dataclass(frozen=True)
+class StatusMessage(VehicleEvent):
+    """A STATUSTEXT from the vehicle; ``severity`` is MAVSDK's name (``"CRITICAL"``...)."""
+
+    severity: str = "INFO"
+
+
+@dataclass(frozen=True)
+class ModeChange(VehicleEvent):
+    """The vehicle's flight mode changed to ``mode``."""
+
+    mode: str = ""
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """What :meth:`VehicleLink.fly` did: waypoints reached of the total, the map ENU
+    points reached in order, and the wall time taken (s)."""
+
+    reached: int
+    total: int
+    path_enu: tuple[tuple[float, float, float], ...]
+    duration: float
+
+
+def check_url(url: str) -> str:
+    """Check a MAVSDK connection URL before handing it to MAVSDK.
+
+    Raises
+    ------
+    UrlError
+        For an empty URL, an unknown scheme, the deprecated ``udp://`` or a missing
+        port.
+    """
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in _SCHEMES:
+        hint = (
+            " (udp:// is deprecated: use udpin:// to listen or udpout:// to send)"
+            if scheme == "udp"
+            else ""
+        )
+        raise UrlError(
+            "connect",
+            f"{url!r} is not a MAVLink URL{hint}; expected udpin://HOST:PORT, "
+            "udpout://HOST:PORT, tcpin://HOST:PORT, tcpout://HOST:PORT or serial://DEVICE:BAUD",
+        )
+    if scheme != "serial":
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise UrlError("connect", f"{url!r} needs HOST:PORT with a port in 1..65535")
+        if scheme == "udpout" and host == "0.0.0.0":
+            raise UrlError("connect", f"{url!r}: udpout needs the vehicle's address, not 0.0.0.0")
+    return url
+
+
+def _mode_name(mode) -> str:
+    name = getattr(mode, "name", str(mode))
+    return name.lower()
+
+
+def _seg_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
+    ab = b - a
+    denom = float(ab @ ab)
+    t = 0.0 if denom < 1e-12 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
+    return float(np.linalg.norm(a + t * ab - p))
+
+
+class VehicleLink:
+    """One vehicle over MAVSDK.
+
+    Parameters
+    ----------
+    home_enu : tuple of float
+        Map ENU position (metres) of the vehicle's local NED origin (its home): the
+        map-origin-to-home offset. See :func:`vehicle.frames.scene_home_enu`.
+    link_timeout : float
+        Telemetry silence (s) after which the link counts as lost. Must stay below 2.
+    command_timeout : float
+        Longest wait (s) for a command's effect (take-off reached, landed, ...), on top
+        of the time the motion itself needs.
+    on_event : callable, optional
+        Called with every :class:`VehicleEvent` (also available from :meth:`events`).
+    mavsdk_log : bool
+        Let MAVSDK print its own log lines (off: they go to the ``vehicle.link`` logger
+        at debug level).
+    """
+
+    def __init__(
+        self,
+        *,
+        home_enu=(0.0, 0.0, 0.0),
+        link_timeout: float = 1.0,
+        command_timeout: float = 15.0,
+        on_event: Callable[[VehicleEvent], None] | None = None,
+        mavsdk_log: bool = False,
+    ):
+        if not 0 < link_timeout < 2:
+            raise ValueError(f"link_timeout must be in (0, 2) s, got {link_timeout!r}")
+        self.frame = LocalFrame(tuple(float(v) for v in home_enu))
+        self.link_timeout = float(link_timeout)
+        self.command_timeout = float(command_timeout)
+        self._on_event = on_event
+        self._mavsdk_log = mavsdk_log
+        self._sdk = None
+        self._system = None
+        self._tasks: list[asyncio.Task] = []
+        self._subscribers: list[asyncio.Queue] = []
+        self._telemetry_waiters: list[asyncio.Queue] = []
+        self._t = Telemetry()
+        self._last_rx = 0.0
+        self._last_position_rx = 0.0
+        self._alive = False
+        self._mode_confirmed_at: dict[str, float] = {}
+        self._health = Readiness(False, False, False)
+        self._status: deque[tuple[float, str, str]] = deque(maxlen=50)
+        self._collisions: list[str] = []
+        self._flown: list[tuple[float, float, float]] = []
+        self._home_geo: GeoOrigin | None = None
+        self._yaw_ned_deg = 0.0
+        self.url: str | None = None
+
+    # -- life cycle -------------------------------------------------------------------
+    async def __aenter__(self) -> VehicleLink:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def connect(self, url: str, timeout: float = 10.0) -> None:
+        """Open ``url`` and wait up to ``timeout`` seconds for an autopilot.
+
+        Raises
+        ------
+        UrlError
+            The URL is malformed or uses an unknown scheme.
+        ConnectError
+            MAVSDK cannot open it (port in use, bad address) or no vehicle answers.
+        """
+        from mavsdk import log_subscribe
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
+
+        check_url(url)
+        if not self._mavsdk_log:
+            log_subscribe(self._mavsdk_log_line)
+        self.url = url
+        self._sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            await self._sdk.add_any_connection(url)
+        except MavsdkConnectionError as e:
+            await self.close()
+            raise ConnectError("connect", f"MAVSDK cannot open {url}: {e}") from None
+        system = await self._sdk.first_autopilot(timeout_s=timeout)
+        if system is None:
+            await self.close()
+            raise ConnectError("connect", f"no vehicle answered on {url} within {timeout:g} s")
+        self._system = system
+        self._make_plugins(system)
+        self._last_rx = time.monotonic()
+        self._start_streams()
+        # first telemetry, so that a snapshot is meaningful when connect returns
+        deadline = time.monotonic() + min(timeout, 5.0)
+        while self._t.position_enu is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+
+    def _make_plugins(self, system) -> None:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        self._action = ActionAsync(system)
+        self._offboard = OffboardAsync(system)
+        self._telemetry = TelemetryAsync(system)
+        self._mission = MissionRawAsync(system)
+        self._direct = MavlinkDirectAsync(system)
+
+    @staticmethod
+    def _mavsdk_log_line(level, message, file, line) -> bool:
+        log.debug("mavsdk %s: %s", getattr(level, "name", level), message)
+        return True
+
+    async def close(self) -> None:
+        """Stop the streams and release MAVSDK; idempotent. Never raises."""
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(BaseException):
+                await t
+        self._tasks.clear()
+        if self._sdk is not None:
+            for name in ("_action", "_offboard", "_telemetry", "_mission", "_direct"):
+                plugin = self.__dict__.pop(name, None)
+                if plugin is not None:
+                    with contextlib.suppress(Exception):
+                        plugin._plugin.destroy()
+            with contextlib.suppress(Exception):
+                self._sdk.destroy()
+            self._sdk = None
+        self._system = None
+        self._alive = False
+
+    # -- telemetry ----------------------------------------------------------------------
+    @property
+    def telemetry(self) -> Telemetry:
+        """The latest snapshot."""
+        return self._t
+
+    @property
+    def link_alive(self) -> bool:
+        return self._alive
+
+    @property
+    def flown_path(self) -> list[tuple[float, float, float]]:
+        """Map ENU points reached by :meth:`fly` since connecting, in order."""
+        return list(self._flown)
+
+    @property
+    def collisions_reported(self) -> list[str]:
+        """Collision messages the vehicle sent (STATUSTEXT starting with "Collision")."""
+        return list(self._collisions)
+
+    async def telemetry_stream(self) -> AsyncIterator[Telemetry]:
+        """Yield a snapshot each time one changes (position arrives at about 10 Hz); a
+        slow consumer gets the latest, never a backlog."""
+        q: asyncio.Queue = asyncio.Queue(maxsize=1)
+        self._telemetry_waiters.append(q)
+        try:
+            while True:
+                yield await q.get()
+        finally:
+            self._telemetry_waiters.remove(q)
+
+    async def events(self) -> AsyncIterator[VehicleEvent]:
+        """Yield every :class:`VehicleEvent` from now on."""
+        q: asyncio.Queue = asyncio.Queue()
+        self._subscribers.append(q)
+        try:
+            while True:
+                yield await q.get()
+        finally:
+            self._subscribers.remove(q)
+
+    def _emit(self, event: VehicleEvent) -> None:
+        for q in self._subscribers:
+            q.put_nowait(event)
+        if self._on_event is not None:
+            try:
+                self._on_event(event)
+            except Exception:  # a broken observer must not stop the flight
+                log.exception("event callback failed")
+
+    def _update(self, **changes) -> None:
+        self._t = replace(self._t, time=time.monotonic(), **changes)
+        for q in self._telemetry_waiters:
+            if q.full():
+                q.get_nowait()
+            q.put_nowait(self._t)
+
+    def _start_streams(self) -> None:
+        tel = self._telemetry
+        streams = [
+            (tel.subscribe_position_velocity_ned, self._on_position_velocity),
+            (tel.subscribe_attitude_euler, self._on_attitude),
+            (tel.subscribe_flight_mode, self._on_flight_mode),
+            (tel.subscribe_armed, lambda v: self._update(armed=bool(v))),
+            (tel.subscribe_in_air, lambda v: self._update(in_air=bool(v))),
+            (tel.subscribe_battery, self._on_battery),
+            (tel.subscribe_health, self._on_health),
+            (tel.subscribe_status_text, self._on_status_text),
+            (tel.subscribe_home, self._on_home),
+            (lambda: self._direct.subscribe_message("NAMED_VALUE_FLOAT"), self._on_named_value),
+        ]
+        for subscribe, handler in streams:
+            self._tasks.append(asyncio.create_task(self._pump(subscribe, handler)))
+        self._tasks.append(asyncio.create_task(self._watchdog()))
+
+    async def _pump(self, subscribe, handler) -> None:
+        async for value in subscribe():
+            self._last_rx = time.monotonic()
+            try:
+                handler(value)
+            except Exception:
+                log.exception("telemetry handler failed")
+
+    async def _watchdog(self) -> None:
+        while True:
+            now = time.monotonic()
+            silence = now - self._last_rx
+            if self._alive and silence > self.link_timeout:
+                self._alive = False
+                self._update(link_alive=False)
+                self._emit(
+                    LinkDown(now, f"no telemetry for {silence:.1f} s: link lost", silence=silence)
+                )
+            elif not self._alive and silence <= self.link_timeout:
+                self._alive = True
+                self._update(link_alive=True)
+                self._emit(LinkUp(now, "telemetry arriving: link up"))
+            if self._t.position_ok and now - self._last_position_rx > 1.0:
+                self._update(position_ok=False)
+            await asyncio.sleep(0.05)
+
+    def _on_position_velocity(self, pv) -> None:
+        p = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m])
+        v = np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s])
+        if not np.all(np.isfinite(p)):
+            return
+        self._last_position_rx = time.monotonic()
+        enu = self.frame.to_enu(p)
+        venu = np.array([v[1], v[0], -v[2]])
+        self._update(
+            position_enu=tuple(float(c) for c in enu),
+            velocity_enu=tuple(float(c) for c in venu),
+            position_ok=self._health.local_position_ok,
+        )
+
+    def _on_attitude(self, e) -> None:
+        if math.isfinite(e.yaw_deg):
+            self._yaw_ned_deg = float(e.yaw_deg)
+            self._update(
+                yaw_enu=(math.pi / 2 - math.radians(e.yaw_deg) + math.pi) % (2 * math.pi) - math.pi
+            )
+
+    def _on_flight_mode(self, mode) -> None:
+        name = _mode_name(mode)
+        if name != self._t.mode:
+            self._update(mode=name)
+            self._emit(ModeChange(time.monotonic(), f"mode {name}", mode=name))
+        self._mode_confirmed_at[name] = time.monotonic()
+
+    def _on_battery(self, b) -> None:
+        r = b.remaining_percent
+        if math.isfinite(r):
+            self._update(battery=r / 100.0 if r > 1.0 else r)
+
+    def _on_health(self, h) -> None:
+        self._health = Readiness(
+            bool(h.is_armable), bool(h.is_local_position_ok), bool(h.is_home_position_ok)
+        )
+        if not h.is_local_position_ok and self._t.position_ok:
+            self._update(position_ok=False)
+
+    def _on_status_text(self, s) -> None:
+        now = time.monotonic()
+        severity = getattr(s.type, "name", str(s.type))
+        self._status.append((now, severity, s.text))
+        if s.text.startswith("Collision"):
+            self._collisions.append(s.text)
+        self._emit(StatusMessage(now, s.text, severity=severity))
+
+    def _on_home(self, h) -> None:
+        if math.isfinite(h.latitude_deg) and math.isfinite(h.longitude_deg):
+            self._home_geo = GeoOrigin(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
+
+    def _on_named_value(self, message) -> None:
+        fields = json.loads(message.fields_json)
+        name = str(fields.get("name", "")).rstrip("\x00")
+        value = float(fields.get("value", math.nan))
+        if name == "TETH_LEN":
+            self._update(tether_length=value)
+        elif name == "TETH_CP":
+            self._update(tether_contacts=int(value))
+        elif name == "TETH_LIM":
+            self._update(tether_at_limit=value > 0.5)
+
+    # -- readiness ----------------------------------------------------------------------
+    async def readiness(self) -> Readiness:
+        """The latest health report."""
+        return self._health
+
+    async def wait_ready(self, timeout: float = 10.0) -> Readiness:
+        """Wait until the vehicle is armable and has a local position.
+
+        Raises
+        ------
+        NotReady
+            After ``timeout`` seconds, naming the checks still failing.
+        LinkLost
+            When the link is down.
+        """
+        self._require_link("wait for readiness")
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._health.ready and self._t.position_enu is not None:
+                return self._health
+            await asyncio.sleep(0.05)
+        reasons = self._health.problems() or ["no position received"]
+        recent = self._recent_status(10.0)
+        raise NotReady("wait for readiness", f"after {timeout:g} s: {', '.join(reasons)}" + recent)
+
+    # -- commands -----------------------------------------------------------------------
+    def _require_link(self, step: str) -> None:
+        if self._system is None:
+            raise ConnectError(step, "not connected (call connect first)")
+        if not self._alive and time.monotonic() - self._last_rx > self.link_timeout:
+            raise LinkLost(step, f"no telemetry for {time.monotonic() - self._last_rx:.1f} s")
+
+    def _recent_status(self, seconds: float = 1.5) -> str:
+        now = time.monotonic()
+        texts = [t for when, sev, t in self._status if now - when <= seconds and sev != "INFO"]
+        return f" (vehicle says: {'; '.join(texts[-3:])})" if texts else ""
+
+    async def _call(self, step: str, coro) -> None:
+        """Await a MAVSDK request; turn its failure into our error naming ``step``."""
+        from mavsdk.exceptions import MavsdkError
+
+        try:
+            await coro
+        except MavsdkError as e:
+            result = getattr(getattr(e, "result", None), "name", "UNKNOWN")
+            await asyncio.sleep(0.15)  # the STATUSTEXT explaining a refusal trails the ACK
+            recent = self._recent_status()
+            if result in ("TIMEOUT",):
+                raise CommandTimeout(
+                    step, "the vehicle did not acknowledge the command (timeout)" + recent
+                ) from None
+            if result.startswith("COMMAND_DENIED") or result in ("DENIED", "NO_SETPOINT_SET"):
+                why = {
+                    "COMMAND_DENIED_NOT_LANDED": "the vehicle is not landed",
+                    "NO_SETPOINT_SET": "no setpoint was set before starting offboard",
+                }.get(result, "")
+                raise CommandDenied(
+                    step, "denied by the vehicle" + (f": {why}" if why else "") + recent
+                ) from None
+            if result == "UNSUPPORTED":
+                raise CommandUnsupported(
+                    step, "the vehicle does not support this command" + recent
+                ) from None
+            if result in ("NO_SYSTEM", "CONNECTION_ERROR"):
+                raise LinkLost(step, f"no connection to the vehicle ({result})") from None
+            raise VehicleError(step, f"failed: {result}" + recent) from None
+
+    async def _wait_for(
+        self, step: str, condition: Callable[[], bool], timeout: float, what: str
+    ) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if not self._alive:
+                raise LinkLost(step, f"link lost while waiting until {what}")
+            if time.monotonic() > deadline:
+                t = self._t
+                raise CommandTimeout(
+                    step,
+                    f"not {what} after {timeout:g} s (mode {t.mode}, armed {t.armed}, "
+                    f"in air {t.in_air})" + self._recent_status(timeout),
+                )
+            await asyncio.sleep(0.05)
+
+    async def arm(self) -> None:
+        """Arm the motors.
+
+        Raises
+        ------
+        CommandDenied
+            Pre-arm checks failed (the vehicle's reason is quoted).
+        CommandTimeout, LinkLost
+        """
+        self._require_link("arm")
+        await self._call("arm", self._action.arm())
+        await self._wait_for("arm", lambda: self._t.armed, 3.0, "armed")
+
+    async def disarm(self) -> None:
+        """Disarm (no-op when already disarmed). Refused by the vehicle in the air."""
+        self._require_link("disarm")
+        if not self._t.armed:
+            return
+        await self._call("disarm", self._action.disarm())
+        await self._wait_for("disarm", lambda: not self._t.armed, 3.0, "disarmed")
+
+    async def takeoff(self, altitude: float, timeout: float | None = None) -> None:
+        """Take off to ``altitude`` metres above home and wait until there (within
+        0.15 m) and hovering.
+
+        Raises
+        ------
+        CommandDenied, CommandTimeout, LinkLost, FlightAborted
+        """
+        step = f"takeoff to {altitude:g} m"
+        if not (math.isfinite(altitude) and altitude > 0):
+            raise ValueError(f"takeoff altitude must be > 0 m, got {altitude!r}")
+        self._require_link(step)
+        if not self._t.armed:
+            raise NotReady(step, "the vehicle is not armed")
+        await self._call(step, self._action.set_takeoff_altitude(float(altitude)))
+        await self._call(step, self._action.takeoff())
+        target_z = self.frame.home_enu[2] + altitude
+
+        def reached() -> bool:
+            p = self._t.position_enu
+            if not self._t.armed:
+                raise FlightAborted(
+                    step, "the vehicle disarmed during takeoff" + self._recent_status(5)
+                )
+            return p is not None and abs(p[2] - target_z) < 0.15 and self._t.in_air
+
+        await self._wait_for(
+            step, reached, timeout or self.command_timeout + altitude * 3, "at altitude"
+        )
+
+    async def hold(self, duration: float = 0.0) -> None:
+        """Switch to hold (position hold) and, if ``duration`` > 0, stay there that many
+        seconds while watching the link and the mode.
+
+        Raises
+        ------
+        CommandDenied, CommandTimeout, LinkLost
+        FlightAborted
+            The vehicle left hold (or disarmed) during ``duration``.
+        """
+        step = "hold"
+        self._require_link(step)
+        await self._call(step, self._action.hold())
+        if duration <= 0:
+            return
+        t0 = time.monotonic()
+        await self._wait_for(
+            step, lambda: self._mode_is("hold", since=t0 - 1.0), 3.0, "in hold mode"
+        )
+        end = t0 + duration
+        while time.monotonic() < end:
+            if not self._alive:
+                raise LinkLost(f"hold for {duration:g} s", "link lost while holding")
+            if self._t.mode != "hold" or not self._t.armed:
+                raise FlightAborted(
+                    f"hold for {duration:g} s",
+                    f"the vehicle left hold for {self._t.mode}" + self._recent_status(3),
+                )
+            await asyncio.sleep(0.05)
+
+    def _mode_is(self, name: str, since: float) -> bool:
+        return self._t.mode == name and self._mode_confirmed_at.get(name, 0.0) >= since
+
+    async def land(self, wait: bool = True, timeout: float | None = None) -> None:
+        """Land where the vehicle is; with ``wait``, until it is on the ground (and
+        disarmed, which PX4 does by itself shortly after touching down)."""
+        step = "land"
+        self._require_link(step)
+        await self._call(step, self._action.land())
+        if not wait:
+            return
+        p = self._t.position_enu
+        height = (p[2] - self.frame.home_enu[2]) if p is not None else 5.0
+        await self._wait_for(
+            step, lambda: not self._t.in_air, timeout or self.command_timeout + 3 * height, "landed"
+        )
+
+    async def return_to_launch(self) -> None:
+        """The autopilot's own return (straight home, then land)."""
+        await self._call("return to launch", self._action.return_to_launch())
+
+    # -- flying a path --------------------------------------------------------------------
+    async def fly(
+        self,
+        path_enu,
+        *,
+        poi_enu=None,
+        speed: float = 0.5,
+        acceptance_radius: float = 0.1,
+        acceleration: float = 0.5,
+        stall_timeout: float = 10.0,
+        record: bool = True,
+        label: str = "fly",
+    ) -> FlightResult:
+        """Fly through ``path_enu`` (``(n, 3)`` map ENU metres) in offboard mode.
+
+        A setpoint moves along the path at up to ``speed`` m/s, slowing down with
+        ``acceleration`` m/s^2 to stop at every turn, so the vehicle follows the
+        straight segments between waypoints instead of cutting corners; it waits at a
+        turn until the vehicle is within ``acceptance_radius`` metres. Position and
+        velocity feed-forward are streamed at 20 Hz, yaw pointed at ``poi_enu`` (else
+        kept). A :class:`Progress` event is emitted per waypoint reached.
+
+        On return the vehicle is in offboard, holding the last point. If the flight
+        ends early for any reason the setpoint is first frozen at the vehicle's
+        position and hold is commanded when the link allows, so the vehicle is never
+        left flying on a stale setpoint.
+
+        Raises
+        ------
+        NotReady
+            The vehicle is not armed and in the air.
+        LinkLost
+            Telemetry stopped (the vehicle holds by its offboard timeout).
+        Collision
+            The vehicle reported entering a blocked cell.
+        FlightAborted
+            The vehicle left offboard (failsafe, low battery, position loss).
+        CommandDenied, CommandTimeout
+            Offboard could not start, or no progress for ``stall_timeout`` s.
+        """
+        from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
+
+        path = np.asarray(path_enu, dtype=np.float64)
+        if path.ndim != 2 or path.shape[1] != 3 or len(path) == 0 or not np.all(np.isfinite(path)):
+            raise ValueError(
+                f"path must be a non-empty (n, 3) array of finite map ENU points, got {path.shape}"
+            )
+        if speed <= 0 or acceptance_radius <= 0 or acceleration <= 0:
+            raise ValueError("speed, acceptance_radius and acceleration must be > 0")
+        n = len(path)
+        step = label
+        self._require_link(step)
+        t = self._t
+        if not (t.armed and t.in_air):
+            raise NotReady(step, "the vehicle must be armed and in the air (take off first)")
+        if t.position_enu is None or not self._health.local_position_ok:
+            raise NotReady(step, "no valid local position")
+        waypoints = self.frame.to_ned(path)
+        here = self.frame.to_ned(t.position_enu)
+        poi = None if poi_enu is None else self.frame.to_ned(np.asarray(poi_enu, dtype=np.float64))
+        route = np.vstack([here, waypoints])  # route[k + 1] is waypoint k
+        stops = self._stop_vertices(route)
+
+        def yaw_at(p: np.ndarray) -> float:
+            if poi is not None:
+                d = poi - p
+                if math.hypot(d[0], d[1]) > 0.05:
+                    return math.degrees(math.atan2(d[1], d[0]))
+            return last_yaw[0]
+
+        last_yaw = [self._yaw_ned_deg]
+        carrot = here.copy()
+        v_c = 0.0
+        seg = 0  # carrot on route[seg] -> route[seg + 1]
+        reached = 0
+        start = time.monotonic()
+        last_progress = start
+        prev_vehicle = here.copy()
+        collisions_before = len(self._collisions)
+
+        async def send(p: np.ndarray, v: np.ndarray) -> None:
+            yaw = yaw_at(p)
+            last_yaw[0] = yaw
+            await self._call(
+                step,
+                self._offboard.set_position_velocity_ned(
+                    PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw),
+                    VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw),
+                ),
+            )
+
+        finished = False
+        try:
+            await send(carrot, np.zeros(3))
+            await self._call(f"{step}: start offboard", self._offboard.start())
+            started = time.monotonic()
+            last_tick = started
+            while True:
+                await asyncio.sleep(0.05)
+                now = time.monotonic()
+                dt = min(now - last_tick, 0.2)
+                last_tick = now
+                self._check_flight(step, reached, n, started, collisions_before)
+                vehicle = self.frame.to_ned(self._t.position_enu)
+                # waypoints reached: the vehicle passed within the radius since last tick
+                while (
+                    reached < n
+                    and reached + 1 <= seg + (1 if np.allclose(carrot, route[seg + 1]) else 0)
+                    and _seg_point_distance(prev_vehicle, vehicle, route[reached + 1])
+                    <= acceptance_radius
+                ):
+                    reached += 1
+                    last_progress = now
+                    enu = tuple(float(c) for c in path[reached - 1])
+                    if record:
+                        self._flown.append(enu)
+                    self._emit(
+                        Progress(
+                            now,
+                            f"waypoint {reached} of {n} reached",
+                            index=reached,
+                            total=n,
+                            position_enu=enu,
+                        )
+                    )
+                prev_vehicle = vehicle
+                if reached == n:
+                    speed_now = float(np.linalg.norm(self._t.velocity_enu or (0, 0, 0)))
+                    if speed_now < 0.1:
+                        break
+                if now - last_progress > stall_timeout:
+                    raise CommandTimeout(
+                        step,
+                        f"no waypoint reached for {stall_timeout:g} s (at waypoint "
+                        f"{reached} of {n})",
+                    )
+                carrot, v_c, seg = self._advance(
+                    route,
+                    stops,
+                    carrot,
+                    v_c,
+                    seg,
+                    dt,
+                    speed,
+                    acceleration,
+                    acceptance_radius,
+                    vehicle,
+                )
+                direction = route[min(seg + 1, len(route) - 1)] - route[seg]
+                norm = float(np.linalg.norm(direction))
+                v = direction / norm * v_c if norm > 1e-9 else np.zeros(3)
+                await send(carrot, v)
+            await send(route[-1], np.zeros(3))
+            finished = True
+            return FlightResult(
+                reached,
+                n,
+                tuple(tuple(float(c) for c in p) for p in path[:reached]),
+                time.monotonic() - start,
+            )
+        finally:
+            if not finished:
+                await self._freeze(step, PositionNedYaw, last_yaw[0])
+
+    def _check_flight(
+        self, step: str, reached: int, n: int, started: float, collisions_before: int
+    ) -> None:
+        where = f" at waypoint {reached} of {n}"
+        if len(self._collisions) > collisions_before:
+            raise Collision(
+                step, f"the vehicle reported a collision{where}: {self._collisions[-1]}"
+            )
+        if not self._alive:
+            raise LinkLost(
+                step,
+                f"telemetry lost{where}; the vehicle holds when its offboard setpoints time out",
+            )
+        t = self._t
+        if not t.armed:
+            raise FlightAborted(step, f"the vehicle disarmed{where}" + self._recent_status(3))
+        confirmed = self._mode_is("offboard", since=started - 0.5)
+        now = time.monotonic()
+        if confirmed and t.mode != "offboard":
+            raise FlightAborted(
+                step, f"the vehicle left offboard for {t.mode}{where}" + self._recent_status(3)
+            )
+        if not confirmed and now - started > 2.5:
+            raise FlightAborted(
+                step,
+                f"the vehicle did not enter offboard (mode {t.mode}){where}"
+                + self._recent_status(3),
+            )
+        if not t.position_ok and now - self._last_position_rx > 1.0:
+            raise FlightAborted(
+                step, f"the vehicle stopped reporting its position{where}" + self._recent_status(3)
+            )
+
+    @staticmethod
+    def _stop_vertices(route: np.ndarray) -> set[int]:
+        """Route vertices where the carrot must stop: turns of more than ~2 degrees and
+        the end."""
+        stops = {len(route) - 1}
+        for k in range(1, len(route) - 1):
+            a = route[k] - route[k - 1]
+            b = route[k + 1] - route[k]
+            na, nb = np.linalg.norm(a), np.linalg.norm(b)
+            if na < 1e-9 or nb < 1e-9 or float(a @ b) / (na * nb) < math.cos(math.radians(2)):
+                stops.add(k)
+        return stops
+
+    @staticmethod
+    def _advance(route, stops, carrot, v_c, seg, dt, speed, accel, radius, vehicle):
+        """Move the carrot along the route for ``dt`` seconds.
+
+        The carrot lies on segment ``route[seg] -> route[seg + 1]``. It slows down to
+        stop exactly on each stop vertex and leaves it only once the vehicle is within
+        ``radius``. Returns ``(carrot, speed, seg)``.
+        """
+        last = len(route) - 1
+        if seg >= last:
+            return route[last].copy(), 0.0, seg
+        nxt = min(k for k in stops if k > seg)
+        remaining = float(np.linalg.norm(route[seg + 1] - carrot)) + sum(
+            float(np.linalg.norm(route[k + 1] - route[k])) for k in range(seg + 1, nxt)
+        )
+        if remaining < 1e-6:  # waiting on stop vertex seg + 1
+            if nxt == last or float(np.linalg.norm(vehicle - carrot)) > radius:
+                return route[seg + 1].copy(), 0.0, seg
+            return VehicleLink._advance(
+                route, stops, route[seg + 1].copy(), 0.0, seg + 1, dt, speed, accel, radius, vehicle
+            )
+        target = min(speed, math.sqrt(2 * accel * remaining))
+        if float(np.linalg.norm(vehicle - carrot)) > max(4 * radius, 0.3):
+            target = 0.0  # the vehicle fell behind: let it catch up
+        v_c = min(target, v_c + accel * dt)
+        travel = min(v_c * dt, remaining)
+        if remaining < 1e-3:
+            travel = remaining
+        while True:
+            to_end = float(np.linalg.norm(route[seg + 1] - carrot))
+            if travel < to_end or seg + 1 == nxt:
+                if travel >= to_end:
+                    return route[seg + 1].copy(), v_c, seg
+                return carrot + (route[seg + 1] - carrot) / to_end * travel, v_c, seg
+            travel -= to_end
+            carrot = route[seg + 1].copy()
+            seg += 1
+
+    async def _freeze(self, step: str, PositionNedYaw, yaw: float) -> None:
+        """After an interrupted flight: stop at the vehicle's position, then hold."""
+        p = self._t.position_enu
+        if p is not None:
+            ned = self.frame.to_ned(p)
+            with contextlib.suppress(Exception):
+                await self._offboard.set_position_ned(
+                    PositionNedYaw(float(ned[0]), float(ned[1]), float(ned[2]), yaw)
+                )
+        if self._alive and self._t.armed and self._t.mode == "offboard":
+            try:
+                await asyncio.wait_for(self._action.hold(), 3.0)
+                self._emit(
+                    StatusMessage(
+                        time.monotonic(), f"{step} interrupted: hold commanded", "WARNING"
+                    )
+                )
+            except Exception as e:  # the caller is already handling the original failure
+                self._emit(
+                    StatusMessage(
+                        time.monotonic(), f"{step} interrupted: hold failed ({e})", "ERROR"
+                    )
+                )
+        else:
+            self._emit(
+                StatusMessage(
+                    time.monotonic(), f"{step} interrupted: vehicle in {self._t.mode}", "WARNING"
+                )
+            )
+
+    async def return_along_path(
+        self,
+        *,
+        speed: float = 0.5,
+        acceptance_radius: float = 0.1,
+        acceleration: float = 0.5,
+        fallback: bool = True,
+    ) -> str:
+        """Fly back along the points :meth:`fly` reached, in reverse, to the first one
+        (a tethered vehicle must unwind its contact points; a straight line could snag
+        the tether). Falls back to the autopilot's return when there is no flown path or
+        the offboard return fails (``fallback``); collisions and link loss are raised,
+        not hidden.
+
+        Returns
+        -------
+        str
+            ``"path"`` or ``"autopilot"``: which return was flown.
+        """
+        back = list(reversed(self._flown))
+        try:
+            if not back:
+                raise FlightAborted("return", "no flown path to return along")
+            here = self._t.position_enu
+            if (
+                here is not None
+                and np.allclose(back[0], here, atol=acceptance_radius)
+                and len(back) > 1
+            ):
+                back = back[1:]
+            await self.fly(
+                np.array(back),
+                speed=speed,
+                acceptance_radius=acceptance_radius,
+                acceleration=acceleration,
+                record=False,
+                label="return along the flown path",
+            )
+            self._flown.clear()
+            return "path"
+        except (Collision, LinkLost):
+            raise
+        except (FlightAborted, CommandDenied, CommandTimeout, NotReady) as e:
+            if not fallback:
+                raise
+            self._emit(
+                StatusMessage(
+                    time.monotonic(), f"return along path failed ({e}); autopilot return", "WARNING"
+                )
+            )
+            await self.return_to_launch()
+            return "autopilot"
+
+    # -- missions -------------------------------------------------------------------------
+    async def _geo(self, step: str) -> GeoOrigin:
+        deadline = time.monotonic() + 3.0
+        while self._home_geo is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        if self._home_geo is None:
+            raise NotReady(step, "the vehicle has not reported its home position")
+        return self._home_geo
+
+    async def upload_mission(self, path_enu, *, acceptance_radius: float = 0.15) -> int:
+        """Upload ``path_enu`` (``(n, 3)`` map ENU metres) as NAV_WAYPOINT items in
+        global coordinates relative to home. Returns the item count."""
+        from mavsdk.plugins.mission_raw import MissionItem
+
+        step = "upload mission"
+        self._require_link(step)
+        geo = await self._geo(step)
+        items = []
+        for k, p in enumerate(
+            self.frame.to_ned(np.atleast_2d(np.asarray(path_enu, dtype=np.float64)))
+        ):
+            lat, lon, alt = ned_to_geodetic(p, geo)
+            items.append(
+                MissionItem(
+                    seq=k,
+                    frame=6,
+                    command=16,
+                    current=int(k == 0),
+                    autocontinue=1,
+                    param1=0.0,
+                    param2=float(acceptance_radius),
+                    param3=0.0,
+                    param4=math.nan,
+                    x=int(round(lat * 1e7)),
+                    y=int(round(lon * 1e7)),
+                    z=float(alt - geo.altitude),
+                    mission_type=0,
+                )
+            )
+        await self._call(step, self._mission.upload_mission(items))
+        return len(items)
+
+    async def download_mission(self) -> np.ndarray:
+        """The vehicle's mission as an ``(n, 3)`` map ENU array (positional items only)."""
+        step = "download mission"
+        self._require_link(step)
+        geo = await self._geo(step)
+        from mavsdk.exceptions import MavsdkError
+
+        try:
+            items = await self._mission.download_mission()
+        except MavsdkError as e:
+            name = getattr(getattr(e, "result", None), "name", "UNKNOWN")
+            if name == "NO_MISSION_AVAILABLE":
+                return np.zeros((0, 3))
+            raise VehicleError(step, f"failed: {name}") from None
+        out = []
+        for it in items:
+            if it.frame in (3, 6):
+                ned = geodetic_to_ned(it.x / 1e7, it.y / 1e7, geo.altitude + it.z, geo)
+            elif it.frame in (0, 5):
+                ned = geodetic_to_ned(it.x / 1e7, it.y / 1e7, it.z, geo)
+            else:
+                continue
+            out.append(self.frame.to_enu(ned))
+        return np.array(out).reshape(-1, 3)
+
+    async def start_mission(self) -> None:
+        """Fly the uploaded mission (the vehicle must be armed)."""
+        await self._call("start mission", self._mission.start_mission())
