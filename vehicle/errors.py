@@ -20,6 +20,7 @@ __all__ = [
     "LinkLost",
     "FlightAborted",
     "Collision",
+    "TetherLimit",
 ]
 
 
@@ -79,3 +80,7 @@ class FlightAborted(VehicleError):
 
 class Collision(FlightAborted):
     """The vehicle reported entering a blocked cell."""
+
+
+class TetherLimit(FlightAborted):
+    """The vehicle reported its tether at maximum length: it cannot go further."""

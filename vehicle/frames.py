@@ -112,22 +112,14 @@ def ned_to_geodetic(p_ned, origin: GeoOrigin) -> tuple[float, float, float]:
     flat-Earth around ``origin`` (exact enough over a few hundred metres)."""
     n, e, d = (float(c) for c in _xyz(p_ned))
     lat = origin.latitude + math.degrees(n / EARTH_RADIUS)
-    lon = origin.longitude + math.degrees(
-        e / (EARTH_RADIUS * math.cos(math.radians(origin.latitude)))
-    )
+    lon = origin.longitude + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(origin.latitude))))
     return lat, lon, origin.altitude - d
 
 
-def geodetic_to_ned(
-    latitude: float, longitude: float, altitude: float, origin: GeoOrigin
-) -> np.ndarray:
+def geodetic_to_ned(latitude: float, longitude: float, altitude: float, origin: GeoOrigin) -> np.ndarray:
     """Inverse of :func:`ned_to_geodetic`."""
     n = math.radians(latitude - origin.latitude) * EARTH_RADIUS
-    e = (
-        math.radians(longitude - origin.longitude)
-        * EARTH_RADIUS
-        * math.cos(math.radians(origin.latitude))
-    )
+    e = math.radians(longitude - origin.longitude) * EARTH_RADIUS * math.cos(math.radians(origin.latitude))
     return np.array([n, e, origin.altitude - altitude])
 
 

@@ -43,6 +43,7 @@ from .errors import (
     FlightAborted,
     LinkLost,
     NotReady,
+    TetherLimit,
     UrlError,
     VehicleError,
 )
@@ -201,11 +202,7 @@ def check_url(url: str) -> str:
     """
     scheme, sep, rest = url.partition("://")
     if not sep or scheme not in _SCHEMES:
-        hint = (
-            " (udp:// is deprecated: use udpin:// to listen or udpout:// to send)"
-            if scheme == "udp"
-            else ""
-        )
+        hint = " (udp:// is deprecated: use udpin:// to listen or udpout:// to send)" if scheme == "udp" else ""
         raise UrlError(
             "connect",
             f"{url!r} is not a MAVLink URL{hint}; expected udpin://HOST:PORT, "
@@ -457,9 +454,7 @@ class VehicleLink:
             if self._alive and silence > self.link_timeout:
                 self._alive = False
                 self._update(link_alive=False)
-                self._emit(
-                    LinkDown(now, f"no telemetry for {silence:.1f} s: link lost", silence=silence)
-                )
+                self._emit(LinkDown(now, f"no telemetry for {silence:.1f} s: link lost", silence=silence))
             elif not self._alive and silence <= self.link_timeout:
                 self._alive = True
                 self._update(link_alive=True)
@@ -485,9 +480,7 @@ class VehicleLink:
     def _on_attitude(self, e) -> None:
         if math.isfinite(e.yaw_deg):
             self._yaw_ned_deg = float(e.yaw_deg)
-            self._update(
-                yaw_enu=(math.pi / 2 - math.radians(e.yaw_deg) + math.pi) % (2 * math.pi) - math.pi
-            )
+            self._update(yaw_enu=(math.pi / 2 - math.radians(e.yaw_deg) + math.pi) % (2 * math.pi) - math.pi)
 
     def _on_flight_mode(self, mode) -> None:
         name = _mode_name(mode)
@@ -502,9 +495,7 @@ class VehicleLink:
             self._update(battery=r / 100.0 if r > 1.0 else r)
 
     def _on_health(self, h) -> None:
-        self._health = Readiness(
-            bool(h.is_armable), bool(h.is_local_position_ok), bool(h.is_home_position_ok)
-        )
+        self._health = Readiness(bool(h.is_armable), bool(h.is_local_position_ok), bool(h.is_home_position_ok))
         if not h.is_local_position_ok and self._t.position_ok:
             self._update(position_ok=False)
 
@@ -579,28 +570,20 @@ class VehicleLink:
             await asyncio.sleep(0.15)  # the STATUSTEXT explaining a refusal trails the ACK
             recent = self._recent_status()
             if result in ("TIMEOUT",):
-                raise CommandTimeout(
-                    step, "the vehicle did not acknowledge the command (timeout)" + recent
-                ) from None
+                raise CommandTimeout(step, "the vehicle did not acknowledge the command (timeout)" + recent) from None
             if result.startswith("COMMAND_DENIED") or result in ("DENIED", "NO_SETPOINT_SET"):
                 why = {
                     "COMMAND_DENIED_NOT_LANDED": "the vehicle is not landed",
                     "NO_SETPOINT_SET": "no setpoint was set before starting offboard",
                 }.get(result, "")
-                raise CommandDenied(
-                    step, "denied by the vehicle" + (f": {why}" if why else "") + recent
-                ) from None
+                raise CommandDenied(step, "denied by the vehicle" + (f": {why}" if why else "") + recent) from None
             if result == "UNSUPPORTED":
-                raise CommandUnsupported(
-                    step, "the vehicle does not support this command" + recent
-                ) from None
+                raise CommandUnsupported(step, "the vehicle does not support this command" + recent) from None
             if result in ("NO_SYSTEM", "CONNECTION_ERROR"):
                 raise LinkLost(step, f"no connection to the vehicle ({result})") from None
             raise VehicleError(step, f"failed: {result}" + recent) from None
 
-    async def _wait_for(
-        self, step: str, condition: Callable[[], bool], timeout: float, what: str
-    ) -> None:
+    async def _wait_for(self, step: str, condition: Callable[[], bool], timeout: float, what: str) -> None:
         deadline = time.monotonic() + timeout
         while not condition():
             if not self._alive:
@@ -656,14 +639,10 @@ class VehicleLink:
         def reached() -> bool:
             p = self._t.position_enu
             if not self._t.armed:
-                raise FlightAborted(
-                    step, "the vehicle disarmed during takeoff" + self._recent_status(5)
-                )
+                raise FlightAborted(step, "the vehicle disarmed during takeoff" + self._recent_status(5))
             return p is not None and abs(p[2] - target_z) < 0.15 and self._t.in_air
 
-        await self._wait_for(
-            step, reached, timeout or self.command_timeout + altitude * 3, "at altitude"
-        )
+        await self._wait_for(step, reached, timeout or self.command_timeout + altitude * 3, "at altitude")
 
     async def hold(self, duration: float = 0.0) -> None:
         """Switch to hold (position hold) and, if ``duration`` > 0, stay there that many
@@ -681,9 +660,7 @@ class VehicleLink:
         if duration <= 0:
             return
         t0 = time.monotonic()
-        await self._wait_for(
-            step, lambda: self._mode_is("hold", since=t0 - 1.0), 3.0, "in hold mode"
-        )
+        await self._wait_for(step, lambda: self._mode_is("hold", since=t0 - 1.0), 3.0, "in hold mode")
         end = t0 + duration
         while time.monotonic() < end:
             if not self._alive:
@@ -708,9 +685,7 @@ class VehicleLink:
             return
         p = self._t.position_enu
         height = (p[2] - self.frame.home_enu[2]) if p is not None else 5.0
-        await self._wait_for(
-            step, lambda: not self._t.in_air, timeout or self.command_timeout + 3 * height, "landed"
-        )
+        await self._wait_for(step, lambda: not self._t.in_air, timeout or self.command_timeout + 3 * height, "landed")
 
     async def return_to_launch(self) -> None:
         """The autopilot's own return (straight home, then land)."""
@@ -760,9 +735,7 @@ class VehicleLink:
 
         path = np.asarray(path_enu, dtype=np.float64)
         if path.ndim != 2 or path.shape[1] != 3 or len(path) == 0 or not np.all(np.isfinite(path)):
-            raise ValueError(
-                f"path must be a non-empty (n, 3) array of finite map ENU points, got {path.shape}"
-            )
+            raise ValueError(f"path must be a non-empty (n, 3) array of finite map ENU points, got {path.shape}")
         if speed <= 0 or acceptance_radius <= 0 or acceleration <= 0:
             raise ValueError("speed, acceptance_radius and acceleration must be > 0")
         n = len(path)
@@ -795,6 +768,7 @@ class VehicleLink:
         last_progress = start
         prev_vehicle = here.copy()
         collisions_before = len(self._collisions)
+        tether_free = [not t.tether_at_limit]  # a limit counts once the tether was free
 
         async def send(p: np.ndarray, v: np.ndarray) -> None:
             yaw = yaw_at(p)
@@ -819,13 +793,21 @@ class VehicleLink:
                 dt = min(now - last_tick, 0.2)
                 last_tick = now
                 self._check_flight(step, reached, n, started, collisions_before)
+                if not self._t.tether_at_limit:
+                    tether_free[0] = True
+                elif tether_free[0]:
+                    length = self._t.tether_length or math.nan
+                    raise TetherLimit(
+                        step,
+                        f"the tether is at its maximum length ({length:.2f} m) at waypoint "
+                        f"{reached} of {n}; the vehicle stopped",
+                    )
                 vehicle = self.frame.to_ned(self._t.position_enu)
                 # waypoints reached: the vehicle passed within the radius since last tick
                 while (
                     reached < n
                     and reached + 1 <= seg + (1 if np.allclose(carrot, route[seg + 1]) else 0)
-                    and _seg_point_distance(prev_vehicle, vehicle, route[reached + 1])
-                    <= acceptance_radius
+                    and _seg_point_distance(prev_vehicle, vehicle, route[reached + 1]) <= acceptance_radius
                 ):
                     reached += 1
                     last_progress = now
@@ -849,8 +831,7 @@ class VehicleLink:
                 if now - last_progress > stall_timeout:
                     raise CommandTimeout(
                         step,
-                        f"no waypoint reached for {stall_timeout:g} s (at waypoint "
-                        f"{reached} of {n})",
+                        f"no waypoint reached for {stall_timeout:g} s (at waypoint {reached} of {n})",
                     )
                 carrot, v_c, seg = self._advance(
                     route,
@@ -876,18 +857,15 @@ class VehicleLink:
                 tuple(tuple(float(c) for c in p) for p in path[:reached]),
                 time.monotonic() - start,
             )
-        finally:
+        except BaseException as e:
             if not finished:
-                await self._freeze(step, PositionNedYaw, last_yaw[0])
+                await self._freeze(step, PositionNedYaw, last_yaw[0], e)
+            raise
 
-    def _check_flight(
-        self, step: str, reached: int, n: int, started: float, collisions_before: int
-    ) -> None:
+    def _check_flight(self, step: str, reached: int, n: int, started: float, collisions_before: int) -> None:
         where = f" at waypoint {reached} of {n}"
         if len(self._collisions) > collisions_before:
-            raise Collision(
-                step, f"the vehicle reported a collision{where}: {self._collisions[-1]}"
-            )
+            raise Collision(step, f"the vehicle reported a collision{where}: {self._collisions[-1]}")
         if not self._alive:
             raise LinkLost(
                 step,
@@ -899,19 +877,14 @@ class VehicleLink:
         confirmed = self._mode_is("offboard", since=started - 0.5)
         now = time.monotonic()
         if confirmed and t.mode != "offboard":
-            raise FlightAborted(
-                step, f"the vehicle left offboard for {t.mode}{where}" + self._recent_status(3)
-            )
+            raise FlightAborted(step, f"the vehicle left offboard for {t.mode}{where}" + self._recent_status(3))
         if not confirmed and now - started > 2.5:
             raise FlightAborted(
                 step,
-                f"the vehicle did not enter offboard (mode {t.mode}){where}"
-                + self._recent_status(3),
+                f"the vehicle did not enter offboard (mode {t.mode}){where}" + self._recent_status(3),
             )
         if not t.position_ok and now - self._last_position_rx > 1.0:
-            raise FlightAborted(
-                step, f"the vehicle stopped reporting its position{where}" + self._recent_status(3)
-            )
+            raise FlightAborted(step, f"the vehicle stopped reporting its position{where}" + self._recent_status(3))
 
     @staticmethod
     def _stop_vertices(route: np.ndarray) -> set[int]:
@@ -964,35 +937,24 @@ class VehicleLink:
             carrot = route[seg + 1].copy()
             seg += 1
 
-    async def _freeze(self, step: str, PositionNedYaw, yaw: float) -> None:
-        """After an interrupted flight: stop at the vehicle's position, then hold."""
+    async def _freeze(self, step: str, PositionNedYaw, yaw: float, error: BaseException) -> None:
+        """After an interrupted flight: stop at the vehicle's position, then hold
+        (unless the vehicle is already landing after a collision)."""
         p = self._t.position_enu
         if p is not None:
             ned = self.frame.to_ned(p)
             with contextlib.suppress(Exception):
-                await self._offboard.set_position_ned(
-                    PositionNedYaw(float(ned[0]), float(ned[1]), float(ned[2]), yaw)
-                )
-        if self._alive and self._t.armed and self._t.mode == "offboard":
+                await self._offboard.set_position_ned(PositionNedYaw(float(ned[0]), float(ned[1]), float(ned[2]), yaw))
+        if isinstance(error, Collision):
+            self._emit(StatusMessage(time.monotonic(), f"{step} interrupted by a collision", "WARNING"))
+        elif self._alive and self._t.armed and self._t.mode == "offboard":
             try:
                 await asyncio.wait_for(self._action.hold(), 3.0)
-                self._emit(
-                    StatusMessage(
-                        time.monotonic(), f"{step} interrupted: hold commanded", "WARNING"
-                    )
-                )
+                self._emit(StatusMessage(time.monotonic(), f"{step} interrupted: hold commanded", "WARNING"))
             except Exception as e:  # the caller is already handling the original failure
-                self._emit(
-                    StatusMessage(
-                        time.monotonic(), f"{step} interrupted: hold failed ({e})", "ERROR"
-                    )
-                )
+                self._emit(StatusMessage(time.monotonic(), f"{step} interrupted: hold failed ({e})", "ERROR"))
         else:
-            self._emit(
-                StatusMessage(
-                    time.monotonic(), f"{step} interrupted: vehicle in {self._t.mode}", "WARNING"
-                )
-            )
+            self._emit(StatusMessage(time.monotonic(), f"{step} interrupted: vehicle in {self._t.mode}", "WARNING"))
 
     async def return_along_path(
         self,
@@ -1018,11 +980,7 @@ class VehicleLink:
             if not back:
                 raise FlightAborted("return", "no flown path to return along")
             here = self._t.position_enu
-            if (
-                here is not None
-                and np.allclose(back[0], here, atol=acceptance_radius)
-                and len(back) > 1
-            ):
+            if here is not None and np.allclose(back[0], here, atol=acceptance_radius) and len(back) > 1:
                 back = back[1:]
             await self.fly(
                 np.array(back),
@@ -1039,11 +997,7 @@ class VehicleLink:
         except (FlightAborted, CommandDenied, CommandTimeout, NotReady) as e:
             if not fallback:
                 raise
-            self._emit(
-                StatusMessage(
-                    time.monotonic(), f"return along path failed ({e}); autopilot return", "WARNING"
-                )
-            )
+            self._emit(StatusMessage(time.monotonic(), f"return along path failed ({e}); autopilot return", "WARNING"))
             await self.return_to_launch()
             return "autopilot"
 
@@ -1065,9 +1019,7 @@ class VehicleLink:
         self._require_link(step)
         geo = await self._geo(step)
         items = []
-        for k, p in enumerate(
-            self.frame.to_ned(np.atleast_2d(np.asarray(path_enu, dtype=np.float64)))
-        ):
+        for k, p in enumerate(self.frame.to_ned(np.atleast_2d(np.asarray(path_enu, dtype=np.float64)))):
             lat, lon, alt = ned_to_geodetic(p, geo)
             items.append(
                 MissionItem(

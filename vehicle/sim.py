@@ -361,6 +361,8 @@ class SimVehicle:
         self._setpoint: _Setpoint | None = None
         self.setpoints_received = 0
         self._low_battery_warned = False
+        self._crashed = False  # collided: accepts nothing but land until disarmed
+        self._heartbeat_now = False
 
         # world
         self.cell = self._cell_of(self.pos)
@@ -371,9 +373,7 @@ class SimVehicle:
         self.tether_at_limit = False
         if scene.tether is not None:
             t = scene.tether
-            self._tether = TetherModel(
-                scene.blocked, scene.resolution, tuple(t.anchor), float(t.max_length)
-            )
+            self._tether = TetherModel(scene.blocked, scene.resolution, tuple(t.anchor), float(t.max_length))
             self._stack = self._tether.initial(
                 self._tether.index(self.cell), [self._tether.index(c) for c in t.contacts]
             )
@@ -405,9 +405,7 @@ class SimVehicle:
         RuntimeError
             When the thread failed to open its port (the cause is chained).
         """
-        self._thread = threading.Thread(
-            target=self._run_guarded, name=f"sim-vehicle-{self.system_id}", daemon=True
-        )
+        self._thread = threading.Thread(target=self._run_guarded, name=f"sim-vehicle-{self.system_id}", daemon=True)
         self._thread.start()
         if not self._ready.wait(timeout) or self._error is not None:
             self.stop()
@@ -463,9 +461,7 @@ class SimVehicle:
                 cell=self.cell,
                 battery=self._battery_level(),
                 tether_length=length,
-                tether_contacts=self._tether.contacts(self._stack)
-                if self._tether is not None
-                else None,
+                tether_contacts=self._tether.contacts(self._stack) if self._tether is not None else None,
                 tether_at_limit=self.tether_at_limit,
                 collisions=tuple(self.collisions),
                 faults=tuple(sorted(self._active_fault_names())),
@@ -549,9 +545,7 @@ class SimVehicle:
                         self._faults.pop(n, None)
                         if n == "link-drop":
                             self._link_drop_until = 0.0
-                    self._pending_faults = [
-                        (t, f) for t, f in self._pending_faults if f.name not in names
-                    ]
+                    self._pending_faults = [(t, f) for t, f in self._pending_faults if f.name not in names]
 
     def _apply_fault(self, f: Fault, now: float) -> None:
         if f.delay > 0:
@@ -566,9 +560,7 @@ class SimVehicle:
             self._faults[f.name] = f.value
         if f.name == "position-loss":
             self._statustext(mav.MAV_SEVERITY_CRITICAL, "Navigation failure: no position estimate")
-        self._event(
-            f"fault {f.name}" + (f"={f.value:g}" if f.value is not None else "") + " active"
-        )
+        self._event(f"fault {f.name}" + (f"={f.value:g}" if f.value is not None else "") + " active")
 
     def _active_fault_names(self) -> list[str]:
         names = list(self._faults)
@@ -632,15 +624,11 @@ class SimVehicle:
     def _ack(self, msg, result: int, reason: str | None = None) -> None:
         if reason:
             self._statustext(
-                mav.MAV_SEVERITY_WARNING
-                if result != mav.MAV_RESULT_ACCEPTED
-                else mav.MAV_SEVERITY_INFO,
+                mav.MAV_SEVERITY_WARNING if result != mav.MAV_RESULT_ACCEPTED else mav.MAV_SEVERITY_INFO,
                 reason,
             )
         self._send(
-            self._conn.mav.command_ack_encode(
-                msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
-            )
+            self._conn.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         )
 
     # -- message handlers ---------------------------------------------------------------
@@ -758,6 +746,8 @@ class SimVehicle:
         self._ack(msg, mav.MAV_RESULT_ACCEPTED)
 
     def _mode_problem(self, name: str) -> str | None:
+        if self._crashed and name != "land":
+            return "the vehicle crashed and is landing"
         if "position-loss" in self._faults and name in (
             "offboard",
             "hold",
@@ -798,18 +788,14 @@ class SimVehicle:
 
     def _on_param_request_read(self, msg) -> None:
         names = list(self.params)
-        pid = (
-            msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode()
-        )
+        pid = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode()
         if msg.param_index >= 0 and msg.param_index < len(names):
             self._send_param(names[msg.param_index], msg.param_index)
         elif pid in self.params:
             self._send_param(pid, names.index(pid))
 
     def _on_param_set(self, msg) -> None:
-        pid = (
-            msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode()
-        )
+        pid = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode()
         if pid not in self.params:
             return  # PX4 ignores unknown parameters (the requester times out)
         value = float(msg.param_value)
@@ -828,11 +814,7 @@ class SimVehicle:
 
     def _on_ping(self, msg) -> None:
         if msg.target_system == 0:
-            self._send(
-                self._conn.mav.ping_encode(
-                    msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
-                )
-            )
+            self._send(self._conn.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
 
     def _on_timesync(self, msg) -> None:
         if msg.tc1 == 0:
@@ -855,11 +837,7 @@ class SimVehicle:
     def _request_item(self) -> None:
         up = self._upload
         up.last_request = time.monotonic()
-        self._send(
-            self._conn.mav.mission_request_int_encode(
-                up.peer[0], up.peer[1], len(up.items), up.mission_type
-            )
-        )
+        self._send(self._conn.mav.mission_request_int_encode(up.peer[0], up.peer[1], len(up.items), up.mission_type))
 
     def _on_mission_item_int(self, msg) -> None:
         up = self._upload
@@ -881,11 +859,7 @@ class SimVehicle:
     def _on_mission_request_list(self, msg) -> None:
         mt = getattr(msg, "mission_type", 0)
         items = self._missions.get(mt, [])
-        self._send(
-            self._conn.mav.mission_count_encode(
-                msg.get_srcSystem(), msg.get_srcComponent(), len(items), mt
-            )
-        )
+        self._send(self._conn.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), len(items), mt))
 
     def _on_mission_request_int(self, msg) -> None:
         mt = getattr(msg, "mission_type", 0)
@@ -921,9 +895,7 @@ class SimVehicle:
         mt = getattr(msg, "mission_type", 0)
         if mt in self._missions:
             self._missions[mt] = []
-        self._mission_ack(
-            (msg.get_srcSystem(), msg.get_srcComponent()), mav.MAV_MISSION_ACCEPTED, mt
-        )
+        self._mission_ack((msg.get_srcSystem(), msg.get_srcComponent()), mav.MAV_MISSION_ACCEPTED, mt)
 
     def _on_mission_set_current(self, msg) -> None:
         if 0 <= msg.seq < len(self._missions[0]):
@@ -938,18 +910,12 @@ class SimVehicle:
         state = (
             mav.MISSION_STATE_NO_MISSION
             if total == 0
-            else (
-                mav.MISSION_STATE_ACTIVE
-                if self.mode == "mission"
-                else mav.MISSION_STATE_NOT_STARTED
-            )
+            else (mav.MISSION_STATE_ACTIVE if self.mode == "mission" else mav.MISSION_STATE_NOT_STARTED)
         )
         if total and self._mission_current >= total:
             state = mav.MISSION_STATE_COMPLETE
         self._send(
-            self._conn.mav.mission_current_encode(
-                min(self._mission_current, max(total - 1, 0)), total, state, 0
-            )
+            self._conn.mav.mission_current_encode(min(self._mission_current, max(total - 1, 0)), total, state, 0)
         )
 
     # -- vehicle logic ------------------------------------------------------------------
@@ -963,6 +929,7 @@ class SimVehicle:
         return None
 
     def _arm(self) -> None:
+        self._heartbeat_now = True
         self.armed = True
         self._armed_since = self.sim_time
         self._landed_since = None
@@ -974,7 +941,9 @@ class SimVehicle:
     def _disarm(self, why: str) -> None:
         if self.armed:
             self._event(f"disarmed ({why})")
+            self._heartbeat_now = True
         self.armed = False
+        self._crashed = self._crashed and not self.on_ground
         self._armed_since = None
         if self.on_ground:
             self.vel[:] = 0.0
@@ -982,6 +951,9 @@ class SimVehicle:
     def _set_mode(self, name: str) -> None:
         old = self.mode
         self.mode = name
+        # PX4 waits for its next 1 Hz heartbeat; an extra one at once is legal MAVLink
+        # and keeps ground-station mode changes prompt in sped-up tests
+        self._heartbeat_now = self._heartbeat_now or old != name
         if name == "hold":
             self._target = self.pos.copy()
             if self.on_ground:
@@ -1010,9 +982,7 @@ class SimVehicle:
         if self.mode == "offboard":
             sp = self._setpoint
             if sp is None or now - sp.wall > self.params["COM_OF_LOSS_T"]:
-                self._statustext(
-                    mav.MAV_SEVERITY_CRITICAL, "Failsafe: offboard signal lost, holding"
-                )
+                self._statustext(mav.MAV_SEVERITY_CRITICAL, "Failsafe: offboard signal lost, holding")
                 self._set_mode("hold")
         up = self._upload
         if up is not None and now - up.last_request > 0.5:
@@ -1032,19 +1002,10 @@ class SimVehicle:
             if level < p["BAT_LOW_THR"] and not self._low_battery_warned:
                 self._low_battery_warned = True
                 self._statustext(mav.MAV_SEVERITY_WARNING, "Low battery level! Return advised")
-            if (
-                level < p["BAT_CRIT_THR"]
-                and not self.on_ground
-                and self.mode not in ("return", "land")
-            ):
+            if level < p["BAT_CRIT_THR"] and not self.on_ground and self.mode not in ("return", "land"):
                 self._statustext(mav.MAV_SEVERITY_CRITICAL, "Critical battery level! Executing RTL")
                 self._set_mode("return")
-        if (
-            self.armed
-            and not self.on_ground
-            and "position-loss" in self._faults
-            and self.mode != "land"
-        ):
+        if self.armed and not self.on_ground and "position-loss" in self._faults and self.mode != "land":
             self._statustext(mav.MAV_SEVERITY_CRITICAL, "Failsafe: no position estimate, landing")
             self._set_mode("land")
 
@@ -1078,14 +1039,8 @@ class SimVehicle:
             self._armed_since = None
         self._update_cell()
         if self.armed and self.on_ground:
-            landed_for = (
-                self.sim_time - self._landed_since if self._landed_since is not None else None
-            )
-            if (
-                landed_for is not None
-                and landed_for >= p["COM_DISARM_LAND"]
-                and self.mode == "land"
-            ):
+            landed_for = self.sim_time - self._landed_since if self._landed_since is not None else None
+            if landed_for is not None and landed_for >= p["COM_DISARM_LAND"] and self.mode == "land":
                 self._disarm("landed")
             elif (
                 self._armed_since is not None
@@ -1135,8 +1090,7 @@ class SimVehicle:
             if it.command == mav.MAV_CMD_NAV_TAKEOFF:
                 alt = (
                     it.z
-                    if it.frame
-                    in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+                    if it.frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
                     else it.z - self.geo.altitude
                 )
                 self._target = np.array([self.pos[0], self.pos[1], -max(alt, 0.5)])
@@ -1218,17 +1172,14 @@ class SimVehicle:
         if self.scene.grid.is_blocked(cell):
             enu = tuple(float(v) for v in self._enu(self.pos))
             self.collisions.append(Collision(self.sim_time, cell, enu))
-            self._statustext(
-                mav.MAV_SEVERITY_CRITICAL, f"Collision: entered blocked cell {list(cell)}"
-            )
+            self._statustext(mav.MAV_SEVERITY_CRITICAL, f"Collision: entered blocked cell {list(cell)}")
             self.vel[:] = 0.0
             if self.armed:
+                self._crashed = True
                 self._set_mode("land")
             return
         if self._tether is not None and not self.scene.grid.is_blocked(previous):
-            self._stack = self._tether.step(
-                self._stack, self._tether.index(previous), self._tether.index(cell)
-            )
+            self._stack = self._tether.step(self._stack, self._tether.index(previous), self._tether.index(cell))
 
     def _tether_points(self) -> np.ndarray:
         return np.array([self.scene.cell_to_world(self._tether.cell(v)) for v in self._stack])
@@ -1266,9 +1217,7 @@ class SimVehicle:
                 self.vel = self.vel - outward * u_ned
         if not self.tether_at_limit:
             self.tether_at_limit = True
-            self._statustext(
-                mav.MAV_SEVERITY_WARNING, f"Tether at maximum length {max_len:.2f} m: stopped"
-            )
+            self._statustext(mav.MAV_SEVERITY_WARNING, f"Tether at maximum length {max_len:.2f} m: stopped")
         home = np.asarray(self.home_enu)
         d = enu - home
         return np.array([d[1], d[0], -d[2]])
@@ -1307,15 +1256,15 @@ class SimVehicle:
     def _send_periodic(self, now: float) -> None:
         with self._lock:
             due = []
+            if self._heartbeat_now:
+                self._heartbeat_now = False
+                self._last_sent[mav.MAVLINK_MSG_ID_HEARTBEAT] = -math.inf
             for msg_id, period in self._PERIODS.items():
                 period = self._intervals.get(msg_id, period)
                 if now - self._last_sent.get(msg_id, -math.inf) >= period:
                     self._last_sent[msg_id] = now
                     due.append(msg_id)
-            tether_due = (
-                self._tether is not None
-                and now - self._last_sent.get(-1, -math.inf) >= self._TETHER_PERIOD
-            )
+            tether_due = self._tether is not None and now - self._last_sent.get(-1, -math.inf) >= self._TETHER_PERIOD
             if tether_due:
                 self._last_sent[-1] = now
             builders = self._builders()
@@ -1333,24 +1282,12 @@ class SimVehicle:
                 msgs.append(builders[msg_id]())
             if tether_due:
                 t = self._boot_ms()
+                msgs.append(self._conn.mav.named_value_float_encode(t, b"TETH_LEN", self._tether_length(self.pos)))
                 msgs.append(
-                    self._conn.mav.named_value_float_encode(
-                        t, b"TETH_LEN", self._tether_length(self.pos)
-                    )
+                    self._conn.mav.named_value_float_encode(t, b"TETH_CP", float(self._tether.contacts(self._stack)))
                 )
-                msgs.append(
-                    self._conn.mav.named_value_float_encode(
-                        t, b"TETH_CP", float(self._tether.contacts(self._stack))
-                    )
-                )
-                msgs.append(
-                    self._conn.mav.named_value_float_encode(t, b"TETH_MAX", self._tether.max_length)
-                )
-                msgs.append(
-                    self._conn.mav.named_value_float_encode(
-                        t, b"TETH_LIM", float(self.tether_at_limit)
-                    )
-                )
+                msgs.append(self._conn.mav.named_value_float_encode(t, b"TETH_MAX", self._tether.max_length))
+                msgs.append(self._conn.mav.named_value_float_encode(t, b"TETH_LIM", float(self.tether_at_limit)))
         for m in msgs:
             self._send(m)
 
@@ -1360,9 +1297,7 @@ class SimVehicle:
             base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
         if self.mode in ("offboard", "mission", "return", "takeoff", "land", "hold"):
             base |= (
-                mav.MAV_MODE_FLAG_AUTO_ENABLED
-                | mav.MAV_MODE_FLAG_GUIDED_ENABLED
-                | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+                mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
             )
         status = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
         if self.collisions and not self.armed:
@@ -1420,9 +1355,7 @@ class SimVehicle:
         return mav.MAV_LANDED_STATE_IN_AIR
 
     def _extended_sys_state(self):
-        return self._conn.mav.extended_sys_state_encode(
-            mav.MAV_VTOL_STATE_UNDEFINED, self._landed_state()
-        )
+        return self._conn.mav.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
 
     def _sys_status(self):
         present = _SENSORS | _PREARM
@@ -1460,9 +1393,7 @@ class SimVehicle:
 
     def _local_position(self):
         v = self.vel * self.speedup
-        return self._conn.mav.local_position_ned_encode(
-            self._boot_ms(), *map(float, self.pos), *map(float, v)
-        )
+        return self._conn.mav.local_position_ned_encode(self._boot_ms(), *map(float, self.pos), *map(float, v))
 
     def _global_position(self):
         lat, lon, alt = ned_to_geodetic(self.pos, self.geo)
@@ -1524,17 +1455,11 @@ class SimVehicle:
         state = (
             mav.MISSION_STATE_NO_MISSION
             if total == 0
-            else (
-                mav.MISSION_STATE_ACTIVE
-                if self.mode == "mission"
-                else mav.MISSION_STATE_NOT_STARTED
-            )
+            else (mav.MISSION_STATE_ACTIVE if self.mode == "mission" else mav.MISSION_STATE_NOT_STARTED)
         )
         if total and self._mission_current >= total:
             state = mav.MISSION_STATE_COMPLETE
-        return self._conn.mav.mission_current_encode(
-            min(self._mission_current, max(total - 1, 0)), total, state, 0
-        )
+        return self._conn.mav.mission_current_encode(min(self._mission_current, max(total - 1, 0)), total, state, 0)
 
 
 # -- command line --------------------------------------------------------------------------
@@ -1544,9 +1469,7 @@ def _floats(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated numbers, got {text!r}"
-        ) from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
     if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
         raise argparse.ArgumentTypeError(f"expected X,Y or X,Y,Z in metres, got {text!r}")
     return values
@@ -1562,9 +1485,7 @@ def _fault_arg(text: str) -> Fault:
 def _param_arg(text: str) -> tuple[str, float]:
     name, sep, value = text.partition("=")
     if not sep or name not in DEFAULT_PARAMS:
-        raise argparse.ArgumentTypeError(
-            f"expected NAME=VALUE with NAME one of {', '.join(DEFAULT_PARAMS)}"
-        )
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(DEFAULT_PARAMS)}")
     try:
         return name, float(value)
     except ValueError:
@@ -1581,30 +1502,22 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         "listening there (MAVSDK udpin://HOST:PORT, like PX4 SITL); udpin://HOST:PORT "
         "listens (the ground station uses udpout://); tcpin:// and tcpout:// also work",
     )
-    parser.add_argument(
-        "--sysid", type=int, default=1, metavar="N", help="MAVLink system id (default 1)"
-    )
+    parser.add_argument("--sysid", type=int, default=1, metavar="N", help="MAVLink system id (default 1)")
     parser.add_argument(
         "--start",
         type=_floats,
         metavar="X,Y[,Z]",
-        help="start (home) position in map ENU metres, on the ground; default: the scene's "
-        "start cell",
+        help="start (home) position in map ENU metres, on the ground; default: the scene's start cell",
     )
     parser.add_argument(
         "--speedup",
         type=float,
         default=1.0,
         metavar="K",
-        help="simulated seconds per wall second (default 1); the ground station sees a vehicle "
-        "K times as fast",
+        help="simulated seconds per wall second (default 1); the ground station sees a vehicle K times as fast",
     )
-    parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the random packet loss (default 0)"
-    )
-    parser.add_argument(
-        "--tlog", metavar="PATH", help="write a pymavlink .tlog of both directions to PATH"
-    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random packet loss (default 0)")
+    parser.add_argument("--tlog", metavar="PATH", help="write a pymavlink .tlog of both directions to PATH")
     parser.add_argument(
         "--fault",
         type=_fault_arg,
@@ -1650,10 +1563,35 @@ def sim_from_args(scene: Scene, args: argparse.Namespace, echo=None) -> SimVehic
         raise UrlError("sim", str(e)) from None
 
 
+def _stdin_lines(sim: SimVehicle):
+    try:
+        fd = sys.stdin.fileno()
+    except (AttributeError, OSError, ValueError):
+        return
+    pending = b""
+    while not sim._stop.is_set():
+        try:
+            ready, _, _ = select.select([fd], [], [], 0.2)
+            if not ready:
+                continue
+            chunk = os.read(fd, 4096)
+        except OSError:
+            return
+        if not chunk:
+            return
+        pending += chunk
+        while b"\n" in pending:
+            line, pending = pending.split(b"\n", 1)
+            yield line.decode(errors="replace")
+
+
 def _stdin_control(sim: SimVehicle, out) -> None:
     """Read run-time commands from stdin: ``fault SPEC``, ``clear NAME``, ``status``,
-    ``quit``. Replies are one line each (``status`` answers JSON)."""
-    for line in sys.stdin:
+    ``quit``. Replies are one line each (``status`` answers JSON).
+
+    Reads the file descriptor directly (not ``sys.stdin``) and polls the stop flag, so
+    the thread never holds the interpreter's stdin lock at exit."""
+    for line in _stdin_lines(sim):
         words = line.split()
         if not words:
             continue
@@ -1677,10 +1615,7 @@ def _stdin_control(sim: SimVehicle, out) -> None:
                             "tether_length": s.tether_length,
                             "tether_contacts": s.tether_contacts,
                             "tether_at_limit": s.tether_at_limit,
-                            "collisions": [
-                                {"time": round(c.time, 3), "cell": list(c.cell)}
-                                for c in s.collisions
-                            ],
+                            "collisions": [{"time": round(c.time, 3), "cell": list(c.cell)} for c in s.collisions],
                             "faults": list(s.faults),
                         }
                     )
@@ -1734,9 +1669,7 @@ def main(argv=None) -> int:
     from planner.errors import VantageError
     from planner.scene import scene_from_dict
 
-    parser = argparse.ArgumentParser(
-        prog="python -m vehicle.sim", description=__doc__.split("\n\n")[0]
-    )
+    parser = argparse.ArgumentParser(prog="python -m vehicle.sim", description=__doc__.split("\n\n")[0])
     parser.add_argument("scene", help="scene file (vantage.scene/1 JSON)")
     add_sim_arguments(parser)
     args = parser.parse_args(argv)

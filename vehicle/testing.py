@@ -43,9 +43,7 @@ def sim_pair_urls(port: int | None = None, host: str = "127.0.0.1") -> tuple[str
 
 
 @contextlib.contextmanager
-def running_sim(
-    scene: Scene, url: str | None = None, **options
-) -> Iterator[tuple[SimVehicle, str]]:
+def running_sim(scene: Scene, url: str | None = None, **options) -> Iterator[tuple[SimVehicle, str]]:
     """Run a simulated vehicle in a background thread; yield ``(sim, ground_url)``.
 
     ``options`` go to :class:`SimVehicle` (``speedup``, ``faults``, ``params``...).
@@ -126,9 +124,7 @@ class SimProcess:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise TimeoutError(
-                    f"no line with {text!r} in {timeout} s; output: {self.output[-20:]}"
-                )
+                raise TimeoutError(f"no line with {text!r} in {timeout} s; output: {self.output[-20:]}")
             try:
                 line = self.lines.get(timeout=left)
             except queue.Empty:
