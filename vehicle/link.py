@@ -449,19 +449,25 @@ class VehicleLink:
 
     async def _watchdog(self) -> None:
         while True:
-            now = time.monotonic()
-            silence = now - self._last_rx
-            if self._alive and silence > self.link_timeout:
-                self._alive = False
-                self._update(link_alive=False)
-                self._emit(LinkDown(now, f"no telemetry for {silence:.1f} s: link lost", silence=silence))
-            elif not self._alive and silence <= self.link_timeout:
-                self._alive = True
-                self._update(link_alive=True)
-                self._emit(LinkUp(now, "telemetry arriving: link up"))
-            if self._t.position_ok and now - self._last_position_rx > 1.0:
-                self._update(position_ok=False)
+            self._poll_link()
             await asyncio.sleep(0.05)
+
+    def _poll_link(self) -> bool:
+        """Update the link state from the telemetry silence (the one place that decides
+        and reports link loss); return whether the link is alive."""
+        now = time.monotonic()
+        silence = now - self._last_rx
+        if self._alive and silence > self.link_timeout:
+            self._alive = False
+            self._update(link_alive=False)
+            self._emit(LinkDown(now, f"no telemetry for {silence:.1f} s: link lost", silence=silence))
+        elif not self._alive and silence <= self.link_timeout:
+            self._alive = True
+            self._update(link_alive=True)
+            self._emit(LinkUp(now, "telemetry arriving: link up"))
+        if self._t.position_ok and now - self._last_position_rx > 1.0:
+            self._update(position_ok=False)
+        return self._alive
 
     def _on_position_velocity(self, pv) -> None:
         p = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m])
@@ -548,10 +554,13 @@ class VehicleLink:
         raise NotReady("wait for readiness", f"after {timeout:g} s: {', '.join(reasons)}" + recent)
 
     # -- commands -----------------------------------------------------------------------
+    def _link_ok(self) -> bool:
+        return self._poll_link()
+
     def _require_link(self, step: str) -> None:
         if self._system is None:
             raise ConnectError(step, "not connected (call connect first)")
-        if not self._alive and time.monotonic() - self._last_rx > self.link_timeout:
+        if not self._poll_link():
             raise LinkLost(step, f"no telemetry for {time.monotonic() - self._last_rx:.1f} s")
 
     def _recent_status(self, seconds: float = 1.5) -> str:
@@ -586,7 +595,7 @@ class VehicleLink:
     async def _wait_for(self, step: str, condition: Callable[[], bool], timeout: float, what: str) -> None:
         deadline = time.monotonic() + timeout
         while not condition():
-            if not self._alive:
+            if not self._poll_link():
                 raise LinkLost(step, f"link lost while waiting until {what}")
             if time.monotonic() > deadline:
                 t = self._t
@@ -866,10 +875,11 @@ class VehicleLink:
         where = f" at waypoint {reached} of {n}"
         if len(self._collisions) > collisions_before:
             raise Collision(step, f"the vehicle reported a collision{where}: {self._collisions[-1]}")
-        if not self._alive:
+        silence = time.monotonic() - self._last_rx
+        if not self._poll_link():
             raise LinkLost(
                 step,
-                f"telemetry lost{where}; the vehicle holds when its offboard setpoints time out",
+                f"no telemetry for {silence:.1f} s{where}; the vehicle holds when its offboard setpoints time out",
             )
         t = self._t
         if not t.armed:
@@ -883,7 +893,8 @@ class VehicleLink:
                 step,
                 f"the vehicle did not enter offboard (mode {t.mode}){where}" + self._recent_status(3),
             )
-        if not t.position_ok and now - self._last_position_rx > 1.0:
+        # position silent while the rest of the telemetry arrives: the estimate is lost
+        if now - self._last_position_rx > 1.5 * self.link_timeout:
             raise FlightAborted(step, f"the vehicle stopped reporting its position{where}" + self._recent_status(3))
 
     @staticmethod
@@ -947,7 +958,15 @@ class VehicleLink:
                 await self._offboard.set_position_ned(PositionNedYaw(float(ned[0]), float(ned[1]), float(ned[2]), yaw))
         if isinstance(error, Collision):
             self._emit(StatusMessage(time.monotonic(), f"{step} interrupted by a collision", "WARNING"))
-        elif self._alive and self._t.armed and self._t.mode == "offboard":
+        elif isinstance(error, LinkLost) or not self._link_ok():
+            self._emit(
+                StatusMessage(
+                    time.monotonic(),
+                    f"{step} interrupted: link lost, the vehicle holds by its offboard timeout",
+                    "WARNING",
+                )
+            )
+        elif self._t.armed and self._t.mode == "offboard":
             try:
                 await asyncio.wait_for(self._action.hold(), 3.0)
                 self._emit(StatusMessage(time.monotonic(), f"{step} interrupted: hold commanded", "WARNING"))
