@@ -5,6 +5,8 @@
 * :class:`SimProcess` - the simulator as a separate process (``python -m vehicle.sim``),
   controlled through its stdin, killed on exit whatever happens.
 * :func:`sim_pair_urls` - the (vehicle URL, ground-station URL) pair for one port.
+* :class:`MavlinkGround` - a bare pymavlink ground station, to test the simulator's
+  wire behaviour without MAVSDK.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from planner.scene import Scene, scene_to_dict
 
 from .sim import SimVehicle
 
-__all__ = ["free_udp_port", "sim_pair_urls", "running_sim", "SimProcess"]
+__all__ = ["free_udp_port", "sim_pair_urls", "running_sim", "SimProcess", "MavlinkGround"]
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -173,3 +175,99 @@ class SimProcess:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class MavlinkGround:
+    """A minimal pymavlink ground station (system 245, component 190) listening on a
+    MAVSDK-style ``udpin://`` URL. Close it with :meth:`close` or ``with``."""
+
+    def __init__(self, url: str):
+        from .sim import mav, mavutil, pymavlink_url
+
+        self.mav = mav  # the dialect module, for constants
+        self._backlog: list = []
+        self.conn = mavutil.mavlink_connection(
+            pymavlink_url(url), source_system=245, source_component=190, dialect="common"
+        )
+
+    def __enter__(self) -> MavlinkGround:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.conn.close()
+
+    def _read(self, timeout: float):
+        msg = self.conn.recv_match(blocking=True, timeout=timeout)
+        if msg is not None and msg.get_type() != "BAD_DATA":
+            self._backlog.append(msg)
+            return msg
+        return None
+
+    def recv(self, kind: str, timeout: float = 3.0, condition=None):
+        """The first not yet returned message of type ``kind`` (matching ``condition``),
+        including ones read while waiting for something else; ``None`` after
+        ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for k, msg in enumerate(self._backlog):
+                if msg.get_type() == kind and (condition is None or condition(msg)):
+                    del self._backlog[k]
+                    return msg
+            if len(self._backlog) > 2000:
+                del self._backlog[:1000]
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._read(min(left, 0.1))
+
+    def drain(self) -> None:
+        """Forget every message received so far (and any waiting in the socket)."""
+        while self.conn.recv_match(blocking=False) is not None:
+            pass
+        self._backlog.clear()
+
+    def collect(self, kind: str, seconds: float) -> list:
+        """Every message of type ``kind`` arriving during the next ``seconds``."""
+        self.drain()
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self._read(0.05)
+        out = [m for m in self._backlog if m.get_type() == kind]
+        self._backlog.clear()
+        return out
+
+    def wait_vehicle(self, timeout: float = 5.0):
+        """Wait for the vehicle's heartbeat (it also learns our address from ours)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.heartbeat()
+            hb = self.recv("HEARTBEAT", 0.3)
+            if hb is not None:
+                return hb
+        raise TimeoutError("no HEARTBEAT from the vehicle")
+
+    def heartbeat(self) -> None:
+        m = self.mav
+        self.conn.mav.heartbeat_send(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE)
+
+    def command(self, command: int, *params: float, timeout: float = 2.0):
+        """Send COMMAND_LONG (missing params NaN, as MAVSDK does); return the
+        COMMAND_ACK, or ``None`` when none arrives."""
+        p = list(params) + [float("nan")] * (7 - len(params))
+        self.conn.mav.command_long_send(1, 1, command, 0, *p)
+        return self.recv("COMMAND_ACK", timeout, lambda a: a.command == command)
+
+    def set_mode(self, custom_mode: int, timeout: float = 2.0):
+        """DO_SET_MODE with a PX4 custom mode; return the ACK."""
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        return self.command(self.mav.MAV_CMD_DO_SET_MODE, 1, main, sub, timeout=timeout)
+
+    def setpoint(self, north: float, east: float, down: float, yaw: float = 0.0) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED (position and yaw)."""
+        self.conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, self.mav.MAV_FRAME_LOCAL_NED, 2552, north, east, down, 0, 0, 0, 0, 0, 0, yaw, 0
+        )

@@ -1,0 +1,180 @@
+"""The simulator's behaviour on the wire, seen by a bare pymavlink ground station over
+loopback UDP: commands and their ACKs, parameters, modes, faults and the .tlog."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from planner.scene import scene_from_dict
+from vehicle.sim import PX4_MODES, SimVehicle, parse_fault
+from vehicle.testing import MavlinkGround, sim_pair_urls
+
+PREARM = 0x10000000
+
+
+def scene():
+    return scene_from_dict({"format": "vantage.scene/1", "resolution": 0.5,
+                            "occupancy": ["......", "......", "......"], "start": [0, 0],
+                            "tether": {"max_length": 10.0}})
+
+
+class Pair:
+    """A simulator thread and a ground station on a fresh port, both closed on exit."""
+
+    def __init__(self, **options):
+        vehicle_url, ground_url = sim_pair_urls()
+        self.ground = MavlinkGround(ground_url)
+        self.sim = SimVehicle(scene(), vehicle_url, **options)
+
+    def __enter__(self):
+        try:
+            self.sim.start()
+            self.ground.wait_vehicle()
+        except BaseException:
+            self.__exit__()
+            raise
+        return self.sim, self.ground
+
+    def __exit__(self, *exc):
+        self.sim.stop()
+        self.ground.close()
+
+
+def airborne(g: MavlinkGround, altitude: float = 1.0) -> None:
+    m = g.mav
+    assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
+    assert g.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"),
+                     488.0 + altitude).result == m.MAV_RESULT_ACCEPTED
+    assert g.recv("LOCAL_POSITION_NED", 10, lambda p: p.z < -altitude + 0.05) is not None
+
+
+def test_heartbeat_version_and_acks():
+    with Pair() as (sim, g):
+        m = g.mav
+        hb = g.recv("HEARTBEAT")
+        assert (hb.type, hb.autopilot) == (m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4)
+        assert hb.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        assert hb.custom_mode == PX4_MODES["hold"] == 50593792
+        ack = g.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        assert ack.result == m.MAV_RESULT_ACCEPTED
+        version = g.recv("AUTOPILOT_VERSION")
+        assert version.capabilities & m.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        assert g.command(31999).result == m.MAV_RESULT_UNSUPPORTED
+        assert g.command(m.MAV_CMD_NAV_TAKEOFF).result == m.MAV_RESULT_DENIED  # disarmed
+        assert g.recv("STATUSTEXT", 2, lambda s: "disarmed" in s.text) is not None
+
+
+def test_px4_mode_encoding():
+    assert PX4_MODES == {"takeoff": 33816576, "hold": 50593792, "mission": 67371008,
+                         "return": 84148224, "land": 100925440, "offboard": 393216}
+
+
+def test_parameters_list_and_set():
+    with Pair() as (sim, g):
+        g.conn.mav.param_request_list_send(1, 1)
+        names = {p.param_id for p in g.collect("PARAM_VALUE", 0.5)}
+        assert {"MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX", "COM_OF_LOSS_T"} <= names
+        g.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 3.25, g.mav.MAV_PARAM_TYPE_REAL32)
+        echo = g.recv("PARAM_VALUE", 2, lambda p: p.param_id == "MIS_TAKEOFF_ALT")
+        assert echo.param_value == pytest.approx(3.25)
+        assert sim.params["MIS_TAKEOFF_ALT"] == pytest.approx(3.25)
+
+
+def test_offboard_needs_setpoints_and_times_out_to_hold():
+    with Pair(speedup=5.0) as (sim, g):
+        m = g.mav
+        airborne(g)
+        assert g.set_mode(PX4_MODES["offboard"]).result == m.MAV_RESULT_DENIED  # no setpoints yet
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end:
+            g.setpoint(0.5, 0.5, -1.0)
+            time.sleep(0.05)
+        assert g.set_mode(PX4_MODES["offboard"]).result == m.MAV_RESULT_ACCEPTED
+        stopped = time.monotonic()  # no more setpoints from here on
+        g.drain()
+        hb = g.recv("HEARTBEAT", 3, lambda h: h.custom_mode == PX4_MODES["hold"])
+        assert hb is not None and time.monotonic() - stopped < 1.5
+        assert g.recv("STATUSTEXT", 1, lambda s: "offboard" in s.text.lower()) is not None
+
+
+def test_refuse_arm_fault_on_the_wire():
+    with Pair(faults=["refuse-arm"]) as (sim, g):
+        m = g.mav
+        status = g.recv("SYS_STATUS")
+        assert status.onboard_control_sensors_present & PREARM
+        assert not status.onboard_control_sensors_health & PREARM
+        assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_DENIED
+        assert g.recv("STATUSTEXT", 2, lambda s: s.text.startswith("Arming denied")) is not None
+        sim.clear("refuse-arm")
+        assert g.recv("SYS_STATUS", 2, lambda s: s.onboard_control_sensors_health & PREARM) is not None
+        assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
+
+
+def test_position_loss_stops_position_messages_and_lands():
+    with Pair(speedup=5.0) as (sim, g):
+        m = g.mav
+        airborne(g)
+        sim.inject("position-loss")
+        time.sleep(0.2)
+        assert g.collect("LOCAL_POSITION_NED", 0.5) == []
+        assert g.recv("GPS_RAW_INT", 1).fix_type == m.GPS_FIX_TYPE_NO_FIX
+        assert g.recv("HEARTBEAT", 3, lambda h: h.custom_mode == PX4_MODES["land"]) is not None
+        assert g.set_mode(PX4_MODES["hold"]).result == m.MAV_RESULT_DENIED
+        sim.clear("position-loss")
+        assert g.recv("LOCAL_POSITION_NED", 1) is not None
+
+
+def test_low_battery_warns_and_critical_battery_returns():
+    with Pair(speedup=5.0) as (sim, g):
+        m = g.mav
+        airborne(g)
+        sim.inject("low-battery=12")
+        b = g.recv("BATTERY_STATUS", 2, lambda b: b.battery_remaining == 12)
+        assert b is not None and b.charge_state == m.MAV_BATTERY_CHARGE_STATE_LOW
+        assert g.recv("STATUSTEXT", 2, lambda s: "Low battery" in s.text) is not None
+        sim.inject("low-battery=5")
+        assert g.recv("HEARTBEAT", 3, lambda h: h.custom_mode in (PX4_MODES["return"], PX4_MODES["land"]))
+
+
+def test_link_drop_silences_both_directions_then_recovers():
+    with Pair() as (sim, g):
+        m = g.mav
+        sim.inject("link-drop=1.0")
+        time.sleep(0.1)
+        assert g.collect("ATTITUDE", 0.5) == []
+        assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout=0.3) is None
+        time.sleep(0.5)
+        assert g.recv("ATTITUDE", 2) is not None
+        assert not sim.state().armed  # the command sent during the drop never arrived
+
+
+def test_packet_loss_drops_about_the_given_share():
+    with Pair(faults=["packet-loss=50"], seed=7) as (sim, g):
+        n = len(g.collect("ATTITUDE", 1.5))
+    assert 3 <= n <= 12  # 15 sent at 10 Hz; half expected
+
+
+def test_fault_specs():
+    assert parse_fault("link-drop=3@10").delay == 10
+    assert parse_fault("low-battery").value is None
+    for bad in ("link-drop", "packet-loss=200", "warp-drive", "low-battery=x"):
+        with pytest.raises(ValueError):
+            parse_fault(bad)
+
+
+def test_tlog_records_both_directions_for_replay(tmp_path):
+    from pymavlink import mavutil  # only to read the log back, as a replay tool does
+
+    path = tmp_path / "flight.tlog"
+    with Pair(tlog=str(path)) as (sim, g):
+        g.command(g.mav.MAV_CMD_REQUEST_MESSAGE, g.mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        time.sleep(0.3)
+    log = mavutil.mavlink_connection(str(path), dialect="common")
+    kinds = set()
+    while (msg := log.recv_match()) is not None:
+        kinds.add((msg.get_type(), msg.get_srcSystem()))
+    log.close()
+    assert ("HEARTBEAT", 1) in kinds and ("COMMAND_ACK", 1) in kinds
+    assert ("COMMAND_LONG", 245) in kinds  # what the ground station sent
