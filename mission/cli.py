@@ -1,0 +1,64 @@
+"""The ``vantage`` command line: one parser, subcommands registered by modules.
+
+This is the one place where errors become exit codes: a :class:`VantageError` ends the
+command with its ``exit_code`` (2 for bad input) and one line on stderr; argparse's own
+usage errors also exit 2. No traceback reaches the user for an expected failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from planner.errors import VantageError
+
+__all__ = ["main", "build_parser"]
+
+#: Modules that add subcommands; each has ``register(subparsers)`` and sets
+#: ``func(args) -> int`` on its parsers.
+COMMAND_MODULES = (
+    "mission.cmd_plan",
+    "mission.cmd_vehicle",
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage first by default)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="vantage",
+        description="Risk-aware, reward-maximising viewpoint planning for a tethered aerial visual assistant.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if e.name == name:  # a command module not written yet
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code = args.func(args)
+    except VantageError as e:
+        print(f"vantage {args.command}: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print(f"vantage {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,75 @@
+"""``vantage plan``, ``vantage scenes`` and ``vantage count-paths``."""
+
+from __future__ import annotations
+
+import json
+
+from planner import Problem, get_planner
+from planner.base import PLANNERS, _load_builtin
+from planner.bruteforce import count_simple_paths
+
+from .render import format_plan, render_map
+from .scenes import bundled_scenes, load_scene
+
+__all__ = ["register"]
+
+
+def register(sub) -> None:
+    _load_builtin()
+    p = sub.add_parser("plan", help="plan the maximum-utility path of a scene",
+                       description="Plan the path whose discounted viewpoint reward per unit of "
+                       "explicit risk is highest, from the scene's start, and explain its risk.")
+    p.add_argument("scene", metavar="SCENE", help="scene file, or a bundled scene name (see `vantage scenes`)")
+    p.add_argument("--algorithm", "-a", default="approx", choices=sorted(PLANNERS),
+                   help="planner (default: approx)")
+    p.add_argument("--all-labels", action="store_true",
+                   help="approx: score every directional label, not only each vertex's minimum-risk one")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the map")
+    p.set_defaults(func=_plan)
+
+    s = sub.add_parser("scenes", help="list the bundled scenes")
+    s.set_defaults(func=_scenes)
+
+    c = sub.add_parser("count-paths", help="count the simple paths from a scene's start",
+                       description="Count the simple paths with at least one edge from the start "
+                       "(the number the paper's exact algorithm enumerates). The last line is the count.")
+    c.add_argument("scene", metavar="SCENE")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=_count)
+
+
+def _plan_options(args) -> dict:
+    options = {}
+    if args.all_labels:
+        options["all_labels"] = True
+    return options
+
+
+def _plan(args) -> int:
+    scene = load_scene(args.scene)
+    planner = get_planner(args.algorithm, **_plan_options(args))
+    plan = planner.solve(Problem(scene))
+    if args.json:
+        out = plan.to_dict()
+        out["scene"] = scene.name
+        print(json.dumps(out))
+    else:
+        print(render_map(scene, plan))
+        print(format_plan(scene, plan))
+    return 0
+
+
+def _scenes(args) -> int:
+    for name, description in bundled_scenes().items():
+        print(f"{name:<12} {description}")
+    return 0
+
+
+def _count(args) -> int:
+    scene = load_scene(args.scene)
+    n = count_simple_paths(Problem(scene))
+    if args.json:
+        print(json.dumps({"scene": scene.name, "simple_paths": n}))
+    else:
+        print(n)
+    return 0

@@ -1,0 +1,43 @@
+"""Regenerate the bundled demo scenes: python mission/data/make_demo_scenes.py mission/data/scenes/demo-2d.json
+
+The sketch is top-down (north up, east right); the scene file stores rows[i] = cell (i, j), i.e. one string per x column."""
+import json
+import sys
+
+import numpy as np
+
+# top-down sketch, y from 15 (top) down to 0; x left to right
+sketch = ["................", "................", "................", "................", ".#######........", ".#######........", ".######.........", "................", "......##....###.", ".#######....###.", ".#######....###.", ".#######........", "................", "................", "................", "................"]
+assert len(sketch) == 16 and all(len(r) == 16 for r in sketch)
+ny = len(sketch); nx = len(sketch[0])
+blocked = np.zeros((nx, ny), bool)
+for r, row in enumerate(sketch):
+    y = ny - 1 - r
+    for x, ch in enumerate(row):
+        blocked[x, y] = ch == '#'
+rows = ["".join('#' if blocked[i, j] else '.' for j in range(ny)) for i in range(nx)]
+scene2 = {
+  "format": "vantage.scene/1",
+  "name": "demo-2d",
+  "description": "the paper's demonstration: 4x4 m, three obstacles, best viewpoint between two of them behind a narrow passage",
+  "resolution": 0.25, "origin": [0.0, 0.0],
+  "occupancy": rows, "start": [3, 2], "connectivity": 8, "gamma": 0.9,
+  "poi": {"position": [2.5, 1.75], "facing": [0.0, 1.0]},
+  "tether": {"max_length": 6.0}, "altitude": 1.5,
+}
+json.dump(scene2, open(sys.argv[1], "w"), indent=1)
+
+nz = 8
+b3 = np.zeros((nx, ny, nz), bool)
+b3[:, :, :6] = blocked[:, :, None]
+occ3 = b3.astype(int).tolist()
+scene3 = {
+  "format": "vantage.scene/1",
+  "name": "demo-3d",
+  "description": "the demonstration space in 3-D: 4x4x2 m, the same three obstacles, 1.5 m tall",
+  "resolution": 0.25, "origin": [0.0, 0.0, 0.0],
+  "occupancy": occ3, "start": [3, 2, 4], "connectivity": 26, "gamma": 0.9,
+  "poi": {"position": [2.5, 1.75, 0.25], "facing": [0.0, 1.0, 0.0]},
+  "tether": {"max_length": 6.0},
+}
+json.dump(scene3, open(sys.argv[1].replace("2d", "3d"), "w"), separators=(",", ":"))

@@ -1,0 +1,20 @@
+"""Vantage's planner: pure algorithms on arrays, no I/O.
+
+>>> from planner import scene_from_dict, plan_scene
+>>> scene = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0,
+...     "occupancy": ["...", "...", "..."], "start": [0, 0], "connectivity": 4,
+...     "rewards": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]})
+>>> plan_scene(scene, "approx").cells[-1]
+(2, 2)
+"""
+
+from .base import PLANNERS, Plan, Planner, Problem, get_planner, plan_scene
+from .errors import InfeasiblePath, PlanningError, SceneError, VantageError
+from .risk import Evaluation, RiskModel
+from .scene import Poi, Scene, TetherSpec, scene_from_dict, scene_to_dict
+
+__all__ = [
+    "PLANNERS", "Plan", "Planner", "Problem", "get_planner", "plan_scene",
+    "InfeasiblePath", "PlanningError", "SceneError", "VantageError",
+    "Evaluation", "RiskModel", "Poi", "Scene", "TetherSpec", "scene_from_dict", "scene_to_dict",
+]

@@ -1,0 +1,223 @@
+"""The paper's approximate planner: a directional, dynamical Dijkstra (Alg. 2) and
+maximum-utility selection (Alg. 3).
+
+Upper stage: one label per (vertex, incoming direction); the start has one label of
+its own. Labels are closed in order of risk, as Dijkstra closes vertices. Relaxing a
+closed label ``(u, i)`` along move ``d`` to ``v`` evaluates the risk of the *whole*
+path to ``(u, i)`` extended by ``v`` ("dynamical") and keeps it in label ``(v, d)``
+if lower ("directional": the risk of what follows depends on how ``v`` was reached).
+Risk never decreases along a path, so a closed label is final.
+
+Lower stage: for every vertex, the path of its minimum-risk label; the one with the
+highest utility wins, the unit path (stay at the start) included. With
+``all_labels=True`` every label's path is a candidate, not only each vertex's
+minimum-risk one.
+
+One deviation from the pseudo-code, for correctness: a relaxation into a vertex
+already on the label's path is skipped, so every label holds a simple path (the
+problem is defined over simple paths; without this, a zero-risk loop can tie and
+double-count reward). Ties between equal risks keep the label closed first.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+
+import numpy as np
+
+from .base import Planner, Problem
+
+__all__ = ["Approx", "ApproxReference"]
+
+
+def _select(problem: Problem, candidates, name, stats):
+    """Lower stage: the maximum-utility (vertex path, reward, risk) among candidates,
+    the unit path first (ties keep the earlier candidate)."""
+    best = None
+    for vertices, reward, risk in candidates:
+        u = reward / risk
+        if best is None or u > best[0]:
+            best = (u, vertices)
+    return problem.plan_from_vertices(best[1], name, stats)
+
+
+class Approx(Planner):
+    """Alg. 2 + 3 with the incremental evaluator: each label carries its evaluator
+    state, so a relaxation costs one step, not a backtrack and a full evaluation."""
+
+    name = "approx"
+    summary = "the paper's Alg. 2+3: directional dynamical Dijkstra, then max utility"
+    options = {"all_labels": False}
+
+    def solve(self, problem: Problem):
+        t0 = time.perf_counter()
+        model = problem.risk_model
+        nb = problem.neighbours
+        rewards = problem.rewards
+        gamma = problem.gamma
+        n, D = nb.shape
+        start = problem.start
+        # label id: v * (D + 1) + d, with d = D for the start's own label
+        L = D + 1
+        risk = np.full(n * L, math.inf)
+        parent = np.full(n * L, -1, dtype=np.int64)
+        closed = np.zeros(n * L, dtype=bool)
+        closed_at_vertex = np.zeros(n, dtype=bool)
+        labels: dict[int, object] = {}
+        reward_of: dict[int, float] = {}
+        s_id = start * L + D
+        labels[s_id] = model.start(start)
+        risk[s_id] = model.risk(labels[s_id])
+        reward_of[s_id] = float(rewards[start])
+        heap = [(risk[s_id], 0, s_id)]
+        seq = 1
+        order = []
+        relaxations = 0
+        while heap:
+            r, _, lid = heapq.heappop(heap)
+            if closed[lid]:
+                continue
+            closed[lid] = True
+            order.append(lid)
+            u = lid // L
+            closed_at_vertex[u] = True
+            lab = labels[lid]
+            for d in range(D):
+                v = int(nb[u, d])
+                if v < 0:
+                    continue
+                tid = v * L + d
+                if closed[tid]:
+                    continue
+                relaxations += 1
+                nxt = model.extend(lab, v, d)
+                if nxt is None:
+                    continue
+                nr = model.risk(nxt)
+                if nr < risk[tid] and not (closed_at_vertex[v] and _on_path(parent, lid, v, L)):
+                    risk[tid] = nr
+                    parent[tid] = lid
+                    labels[tid] = nxt
+                    reward_of[tid] = gamma * reward_of[lid] + float(rewards[v])
+                    heapq.heappush(heap, (nr, seq, tid))
+                    seq += 1
+        # lower stage
+        rank = {lid: k for k, lid in enumerate(order)}
+        if self.config["all_labels"]:
+            chosen = order[1:]
+        else:
+            best_at: dict[int, int] = {}
+            for lid in order[1:]:
+                v = lid // L
+                if v not in best_at or risk[lid] < risk[best_at[v]]:
+                    best_at[v] = lid
+            chosen = sorted(best_at.values(), key=rank.__getitem__)
+
+        def candidates():
+            yield [start], reward_of[s_id], risk[s_id]
+            for lid in chosen:
+                yield _backtrack(parent, lid, L), reward_of[lid], risk[lid]
+
+        stats = {"labels": len(order), "relaxations": relaxations, "time_s": time.perf_counter() - t0,
+                 "all_labels": bool(self.config["all_labels"])}
+        return _select(problem, candidates(), self.name, stats)
+
+
+def _on_path(parent, lid, v, L) -> bool:
+    while lid >= 0:
+        if lid // L == v:
+            return True
+        lid = int(parent[lid])
+    return False
+
+
+def _backtrack(parent, lid, L) -> list[int]:
+    out = []
+    while lid >= 0:
+        out.append(lid // L)
+        lid = int(parent[lid])
+    return out[::-1]
+
+
+class ApproxReference(Planner):
+    """Alg. 2 + 3 exactly as the paper states them: every relaxation backtracks the
+    label's path and evaluates the extended path from scratch. Slow (quadratic); kept as
+    the oracle the fast planners are tested against."""
+
+    name = "approx-reference"
+    summary = "Alg. 2+3 literally: backtrack and evaluate the whole path at every relaxation (oracle)"
+    options = {"all_labels": False}
+
+    def solve(self, problem: Problem):
+        from .errors import InfeasiblePath
+
+        t0 = time.perf_counter()
+        model = problem.risk_model
+        grid = problem.grid
+        nb = problem.neighbours
+        n, D = nb.shape
+        start = problem.start
+        L = D + 1
+        risk = {start * L + D: model.evaluate([grid.cell(start)]).risk}
+        parent = {start * L + D: -1}
+        closed = set()
+        heap = [(risk[start * L + D], 0, start * L + D)]
+        seq = 1
+        order = []
+        while heap:
+            r, _, lid = heapq.heappop(heap)
+            if lid in closed:
+                continue
+            closed.add(lid)
+            order.append(lid)
+            u = lid // L
+            path_u = _backtrack_dict(parent, lid, L)
+            on_path = set(path_u)
+            for d in range(D):
+                v = int(nb[u, d])
+                if v < 0 or v in on_path:
+                    continue
+                tid = v * L + d
+                if tid in closed:
+                    continue
+                try:
+                    nr = model.evaluate([grid.cell(x) for x in path_u + [v]]).risk
+                except InfeasiblePath:
+                    continue
+                if nr < risk.get(tid, math.inf):
+                    risk[tid] = nr
+                    parent[tid] = lid
+                    heapq.heappush(heap, (nr, seq, tid))
+                    seq += 1
+        rank = {lid: k for k, lid in enumerate(order)}
+        if self.config["all_labels"]:
+            chosen = order[1:]
+        else:
+            best_at: dict[int, int] = {}
+            for lid in order[1:]:
+                v = lid // L
+                if v not in best_at or risk[lid] < risk[best_at[v]]:
+                    best_at[v] = lid
+            chosen = sorted(best_at.values(), key=rank.__getitem__)
+        rewards, gamma = problem.rewards, problem.gamma
+        from .reward import discounted_reward
+
+        def candidates():
+            yield [start], float(rewards[start]), risk[start * L + D]
+            for lid in chosen:
+                path = _backtrack_dict(parent, lid, L)
+                yield path, discounted_reward(rewards[path], gamma), risk[lid]
+
+        stats = {"labels": len(order), "time_s": time.perf_counter() - t0,
+                 "all_labels": bool(self.config["all_labels"])}
+        return _select(problem, candidates(), self.name, stats)
+
+
+def _backtrack_dict(parent, lid, L) -> list[int]:
+    out = []
+    while lid >= 0:
+        out.append(lid // L)
+        lid = parent[lid]
+    return out[::-1]

@@ -1,0 +1,178 @@
+"""The planner interface: a registry of planners by name, the Problem they share and
+the Plan they return."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import ClassVar
+
+import numpy as np
+
+from .errors import PlanningError
+from .reward import discounted_reward
+from .risk import RiskModel
+
+__all__ = ["Problem", "Plan", "Planner", "PLANNERS", "get_planner", "plan_scene"]
+
+PLANNERS: dict[str, type[Planner]] = {}
+
+
+class Problem:
+    """A scene prepared for search: graph arrays, rewards and the risk model.
+
+    Build once per scene and reuse across planners; everything is computed lazily.
+    """
+
+    def __init__(self, scene, risk_model: RiskModel | None = None):
+        self.scene = scene
+        self._risk_model = risk_model
+
+    @cached_property
+    def risk_model(self) -> RiskModel:
+        return self._risk_model or RiskModel(self.scene)
+
+    @cached_property
+    def grid(self):
+        return self.scene.grid
+
+    @cached_property
+    def neighbours(self) -> np.ndarray:
+        return self.grid.neighbours
+
+    @cached_property
+    def rewards(self) -> np.ndarray:
+        """Viewpoint quality per vertex (flat)."""
+        return self.scene.viewpoint_quality.ravel().astype(np.float64)
+
+    @cached_property
+    def start(self) -> int:
+        return self.grid.index(self.scene.start)
+
+    @property
+    def gamma(self) -> float:
+        return float(self.scene.gamma)
+
+    def plan_from_vertices(self, vertices, algorithm: str, stats: dict | None = None) -> Plan:
+        """Evaluate a vertex path from scratch and wrap it as a :class:`Plan`."""
+        cells = [self.grid.cell(v) for v in vertices]
+        evaluation = self.risk_model.evaluate(cells)
+        reward = discounted_reward(self.rewards[list(vertices)], self.gamma)
+        points = np.array([self.scene.cell_to_world(c) for c in cells])
+        return Plan(
+            cells=cells,
+            points=points,
+            reward=reward,
+            risk=evaluation.risk,
+            utility=reward / evaluation.risk,
+            breakdown=evaluation.breakdown,
+            algorithm=algorithm,
+            stats=dict(stats or {}),
+            evaluation=evaluation,
+        )
+
+
+@dataclass
+class Plan:
+    """A planned path and why it was chosen.
+
+    Attributes
+    ----------
+    cells : list of tuple of int
+        The path from the start, cell indices.
+    points : ndarray, shape (n, ndim)
+        World positions (ENU, metres) of the cells' centres.
+    reward, risk, utility : float
+        Discounted reward, total risk, and their ratio.
+    breakdown : list of dict
+        Per-element risk (see :class:`planner.risk.Evaluation`).
+    algorithm : str
+    stats : dict
+        Planner statistics (times in seconds, counts).
+    """
+
+    cells: list
+    points: np.ndarray
+    reward: float
+    risk: float
+    utility: float
+    breakdown: list
+    algorithm: str
+    stats: dict = field(default_factory=dict)
+    evaluation: object = None
+
+    @property
+    def goal(self) -> tuple:
+        return self.cells[-1]
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary: path, numbers, breakdown, stats."""
+        return {
+            "path": [list(c) for c in self.cells],
+            "points": [[float(x) for x in p] for p in self.points],
+            "reward": float(self.reward),
+            "risk": float(self.risk),
+            "utility": float(self.utility),
+            "risk_breakdown": [
+                {k: (float(v) if isinstance(v, (int, float, np.floating)) and not isinstance(v, bool) else v)
+                 for k, v in row.items()}
+                for row in self.breakdown
+            ],
+            "algorithm": self.algorithm,
+            "stats": {k: _jsonable(v) for k, v in self.stats.items()},
+        }
+
+
+def _jsonable(v):
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    return v
+
+
+class Planner:
+    """Base of every planner. Subclasses set ``name`` and implement :meth:`solve`.
+
+    Options are keyword arguments of the constructor; unknown ones raise
+    :class:`PlanningError`.
+    """
+
+    name: ClassVar[str] = ""
+    summary: ClassVar[str] = ""
+    options: ClassVar[dict] = {}
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if cls.name:
+            PLANNERS[cls.name] = cls
+
+    def __init__(self, **options):
+        unknown = set(options) - set(self.options)
+        if unknown:
+            known = ", ".join(sorted(self.options)) or "none"
+            raise PlanningError(f"planner {self.name!r} has no option {sorted(unknown)[0]!r} (options: {known})")
+        self.config = {**self.options, **options}
+
+    def solve(self, problem: Problem) -> Plan:
+        raise NotImplementedError
+
+
+def get_planner(name: str, **options) -> Planner:
+    """A planner instance by registered name."""
+    _load_builtin()
+    if name not in PLANNERS:
+        raise PlanningError(f"unknown algorithm {name!r}; known: {', '.join(sorted(PLANNERS))}")
+    return PLANNERS[name](**options)
+
+
+def plan_scene(scene, algorithm: str = "approx", problem: Problem | None = None, **options) -> Plan:
+    """Plan the maximum-utility path of a scene with the named algorithm."""
+    planner = get_planner(algorithm, **options)
+    return planner.solve(problem or Problem(scene))
+
+
+def _load_builtin():
+    from . import approx, bruteforce  # noqa: F401  (registration side effect)

@@ -1,0 +1,122 @@
+"""Every tunable of the risk model and the viewpoint reward, in one typed place.
+
+Each field carries its default, its unit and a one-line meaning in ``metadata``; the
+scene parser, ``docs/risk-model.md`` and the CLI help are checked against this module
+(``tests/test_docs.py``). Lengths whose default scales with the grid are stored as
+``None`` and resolved against the scene's resolution by :meth:`RiskConfig.resolved`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+__all__ = ["RiskConfig", "RewardConfig", "COMBINATIONS", "describe"]
+
+COMBINATIONS = ("weighted", "probabilistic")
+
+
+def _f(default, unit, doc, scale=None):
+    return field(default=default, metadata={"unit": unit, "doc": doc, "scale": scale})
+
+
+@dataclass(frozen=True)
+class RiskConfig:
+    """Weights and thresholds of the explicit risk model (see docs/risk-model.md)."""
+
+    combination: str = _f("weighted", "-", "how state and path risk combine: weighted | probabilistic")
+    # state elements
+    w_prox: float = _f(2.0, "-", "weight of proximity in the state risk")
+    w_vis: float = _f(1.0, "-", "weight of visibility in the state risk")
+    d_min: float | None = _f(None, "m", "distance to the nearest obstacle at which proximity risk is 1", 0.5)
+    d_safe: float | None = _f(None, "m", "distance from which proximity risk is 0", 3.0)
+    v_poor: float | None = _f(None, "m", "mean free view length at which visibility risk is 1", 1.0)
+    v_good: float | None = _f(None, "m", "mean free view length from which visibility risk is 0 (ray cap)", 8.0)
+    # path elements
+    turns_ref: float = _f(10.0, "turns", "number of turns at which turn risk saturates at 1")
+    length_ref: float | None = _f(None, "m", "path length at which length risk saturates at 1", 40.0)
+    contacts_ref: float = _f(3.0, "contacts", "number of tether contact points at which contact risk saturates at 1")
+    w_turn: float = _f(1.0, "-", "weight of turns in the path risk")
+    w_len: float = _f(1.0, "-", "weight of length in the path risk")
+    w_tlen: float = _f(1.0, "-", "weight of tether length in the path risk (tethered scenes only)")
+    w_tcp: float = _f(2.0, "-", "weight of tether contact points in the path risk (tethered scenes only)")
+    # combination
+    w_state: float = _f(1.0, "-", "weighted: weight w_S of the integrated state risk S")
+    w_path: float = _f(5.0, "-", "weighted: weight w_P of the path risk r_path")
+    risk_floor: float = _f(0.05, "-", "risk of doing nothing; keeps utility finite")
+    state_hazard: float = _f(0.02, "1/cell", "probabilistic: failure probability per cell travelled at state risk 1")
+    path_hazard: float = _f(0.3, "-", "probabilistic: failure probability at path risk 1, split by path weights")
+
+    def resolved(self, resolution: float) -> RiskConfig:
+        """A copy with every resolution-scaled default filled in (metres)."""
+        updates = {}
+        for f in dataclasses.fields(self):
+            scale = f.metadata.get("scale")
+            if scale is not None and getattr(self, f.name) is None:
+                updates[f.name] = scale * resolution
+        return dataclasses.replace(self, **updates)
+
+    def validate(self) -> list[tuple[str, str]]:
+        """Problems as ``(field, message)`` pairs; empty when the config is usable.
+        Call on a :meth:`resolved` config."""
+        problems = []
+        if self.combination not in COMBINATIONS:
+            problems.append(("combination", f"must be one of {', '.join(COMBINATIONS)}, got {self.combination!r}"))
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "combination":
+                continue
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                problems.append((f.name, f"must be a finite number, got {value!r}"))
+            elif value < 0:
+                problems.append((f.name, f"must be >= 0, got {value!r}"))
+        if problems:
+            return problems
+        for name in ("turns_ref", "length_ref", "contacts_ref", "risk_floor"):
+            if getattr(self, name) <= 0:
+                problems.append((name, f"must be > 0, got {getattr(self, name)!r}"))
+        if self.d_safe <= self.d_min:
+            problems.append(("d_safe", f"must be greater than d_min ({self.d_min}), got {self.d_safe}"))
+        if self.v_good <= self.v_poor:
+            problems.append(("v_good", f"must be greater than v_poor ({self.v_poor}), got {self.v_good}"))
+        if self.w_prox + self.w_vis <= 0:
+            problems.append(("w_prox", "w_prox + w_vis must be > 0"))
+        for name in ("state_hazard", "path_hazard"):
+            if getattr(self, name) >= 1:
+                problems.append((name, f"must be < 1, got {getattr(self, name)!r}"))
+        return problems
+
+
+#: Default view-angle preference: (angle in degrees between the POI's facing and the
+#: direction POI -> viewpoint, score). 90 degrees is a side view of the action.
+DEFAULT_ANGLE_TABLE = ((0.0, 0.35), (45.0, 0.75), (90.0, 1.0), (135.0, 0.7), (180.0, 0.3))
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Viewpoint quality from a point of interest (see docs/risk-model.md, "Reward")."""
+
+    near: float | None = _f(None, "m", "preferred viewing band starts at this distance from the POI", 3.0)
+    far: float | None = _f(None, "m", "preferred viewing band ends at this distance", 7.0)
+    falloff: float | None = _f(None, "m", "quality falls linearly to 0 over this distance outside the band", 4.0)
+    angle_table: tuple = _f(DEFAULT_ANGLE_TABLE, "deg, -", "view-angle preference against the POI facing")
+
+    def resolved(self, resolution: float) -> RewardConfig:
+        updates = {}
+        for f in dataclasses.fields(self):
+            scale = f.metadata.get("scale")
+            if scale is not None and getattr(self, f.name) is None:
+                updates[f.name] = scale * resolution
+        return dataclasses.replace(self, **updates)
+
+
+def describe(cls) -> list[tuple[str, object, str, str]]:
+    """``(name, default, unit, doc)`` for every field, resolution-scaled defaults shown
+    as ``"<k> x resolution"``."""
+    rows = []
+    for f in dataclasses.fields(cls):
+        scale = f.metadata.get("scale")
+        default = f"{scale:g} x resolution" if scale is not None else f.default
+        rows.append((f.name, default, f.metadata.get("unit", ""), f.metadata.get("doc", "")))
+    return rows

@@ -1,0 +1,97 @@
+"""Viewpoint quality from a point of interest, and the discounted path reward.
+
+Quality of a free cell as a viewpoint on the POI (all lengths in metres):
+
+* 0 without line of sight from the cell's centre to the POI;
+* otherwise ``f_dist(d) * f_angle(theta)``, where ``d`` is the distance to the POI,
+  ``f_dist`` is 1 inside the preferred band ``[near, far]`` and falls linearly to 0
+  over ``falloff`` outside it, and ``f_angle`` interpolates the angle table at
+  ``theta``, the horizontal angle between the POI's ``facing`` and the direction from
+  the POI to the cell (1 when there is no facing). The default table prefers side
+  views (90 degrees): they give the operator the depth perception that the ground
+  robot's own forward camera lacks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["poi_rewards", "line_of_sight", "discounted_reward"]
+
+
+def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.ndarray:
+    """For every cell, whether the segment from its centre to ``target`` (continuous
+    cell coordinates) crosses no blocked cell other than the target's own.
+
+    The segment is sampled ``samples_per_cell`` times per cell of length (a soft test:
+    reward is a preference, not a safety check; the tether uses the exact test in
+    :mod:`planner.geometry`). Cells outside the grid count as blocked.
+    """
+    shape = np.array(blocked.shape)
+    ndim = blocked.ndim
+    target = np.asarray(target, dtype=np.float64)[:ndim]
+    target_cell = np.floor(target + 0.5).astype(np.int64)
+    cells = np.argwhere(~blocked)
+    visible = np.zeros(blocked.shape, dtype=bool)
+    if len(cells) == 0:
+        return visible
+    span = float(np.abs(cells - target).max(initial=0.0))
+    n = max(2, int(np.ceil(span * samples_per_cell)) + 1)
+    t = np.linspace(0.0, 1.0, n)
+    chunk = max(1, 2_000_000 // (n * ndim))
+    for lo in range(0, len(cells), chunk):
+        c = cells[lo : lo + chunk].astype(np.float64)
+        pts = c[:, None, :] + (target - c)[:, None, :] * t[None, :, None]
+        idx = np.floor(pts + 0.5).astype(np.int64)
+        own = (idx == target_cell).all(axis=2)
+        outside = ((idx < 0) | (idx >= shape)).any(axis=2)
+        clipped = np.clip(idx, 0, shape - 1)
+        hit = blocked[tuple(clipped[..., k] for k in range(ndim))]
+        bad = ((hit | outside) & ~own).any(axis=1)
+        visible[tuple(cells[lo : lo + chunk].T)] = ~bad
+    return visible
+
+
+def poi_rewards(scene) -> np.ndarray:
+    """Viewpoint quality per cell for ``scene.poi`` (see the module docstring)."""
+    cfg = scene.reward_config.resolved(scene.resolution)
+    res = scene.resolution
+    ndim = scene.ndim
+    poi = np.asarray(scene.poi.position, dtype=np.float64)
+    target = (poi[:ndim] - scene.origin_array) / res
+    visible = line_of_sight(scene.blocked, target)
+    centres = scene.origin_array + res * np.stack(
+        np.meshgrid(*[np.arange(n) for n in scene.shape], indexing="ij"), axis=-1
+    )
+    offset = centres - poi[:ndim]
+    dist2 = (offset**2).sum(axis=-1)
+    if ndim == 2 and len(poi) == 3:
+        dist2 = dist2 + (scene.altitude - poi[2]) ** 2
+    d = np.sqrt(dist2)
+    outside_band = np.maximum(np.maximum(cfg.near - d, d - cfg.far), 0.0)
+    f_dist = np.clip(1.0 - outside_band / cfg.falloff, 0.0, 1.0)
+    f_angle = np.ones(scene.shape)
+    if scene.poi.facing is not None:
+        facing = np.asarray(scene.poi.facing, dtype=np.float64)[:2]
+        horiz = offset[..., :2]
+        norm = np.linalg.norm(horiz, axis=-1) * np.linalg.norm(facing)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = np.where(norm > 0, (horiz @ facing) / norm, 1.0)
+        theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        angles, scores = zip(*cfg.angle_table)
+        f_angle = np.interp(theta, angles, scores)
+    q = np.where(visible, f_dist * f_angle, 0.0)
+    q[scene.blocked] = 0.0
+    return q
+
+
+def discounted_reward(values, gamma: float) -> float:
+    """``R_0 = r(s_0)``, ``R_i = gamma * R_{i-1} + r(s_i)``; returns ``R_n``.
+
+    Later cells weigh most: the viewpoint the path ends at counts fully, what was seen
+    on the way there counts less the longer ago it was.
+    """
+    total = 0.0
+    for k, v in enumerate(values):
+        total = float(v) if k == 0 else gamma * total + float(v)
+    return total

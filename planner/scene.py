@@ -1,0 +1,477 @@
+"""The ``vantage.scene/1`` format: one planning problem, as plain data and as arrays.
+
+:func:`scene_from_dict` checks a decoded JSON object field by field and returns a
+:class:`Scene`; :func:`scene_to_dict` is its inverse. Reading files and bundled scenes
+is the caller's business (``mission.scenes``): this module does no I/O.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from .config import RewardConfig, RiskConfig
+from .errors import SceneError
+from .grid import CONNECTIVITIES, Grid
+
+__all__ = [
+    "FORMAT",
+    "DEFAULT_MAX_CELLS",
+    "DEFAULT_ALTITUDE",
+    "Poi",
+    "TetherSpec",
+    "Scene",
+    "scene_from_dict",
+    "scene_to_dict",
+]
+
+FORMAT = "vantage.scene/1"
+#: Largest grid accepted unless the caller says otherwise (cells).
+DEFAULT_MAX_CELLS = 1_000_000
+#: Nominal flight altitude of a 2-D scene, metres above the map origin (the paper's
+#: physical demonstration flew at about this height).
+DEFAULT_ALTITUDE = 1.5
+
+
+@dataclass(frozen=True)
+class Poi:
+    """Point of interest: world position (ENU, metres) and optional facing direction."""
+
+    position: tuple[float, ...]
+    facing: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class TetherSpec:
+    """Tether fixed at ``anchor`` (cell), at most ``max_length`` metres, currently bent
+    around ``contacts`` (cells, anchor side first)."""
+
+    anchor: tuple[int, ...]
+    max_length: float
+    contacts: tuple[tuple[int, ...], ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """One planning problem. Build it with :func:`scene_from_dict` or directly from
+    arrays (then call :meth:`validate`).
+
+    Attributes
+    ----------
+    blocked : ndarray of bool
+        ``True`` where a cell is occupied, shape ``(nx, ny)`` or ``(nx, ny, nz)``.
+    resolution : float
+        Metres per cell.
+    origin : tuple of float
+        World position (ENU, metres) of the centre of cell (0, 0[, 0]).
+    start : tuple of int
+        The vehicle's cell.
+    rewards : ndarray of float or None
+        Viewpoint quality per cell (>= 0); ``None`` means "derive from ``poi``".
+    """
+
+    blocked: np.ndarray
+    resolution: float = 1.0
+    origin: tuple[float, ...] | None = None
+    start: tuple[int, ...] = (0, 0)
+    connectivity: int = 4
+    gamma: float = 0.9
+    rewards: np.ndarray | None = None
+    poi: Poi | None = None
+    risk: RiskConfig = field(default_factory=RiskConfig)
+    reward_config: RewardConfig = field(default_factory=RewardConfig)
+    tether: TetherSpec | None = None
+    altitude: float = DEFAULT_ALTITUDE
+    name: str = ""
+    description: str = ""
+
+    # -- derived -----------------------------------------------------------------------
+    @property
+    def ndim(self) -> int:
+        return self.blocked.ndim
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.blocked.shape
+
+    @cached_property
+    def origin_array(self) -> np.ndarray:
+        if self.origin is None:
+            return np.zeros(self.ndim)
+        return np.asarray(self.origin, dtype=np.float64)
+
+    @cached_property
+    def grid(self) -> Grid:
+        return Grid(self.blocked, self.connectivity)
+
+    @cached_property
+    def risk_params(self) -> RiskConfig:
+        """The risk config with resolution-scaled defaults filled in."""
+        return self.risk.resolved(self.resolution)
+
+    @cached_property
+    def viewpoint_quality(self) -> np.ndarray:
+        """Reward per cell: the given ``rewards``, else derived from the POI, else zero.
+        Blocked cells are 0."""
+        from .reward import poi_rewards
+
+        if self.rewards is not None:
+            q = np.asarray(self.rewards, dtype=np.float64).copy()
+        elif self.poi is not None:
+            q = poi_rewards(self)
+        else:
+            q = np.zeros(self.shape)
+        q[self.blocked] = 0.0
+        return q
+
+    def cell_to_world(self, cell) -> np.ndarray:
+        """World position (ENU, metres) of a cell's centre."""
+        return self.origin_array + self.resolution * np.asarray(cell, dtype=np.float64)
+
+    def world_to_cell(self, point) -> tuple[int, ...]:
+        """The cell containing a world point (ENU, metres); may lie outside the grid."""
+        rel = (np.asarray(point, dtype=np.float64)[: self.ndim] - self.origin_array) / self.resolution
+        return tuple(int(v) for v in np.floor(rel + 0.5))
+
+    def with_start(self, start, contacts=None) -> Scene:
+        """The same scene with the vehicle at another cell (and the tether's contact
+        points as given), validated."""
+        tether = self.tether
+        if tether is not None and contacts is not None:
+            tether = dataclasses.replace(tether, contacts=tuple(tuple(c) for c in contacts))
+        scene = dataclasses.replace(self, start=tuple(int(c) for c in start), tether=tether)
+        scene.validate()
+        return scene
+
+    def validate(self, max_cells: int = DEFAULT_MAX_CELLS) -> Scene:
+        """Check the arrays' consistency; raise :class:`SceneError` naming the field."""
+        b = self.blocked
+        if b.ndim not in (2, 3):
+            raise SceneError("occupancy", f"must be 2-D or 3-D, got {b.ndim}-D")
+        if min(b.shape) < 1:
+            raise SceneError("occupancy", f"must have at least one cell per axis, got shape {b.shape}")
+        if b.size > max_cells:
+            raise SceneError("occupancy", f"{b.size} cells exceed the limit of {max_cells}")
+        if not (isinstance(self.resolution, (int, float)) and math.isfinite(self.resolution)) or self.resolution <= 0:
+            raise SceneError("resolution", f"must be a number > 0, got {self.resolution!r}")
+        if self.origin is not None and (len(self.origin) != b.ndim or not all(math.isfinite(v) for v in self.origin)):
+            raise SceneError("origin", f"must be {b.ndim} finite numbers, got {list(self.origin)!r}")
+        if self.connectivity not in CONNECTIVITIES[b.ndim]:
+            allowed = " or ".join(map(str, CONNECTIVITIES[b.ndim]))
+            raise SceneError("connectivity", f"must be {allowed} in {b.ndim}-D, got {self.connectivity!r}")
+        if not (isinstance(self.gamma, (int, float)) and 0 <= self.gamma <= 1):
+            raise SceneError("gamma", f"must be in [0, 1], got {self.gamma!r}")
+        _check_cell("start", self.start, b)
+        if self.rewards is not None:
+            r = np.asarray(self.rewards)
+            if r.shape != b.shape:
+                raise SceneError("rewards", f"shape {r.shape} does not match occupancy shape {b.shape}")
+            bad = ~np.isfinite(r) | (r < 0)
+            if bad.any():
+                where = tuple(int(c) for c in np.argwhere(bad)[0])
+                raise SceneError("rewards", f"cell {list(where)} is {r[where]!r}; rewards must be finite and >= 0")
+        if self.poi is not None:
+            if len(self.poi.position) != b.ndim and not (b.ndim == 2 and len(self.poi.position) == 3):
+                raise SceneError("poi.position", f"must have {b.ndim} coordinates, got {list(self.poi.position)!r}")
+            if self.poi.facing is not None:
+                f = np.asarray(self.poi.facing, dtype=np.float64)
+                if len(f) not in (b.ndim, 3) or not np.all(np.isfinite(f)) or not np.any(f[:2] if b.ndim == 2 else f):
+                    raise SceneError("poi.facing", f"must be a non-zero direction, got {list(self.poi.facing)!r}")
+        risk = self.risk_params
+        for name, message in risk.validate():
+            raise SceneError(f"risk.{name}", message)
+        if not (isinstance(self.altitude, (int, float)) and math.isfinite(self.altitude)):
+            raise SceneError("altitude", f"must be a finite number of metres, got {self.altitude!r}")
+        if self.tether is not None:
+            t = self.tether
+            _check_cell("tether.anchor", t.anchor, b)
+            if not (isinstance(t.max_length, (int, float)) and math.isfinite(t.max_length)) or t.max_length <= 0:
+                raise SceneError("tether.max_length", f"must be a number of metres > 0, got {t.max_length!r}")
+            for k, c in enumerate(t.contacts):
+                _check_cell(f"tether.contacts[{k}]", c, b)
+            from .tether import TetherModel
+
+            model = TetherModel(b, self.resolution, tuple(t.anchor), float(t.max_length))
+            try:
+                stack = model.initial(model.index(self.start), [model.index(c) for c in t.contacts])
+            except ValueError as e:
+                raise SceneError("tether", f"{e}; the tether's shape at the start is unknown") from None
+            length = model.length(stack, model.index(self.start))
+            if length > t.max_length + 1e-9:
+                raise SceneError(
+                    "tether.max_length",
+                    f"the tether at the start is already {length:.3f} m, beyond {t.max_length} m",
+                )
+        return self
+
+
+def _check_cell(name: str, cell, blocked: np.ndarray) -> None:
+    if (
+        not isinstance(cell, (tuple, list))
+        or len(cell) != blocked.ndim
+        or not all(isinstance(c, (int, np.integer)) and not isinstance(c, bool) for c in cell)
+    ):
+        raise SceneError(name, f"must be a cell index of {blocked.ndim} integers, got {cell!r}")
+    if not all(0 <= c < n for c, n in zip(cell, blocked.shape)):
+        raise SceneError(name, f"cell {list(cell)} is outside the grid of shape {list(blocked.shape)}")
+    if blocked[tuple(cell)]:
+        raise SceneError(name, f"cell {list(cell)} is blocked")
+
+
+# -- decoding ----------------------------------------------------------------------------
+
+_TOP_FIELDS = {
+    "format", "name", "description", "resolution", "origin", "occupancy", "rewards", "poi",
+    "start", "connectivity", "gamma", "risk", "reward", "tether", "altitude",
+}
+
+
+def _number(name, value, *, integer=False):
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if integer:
+        ok = ok and float(value).is_integer()
+    if not ok or not math.isfinite(value):
+        kind = "an integer" if integer else "a finite number"
+        raise SceneError(name, f"must be {kind}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _numbers(name, value, length=None):
+    if not isinstance(value, (list, tuple)) or (length is not None and len(value) not in length):
+        want = f" of {' or '.join(map(str, length))}" if length else ""
+        raise SceneError(name, f"must be a list{want} numbers, got {value!r}")
+    return tuple(_number(f"{name}[{k}]", v) for k, v in enumerate(value))
+
+
+def _cell(name, value):
+    if not isinstance(value, (list, tuple)) or len(value) not in (2, 3):
+        raise SceneError(name, f"must be a cell index [i, j] or [i, j, k], got {value!r}")
+    return tuple(_number(f"{name}[{k}]", v, integer=True) for k, v in enumerate(value))
+
+
+def _occupancy(value) -> np.ndarray:
+    if isinstance(value, list) and value and all(isinstance(r, str) for r in value):
+        widths = {len(r) for r in value}
+        if len(widths) != 1:
+            raise SceneError("occupancy", f"rows must have equal length, got lengths {sorted(widths)}")
+        for i, row in enumerate(value):
+            bad = set(row) - {"#", "."}
+            if bad:
+                raise SceneError(f"occupancy[{i}]", f"unknown cell character {sorted(bad)[0]!r}; use '#' or '.'")
+        return np.array([[ch == "#" for ch in row] for row in value], dtype=bool)
+    try:
+        arr = np.array(value, dtype=object)
+    except (ValueError, TypeError):
+        arr = None
+    if arr is None or arr.ndim not in (2, 3) or arr.size == 0:
+        raise SceneError("occupancy", "must be a list of strings ('#' blocked, '.' free) or nested 0/1 lists of "
+                         f"equal lengths in 2-D or 3-D, got {_short(value)}")
+    flat = arr.ravel()
+    for k, v in enumerate(flat):
+        if v not in (0, 1) or isinstance(v, float) and not v.is_integer():
+            where = [int(c) for c in np.unravel_index(k, arr.shape)]
+            raise SceneError("occupancy", f"cell {where} is {v!r}; cells must be 0 (free) or 1 (blocked)")
+    return arr.astype(np.int64).astype(bool)
+
+
+def _short(value, n=60):
+    text = repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _rewards(value, shape) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=object)
+    except (ValueError, TypeError):
+        raise SceneError("rewards", f"must be nested lists of numbers of shape {list(shape)}") from None
+    if arr.shape != shape:
+        raise SceneError("rewards", f"shape {list(arr.shape)} does not match occupancy shape {list(shape)}")
+    out = np.zeros(shape)
+    for k, v in enumerate(arr.ravel()):
+        where = [int(c) for c in np.unravel_index(k, shape)]
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise SceneError("rewards", f"cell {where} is {v!r}; rewards must be numbers")
+        if not math.isfinite(v) or v < 0:
+            raise SceneError("rewards", f"cell {where} is {v!r}; rewards must be finite and >= 0")
+        out.flat[k] = v
+    return out
+
+
+def _config(cls, name, value, resolution):
+    if value is None:
+        return cls()
+    if not isinstance(value, dict):
+        raise SceneError(name, f"must be an object, got {_short(value)}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, v in value.items():
+        if key not in known:
+            raise SceneError(f"{name}.{key}", f"unknown field; known fields: {', '.join(known)}")
+        if key == "combination":
+            if not isinstance(v, str):
+                raise SceneError(f"{name}.{key}", f"must be a string, got {v!r}")
+            kwargs[key] = v
+        elif key == "angle_table":
+            if not isinstance(v, list) or len(v) < 2 or not all(isinstance(p, list) and len(p) == 2 for p in v):
+                raise SceneError(f"{name}.{key}", f"must be a list of [degrees, score] pairs, got {_short(v)}")
+            table = tuple((_number(f"{name}.{key}", a), _number(f"{name}.{key}", s)) for a, s in v)
+            angles = [a for a, _ in table]
+            if angles != sorted(angles) or angles[0] < 0 or angles[-1] > 180 or any(s < 0 for _, s in table):
+                raise SceneError(f"{name}.{key}", "angles must rise within [0, 180] and scores be >= 0")
+            kwargs[key] = table
+        else:
+            kwargs[key] = _number(f"{name}.{key}", v)
+    return cls(**kwargs)
+
+
+def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | None = None) -> Scene:
+    """Decode and check a ``vantage.scene/1`` object.
+
+    Parameters
+    ----------
+    data : dict
+        The decoded JSON.
+    max_cells : int
+        Largest grid accepted, cells.
+    name : str, optional
+        Name to give the scene when the data has none.
+
+    Raises
+    ------
+    SceneError
+        Naming the first offending field and its value.
+    """
+    if not isinstance(data, dict):
+        raise SceneError("scene", f"must be a JSON object, got {_short(data)}")
+    fmt = data.get("format")
+    if fmt != FORMAT:
+        raise SceneError("format", f"must be {FORMAT!r}, got {fmt!r}")
+    for key in data:
+        if key not in _TOP_FIELDS:
+            raise SceneError(key, f"unknown field; known fields: {', '.join(sorted(_TOP_FIELDS))}")
+    if "occupancy" not in data:
+        raise SceneError("occupancy", "is required")
+    # Check the size before building anything proportional to it.
+    _precheck_size(data["occupancy"], max_cells)
+    blocked = _occupancy(data["occupancy"])
+    if blocked.size > max_cells:
+        raise SceneError("occupancy", f"{blocked.size} cells exceed the limit of {max_cells}")
+    if "resolution" not in data:
+        raise SceneError("resolution", "is required (metres per cell)")
+    resolution = _number("resolution", data["resolution"])
+    if resolution <= 0:
+        raise SceneError("resolution", f"must be > 0 metres per cell, got {data['resolution']!r}")
+    origin = _numbers("origin", data["origin"], (blocked.ndim,)) if "origin" in data else None
+    if "start" not in data:
+        raise SceneError("start", "is required (the vehicle's cell)")
+    start = _cell("start", data["start"])
+    default_conn = 8 if blocked.ndim == 2 else 26
+    connectivity = _number("connectivity", data.get("connectivity", default_conn), integer=True)
+    gamma = _number("gamma", data.get("gamma", 0.9))
+    rewards = _rewards(data["rewards"], blocked.shape) if data.get("rewards") is not None else None
+    poi = None
+    if data.get("poi") is not None:
+        p = data["poi"]
+        if not isinstance(p, dict) or "position" not in p:
+            raise SceneError("poi", f"must be an object with a position, got {_short(p)}")
+        for key in p:
+            if key not in ("position", "facing"):
+                raise SceneError(f"poi.{key}", "unknown field; known fields: position, facing")
+        position = _numbers("poi.position", p["position"], (2, 3))
+        facing = _numbers("poi.facing", p["facing"], (2, 3)) if p.get("facing") is not None else None
+        poi = Poi(position, facing)
+    risk = _config(RiskConfig, "risk", data.get("risk"), resolution)
+    reward_config = _config(RewardConfig, "reward", data.get("reward"), resolution)
+    tether = None
+    if data.get("tether") is not None:
+        t = data["tether"]
+        if not isinstance(t, dict):
+            raise SceneError("tether", f"must be an object, got {_short(t)}")
+        for key in t:
+            if key not in ("anchor", "max_length", "contacts"):
+                raise SceneError(f"tether.{key}", "unknown field; known fields: anchor, max_length, contacts")
+        if "max_length" not in t:
+            raise SceneError("tether.max_length", "is required (metres)")
+        anchor = _cell("tether.anchor", t["anchor"]) if t.get("anchor") is not None else start
+        contacts = t.get("contacts", [])
+        if not isinstance(contacts, list):
+            raise SceneError("tether.contacts", f"must be a list of cells, got {_short(contacts)}")
+        contacts = tuple(_cell(f"tether.contacts[{k}]", c) for k, c in enumerate(contacts))
+        tether = TetherSpec(anchor, _number("tether.max_length", t["max_length"]), contacts)
+    altitude = _number("altitude", data.get("altitude", DEFAULT_ALTITUDE))
+    text = data.get("name", name or "")
+    if not isinstance(text, str):
+        raise SceneError("name", f"must be a string, got {_short(text)}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise SceneError("description", f"must be a string, got {_short(description)}")
+    scene = Scene(
+        blocked=blocked, resolution=resolution, origin=origin, start=start,
+        connectivity=connectivity, gamma=gamma, rewards=rewards, poi=poi, risk=risk,
+        reward_config=reward_config, tether=tether, altitude=altitude, name=text,
+        description=description,
+    )
+    return scene.validate(max_cells=max_cells)
+
+
+def _precheck_size(value, max_cells):
+    """Reject an oversized occupancy from its outer lengths, before decoding it."""
+    size = 1
+    probe = value
+    for _ in range(3):
+        if isinstance(probe, (list, str)) and len(probe) > 0:
+            size *= len(probe)
+            probe = probe[0]
+        else:
+            break
+    if size > max_cells:
+        raise SceneError("occupancy", f"{size} cells exceed the limit of {max_cells}")
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    """Encode a scene as a ``vantage.scene/1`` object (the inverse of
+    :func:`scene_from_dict`; 2-D occupancy is written as strings)."""
+    if scene.ndim == 2:
+        occupancy = ["".join("#" if b else "." for b in row) for row in scene.blocked]
+    else:
+        occupancy = scene.blocked.astype(int).tolist()
+    out = {"format": FORMAT}
+    if scene.name:
+        out["name"] = scene.name
+    if scene.description:
+        out["description"] = scene.description
+    out.update(
+        resolution=scene.resolution,
+        origin=[float(v) for v in scene.origin_array],
+        occupancy=occupancy,
+        start=list(scene.start),
+        connectivity=scene.connectivity,
+        gamma=scene.gamma,
+        altitude=scene.altitude,
+    )
+    if scene.rewards is not None:
+        out["rewards"] = np.asarray(scene.rewards, dtype=float).tolist()
+    if scene.poi is not None:
+        out["poi"] = {"position": list(scene.poi.position)}
+        if scene.poi.facing is not None:
+            out["poi"]["facing"] = list(scene.poi.facing)
+    risk = {f.name: getattr(scene.risk, f.name) for f in dataclasses.fields(RiskConfig)
+            if getattr(scene.risk, f.name) != f.default}
+    if risk:
+        out["risk"] = risk
+    reward = {}
+    for f in dataclasses.fields(RewardConfig):
+        v = getattr(scene.reward_config, f.name)
+        if v != f.default:
+            reward[f.name] = [list(p) for p in v] if f.name == "angle_table" else v
+    if reward:
+        out["reward"] = reward
+    if scene.tether is not None:
+        out["tether"] = {"anchor": list(scene.tether.anchor), "max_length": scene.tether.max_length}
+        if scene.tether.contacts:
+            out["tether"]["contacts"] = [list(c) for c in scene.tether.contacts]
+    return out

@@ -1,0 +1,141 @@
+"""Independent re-computation of the risk model and random scenes, for the tests.
+
+Nothing here calls the code under test's evaluators: the oracle recomputes every
+element from the docs/risk-model.md formulas with its own loops.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from planner import scene_from_dict
+
+
+def random_scene(seed: int, shape=(4, 4), connectivity=4, obstacles=0.15, gamma=0.9, tether=None,
+                 combination="weighted"):
+    rng = np.random.default_rng(seed)
+    blocked = rng.random(shape) < obstacles
+    start = tuple(int(rng.integers(0, n)) for n in shape)
+    blocked[start] = False
+    rewards = np.round(rng.random(shape) * (rng.random(shape) < 0.7), 3)
+    if len(shape) == 2:
+        occupancy = ["".join("#" if b else "." for b in row) for row in blocked]
+    else:
+        occupancy = blocked.astype(int).tolist()
+    data = {
+        "format": "vantage.scene/1", "resolution": 0.5, "occupancy": occupancy, "start": list(start),
+        "connectivity": connectivity, "gamma": gamma, "rewards": rewards.tolist(),
+        "risk": {"combination": combination},
+    }
+    if tether is not None:
+        data["tether"] = {"max_length": tether}
+    return scene_from_dict(data)
+
+
+def oracle_risk(scene, path):
+    """Risk of a path of cells straight from the documented formulas (weighted and
+    probabilistic), tether elements from the shared tether model."""
+    from planner.tether import TetherModel
+
+    p = scene.risk_params
+    res = scene.resolution
+    blocked = scene.blocked
+    # state risk per cell: proximity and visibility by brute force
+    free_cells = [tuple(c) for c in np.argwhere(~blocked)]
+    blocked_cells = [tuple(c) for c in np.argwhere(blocked)]
+
+    def proximity(c):
+        best = math.inf
+        for b in blocked_cells:
+            best = min(best, math.dist(c, b))
+        # cells outside the grid: nearest is one step beyond each face
+        for a, n in enumerate(blocked.shape):
+            best = min(best, c[a] + 1, n - c[a])
+        d = best * res
+        return min(1.0, max(0.0, (p.d_safe - d) / (p.d_safe - p.d_min)))
+
+    import itertools
+
+    dirs = [m for m in itertools.product((-1, 0, 1), repeat=blocked.ndim) if any(m)]
+
+    def visibility(c):
+        total = 0.0
+        for m in dirs:
+            step = res * math.sqrt(sum(x * x for x in m))
+            run, k = 0.0, 1
+            while True:
+                q = tuple(ci + k * mi for ci, mi in zip(c, m))
+                if not all(0 <= qi < n for qi, n in zip(q, blocked.shape)) or blocked[q]:
+                    break
+                run += step
+                k += 1
+                if run >= p.v_good:
+                    break
+            total += min(run, p.v_good)
+        v = total / len(dirs)
+        return min(1.0, max(0.0, (p.v_good - v) / (p.v_good - p.v_poor)))
+
+    del free_cells
+
+    def r_state(c):
+        return (p.w_prox * proximity(c) + p.w_vis * visibility(c)) / (p.w_prox + p.w_vis)
+
+    steps = [tuple(b - a for a, b in zip(path[k - 1], path[k])) for k in range(1, len(path))]
+    lengths = [math.sqrt(sum(x * x for x in s)) for s in steps]
+    turns = sum(1 for k in range(1, len(steps)) if steps[k] != steps[k - 1])
+    L = sum(lengths) * res
+    elems = {"turns": (min(1.0, turns / p.turns_ref), p.w_turn), "length": (min(1.0, L / p.length_ref), p.w_len)}
+    if scene.tether is not None:
+        tm = TetherModel(blocked, res, tuple(scene.tether.anchor), scene.tether.max_length)
+        ids = [tm.index(c) for c in path]
+        stack = tm.initial(ids[0])
+        tl, cp = [tm.length(stack, ids[0])], [len(stack) - 1]
+        for a, b in zip(ids[:-1], ids[1:]):
+            stack = tm.step(stack, a, b)
+            tl.append(tm.length(stack, b))
+            cp.append(len(stack) - 1)
+        if max(tl) > scene.tether.max_length + 1e-9:
+            return math.inf
+        elems["tether_length"] = (min(1.0, max(tl) / scene.tether.max_length), p.w_tlen)
+        elems["tether_contacts"] = (min(1.0, max(cp) / p.contacts_ref), p.w_tcp)
+    wsum = sum(w for _, w in elems.values())
+    if p.combination == "weighted":
+        S = r_state(path[0]) + sum(r_state(c) * l for c, l in zip(path[1:], lengths))
+        r_path = sum(r * w for r, w in elems.values()) / wsum
+        return p.w_state * S + p.w_path * r_path + p.risk_floor
+    survival = (1 - p.risk_floor) * (1 - p.state_hazard * r_state(path[0]))
+    for c, l in zip(path[1:], lengths):
+        survival *= (1 - p.state_hazard * r_state(c)) ** l
+    for r, w in elems.values():
+        survival *= 1 - p.path_hazard * (w / wsum) * r
+    return 1 - survival
+
+
+def oracle_reward(scene, path):
+    q = scene.viewpoint_quality
+    total = 0.0
+    for k, c in enumerate(path):
+        total = q[c] if k == 0 else scene.gamma * total + q[c]
+    return float(total)
+
+
+def oracle_utility(scene, path):
+    return oracle_reward(scene, path) / oracle_risk(scene, path)
+
+
+def random_walk(scene, rng, max_len=12):
+    """A random simple path of legal moves from the start."""
+    grid = scene.grid
+    nb = grid.neighbours
+    path = [grid.index(scene.start)]
+    seen = {path[0]}
+    for _ in range(max_len):
+        options = [int(w) for w in nb[path[-1]] if w >= 0 and int(w) not in seen]
+        if not options:
+            break
+        w = options[int(rng.integers(len(options)))]
+        path.append(w)
+        seen.add(w)
+    return [grid.cell(v) for v in path]

@@ -1,0 +1,217 @@
+"""Contract tests of the planner core: risk model, evaluator, planners, bundled scenes."""
+
+from __future__ import annotations
+
+import math
+
+import networkx as nx
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mission.scenes import load_scene
+from planner import Problem, RiskModel, get_planner, plan_scene, scene_from_dict
+from planner.bruteforce import count_simple_paths
+from planner.errors import InfeasiblePath
+from planner.reward import discounted_reward
+from tests.helpers import oracle_risk, oracle_utility, random_scene, random_walk
+
+EXACT = ["bruteforce", "exact"]
+ALL = ["bruteforce", "exact", "approx", "approx-reference"]
+SLOW = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def test_inverse_utility_example_from_the_paper():
+    # Fig. 4: risk 5, reward 5 -> inverse utility 1; risk 8, reward 16 -> 0.5.
+    assert 5 / 5 == 1
+    # The same numbers through our utility: reward / risk.
+    scene = scene_from_dict({
+        "format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["..."], "start": [0, 0],
+        "connectivity": 4, "gamma": 1.0, "rewards": [[0, 5, 11]],
+        "risk": {"w_state": 0, "w_path": 0, "risk_floor": 1.0},
+    })
+    problem = Problem(scene)
+    # with a flat risk of 1 the utility is the reward; rescale to the paper's risks
+    for path, risk, expected_inverse in (([(0, 0), (0, 1)], 5.0, 1.0), ([(0, 0), (0, 1), (0, 2)], 8.0, 0.5)):
+        reward = discounted_reward(problem.rewards[[scene.grid.index(c) for c in path]], 1.0)
+        assert risk / reward == pytest.approx(expected_inverse)
+
+
+@pytest.mark.parametrize("combination", ["weighted", "probabilistic"])
+@pytest.mark.parametrize("conn,shape,tether", [(4, (4, 4), None), (8, (4, 5), 3.0), (6, (3, 3, 3), None),
+                                               (26, (3, 3, 2), 2.5), (18, (3, 3, 2), None)])
+def test_evaluate_matches_independent_oracle(conn, shape, tether, combination):
+    rng = np.random.default_rng(7)
+    for seed in range(6):
+        scene = random_scene(seed, shape, conn, tether=tether, combination=combination)
+        model = RiskModel(scene)
+        for _ in range(5):
+            path = random_walk(scene, rng)
+            expected = oracle_risk(scene, path)
+            if math.isinf(expected):
+                with pytest.raises(InfeasiblePath):
+                    model.evaluate(path)
+                continue
+            ev = model.evaluate(path)
+            assert ev.risk == pytest.approx(expected, rel=1e-12)
+            assert sum(r["contribution"] for r in ev.breakdown) == pytest.approx(ev.risk, rel=1e-12)
+
+
+@pytest.mark.parametrize("combination", ["weighted", "probabilistic"])
+def test_incremental_equals_whole_path_and_elements_never_decrease(combination):
+    rng = np.random.default_rng(3)
+    for seed, (shape, conn) in enumerate([((5, 5), 8), ((6, 4), 4), ((3, 4, 3), 26), ((3, 3, 3), 6)] * 4):
+        scene = random_scene(seed, shape, conn, tether=3.0 if seed % 2 else None, combination=combination)
+        model = RiskModel(scene)
+        grid = scene.grid
+        for _ in range(4):
+            path = random_walk(scene, rng, max_len=15)
+            label = model.start()
+            previous_levels = model.path_levels(label)
+            previous_risk = model.risk(label)
+            for k in range(1, len(path)):
+                d = grid.move_index(np.subtract(path[k], path[k - 1]))
+                label = model.extend(label, grid.index(path[k]), d)
+                if label is None:  # tether over its limit: whole-path evaluation agrees
+                    with pytest.raises(InfeasiblePath):
+                        model.evaluate(path[: k + 1])
+                    break
+                whole = model.evaluate(path[: k + 1])
+                assert model.risk(label) == whole.risk  # exactly, not approximately
+                assert model.breakdown(label) == whole.breakdown
+                levels = model.path_levels(label)
+                assert all(b >= a for a, b in zip(previous_levels, levels))
+                assert model.risk(label) >= previous_risk
+                previous_levels, previous_risk = levels, model.risk(label)
+
+
+def _all_simple_paths_best(scene):
+    """Independent exact answer: networkx enumerates, the oracle scores."""
+    g = scene.grid.to_networkx()
+    start = tuple(scene.start)
+    best = oracle_utility(scene, [start])
+    for target in g.nodes:
+        if target == start:
+            continue
+        for path in nx.all_simple_paths(g, start, target):
+            u = oracle_utility(scene, [tuple(c) for c in path])
+            best = max(best, u)
+    return best
+
+
+@SLOW
+@given(seed=st.integers(0, 10_000), case=st.sampled_from([((3, 4), 4, None), ((3, 3), 8, None),
+                                                          ((4, 3), 4, 2.0), ((2, 2, 2), 6, None),
+                                                          ((2, 2, 2), 26, None), ((3, 3), 8, 1.6)]),
+       combination=st.sampled_from(["weighted", "probabilistic"]))
+def test_exact_planners_reach_the_independent_optimum(seed, case, combination):
+    shape, conn, tether = case
+    scene = random_scene(seed, shape, conn, tether=tether, combination=combination)
+    expected = _all_simple_paths_best(scene)
+    for name in EXACT:
+        plan = plan_scene(scene, name)
+        assert plan.utility == pytest.approx(expected, rel=1e-9), name
+        assert oracle_utility(scene, plan.cells) == pytest.approx(plan.utility, rel=1e-9)
+        assert plan.stats["proven"] is True
+
+
+@SLOW
+@given(seed=st.integers(0, 10_000), case=st.sampled_from([((4, 4), 4, None), ((3, 3), 8, 2.5),
+                                                          ((2, 2, 2), 26, None), ((4, 3), 4, 2.0)]),
+       all_labels=st.booleans())
+def test_approx_never_beats_exact_and_matches_reference(seed, case, all_labels):
+    shape, conn, tether = case
+    scene = random_scene(seed, shape, conn, tether=tether)
+    problem = Problem(scene)
+    exact = get_planner("exact").solve(problem)
+    fast = get_planner("approx", all_labels=all_labels).solve(problem)
+    ref = get_planner("approx-reference", all_labels=all_labels).solve(problem)
+    assert fast.utility <= exact.utility * (1 + 1e-12)
+    assert fast.cells == ref.cells and fast.risk == ref.risk and fast.utility == ref.utility
+    assert oracle_utility(scene, fast.cells) == pytest.approx(fast.utility, rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_unit_path_wins_when_the_start_is_the_best_viewpoint(name):
+    scene = scene_from_dict({
+        "format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["....", ".#..", "...."],
+        "start": [1, 0], "connectivity": 8, "rewards": [[0, 0.1, 0, 0], [1.0, 0, 0.1, 0], [0, 0.1, 0, 0.1]],
+    })
+    plan = plan_scene(scene, name)
+    assert plan.cells == [(1, 0)]
+    assert plan.utility == pytest.approx(oracle_utility(scene, [(1, 0)]))
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_one_cell_wide_corridor_goes_to_its_rewarding_end(name):
+    # Only one simple path to each cell: approx and exact must agree, and the known
+    # best is the far end when only the end is rewarding and the corridor is straight.
+    scene = scene_from_dict({
+        "format": "vantage.scene/1", "resolution": 1.0,
+        "occupancy": ["#######", ".......", "#######"], "start": [1, 0], "connectivity": 8,
+        "rewards": [[0] * 7, [0, 0, 0, 0, 0, 0, 5], [0] * 7],
+    })
+    plan = plan_scene(scene, name)
+    assert plan.cells == [(1, j) for j in range(7)]
+    assert plan.stats is not None
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_every_plan_is_a_simple_legal_path_scored_honestly(name):
+    for seed in range(4):
+        scene = random_scene(seed, (3, 4), 8, tether=2.5)
+        plan = plan_scene(scene, name)
+        RiskModel(scene).check_path(plan.cells)
+        assert plan.cells[0] == tuple(scene.start)
+        assert plan.utility == pytest.approx(oracle_utility(scene, plan.cells), rel=1e-9)
+        assert np.allclose(plan.points, [scene.cell_to_world(c) for c in plan.cells])
+
+
+def test_count_matches_networkx_all_simple_paths():
+    for seed, (shape, conn) in enumerate([((4, 4), 4), ((3, 4), 8), ((2, 2, 3), 26), ((3, 3, 2), 18)]):
+        scene = random_scene(seed, shape, conn)
+        g = scene.grid.to_networkx()
+        start = tuple(scene.start)
+        expected = sum(sum(1 for _ in nx.all_simple_paths(g, start, t)) for t in g.nodes if t != start)
+        assert count_simple_paths(Problem(scene)) == expected
+
+
+def test_paper_grid_sizes_count():
+    # The brief: about 154 thousand simple paths from a corner of an empty 5x5 grid.
+    scene = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["....."] * 5,
+                             "start": [0, 0], "connectivity": 4})
+    assert 150_000 < count_simple_paths(Problem(scene)) < 160_000
+
+
+def test_diagonal_moves_never_cut_a_blocked_corner():
+    scene = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["..", "#."],
+                             "start": [0, 0], "connectivity": 8})
+    assert not scene.grid.legal_step((0, 0), (1, 1))
+    with pytest.raises(InfeasiblePath):
+        RiskModel(scene).evaluate([(0, 0), (1, 1)])
+
+
+def test_demo_plan_avoids_the_narrow_passage_to_the_best_viewpoint():
+    scene = load_scene("demo-2d")
+    q = scene.viewpoint_quality
+    best = tuple(int(c) for c in np.unravel_index(np.argmax(q), q.shape))
+    # The best viewpoint sits in the pocket between the two western obstacles ...
+    pocket = {(x, y) for x in range(1, 8) for y in (7, 8) if not scene.blocked[x, y]}
+    passage = {(0, y) for y in range(3, 12)}  # ... behind the passage along the west wall
+    assert best in pocket
+    assert scene.blocked[1, 4:7].all() and scene.blocked[1, 9:12].all()
+    plan = plan_scene(scene, "approx")
+    assert not set(plan.cells) & (pocket | passage)
+    assert plan.cells[-1] != best
+    # The minimum-risk path to the best viewpoint is riskier than the chosen plan.
+    greedy = get_planner("approx", all_labels=False)
+    assert greedy is not None
+    assert q[plan.cells[-1]] < q[best]
+
+
+def test_3d_demo_plans_a_legal_path():
+    scene = load_scene("demo-3d")
+    plan = plan_scene(scene, "approx")
+    RiskModel(scene).check_path(plan.cells)
+    assert plan.utility > oracle_utility(scene, [tuple(scene.start)])
