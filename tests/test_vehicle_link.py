@@ -29,8 +29,8 @@ from vehicle.frames import scene_home_enu, scene_path_enu, scene_poi_enu
 from vehicle.link import LinkDown, LinkUp, Progress, VehicleLink
 from vehicle.testing import SimProcess, free_udp_port, running_sim, sim_pair_urls
 
-SPEEDUP = 5.0
-FAST = {"speed": 2.0, "acceleration": 2.0}  # wall m/s: the sped-up vehicle manages 5 m/s
+SPEEDUP = 8.0
+FAST = {"speed": 3.0, "acceleration": 3.0}  # wall m/s: the sped-up vehicle manages 8 m/s
 
 
 def run(coro, timeout: float = 45.0):
@@ -226,7 +226,7 @@ def test_link_drop_mid_flight_is_detected_within_2_s_and_the_vehicle_holds():
             await link.land()
             assert not sim.state().in_air
 
-    with running_sim(scene, speedup=2.0) as (sim, url):
+    with running_sim(scene, speedup=4.0) as (sim, url):
         run(body(sim, url))
     assert sim.state().collisions == ()
 

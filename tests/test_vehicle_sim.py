@@ -151,9 +151,13 @@ def test_link_drop_silences_both_directions_then_recovers():
 
 
 def test_packet_loss_drops_about_the_given_share():
-    with Pair(faults=["packet-loss=50"], seed=7) as (sim, g):
-        n = len(g.collect("ATTITUDE", 1.5))
-    assert 3 <= n <= 12  # 15 sent at 10 Hz; half expected
+    with Pair(faults=["packet-loss=30"], seed=7) as (sim, g):
+        sent, lost = sim.packets_sent, sim.packets_lost
+        got = len(g.collect("ATTITUDE", 1.0))
+        sent, lost = sim.packets_sent - sent, sim.packets_lost - lost
+    assert sent + lost > 60  # about 70 a second
+    assert 0.15 < lost / (sent + lost) < 0.45
+    assert 2 <= got <= 10  # of about 10 ATTITUDE messages
 
 
 def test_fault_specs():

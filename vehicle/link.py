@@ -321,6 +321,11 @@ class VehicleLink:
         self._make_plugins(system)
         self._last_rx = time.monotonic()
         self._start_streams()
+        # MAVSDK asks for EXTENDED_SYS_STATE at 1 Hz; take-off and landing need the
+        # landed state sooner (best effort: a vehicle may refuse)
+        for set_rate in (self._telemetry.set_rate_in_air, self._telemetry.set_rate_landed_state):
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(set_rate(5.0), 1.0)
         # first telemetry, so that a snapshot is meaningful when connect returns
         deadline = time.monotonic() + min(timeout, 5.0)
         while self._t.position_enu is None and time.monotonic() < deadline:

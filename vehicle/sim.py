@@ -363,6 +363,7 @@ class SimVehicle:
         self._low_battery_warned = False
         self._crashed = False  # collided: accepts nothing but land until disarmed
         self._heartbeat_now = False
+        self._peers: set[tuple[int, int]] = set()
 
         # world
         self.cell = self._cell_of(self.pos)
@@ -393,7 +394,9 @@ class SimVehicle:
         self._boot_wall = 0.0
         self._conn = None
         self._tlog = None
-        self._packets_sent = 0
+        #: Packets sent, and not sent because of a link drop or packet loss.
+        self.packets_sent = 0
+        self.packets_lost = 0
         self._packets_received = 0
 
     # -- lifecycle ---------------------------------------------------------------------
@@ -582,12 +585,13 @@ class SimVehicle:
 
     def _send(self, msg) -> None:
         if self._link_down() or self._lost():
+            self.packets_lost += 1
             return
         try:
             self._conn.mav.send(msg)
         except OSError:
             return  # nobody listening yet (udpin before a peer, refused TCP)
-        self._packets_sent += 1
+        self.packets_sent += 1
         self._log(msg)
 
     def _log(self, msg) -> None:
@@ -607,6 +611,12 @@ class SimVehicle:
             if msg.get_type() == "BAD_DATA" or self._link_down() or self._lost():
                 continue
             self._packets_received += 1
+            if msg.get_type() == "HEARTBEAT":
+                peer = (msg.get_srcSystem(), msg.get_srcComponent())
+                if peer not in self._peers:
+                    # answer a new ground station at once rather than at the next 1 Hz beat
+                    self._peers.add(peer)
+                    self._heartbeat_now = True
             self._log(msg)
             target = getattr(msg, "target_system", 0)
             if target not in (0, self.system_id):

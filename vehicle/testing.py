@@ -37,10 +37,17 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def sim_pair_urls(port: int | None = None, host: str = "127.0.0.1") -> tuple[str, str]:
-    """``(vehicle_url, ground_url)``: the vehicle sends to the port where the ground
-    station listens, as PX4 SITL does with MAVSDK."""
+def sim_pair_urls(port: int | None = None, host: str = "127.0.0.1", *, vehicle_listens: bool = False):
+    """``(vehicle_url, ground_url)`` on one port.
+
+    By default the vehicle sends to the port where the ground station listens, as PX4
+    SITL does with MAVSDK. With ``vehicle_listens`` the vehicle listens and the ground
+    station sends: MAVSDK's first heartbeat then reaches the vehicle at once, which
+    answers at once, so connecting takes milliseconds instead of up to a second.
+    """
     port = port or free_udp_port(host)
+    if vehicle_listens:
+        return f"udpin://{host}:{port}", f"udpout://{host}:{port}"
     return f"udpout://{host}:{port}", f"udpin://{host}:{port}"
 
 
@@ -52,7 +59,7 @@ def running_sim(scene: Scene, url: str | None = None, **options) -> Iterator[tup
     The thread is stopped and joined on exit, also after a failure.
     """
     if url is None:
-        url, ground = sim_pair_urls()
+        url, ground = sim_pair_urls(vehicle_listens=True)
     else:
         ground = None
     sim = SimVehicle(scene, url, **options)
