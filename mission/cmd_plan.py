@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import signal
+import sys
+import threading
 
 from planner import Problem, get_planner
 from planner.base import PLANNERS, _load_builtin
 from planner.bruteforce import count_simple_paths
+from planner.errors import PlanningError
 
 from .render import format_plan, render_map
 from .scenes import bundled_scenes, load_scene
@@ -24,6 +28,10 @@ def register(sub) -> None:
                    help="planner (default: approx)")
     p.add_argument("--all-labels", action="store_true",
                    help="approx: score every directional label, not only each vertex's minimum-risk one")
+    p.add_argument("--time-limit", type=float, metavar="S",
+                   help="exact: stop after S seconds and return the incumbent with its optimality gap")
+    p.add_argument("--node-limit", type=int, metavar="N",
+                   help="exact: stop after N nodes and return the incumbent with its optimality gap")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the map")
     p.set_defaults(func=_plan)
 
@@ -38,17 +46,39 @@ def register(sub) -> None:
     c.set_defaults(func=_count)
 
 
-def _plan_options(args) -> dict:
+def _plan_options(args, stop) -> dict:
     options = {}
     if args.all_labels:
         options["all_labels"] = True
+    limits = {"time_limit": args.time_limit, "node_limit": args.node_limit}
+    if args.algorithm == "exact":
+        options.update({k: v for k, v in limits.items() if v is not None})
+        options["stop"] = stop
+        if sys.stderr.isatty():
+            options["progress"] = _show_progress
+    elif any(v is not None for v in limits.values()):
+        raise PlanningError("--time-limit and --node-limit apply to --algorithm exact only")
     return options
+
+
+def _show_progress(p: dict) -> None:
+    print(f"\r  nodes {p['nodes']:>10,}  pruned {p['pruned']:>10,}  incumbent {p['utility']:.4f}  "
+          f"bound {p['upper_bound']:.4f}  gap {100 * p['gap']:5.1f}%  {p['elapsed']:6.1f} s",
+          end="", file=sys.stderr, flush=True)
 
 
 def _plan(args) -> int:
     scene = load_scene(args.scene)
-    planner = get_planner(args.algorithm, **_plan_options(args))
-    plan = planner.solve(Problem(scene))
+    stop = threading.Event()
+    planner = get_planner(args.algorithm, **_plan_options(args, stop))
+    # Ctrl-C stops an exact search cleanly: it returns the incumbent with its gap.
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        plan = planner.solve(Problem(scene))
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if "progress" in planner.config and planner.config["progress"] is not None:
+            print(file=sys.stderr)
     if args.json:
         out = plan.to_dict()
         out["scene"] = scene.name

@@ -175,4 +175,4 @@ def plan_scene(scene, algorithm: str = "approx", problem: Problem | None = None,
 
 
 def _load_builtin():
-    from . import approx, bruteforce  # noqa: F401  (registration side effect)
+    from . import approx, bnb, bruteforce  # noqa: F401  (registration side effect)

@@ -105,10 +105,3 @@ def count_simple_paths(problem: Problem) -> int:
         stack.append((w, 0))
     return count
 
-
-class Exact(BruteForce):
-    """The true optimum over all simple paths (currently by enumeration; see
-    :mod:`planner.bnb` for the branch-and-bound planner when present)."""
-
-    name = "exact"
-    summary = "true optimum over all simple paths"
