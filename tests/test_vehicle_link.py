@@ -33,6 +33,14 @@ SPEEDUP = 8.0
 FAST = {"speed": 3.0, "acceleration": 3.0}  # wall m/s: the sped-up vehicle manages 8 m/s
 
 
+@pytest.fixture(autouse=True)
+def no_simulator_left_running():
+    """Every test stops the simulator threads it starts."""
+    yield
+    alive = [t.name for t in threading.enumerate() if t.name.startswith("sim-vehicle")]
+    assert alive == []
+
+
 def run(coro, timeout: float = 45.0):
     """Run one async test body with an overall time limit."""
     return asyncio.run(asyncio.wait_for(coro, timeout))

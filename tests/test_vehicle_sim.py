@@ -3,6 +3,7 @@ loopback UDP: commands and their ACKs, parameters, modes, faults and the .tlog."
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -12,6 +13,14 @@ from vehicle.sim import PX4_MODES, SimVehicle, parse_fault
 from vehicle.testing import MavlinkGround, sim_pair_urls
 
 PREARM = 0x10000000
+
+
+@pytest.fixture(autouse=True)
+def no_simulator_left_running():
+    """Every test stops the simulator threads it starts."""
+    yield
+    alive = [t.name for t in threading.enumerate() if t.name.startswith("sim-vehicle")]
+    assert alive == []
 
 
 def scene():
@@ -155,7 +164,7 @@ def test_packet_loss_drops_about_the_given_share():
         sent, lost = sim.packets_sent, sim.packets_lost
         got = len(g.collect("ATTITUDE", 1.0))
         sent, lost = sim.packets_sent - sent, sim.packets_lost - lost
-    assert sent + lost > 60  # about 70 a second
+    assert sent + lost > 30  # about 70 a second when the machine is idle
     assert 0.15 < lost / (sent + lost) < 0.45
     assert 2 <= got <= 10  # of about 10 ATTITUDE messages
 

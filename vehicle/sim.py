@@ -686,7 +686,7 @@ class SimVehicle:
             alt = self.params["MIS_TAKEOFF_ALT"]
             if p[6] is not None and math.isfinite(p[6]):
                 alt = float(p[6]) - self.geo.altitude  # AMSL on the wire
-            self._takeoff_alt = max(alt, 0.5)
+            self._takeoff_alt = max(alt, 0.05)
             self._set_mode("takeoff")
             self._ack(msg, A)
         elif c == mav.MAV_CMD_NAV_LAND:
