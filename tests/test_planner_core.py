@@ -203,11 +203,18 @@ def test_demo_plan_avoids_the_narrow_passage_to_the_best_viewpoint():
     assert scene.blocked[1, 4:7].all() and scene.blocked[1, 9:12].all()
     plan = plan_scene(scene, "approx")
     assert not set(plan.cells) & (pocket | passage)
-    assert plan.cells[-1] != best
-    # The minimum-risk path to the best viewpoint is riskier than the chosen plan.
-    greedy = get_planner("approx", all_labels=False)
-    assert greedy is not None
-    assert q[plan.cells[-1]] < q[best]
+    assert plan.cells[-1] != best and q[plan.cells[-1]] < q[best]
+    # The greedy choice: the minimum-risk path to the best viewpoint. With a reward only
+    # there, approx's lower stage must return exactly that path.
+    import dataclasses
+
+    one_hot = np.zeros(q.shape)
+    one_hot[best] = 1.0
+    greedy = plan_scene(dataclasses.replace(scene, rewards=one_hot, poi=None), "approx")
+    assert greedy.cells[-1] == best
+    assert set(greedy.cells) & (pocket | passage)
+    greedy_utility = oracle_utility(scene, greedy.cells)
+    assert greedy_utility < plan.utility
 
 
 def test_3d_demo_plans_a_legal_path():
