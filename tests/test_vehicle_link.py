@@ -184,6 +184,28 @@ def test_mission_upload_download_round_trip():
         assert len(sim._missions[0]) == 2
 
 
+def test_uploaded_mission_is_flown_and_the_vehicle_loiters_at_its_end():
+    scene = open_scene()
+    points = np.array([[0.0, 1.0, 1.0], [1.0, 1.0, 1.5]])
+
+    async def body(sim, url):
+        async with VehicleLink(home_enu=scene_home_enu(scene)) as link:
+            await airborne(link, url, 1.0)
+            await link.upload_mission(points)
+            await link.start_mission()
+            deadline = time.monotonic() + 10
+            while sim.state().mode != "hold" and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.3)
+            assert sim.state().position_enu == pytest.approx(tuple(points[-1]), abs=0.05)
+            assert await link.mission_progress() == (2, 2)
+            await link.land()
+
+    with running_sim(scene, speedup=SPEEDUP) as (sim, url):
+        run(body(sim, url))
+    assert sim.state().collisions == ()
+
+
 def test_params_and_takeoff_altitude_over_param_protocol():
     scene = open_scene()
 

@@ -1090,6 +1090,16 @@ class VehicleLink:
             out.append(self.frame.to_enu(ned))
         return np.array(out).reshape(-1, 3)
 
+    async def mission_progress(self) -> tuple[int, int]:
+        """``(current, total)``: mission items done (the one being flown) of the total."""
+        from mavsdk.exceptions import MavsdkError
+
+        try:
+            p = await self._mission.mission_progress()
+        except MavsdkError as e:
+            raise VehicleError("mission progress", f"failed: {getattr(e.result, 'name', e)}") from None
+        return int(p.current), int(p.total)
+
     async def start_mission(self) -> None:
         """Fly the uploaded mission (the vehicle must be armed)."""
         await self._call("start mission", self._mission.start_mission())

@@ -1121,7 +1121,9 @@ class SimVehicle:
                 self._advance_mission()
                 continue
             return
+        last = self._target.copy()
         self._set_mode("hold")
+        self._target = last  # loiter at the last waypoint, as PX4 does
 
     def _advance_mission(self) -> None:
         self._send(self._conn.mav.mission_item_reached_encode(self._mission_current))
