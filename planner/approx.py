@@ -13,6 +13,14 @@ highest utility wins, the unit path (stay at the start) included. With
 ``all_labels=True`` every label's path is a candidate, not only each vertex's
 minimum-risk one.
 
+Three implementations return the same plans: ``approx`` runs the compiled search of
+:mod:`planner.fast` whenever the risk model allows it (every active path element a
+built-in; otherwise it falls back to the Python one), ``approx-python`` is the Python
+incremental evaluator, ``approx-reference`` the literal backtrack-and-evaluate oracle.
+``approx`` with ``expanded_graph=True`` runs the equivalent search on the expanded
+(vertex, direction) graph with scipy's Dijkstra, for the cases listed in
+:mod:`planner.fast`.
+
 One deviation from the pseudo-code, for correctness: a relaxation into a vertex
 already on the label's path is skipped, so every label holds a simple path (the
 problem is defined over simple paths; without this, a zero-risk loop can tie and
@@ -29,7 +37,7 @@ import numpy as np
 
 from .base import Planner, Problem
 
-__all__ = ["Approx", "ApproxReference"]
+__all__ = ["Approx", "ApproxPython", "ApproxReference"]
 
 
 def _select(problem: Problem, candidates, name, stats):
@@ -43,12 +51,13 @@ def _select(problem: Problem, candidates, name, stats):
     return problem.plan_from_vertices(best[1], name, stats)
 
 
-class Approx(Planner):
+class ApproxPython(Planner):
     """Alg. 2 + 3 with the incremental evaluator: each label carries its evaluator
-    state, so a relaxation costs one step, not a backtrack and a full evaluation."""
+    state, so a relaxation costs one step, not a backtrack and a full evaluation.
+    Works with any risk element; the second oracle of the compiled search."""
 
-    name = "approx"
-    summary = "the paper's Alg. 2+3: directional dynamical Dijkstra, then max utility"
+    name = "approx-python"
+    summary = "Alg. 2+3 with the Python incremental evaluator (any risk element)"
     options = {"all_labels": False}
 
     def solve(self, problem: Problem):
@@ -121,8 +130,39 @@ class Approx(Planner):
                 yield _backtrack(parent, lid, L), reward_of[lid], risk[lid]
 
         stats = {"labels": len(order), "relaxations": relaxations, "time_s": time.perf_counter() - t0,
-                 "all_labels": bool(self.config["all_labels"])}
+                 "all_labels": bool(self.config["all_labels"]), "engine": "python"}
         return _select(problem, candidates(), self.name, stats)
+
+
+class Approx(ApproxPython):
+    """Alg. 2 + 3, compiled when the risk model allows (:func:`planner.fast.fast_path_available`),
+    else the Python incremental evaluator; the same plans either way.
+
+    Options: ``all_labels`` (score every label, not only each vertex's minimum-risk one),
+    ``expanded_graph`` (search the expanded (vertex, direction) graph with scipy's
+    Dijkstra instead; only for the weighted combination without tether, and equal to the
+    default search only under the conditions in :mod:`planner.fast`).
+    """
+
+    name = "approx"
+    summary = "the paper's Alg. 2+3: directional dynamical Dijkstra, then max utility (compiled)"
+    options = {"all_labels": False, "expanded_graph": False}
+
+    def solve(self, problem: Problem):
+        from . import fast
+
+        t0 = time.perf_counter()
+        all_labels = bool(self.config["all_labels"])
+        if self.config["expanded_graph"]:
+            vertices, stats = fast.expanded_search(problem, all_labels)
+            engine = "expanded-graph"
+        elif fast.fast_path_available(problem.risk_model):
+            vertices, stats = fast.directional_search(problem, all_labels)
+            engine = "compiled"
+        else:
+            return super().solve(problem)
+        stats.update(time_s=time.perf_counter() - t0, all_labels=all_labels, engine=engine)
+        return problem.plan_from_vertices(vertices, self.name, stats)
 
 
 def _on_path(parent, lid, v, L) -> bool:

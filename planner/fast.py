@@ -1,0 +1,230 @@
+"""The fast approximate planner's driver: when the compiled search may be used, and the
+expanded-graph search.
+
+**Compiled directional search.** :func:`directional_search` runs Alg. 2 + 3 in
+:mod:`planner.fast_kernels` on arrays: the neighbour table, per-vertex state cost and
+reward, per-label risk, parent and element state (label id ``v * (D + 1) + d``, the
+start's own label ``d = D``). It repeats :class:`planner.approx.ApproxPython` step by
+step: the same closing order (a heap keyed by (risk, push sequence)), the same skip of
+relaxations into a vertex on the label's path, the same strict-improvement rule, the
+same floating-point operations in the same order; so it returns the same plan, bitwise.
+With a tether, each label carries its contact-point stack (a persistent linked list
+shared between labels) and the segment and triangle tests are cached per search.
+
+It may be used only when the risk model is the built-in one and every active path
+element is a built-in it implements (:data:`FAST_ELEMENTS`); state elements are always
+fine (the search only sees their per-cell sum). :func:`fast_path_available` decides.
+
+**Expanded-graph search.** The (vertex, direction) graph has a node per label and an
+edge ``(u, i) -> (v, d)`` for every legal move ``d`` from ``u`` to ``v``; with the
+weighted combination and only state, turn and length risk, each edge has the additive
+weight ``w_state r(v) |d| + w_path / W (w_turn [d != i] / turns_ref + w_len |d| res /
+length_ref)`` (W the sum of the path weights), and the risk of a path is the start's
+``w_state r(s_0) + risk_floor`` plus its edge weights. :func:`expanded_search` runs
+``scipy.sparse.csgraph.dijkstra`` on it; it is also the benchmark's baseline.
+
+It gives the same plan as the directional search exactly when all of these hold:
+
+* the combination is ``weighted``, there is no tether, and the active path elements are
+  among ``turns`` and ``length`` (otherwise the risk is not a sum of edge weights);
+* no path the search compares has more than ``turns_ref`` turns or is longer than
+  ``length_ref`` (past that the levels saturate at 1, and an additive weight
+  overestimates the risk);
+* no label's least-weight path revisits a vertex (the directional search skips such
+  relaxations; the expanded graph knows nothing of paths; non-simple tree paths are
+  dropped from the candidates here, not replaced);
+* no two labels tie, or nearly tie, in risk: the edge-weight sums round differently from
+  the evaluator's running state, and scipy breaks ties its own way.
+
+On field-sized maps the saturation condition usually fails (turns_ref = 10 turns), so
+this is an option and a baseline, not the default.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .errors import PlanningError
+from .risk import Length, RiskModel, TetherContacts, TetherLength, Turns
+
+__all__ = ["FAST_ELEMENTS", "fast_path_available", "directional_search", "expanded_graph", "expanded_search"]
+
+#: Built-in path elements the compiled search implements, by element class.
+FAST_ELEMENTS = {Turns: 0, Length: 1, TetherLength: 2, TetherContacts: 3}
+
+_MODEL_METHODS = ("start", "extend", "risk", "_combine", "path_levels")
+
+
+def fast_path_available(model: RiskModel) -> bool:
+    """Whether the compiled search computes exactly what ``model``'s incremental
+    evaluator does: the evaluator is not overridden and every active path element is
+    a built-in of :data:`FAST_ELEMENTS` (exact class, not a subclass)."""
+    if any(getattr(type(model), m) is not getattr(RiskModel, m) for m in _MODEL_METHODS):
+        return False
+    if model.combination not in ("weighted", "probabilistic"):
+        return False
+    return all(type(e) in FAST_ELEMENTS for e in model.path_elements)
+
+
+def _backtrack(parent: np.ndarray, lid: int, L: int) -> list[int]:
+    out = []
+    while lid >= 0:
+        out.append(lid // L)
+        lid = int(parent[lid])
+    return out[::-1]
+
+
+def directional_search(problem, all_labels: bool = False) -> tuple[list[int], dict]:
+    """Alg. 2 + 3 compiled: the best candidate's vertex path and search statistics.
+
+    Raises
+    ------
+    PlanningError
+        When :func:`fast_path_available` is false for the problem's risk model.
+    """
+    from . import fast_kernels
+
+    model = problem.risk_model
+    if not fast_path_available(model):
+        raise PlanningError("the compiled search implements only the built-in risk elements")
+    p = model.params
+    nb = np.ascontiguousarray(problem.neighbours, dtype=np.int64)
+    D = nb.shape[1]
+    start = problem.start
+    weighted = model.combination == "weighted"
+    state_cost = model.state_risk_flat if weighted else model.log_survival_flat
+    codes = np.array([FAST_ELEMENTS[type(e)] for e in model.path_elements], dtype=np.int64)
+    weights = np.array([float(w) for w in model.path_weights], dtype=np.float64)
+    has_tether = model.tether_model is not None
+    if has_tether:
+        stack = np.array(model.start(start).stack, dtype=np.int64)
+        max_length = float(model.tether.max_length)
+    else:
+        stack = np.zeros(1, dtype=np.int64)
+        max_length = 1.0
+    grid = problem.grid
+    coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
+    t0 = time.perf_counter()
+    best, parent, n_closed, relaxations = fast_kernels.directional_search(
+        nb, np.ascontiguousarray(model.move_lengths, dtype=np.float64),
+        np.ascontiguousarray(state_cost, dtype=np.float64), np.ascontiguousarray(problem.rewards, dtype=np.float64),
+        float(problem.gamma), int(start), weighted, codes, weights, float(model.path_weight_sum),
+        float(p.w_state), float(p.w_path), float(p.risk_floor), float(p.path_hazard), float(p.turns_ref),
+        float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
+        np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), np.array(grid.shape, dtype=np.int64), coords,
+        stack, bool(all_labels))
+    stats = {"labels": int(n_closed), "relaxations": int(relaxations), "search_s": time.perf_counter() - t0}
+    return _backtrack(parent, int(best), D + 1), stats
+
+
+def _expanded_supported(model: RiskModel) -> str | None:
+    if model.combination != "weighted":
+        return "the combination is not weighted"
+    if model.tether_model is not None:
+        return "the scene has a tether"
+    if any(type(e) not in (Turns, Length) for e in model.path_elements):
+        return "a path element other than turns and length is active"
+    if any(getattr(type(model), m) is not getattr(RiskModel, m) for m in _MODEL_METHODS):
+        return "the risk model's evaluator is overridden"
+    return None
+
+
+def expanded_graph(problem):
+    """The expanded (vertex, direction) graph with additive edge weights.
+
+    Returns
+    -------
+    graph : scipy.sparse.csr_matrix, shape (n * (D + 1), n * (D + 1))
+        Edge ``(u, i) -> (v, d)`` between label ids ``u * (D + 1) + i`` and
+        ``v * (D + 1) + d``, weight the risk the move adds (see the module docstring).
+        Only labels that can exist have out-edges: the start's own label, and ``(u, i)``
+        where ``u`` can be entered by move ``i``.
+    source : int
+        The start's own label id.
+    offset : float
+        Risk of the unit path (``w_state r(s_0) + risk_floor``), to add to distances.
+
+    Raises
+    ------
+    PlanningError
+        When the risk is not additive over the expanded graph (see the module docstring).
+    """
+    from scipy import sparse
+
+    model = problem.risk_model
+    why = _expanded_supported(model)
+    if why is not None:
+        raise PlanningError(f"the expanded-graph search does not apply: {why}")
+    p = model.params
+    nb = problem.neighbours
+    n, D = nb.shape
+    L = D + 1
+    start = problem.start
+    moves = problem.grid.moves
+    # direction index of each move's opposite
+    opposite = np.array([problem.grid.move_index(-m) for m in moves], dtype=np.int64)
+    w_turn = w_len = 0.0
+    for e, w in zip(model.path_elements, model.path_weights):
+        if isinstance(e, Turns):
+            w_turn = float(w)
+        else:
+            w_len = float(w)
+    scale = float(p.w_path) / model.path_weight_sum if model.path_weight_sum > 0 else 0.0
+    steps = model.move_lengths
+    r = model.state_risk_flat
+    # sources: (u, i) for every u enterable by move i, plus the start's own label
+    enter = nb[:, opposite] >= 0  # (n, D): can u be entered by move i
+    src_u, src_i = np.nonzero(enter)
+    src_u = np.concatenate([src_u, [start]])
+    src_i = np.concatenate([src_i, [D]])
+    rows, cols, vals = [], [], []
+    for d in range(D):
+        v = nb[src_u, d]
+        ok = v >= 0
+        u, i, v = src_u[ok], src_i[ok], v[ok]
+        turn = ((i != D) & (i != d)).astype(np.float64)
+        weight = (float(p.w_state) * r[v] * steps[d]
+                  + scale * (w_turn * turn / float(p.turns_ref)
+                             + w_len * steps[d] * model.resolution / float(p.length_ref)))
+        rows.append(u * L + i)
+        cols.append(v * L + d)
+        vals.append(weight)
+    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    graph = sparse.csr_matrix((vals, (rows, cols)), shape=(n * L, n * L))
+    offset = float(p.w_state) * float(r[start]) + float(p.risk_floor)
+    return graph, int(start * L + D), offset
+
+
+def expanded_search(problem, all_labels: bool = False) -> tuple[list[int], dict]:
+    """Alg. 2 + 3 on the expanded graph: scipy's Dijkstra, then the same selection over
+    the simple tree paths, each scored by its additive risk (distance plus the unit
+    path's risk). The returned plan is re-evaluated exactly by the caller. See the module docstring for
+    when this equals :func:`directional_search`."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from . import fast_kernels
+
+    model = problem.risk_model
+    t0 = time.perf_counter()
+    graph, source, offset = expanded_graph(problem)
+    t1 = time.perf_counter()
+    dist, pred = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
+    t2 = time.perf_counter()
+    D = problem.neighbours.shape[1]
+    pred = pred.astype(np.int64)
+    pred[pred < 0] = -1
+    labels, rewards = fast_kernels.expanded_lower_stage(dist, pred, D, problem.start,
+                                                        np.ascontiguousarray(problem.rewards, dtype=np.float64),
+                                                        float(problem.gamma), bool(all_labels))
+    best = [problem.start]
+    unit_u = float(problem.rewards[problem.start]) / model.risk(model.start(problem.start))
+    if len(labels):
+        utility = rewards / (dist[labels] + offset)
+        k = int(np.argmax(utility))  # the first of equal maxima
+        if utility[k] > unit_u:
+            best = _backtrack(pred, int(labels[k]), D + 1)
+    stats = {"labels": int(np.isfinite(dist).sum()), "edges": int(graph.nnz), "build_s": t1 - t0,
+             "dijkstra_s": t2 - t1, "search_s": time.perf_counter() - t0}
+    return best, stats

@@ -1,0 +1,171 @@
+"""The compiled approximate planner returns exactly the plans of the Python ones.
+
+``approx`` (compiled) against ``approx-reference`` (the literal Alg. 2 + 3 oracle) and
+``approx-python`` (the incremental evaluator): same cells, and risk and utility equal
+bitwise, on random 2-D and 3-D scenes of every connectivity, with and without a tether,
+for both combinations and both lower-stage variants. Plus: the compiled geometry against
+planner/geometry.py, the fall-back for custom risk elements, and the expanded-graph
+search where it is documented to be equivalent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from planner import Problem, RiskModel, get_planner
+from planner.errors import PlanningError
+from planner.fast import fast_path_available
+from planner.risk import PathElement
+from planner.tether import TetherModel
+from tests.helpers import oracle_utility, random_scene
+
+SETTINGS = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+# (shape, connectivity, tether max length in metres or None); small enough for the
+# quadratic reference
+SMALL = [((4, 4), 4, None), ((4, 4), 4, 2.0), ((4, 5), 8, None), ((4, 5), 8, 2.5),
+         ((3, 3, 2), 6, None), ((3, 3, 2), 6, 1.6), ((3, 3, 2), 18, None), ((3, 3, 2), 18, 2.0),
+         ((3, 3, 3), 26, None), ((3, 3, 3), 26, 2.0)]
+# larger, against the Python incremental planner
+MEDIUM = [((8, 8), 4, 4.0), ((8, 8), 8, None), ((8, 8), 8, 3.5), ((5, 5, 3), 6, 3.0),
+          ((4, 4, 3), 18, None), ((4, 4, 3), 26, 2.5), ((4, 5, 3), 26, None)]
+
+
+def _same(a, b):
+    assert a.cells == b.cells
+    assert a.risk == b.risk and a.utility == b.utility and a.reward == b.reward
+
+
+@SETTINGS
+@given(seed=st.integers(0, 100_000), case=st.sampled_from(SMALL),
+       combination=st.sampled_from(["weighted", "probabilistic"]), all_labels=st.booleans(),
+       obstacles=st.sampled_from([0.0, 0.15, 0.3]))
+def test_compiled_equals_reference(seed, case, combination, all_labels, obstacles):
+    shape, conn, tether = case
+    scene = random_scene(seed, shape, conn, obstacles=obstacles, tether=tether, combination=combination)
+    problem = Problem(scene)
+    fast = get_planner("approx", all_labels=all_labels).solve(problem)
+    assert fast.stats["engine"] == "compiled"
+    _same(fast, get_planner("approx-reference", all_labels=all_labels).solve(problem))
+    assert oracle_utility(scene, fast.cells) == pytest.approx(fast.utility, rel=1e-9)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 100_000), case=st.sampled_from(MEDIUM),
+       combination=st.sampled_from(["weighted", "probabilistic"]), all_labels=st.booleans(),
+       gamma=st.sampled_from([0.0, 0.9, 1.0]))
+def test_compiled_equals_python_incremental(seed, case, combination, all_labels, gamma):
+    shape, conn, tether = case
+    scene = random_scene(seed, shape, conn, obstacles=0.2, tether=tether, combination=combination, gamma=gamma)
+    problem = Problem(scene)
+    fast = get_planner("approx", all_labels=all_labels).solve(problem)
+    slow = get_planner("approx-python", all_labels=all_labels).solve(problem)
+    _same(fast, slow)
+    assert fast.stats["labels"] == slow.stats["labels"]
+    assert fast.stats["relaxations"] == slow.stats["relaxations"]
+
+
+def test_ties_keep_the_label_closed_first():
+    # An empty grid with uniform rewards: many paths tie exactly in risk; the plans must
+    # still be the same (the same closing order and strict improvement).
+    from planner import scene_from_dict
+
+    for conn, occupancy in ((8, ["......"] * 6), (4, ["......"] * 6)):
+        scene = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": occupancy,
+                                 "start": [2, 2], "connectivity": conn, "rewards": [[1.0] * 6] * 6})
+        problem = Problem(scene)
+        for all_labels in (False, True):
+            _same(get_planner("approx", all_labels=all_labels).solve(problem),
+                  get_planner("approx-reference", all_labels=all_labels).solve(problem))
+
+
+class _Detour(PathElement):
+    """A custom element the compiled search does not know: it must fall back."""
+
+    name = ""  # unregistered: only used through an explicit element list
+    weight = "w_turn"
+    unit = "steps"
+
+    def initial(self, start, stack, tether_length):
+        return 0
+
+    def step(self, state, ctx):
+        return state + 1
+
+    def measure(self, state):
+        return float(state)
+
+    def risk(self, state):
+        return min(1.0, state / 20)
+
+
+def test_custom_path_element_falls_back_to_python():
+    scene = random_scene(5, (5, 5), 8, tether=3.0)
+    model = RiskModel(scene)
+    model.path_elements = [*model.path_elements, _Detour(model)]
+    model.path_weights = [*model.path_weights, 1.0]
+    model.path_weight_sum = sum(model.path_weights)
+    assert not fast_path_available(model)
+    problem = Problem(scene, model)
+    plan = get_planner("approx").solve(problem)
+    assert plan.stats["engine"] == "python"
+    _same(plan, get_planner("approx-reference").solve(problem))
+    assert fast_path_available(RiskModel(scene))
+
+
+def test_compiled_geometry_matches_the_tether_model():
+    from planner import fast_kernels as fk
+
+    rng = np.random.default_rng(11)
+    for shape in ((9, 7), (5, 6, 4)):
+        blocked = rng.random(shape) < 0.2
+        tm = TetherModel(blocked, 1.0, (0,) * len(shape), 100.0)
+        flat = blocked.ravel().astype(np.uint8)
+        dims = np.array(shape, dtype=np.int64)
+        strides = np.array([int(np.prod(shape[k + 1:])) for k in range(len(shape))], dtype=np.int64)
+        n = blocked.size
+        for _ in range(400):
+            a, b, c = (int(x) for x in rng.integers(0, n, 3))
+            ca, cb, cc = (np.array(tm.cell(x), dtype=np.int64) for x in (a, b, c))
+            assert fk._segment_blocked(flat, dims, strides, ca, cb) == (not tm.segment_free(a, b))
+            assert fk._segment_blocked(flat, dims, strides, cb, ca) == (not tm.segment_free(a, b))
+            assert fk._triangle_blocked(flat, dims, strides, ca, cb, cc) == (not tm.triangle_free(a, b, c))
+
+
+def _unsaturated(scene, seed):
+    """A risk model whose turn and length levels never saturate on these small grids, with
+    the state risk perturbed so that no two paths tie in risk."""
+    model = RiskModel(scene)
+    model.params = dataclasses.replace(model.params, turns_ref=1000.0, length_ref=1000.0)
+    for e in model.path_elements:
+        e.params = model.params
+    noise = np.random.default_rng(seed).random(model.state_risk_flat.shape) * 0.3
+    model.state_risk_flat = np.clip(model.state_risk_flat * 0.7 + noise, 0.0, 1.0)
+    return model
+
+
+@SETTINGS
+@given(seed=st.integers(0, 100_000), case=st.sampled_from([((6, 6), 4), ((6, 6), 8), ((3, 4, 3), 6),
+                                                          ((3, 3, 3), 18), ((3, 3, 3), 26)]),
+       all_labels=st.booleans())
+def test_expanded_graph_equals_directional_search_when_additive(seed, case, all_labels):
+    shape, conn = case
+    scene = random_scene(seed, shape, conn, obstacles=0.1)
+    problem = Problem(scene, _unsaturated(scene, seed))
+    directional = get_planner("approx", all_labels=all_labels).solve(problem)
+    expanded = get_planner("approx", all_labels=all_labels, expanded_graph=True).solve(problem)
+    assert expanded.stats["engine"] == "expanded-graph"
+    assert expanded.cells == directional.cells
+    assert expanded.utility == directional.utility
+
+
+def test_expanded_graph_refuses_non_additive_risk():
+    for tether, combination in ((3.0, "weighted"), (None, "probabilistic")):
+        scene = random_scene(1, (4, 4), 8, tether=tether, combination=combination)
+        with pytest.raises(PlanningError, match="expanded-graph"):
+            get_planner("approx", expanded_graph=True).solve(Problem(scene))
