@@ -1,0 +1,224 @@
+"""The service's configuration: one TOML file, every field typed, defaulted and
+documented here (docs/deployment.md is checked against this by the tests).
+
+Sections are dataclasses; each field's ``metadata["doc"]`` says what it means and its
+unit. :func:`load_config` reads a file (``tomllib``) and :func:`apply_overrides` takes
+``section.field=value`` overrides from the command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from planner.errors import VantageError
+
+__all__ = ["ConfigError", "ZenohConfig", "VehicleConfig", "PlannerConfig", "MissionConfig", "JournalConfig",
+           "ServiceConfig", "load_config", "apply_overrides", "parse_policy", "zenoh_config_json"]
+
+
+class ConfigError(VantageError):
+    """A configuration file or override is wrong; names the field and the value."""
+
+    exit_code = 2
+
+
+def _f(default, doc: str, **kw):
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: json.loads(json.dumps(d)), metadata={"doc": doc}, **kw)
+    return field(default=default, metadata={"doc": doc}, **kw)
+
+
+@dataclass
+class ZenohConfig:
+    mode: str = _f("peer", "Zenoh session mode: `peer` or `client`")
+    listen: list = _f(["tcp/127.0.0.1:7447"], "endpoints this session listens on (explicit; loopback by default)")
+    connect: list = _f([], "endpoints this session connects to (routers or other peers)")
+    multicast_scouting: bool = _f(False, "multicast scouting (off: peers are found only through explicit endpoints)")
+    gossip_scouting: bool = _f(False, "gossip scouting (off by default)")
+    lease_ms: int = _f(3000, "transport lease, milliseconds: a hung peer's liveliness token disappears after this")
+    prefix: str = _f("", "key prefix of every topic; empty means `vantage/<vehicle_id>/`")
+
+
+@dataclass
+class VehicleConfig:
+    id: str = _f("vehicle1", "vehicle id, used in the default key prefix")
+    url: str = _f("udpin://127.0.0.1:14540", "MAVSDK connection URL of the vehicle")
+    home: list = _f([], "map ENU position (metres) of the vehicle's home; empty: the map's start cell on the ground")
+    speed: float = _f(0.5, "speed limit along a plan, metres per second")
+    acceptance: float = _f(0.0, "waypoint acceptance radius, metres; 0: 0.3 cells, at most 0.1 m")
+    connect_timeout: float = _f(10.0, "seconds to wait for the vehicle to answer and be ready")
+    deviation_limit: float = _f(0.0, "metres off the plan's path that count as leaving it (replan); 0: 2 cells")
+
+
+@dataclass
+class PlannerConfig:
+    algorithm: str = _f("approx", "planner name (`vantage plan --help` lists them)")
+    worker: str = _f("process", "where planning runs: `process` (a worker process) or `thread`")
+    max_cells: int = _f(1_000_000, "largest map accepted, cells")
+    risk: dict = _f({}, "risk weights and thresholds (docs/risk-model.md), applied to maps that give none")
+    reward: dict = _f({}, "viewpoint-reward tunables (docs/risk-model.md), applied to maps that give none")
+
+
+@dataclass
+class MissionConfig:
+    approval: str = _f("operator", "approval policy: `operator`, `auto`, or `auto-below-risk=X` (auto when risk <= X)")
+    hold_seconds: float = _f(0.0, "seconds to hold at the viewpoint before returning; 0: hold until a command")
+    state_rate: float = _f(5.0, "state topic rate, messages per second")
+    max_bytes: dict = _f({}, "per-topic payload limits in bytes, e.g. {map = 4000000}; missing topics keep defaults")
+
+
+@dataclass
+class JournalConfig:
+    path: str = _f("vantage-journal.sqlite", "the journal file (SQLite, append-only, fsync'd)")
+
+
+@dataclass
+class ServiceConfig:
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    journal: JournalConfig = field(default_factory=JournalConfig)
+
+    @property
+    def prefix(self) -> str:
+        p = self.zenoh.prefix or f"vantage/{self.vehicle.id}/"
+        return p if p.endswith("/") else p + "/"
+
+    def validate(self) -> ServiceConfig:
+        if self.zenoh.mode not in ("peer", "client"):
+            raise ConfigError(f"zenoh.mode: must be 'peer' or 'client', got {self.zenoh.mode!r}")
+        if self.planner.worker not in ("process", "thread"):
+            raise ConfigError(f"planner.worker: must be 'process' or 'thread', got {self.planner.worker!r}")
+        parse_policy(self.mission.approval)
+        if not self.mission.state_rate > 0:
+            raise ConfigError(f"mission.state_rate: must be > 0 per second, got {self.mission.state_rate!r}")
+        if self.vehicle.home and len(self.vehicle.home) != 3:
+            raise ConfigError(f"vehicle.home: must be [x, y, z] metres or empty, got {self.vehicle.home!r}")
+        if not self.vehicle.speed > 0:
+            raise ConfigError(f"vehicle.speed: must be > 0 m/s, got {self.vehicle.speed!r}")
+        return self
+
+
+def parse_policy(text: str) -> tuple[str, float | None]:
+    """``operator`` | ``auto`` | ``auto-below-risk=X`` -> (kind, threshold)."""
+    if text in ("operator", "auto"):
+        return text, None
+    kind, sep, value = text.partition("=")
+    if kind == "auto-below-risk" and sep:
+        try:
+            return kind, float(value)
+        except ValueError:
+            pass
+    raise ConfigError(f"mission.approval: must be operator, auto or auto-below-risk=X, got {text!r}")
+
+
+_SECTIONS = {f.name: f.type for f in dataclasses.fields(ServiceConfig)}
+
+
+def _section_class(name: str):
+    return {"zenoh": ZenohConfig, "vehicle": VehicleConfig, "planner": PlannerConfig, "mission": MissionConfig,
+            "journal": JournalConfig}[name]
+
+
+def _coerce(where: str, current, value):
+    kind = type(current)
+    if kind is bool:
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        if isinstance(value, bool):
+            return value
+    elif kind in (int, float):
+        if isinstance(value, str):
+            try:
+                value = kind(value)
+            except ValueError:
+                raise ConfigError(f"{where}: must be a number, got {value!r}") from None
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return kind(value)
+    elif kind is str:
+        if isinstance(value, str):
+            return value
+    elif kind in (list, dict):
+        if isinstance(value, str):
+            try:
+                value = json.loads(value)
+            except json.JSONDecodeError:
+                value = [v for v in value.split(",") if v] if kind is list else value
+        if isinstance(value, kind):
+            return value
+    raise ConfigError(f"{where}: must be {kind.__name__}, got {value!r}")
+
+
+def config_from_dict(data: dict) -> ServiceConfig:
+    cfg = ServiceConfig()
+    for section, values in data.items():
+        if section not in _SECTIONS:
+            raise ConfigError(f"{section}: unknown section; known: {', '.join(_SECTIONS)}")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{section}: must be a table, got {values!r}")
+        obj = getattr(cfg, section)
+        known = {f.name for f in dataclasses.fields(obj)}
+        for key, value in values.items():
+            if key not in known:
+                raise ConfigError(f"{section}.{key}: unknown field; known: {', '.join(sorted(known))}")
+            setattr(obj, key, _coerce(f"{section}.{key}", getattr(obj, key), value))
+    return cfg.validate()
+
+
+def load_config(path) -> ServiceConfig:
+    """Read a TOML config file; relative journal paths are taken from the file's folder."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read {path}: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path} is not valid TOML: {e}") from None
+    cfg = config_from_dict(data)
+    if not Path(cfg.journal.path).is_absolute():
+        cfg.journal.path = str(p.parent / cfg.journal.path)
+    return cfg
+
+
+def apply_overrides(cfg: ServiceConfig, overrides) -> ServiceConfig:
+    """Apply ``section.field=value`` strings (``--set`` on the command line)."""
+    for item in overrides or ():
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot:
+            raise ConfigError(f"--set {item!r}: expected SECTION.FIELD=VALUE")
+        if section not in _SECTIONS:
+            raise ConfigError(f"{section}: unknown section; known: {', '.join(_SECTIONS)}")
+        obj = getattr(cfg, section)
+        if name not in {f.name for f in dataclasses.fields(obj)}:
+            raise ConfigError(f"{key}: unknown field")
+        setattr(obj, name, _coerce(key, getattr(obj, name), value))
+    return cfg.validate()
+
+
+def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None) -> str:
+    """The JSON5 text of a Zenoh session config with every default we distrust set."""
+    return json.dumps({
+        "mode": z.mode,
+        "listen": {"endpoints": list(z.listen if listen is None else listen)},
+        "connect": {"endpoints": list(z.connect if connect is None else connect)},
+        "scouting": {"multicast": {"enabled": bool(z.multicast_scouting)},
+                     "gossip": {"enabled": bool(z.gossip_scouting)}},
+        "transport": {"link": {"tx": {"lease": int(z.lease_ms)}}},
+    })
+
+
+def documented_fields() -> list[tuple[str, object, str]]:
+    """``(section.field, default, doc)`` for every field, for the docs."""
+    out = []
+    for section in _SECTIONS:
+        cls = _section_class(section)
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            out.append((f"{section}.{f.name}", default, f.metadata["doc"]))
+    return out

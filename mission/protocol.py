@@ -1,0 +1,632 @@
+"""The mission service's wire protocol: JSON payloads on Zenoh keys, checked at the border.
+
+Every message is a JSON object with a ``format`` field ``vantage.<kind>/<version>``.
+:data:`SCHEMAS` holds one JSON Schema (a small subset, checked by :func:`validate`) per
+message; docs/protocol.md quotes them and ``tests/test_mission_protocol.py`` checks that
+the two agree. Conversions come in pairs (``*_from_payload`` / ``*_to_payload``), each
+tested by a round trip. Nothing here touches Zenoh or the vehicle: this module turns
+bytes into checked values and back.
+
+Example
+-------
+>>> msg = decode_input("poi", b'{"format": "vantage.poi/1", "position": [1.0, 2.0]}')
+>>> poi_from_payload(msg).position
+(1.0, 2.0)
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import math
+
+import numpy as np
+
+from planner.errors import SceneError, VantageError
+from planner.scene import Poi, Scene, scene_from_dict, scene_to_dict
+
+__all__ = [
+    "ProtocolError",
+    "VERSION",
+    "SCHEMAS",
+    "INPUT_TOPICS",
+    "COMMANDS",
+    "DEFAULT_MAX_BYTES",
+    "validate",
+    "decode_input",
+    "encode",
+    "map_from_payload",
+    "map_to_payload",
+    "poi_from_payload",
+    "poi_to_payload",
+    "pose_from_payload",
+    "pose_to_payload",
+    "rewards_from_payload",
+    "rewards_to_payload",
+    "plan_to_payload",
+    "plan_from_payload",
+    "command_from_payload",
+    "command_to_payload",
+    "reply_to_payload",
+    "scene_from_payload",
+    "scene_to_payload",
+    "scene_revision",
+]
+
+VERSION = 1
+INPUT_TOPICS = ("map", "poi", "pose", "rewards")
+COMMANDS = ("approve", "reject", "abort", "hold", "land", "return", "replan")
+PLAN_STATES = ("proposed", "approved", "rejected", "superseded", "flown")
+MISSION_STATES = (
+    "idle", "planning", "awaiting_approval", "executing", "holding", "returning", "landing", "done", "failed",
+)
+#: Largest accepted payload per input topic, bytes (a 1000 x 1000 grid as base64 fits).
+DEFAULT_MAX_BYTES = {"map": 4_000_000, "poi": 16_384, "pose": 16_384, "rewards": 16_000_000, "command": 16_384}
+
+
+class ProtocolError(VantageError):
+    """A message was refused.
+
+    Parameters
+    ----------
+    reason : str
+        One of ``garbage`` (not JSON), ``truncated`` (JSON cut short), ``oversized``,
+        ``wrong_version`` (a known kind at another version), ``wrong_format`` (another
+        kind), ``invalid`` (fails its schema or the scene checks).
+    field : str
+        Dotted path of the offending field (``"$"`` for the whole message).
+    message : str
+        What is wrong, naming the value.
+    """
+
+    exit_code = 2
+
+    def __init__(self, reason: str, field: str, message: str):
+        self.reason = reason
+        self.field = field
+        self.message = message
+        super().__init__(f"{reason}: {field}: {message}")
+
+
+# -- schemas --------------------------------------------------------------------------------
+
+_NUM = {"type": "number"}
+_VEC = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 3}
+_CELL = {"type": "array", "items": {"type": "integer", "minimum": 0}, "minItems": 2, "maxItems": 3}
+
+
+def _fmt(kind: str) -> dict:
+    return {"const": f"vantage.{kind}/{VERSION}"}
+
+
+SCHEMAS: dict[str, dict] = {
+    "map": {
+        "title": "vantage.map/1: the occupancy grid and the scene settings that come with it",
+        "type": "object",
+        "required": ["format", "resolution"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("map"),
+            "name": {"type": "string", "maxLength": 200},
+            "resolution": {"type": "number", "exclusiveMinimum": 0},
+            "origin": _VEC,
+            "occupancy": {"type": "array", "minItems": 1, "items": {"type": ["string", "array"]}},
+            "occupancy_b64": {"type": "string"},
+            "shape": {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 3},
+            "start": _CELL,
+            "connectivity": {"type": "integer", "enum": [4, 6, 8, 18, 26]},
+            "gamma": {"type": "number", "minimum": 0, "maximum": 1},
+            "altitude": _NUM,
+            "risk": {"type": "object"},
+            "reward": {"type": "object"},
+            "tether": {"type": "object"},
+        },
+    },
+    "poi": {
+        "title": "vantage.poi/1: the point of interest (map ENU metres)",
+        "type": "object",
+        "required": ["format", "position"],
+        "additionalProperties": False,
+        "properties": {"format": _fmt("poi"), "position": _VEC, "facing": _VEC},
+    },
+    "pose": {
+        "title": "vantage.pose/1: the vehicle's pose from external localisation (map ENU)",
+        "type": "object",
+        "required": ["format", "position"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("pose"),
+            "position": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
+            "yaw": _NUM,
+            "time": _NUM,
+        },
+    },
+    "rewards": {
+        "title": "vantage.rewards/1: a viewpoint-quality map on the map's grid",
+        "type": "object",
+        "required": ["format"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("rewards"),
+            "values": {"type": "array", "minItems": 1},
+            "values_b64": {"type": "string"},
+            "shape": {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 3},
+        },
+    },
+    "command": {
+        "title": "vantage.command/1: the payload of a command query (optional for commands without a plan)",
+        "type": "object",
+        "required": ["format"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("command"),
+            "plan_id": {"type": "string", "maxLength": 64},
+            "console": {"type": "string", "maxLength": 100},
+        },
+    },
+    "reply": {
+        "title": "vantage.reply/1: the service's answer to a command",
+        "type": "object",
+        "required": ["format", "command", "ok", "state"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("reply"),
+            "command": {"type": "string", "enum": list(COMMANDS)},
+            "ok": {"type": "boolean"},
+            "reason": {"type": "string"},
+            "state": {"type": "string", "enum": list(MISSION_STATES)},
+            "plan_id": {"type": ["string", "null"]},
+        },
+    },
+    "plan": {
+        "title": "vantage.plan/1: a proposed plan and what became of it",
+        "type": "object",
+        "required": ["format", "id", "scene_revision", "state", "path", "points", "reward", "risk",
+                     "risk_breakdown", "utility", "algorithm"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("plan"),
+            "id": {"type": "string"},
+            "scene_revision": {"type": "string"},
+            "state": {"type": "string", "enum": list(PLAN_STATES)},
+            "path": {"type": "array", "items": _CELL, "minItems": 1},
+            "points": {"type": "array", "items": _VEC, "minItems": 1},
+            "reward": _NUM,
+            "risk": _NUM,
+            "risk_breakdown": {"type": "array", "items": {"type": "object"}},
+            "utility": _NUM,
+            "algorithm": {"type": "string"},
+            "gap": {"type": ["number", "null"]},
+            "stats": {"type": "object"},
+            "reason": {"type": "string"},
+            "time": _NUM,
+        },
+    },
+    "state": {
+        "title": "vantage.state/1: the mission state and a vehicle snapshot, at a steady rate",
+        "type": "object",
+        "required": ["format", "seq", "time", "state", "plan_id", "pending_plan_id", "scene_revision",
+                     "vehicle", "rejected"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("state"),
+            "seq": {"type": "integer", "minimum": 0},
+            "time": _NUM,
+            "state": {"type": "string", "enum": list(MISSION_STATES)},
+            "reason": {"type": "string"},
+            "plan_id": {"type": ["string", "null"]},
+            "pending_plan_id": {"type": ["string", "null"]},
+            "scene_revision": {"type": ["string", "null"]},
+            "planning": {"type": "boolean"},
+            "progress": {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2},
+            "vehicle": {"type": ["object", "null"]},
+            "rejected": {"type": "object"},
+        },
+    },
+    "event": {
+        "title": "vantage.event/1: one journal entry, as it is written",
+        "type": "object",
+        "required": ["format", "seq", "time", "kind", "data"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("event"),
+            "seq": {"type": "integer", "minimum": 1},
+            "time": _NUM,
+            "kind": {"type": "string"},
+            "data": {"type": "object"},
+        },
+    },
+}
+
+_TYPES = {
+    "object": lambda v: isinstance(v, dict),
+    "array": lambda v: isinstance(v, list),
+    "string": lambda v: isinstance(v, str),
+    "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+    "boolean": lambda v: isinstance(v, bool),
+    "null": lambda v: v is None,
+}
+
+
+def _short(value, n: int = 60) -> str:
+    text = json.dumps(value) if not isinstance(value, float) else repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def validate(value, schema: dict, where: str = "$") -> None:
+    """Check ``value`` against ``schema`` (type, const, enum, required, properties,
+    additionalProperties, items, minItems, maxItems, minimum, maximum,
+    exclusiveMinimum, maxLength).
+
+    Raises
+    ------
+    ProtocolError
+        ``invalid``, naming the first offending field (``$.position[2]``) and value.
+    """
+    if "const" in schema and value != schema["const"]:
+        raise ProtocolError("invalid", where, f"must be {schema['const']!r}, got {_short(value)}")
+    kinds = schema.get("type")
+    if kinds is not None:
+        kinds = [kinds] if isinstance(kinds, str) else kinds
+        if not any(_TYPES[k](value) for k in kinds):
+            raise ProtocolError("invalid", where, f"must be {' or '.join(kinds)}, got {_short(value)}")
+    if "enum" in schema and value not in schema["enum"]:
+        raise ProtocolError("invalid", where, f"must be one of {schema['enum']}, got {_short(value)}")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if "minimum" in schema and value < schema["minimum"]:
+            raise ProtocolError("invalid", where, f"must be >= {schema['minimum']}, got {value!r}")
+        if "maximum" in schema and value > schema["maximum"]:
+            raise ProtocolError("invalid", where, f"must be <= {schema['maximum']}, got {value!r}")
+        if "exclusiveMinimum" in schema and value <= schema["exclusiveMinimum"]:
+            raise ProtocolError("invalid", where, f"must be > {schema['exclusiveMinimum']}, got {value!r}")
+    if isinstance(value, str) and "maxLength" in schema and len(value) > schema["maxLength"]:
+        raise ProtocolError("invalid", where, f"is {len(value)} characters, longer than {schema['maxLength']}")
+    if isinstance(value, list):
+        if "minItems" in schema and len(value) < schema["minItems"]:
+            raise ProtocolError("invalid", where, f"needs at least {schema['minItems']} items, got {_short(value)}")
+        if "maxItems" in schema and len(value) > schema["maxItems"]:
+            raise ProtocolError("invalid", where, f"allows at most {schema['maxItems']} items, got {_short(value)}")
+        if "items" in schema:
+            for k, item in enumerate(value):
+                validate(item, schema["items"], f"{where}[{k}]")
+    if isinstance(value, dict):
+        for key in schema.get("required", ()):
+            if key not in value:
+                raise ProtocolError("invalid", f"{where}.{key}", "is required")
+        props = schema.get("properties", {})
+        for key, item in value.items():
+            if key in props:
+                validate(item, props[key], f"{where}.{key}")
+            elif schema.get("additionalProperties", True) is False:
+                raise ProtocolError("invalid", f"{where}.{key}", f"unknown field; known: {', '.join(props)}")
+
+
+# -- bytes <-> checked objects ----------------------------------------------------------------
+
+
+def decode_input(kind: str, raw: bytes, max_bytes: int | None = None) -> dict:
+    """Bytes from the wire to a schema-checked message of ``kind``.
+
+    Raises
+    ------
+    ProtocolError
+        With ``reason`` oversized, garbage, truncated, wrong_format, wrong_version or
+        invalid.
+    """
+    limit = DEFAULT_MAX_BYTES.get(kind, 16_384) if max_bytes is None else max_bytes
+    if len(raw) > limit:
+        raise ProtocolError("oversized", "$", f"{len(raw)} bytes exceed the limit of {limit} for {kind}")
+    try:
+        text = bytes(raw).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ProtocolError("garbage", "$", f"not UTF-8 text (byte {e.start})") from None
+    try:
+        msg = json.loads(text)
+    except json.JSONDecodeError as e:
+        stripped = text.rstrip()
+        cut = stripped[:1] in ("{", "[") and e.pos >= len(stripped)
+        reason = "truncated" if cut else "garbage"
+        raise ProtocolError(reason, "$", f"not valid JSON: {e.msg} at character {e.pos}") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError("garbage", "$", f"must be a JSON object, got {_short(msg)}")
+    fmt = msg.get("format")
+    want = f"vantage.{kind}/{VERSION}"
+    if fmt != want:
+        if isinstance(fmt, str) and fmt.startswith(f"vantage.{kind}/"):
+            raise ProtocolError("wrong_version", "$.format", f"version {fmt!r} is not supported; expected {want!r}")
+        raise ProtocolError("wrong_format", "$.format", f"must be {want!r}, got {_short(fmt)}")
+    validate(msg, SCHEMAS[kind])
+    return msg
+
+
+def encode(message: dict) -> bytes:
+    """A message as compact UTF-8 JSON bytes."""
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+
+
+# -- map --------------------------------------------------------------------------------------
+
+_MAP_SCENE_FIELDS = ("name", "resolution", "origin", "start", "connectivity", "gamma", "altitude", "risk",
+                     "reward", "tether")
+
+
+def _occupancy_from_b64(msg: dict) -> np.ndarray:
+    if "shape" not in msg:
+        raise ProtocolError("invalid", "$.shape", "is required with occupancy_b64")
+    shape = tuple(msg["shape"])
+    try:
+        raw = base64.b64decode(msg["occupancy_b64"], validate=True)
+    except ValueError as e:
+        raise ProtocolError("invalid", "$.occupancy_b64", f"not base64: {e}") from None
+    if len(raw) != int(np.prod(shape)):
+        raise ProtocolError("invalid", "$.occupancy_b64",
+                            f"{len(raw)} bytes do not match shape {list(shape)} ({int(np.prod(shape))} cells)")
+    cells = np.frombuffer(raw, dtype=np.uint8)
+    if np.any(cells > 1):
+        raise ProtocolError("invalid", "$.occupancy_b64", "cells must be 0 (free) or 1 (blocked)")
+    return cells.reshape(shape).astype(bool)
+
+
+def map_from_payload(msg: dict, *, max_cells: int = 1_000_000) -> dict:
+    """A checked ``vantage.map/1`` message as scene-format fields (everything but
+    ``start`` when the map has none, ``poi`` and ``rewards``).
+
+    The occupancy comes as ``occupancy`` (the scene format's strings or 0/1 lists) or
+    as ``occupancy_b64`` + ``shape`` (one byte per cell, row-major). The grid is
+    checked by building a scene from it.
+
+    Raises
+    ------
+    ProtocolError
+        ``invalid``, naming the field (scene errors are ``$.<field>``).
+    """
+    has_text, has_b64 = "occupancy" in msg, "occupancy_b64" in msg
+    if has_text == has_b64:
+        raise ProtocolError("invalid", "$.occupancy", "give exactly one of occupancy and occupancy_b64")
+    fields = {k: msg[k] for k in _MAP_SCENE_FIELDS if k in msg}
+    if has_b64:
+        blocked = _occupancy_from_b64(msg)
+        if blocked.size > max_cells:
+            raise ProtocolError("invalid", "$.shape", f"{blocked.size} cells exceed the limit of {max_cells}")
+        fields["occupancy"] = (["".join("#" if b else "." for b in row) for row in blocked]
+                               if blocked.ndim == 2 else blocked.astype(int).tolist())
+    else:
+        fields["occupancy"] = msg["occupancy"]
+    probe = dict(fields, format="vantage.scene/1")
+    if "start" not in probe:
+        probe["start"] = _first_free(probe)
+    try:
+        scene_from_dict(probe, max_cells=max_cells)
+    except SceneError as e:
+        raise ProtocolError("invalid", f"$.{e.field}", e.message) from None
+    return fields
+
+
+def _first_free(fields: dict) -> list[int]:
+    try:
+        occ = fields["occupancy"]
+        if occ and isinstance(occ[0], str):
+            blocked = np.array([[ch == "#" for ch in row] for row in occ])
+        else:
+            blocked = np.array(occ, dtype=bool)
+        free = np.argwhere(~blocked)
+        return [int(c) for c in free[0]] if len(free) else [0] * blocked.ndim
+    except (ValueError, TypeError, IndexError):
+        return [0, 0]
+
+
+def map_to_payload(fields: dict, *, binary: bool = False) -> dict:
+    """Scene-format map fields as a ``vantage.map/1`` message; with ``binary`` the
+    occupancy goes as base64 bytes (for large grids)."""
+    msg = {"format": f"vantage.map/{VERSION}"}
+    msg.update({k: fields[k] for k in _MAP_SCENE_FIELDS if k in fields})
+    occ = fields["occupancy"]
+    if binary:
+        blocked = (np.array([[ch == "#" for ch in row] for row in occ]) if isinstance(occ[0], str)
+                   else np.array(occ, dtype=bool))
+        msg["shape"] = list(blocked.shape)
+        msg["occupancy_b64"] = base64.b64encode(blocked.astype(np.uint8).tobytes()).decode()
+    else:
+        msg["occupancy"] = occ
+    return msg
+
+
+# -- poi, pose, rewards -------------------------------------------------------------------------
+
+
+def poi_from_payload(msg: dict) -> Poi:
+    """A checked ``vantage.poi/1`` message as a :class:`planner.scene.Poi`."""
+    facing = msg.get("facing")
+    if facing is not None and not any(facing[:2]):
+        raise ProtocolError("invalid", "$.facing", f"must be a non-zero horizontal direction, got {facing}")
+    return Poi(tuple(float(v) for v in msg["position"]), tuple(float(v) for v in facing) if facing else None)
+
+
+def poi_to_payload(poi: Poi) -> dict:
+    msg = {"format": f"vantage.poi/{VERSION}", "position": [float(v) for v in poi.position]}
+    if poi.facing is not None:
+        msg["facing"] = [float(v) for v in poi.facing]
+    return msg
+
+
+def pose_from_payload(msg: dict) -> tuple[float, float, float]:
+    """A checked ``vantage.pose/1`` message as an ENU position, metres."""
+    return tuple(float(v) for v in msg["position"])
+
+
+def pose_to_payload(position, yaw: float | None = None, time: float | None = None) -> dict:
+    msg = {"format": f"vantage.pose/{VERSION}", "position": [float(v) for v in position]}
+    if yaw is not None:
+        msg["yaw"] = float(yaw)
+    if time is not None:
+        msg["time"] = float(time)
+    return msg
+
+
+def rewards_from_payload(msg: dict) -> np.ndarray:
+    """A checked ``vantage.rewards/1`` message as a float array (values >= 0).
+
+    ``values`` holds nested lists; ``values_b64`` + ``shape`` float32 little-endian,
+    row-major. The shape is checked against the map when the scene is built.
+    """
+    if ("values" in msg) == ("values_b64" in msg):
+        raise ProtocolError("invalid", "$.values", "give exactly one of values and values_b64")
+    if "values_b64" in msg:
+        if "shape" not in msg:
+            raise ProtocolError("invalid", "$.shape", "is required with values_b64")
+        try:
+            raw = base64.b64decode(msg["values_b64"], validate=True)
+        except ValueError as e:
+            raise ProtocolError("invalid", "$.values_b64", f"not base64: {e}") from None
+        n = int(np.prod(msg["shape"]))
+        if len(raw) != 4 * n:
+            raise ProtocolError("invalid", "$.values_b64", f"{len(raw)} bytes do not match shape {msg['shape']}")
+        values = np.frombuffer(raw, dtype="<f4").astype(np.float64).reshape(msg["shape"])
+    else:
+        try:
+            values = np.array(msg["values"], dtype=np.float64)
+        except (ValueError, TypeError):
+            raise ProtocolError("invalid", "$.values", "must be nested lists of numbers of equal lengths") from None
+        if values.ndim not in (2, 3):
+            raise ProtocolError("invalid", "$.values", f"must be 2-D or 3-D, got {values.ndim}-D")
+    bad = ~np.isfinite(values) | (values < 0)
+    if bad.any():
+        where = [int(c) for c in np.argwhere(bad)[0]]
+        raise ProtocolError("invalid", "$.values", f"cell {where} is {values[tuple(where)]!r}; must be finite, >= 0")
+    return values
+
+
+def rewards_to_payload(values, *, binary: bool = False) -> dict:
+    values = np.asarray(values, dtype=np.float64)
+    msg = {"format": f"vantage.rewards/{VERSION}"}
+    if binary:
+        msg["shape"] = list(values.shape)
+        msg["values_b64"] = base64.b64encode(values.astype("<f4").tobytes()).decode()
+    else:
+        msg["values"] = values.tolist()
+    return msg
+
+
+# -- scenes -------------------------------------------------------------------------------------
+
+
+def scene_from_payload(map_fields: dict, *, start, poi: Poi | None = None, rewards=None,
+                       contacts=None, max_cells: int = 1_000_000) -> Scene:
+    """The scene in force: map fields, the vehicle's cell, the POI and the rewards.
+
+    Raises
+    ------
+    SceneError
+        When they do not fit together (rewards of another shape, start blocked...).
+    """
+    data = dict(map_fields, format="vantage.scene/1", start=[int(c) for c in start])
+    if poi is not None:
+        data["poi"] = {"position": list(poi.position)}
+        if poi.facing is not None:
+            data["poi"]["facing"] = list(poi.facing)
+    if rewards is not None:
+        data["rewards"] = np.asarray(rewards).tolist()
+    if contacts is not None and data.get("tether") is not None:
+        data["tether"] = dict(data["tether"], contacts=[list(c) for c in contacts])
+    return scene_from_dict(data, max_cells=max_cells)
+
+
+def scene_to_payload(scene: Scene) -> tuple[dict, Poi | None, np.ndarray | None]:
+    """The inverse of :func:`scene_from_payload`: ``(map_fields, poi, rewards)``, the
+    map fields including ``start``."""
+    data = scene_to_dict(scene)
+    data.pop("format")
+    poi = scene.poi
+    data.pop("poi", None)
+    rewards = np.asarray(scene.rewards) if scene.rewards is not None else None
+    data.pop("rewards", None)
+    data.pop("description", None)
+    return data, poi, rewards
+
+
+def scene_revision(scene: Scene) -> str:
+    """A content hash of a scene (16 hex digits): equal scenes have equal revisions."""
+    text = json.dumps(scene_to_dict(scene), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# -- plans, commands, replies -------------------------------------------------------------------
+
+
+def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "proposed", time: float | None = None,
+                    reason: str | None = None) -> dict:
+    """A :class:`planner.Plan` as a ``vantage.plan/1`` message."""
+    d = plan.to_dict()
+    msg = {
+        "format": f"vantage.plan/{VERSION}",
+        "id": plan_id,
+        "scene_revision": scene_revision,
+        "state": state,
+        "path": d["path"],
+        "points": d["points"],
+        "reward": d["reward"],
+        "risk": d["risk"],
+        "risk_breakdown": d["risk_breakdown"],
+        "utility": d["utility"],
+        "algorithm": d["algorithm"],
+        "gap": d["stats"].get("gap"),
+        "stats": {k: v for k, v in d["stats"].items() if isinstance(v, (int, float, str, bool, type(None)))},
+    }
+    if time is not None:
+        msg["time"] = float(time)
+    if reason:
+        msg["reason"] = reason
+    return msg
+
+
+def plan_from_payload(msg: dict):
+    """A ``vantage.plan/1`` message back as a :class:`planner.Plan` (plus its id,
+    revision and state as attributes of the returned tuple)."""
+    from planner.base import Plan
+
+    validate(msg, SCHEMAS["plan"])
+    plan = Plan(
+        cells=[tuple(c) for c in msg["path"]],
+        points=np.array(msg["points"], dtype=np.float64),
+        reward=float(msg["reward"]),
+        risk=float(msg["risk"]),
+        utility=float(msg["utility"]),
+        breakdown=list(msg["risk_breakdown"]),
+        algorithm=msg["algorithm"],
+        stats=dict(msg.get("stats", {})),
+    )
+    return plan, msg["id"], msg["scene_revision"], msg["state"]
+
+
+def command_from_payload(name: str, raw: bytes | None, parameters: str = "") -> dict:
+    """A command query: the name from the key, ``plan_id`` from the payload or from
+    the selector's parameters (``?plan_id=...``)."""
+    if name not in COMMANDS:
+        raise ProtocolError("invalid", "$.command", f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
+    msg = {"format": f"vantage.command/{VERSION}"}
+    if raw:
+        msg = decode_input("command", raw)
+    for part in (parameters or "").split(";"):
+        key, _, value = part.partition("=")
+        if key == "plan_id" and value:
+            msg.setdefault("plan_id", value)
+    return {"command": name, **{k: v for k, v in msg.items() if k != "format"}}
+
+
+def command_to_payload(plan_id: str | None = None, console: str | None = None) -> dict:
+    msg = {"format": f"vantage.command/{VERSION}"}
+    if plan_id is not None:
+        msg["plan_id"] = plan_id
+    if console is not None:
+        msg["console"] = console
+    return msg
+
+
+def reply_to_payload(command: str, ok: bool, state: str, reason: str = "", plan_id: str | None = None) -> dict:
+    msg = {"format": f"vantage.reply/{VERSION}", "command": command, "ok": bool(ok), "state": state,
+           "plan_id": plan_id}
+    if reason:
+        msg["reason"] = reason
+    return msg
