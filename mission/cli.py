@@ -20,6 +20,7 @@ __all__ = ["main", "build_parser"]
 COMMAND_MODULES = (
     "mission.cmd_plan",
     "mission.cmd_vehicle",
+    "mission.cmd_mission",
 )
 
 

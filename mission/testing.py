@@ -255,7 +255,7 @@ class MissionStack:
     """
 
     def __init__(self, scene, *, approval: str = "operator", speedup: float = 4.0, journal: str | None = None,
-                 hold_seconds: float = 0.0, speed: float = 1.5, worker: str = "thread"):
+                 hold_seconds: float = 0.0, speed: float = 1.5, worker: str = "thread", max_bytes=None):
         self.scene = scene
         self.approval = approval
         self.speedup = speedup
@@ -267,6 +267,7 @@ class MissionStack:
         self.hold_seconds = hold_seconds
         self.speed = speed
         self.worker = worker
+        self.max_bytes = dict(max_bytes or {})
         self._stack = contextlib.ExitStack()
         self.sim = None
         self.service: ServiceThread | None = None
@@ -279,6 +280,7 @@ class MissionStack:
             self.sim, ground = self._stack.enter_context(running_sim(self.scene, speedup=self.speedup))
             self.config = service_config(self.journal, ground, approval=self.approval,
                                          hold_seconds=self.hold_seconds, speed=self.speed, worker=self.worker)
+            self.config.mission.max_bytes = self.max_bytes
             self.service = self._stack.enter_context(ServiceThread(self.config))
             self.client = self._stack.enter_context(MissionClient(self.config.prefix, self.config.zenoh.listen))
             self.client.wait_service()
@@ -289,11 +291,11 @@ class MissionStack:
 
     def publish_scene(self, scene=None) -> None:
         m, poi, rewards = scene_messages(scene or self.scene)
-        self.client.publish("map", m)
-        if poi is not None:
+        if poi is not None:  # the map last: it completes the scene, so one plan follows
             self.client.publish("poi", poi)
         if rewards is not None:
             self.client.publish("rewards", rewards)
+        self.client.publish("map", m)
 
     def stop(self) -> None:
         self._stack.close()

@@ -1,0 +1,387 @@
+"""``vantage serve``, ``demo``, ``publish``, ``command``, ``journal`` and ``scenario``:
+the mission service's command line (docs/deployment.md)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+from planner.errors import VantageError
+
+from . import protocol as P
+from .config import ConfigError, ServiceConfig, apply_overrides, load_config, parse_policy
+
+__all__ = ["register", "run_scenario", "ScenarioError"]
+
+
+class ScenarioError(VantageError):
+    exit_code = 2
+
+
+def register(sub) -> None:
+    s = sub.add_parser("serve", help="run the mission service (Zenoh in, MAVLink out)",
+                       description="Run the mission service with the TOML config FILE (docs/deployment.md); "
+                       "--set SECTION.FIELD=VALUE overrides any field. Runs until SIGINT/SIGTERM.")
+    s.add_argument("--config", metavar="FILE", help="TOML config file (default: every field's default)")
+    s.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override a config field, e.g. --set mission.approval=auto (repeatable)")
+    s.add_argument("--approve", metavar="POLICY", help="shorthand for --set mission.approval=POLICY")
+    s.add_argument("--journal", metavar="PATH", help="shorthand for --set journal.path=PATH")
+    s.add_argument("--vehicle-url", metavar="URL", help="shorthand for --set vehicle.url=URL")
+    s.add_argument("--listen", metavar="ENDPOINT", help="shorthand for --set zenoh.listen=ENDPOINT")
+    s.set_defaults(func=_serve)
+
+    d = sub.add_parser("demo", help="the whole system in one process, on the bundled demo scene",
+                       description="Start a Zenoh peer, the simulated vehicle, the mission service and a "
+                       "publisher of the bundled demo scene. With --headless --approve auto the mission is "
+                       "flown to the end and a summary printed; exit 0 only when it landed with no collision.")
+    d.add_argument("--scene", default="demo-2d", help="scene file or bundled name (default demo-2d)")
+    d.add_argument("--headless", action="store_true", help="no prompts: print progress lines only")
+    d.add_argument("--approve", default="operator", metavar="POLICY",
+                   help="operator (ask on stdin, or over Zenoh when headless), auto, auto-below-risk=X")
+    d.add_argument("--speedup", type=float, default=4.0, help="simulator speed-up (default 4)")
+    d.add_argument("--hold", type=float, default=1.0, metavar="S", help="seconds at the viewpoint (default 1)")
+    d.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds")
+    d.set_defaults(func=_demo)
+
+    p = sub.add_parser("publish", help="publish a map, poi, pose or rewards file to a running service")
+    p.add_argument("topic", choices=P.INPUT_TOPICS)
+    p.add_argument("file", metavar="FILE", help="a message JSON file; for map also a scene file or bundled name")
+    _client_args(p)
+    p.set_defaults(func=_publish)
+
+    c = sub.add_parser("command", help="send a command to a running service and print its reply")
+    c.add_argument("name", choices=P.COMMANDS)
+    c.add_argument("plan_id", nargs="?", help="the plan (approve, reject)")
+    _client_args(c)
+    c.set_defaults(func=_command)
+
+    j = sub.add_parser("journal", help="read a service journal")
+    jsub = j.add_subparsers(dest="journal_command", metavar="ACTION", required=True)
+    js = jsub.add_parser("show", help="one line per entry")
+    js.add_argument("path", metavar="JOURNAL")
+    js.add_argument("--kind", help="only entries of this kind")
+    js.set_defaults(func=_journal_show)
+    je = jsub.add_parser("export", help="every entry as JSON lines (blobs inlined with --blobs)")
+    je.add_argument("path", metavar="JOURNAL")
+    je.add_argument("--blobs", action="store_true", help="also export the stored maps and rewards")
+    je.set_defaults(func=_journal_export)
+
+    sc = sub.add_parser("scenario", help="scripted replanning tests against the simulated vehicle")
+    scsub = sc.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
+    sr = scsub.add_parser("run", help="run a scenario file; exit 0 when every expectation holds")
+    sr.add_argument("file", metavar="FILE", help="scenario TOML (docs/deployment.md)")
+    sr.set_defaults(func=_scenario)
+
+
+def _client_args(p) -> None:
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+                   help="the service's Zenoh endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--prefix", default="vantage/vehicle1/", help="key prefix (default vantage/vehicle1/)")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the service")
+
+
+# -- serve --------------------------------------------------------------------------------------
+
+
+def build_config(args) -> ServiceConfig:
+    cfg = load_config(args.config) if args.config else ServiceConfig()
+    overrides = list(args.set)
+    for flag, key in (("approve", "mission.approval"), ("journal", "journal.path"),
+                      ("vehicle_url", "vehicle.url"), ("listen", "zenoh.listen")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            overrides.append(f"{key}={value}")
+    return apply_overrides(cfg, overrides)
+
+
+def _serve(args) -> int:
+    from .service import MissionService
+
+    cfg = build_config(args)
+
+    async def main():
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        service = MissionService(cfg)
+        runner = asyncio.create_task(service.run(stop))
+        await asyncio.wait({runner, asyncio.create_task(service.started.wait())},
+                           return_when=asyncio.FIRST_COMPLETED)
+        if service.started.is_set():
+            print(f"vantage serve: listening on {', '.join(cfg.zenoh.listen)}, prefix {cfg.prefix}, "
+                  f"journal {cfg.journal.path}", flush=True)
+        await runner
+
+    asyncio.run(main())
+    return 0
+
+
+# -- demo ---------------------------------------------------------------------------------------
+
+
+def _demo(args) -> int:
+    from .scenes import load_scene
+    from .testing import MissionStack
+
+    parse_policy(args.approve)
+    scene = load_scene(args.scene)
+    t0 = time.monotonic()
+    with MissionStack(scene, approval=args.approve, speedup=args.speedup, hold_seconds=args.hold) as stack:
+        client = stack.client
+        print(f"demo: service on {stack.config.zenoh.listen[0]}, prefix {stack.config.prefix}, "
+              f"simulated vehicle x{args.speedup:g}", flush=True)
+        stack.publish_scene()
+        seen_events = 0
+        asked: set[str] = set()
+        deadline = t0 + args.timeout
+        final = None
+        while time.monotonic() < deadline:
+            time.sleep(0.1)
+            for e in client.events[seen_events:]:
+                line = _event_line(e)
+                if line:
+                    print(line, flush=True)
+            seen_events = len(client.events)
+            state = client.states[-1] if client.states else None
+            if state is None:
+                continue
+            pending = state.get("pending_plan_id")
+            if pending and pending not in asked and state["state"] == "awaiting_approval":
+                asked.add(pending)
+                if not args.headless:
+                    answer = input(f"approve plan {pending}? [y/N] ").strip().lower()
+                    reply = client.command("approve" if answer in ("y", "yes") else "reject", pending)
+                    print(f"{reply['command']}: {'ok' if reply['ok'] else reply.get('reason')}", flush=True)
+                else:
+                    print(f"plan {pending} awaits approval: vantage command approve {pending} "
+                          f"--connect {stack.config.zenoh.listen[0]} --prefix {stack.config.prefix}", flush=True)
+            if state["state"] in ("done", "failed"):
+                final = state
+                break
+        collisions = stack.sim.state().collisions
+        if final is None:
+            print(f"demo: did not finish within {args.timeout:g} s", file=sys.stderr)
+            return 1
+        flown = [p for p in client.plans if p["state"] == "flown"]
+        elapsed = time.monotonic() - t0
+        print("summary:")
+        if flown:
+            p = flown[-1]
+            print(f"  plan        {p['id']}: {len(p['path'])} cells, {p['algorithm']}, "
+                  f"path {' '.join(str(tuple(c)) for c in p['path'])}")
+            print(f"  utility     {p['utility']:.4f}")
+            print(f"  reward      {p['reward']:.4f}")
+            print(f"  risk        {p['risk']:.4f}")
+        print(f"  time        {elapsed:.1f} s")
+        print(f"  collisions: {'none' if not collisions else '; '.join(str(c) for c in collisions)}")
+        print(f"  final state {final['state']}: {final.get('reason', '')}")
+        return 0 if final["state"] == "done" and not collisions and flown else 1
+
+
+def _event_line(e: dict) -> str:
+    d = e.get("data", {})
+    kind = e.get("kind")
+    if kind == "state":
+        return f"state {d.get('from')} -> {d.get('to')}: {d.get('reason', '')}"
+    if kind == "plan":
+        return f"plan {d['id']} proposed: {len(d['path'])} cells, utility {d['utility']:.4f}, risk {d['risk']:.4f}"
+    if kind == "progress":
+        return f"waypoint {d['index']}/{d['total']}"
+    if kind in ("rejected", "safety_hold", "vehicle_error", "planning_failed"):
+        return f"{kind}: {json.dumps(d)}"
+    return ""
+
+
+# -- publish, command ---------------------------------------------------------------------------
+
+
+def _message_from_file(topic: str, ref: str) -> dict:
+    path = Path(ref)
+    if topic == "map" and not path.is_file():
+        from .scenes import load_scene
+
+        fields, _, _ = P.scene_to_payload(load_scene(ref))
+        return P.map_to_payload(fields)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"cannot read {ref}: {e}") from None
+    if topic == "map" and data.get("format") == "vantage.scene/1":
+        from planner.scene import scene_from_dict
+
+        fields, _, _ = P.scene_to_payload(scene_from_dict(data))
+        return P.map_to_payload(fields)
+    P.decode_input(topic, P.encode(data))  # refuse locally what the service would refuse
+    return data
+
+
+def _client(args):
+    from .testing import MissionClient
+
+    client = MissionClient(args.prefix, [args.connect])
+    try:
+        client.wait_service(args.timeout)
+    except TimeoutError as e:
+        client.close()
+        raise ConfigError(str(e)) from None
+    return client
+
+
+def _publish(args) -> int:
+    msg = _message_from_file(args.topic, args.file)
+    with _client(args) as client:
+        client.publish(args.topic, msg)
+        time.sleep(0.2)  # let the put leave before the session closes
+    print(f"published {args.topic} to {args.prefix}{args.topic}")
+    return 0
+
+
+def _command(args) -> int:
+    with _client(args) as client:
+        reply = client.command(args.name, args.plan_id, timeout=args.timeout)
+    print(json.dumps(reply))
+    return 0 if reply["ok"] else 1
+
+
+# -- journal ------------------------------------------------------------------------------------
+
+
+def _open_journal(path):
+    from .journal import Journal
+
+    if not Path(path).is_file():
+        raise ConfigError(f"no journal at {path}")
+    return Journal(path)
+
+
+def _journal_show(args) -> int:
+    with _open_journal(args.path) as j:
+        for e in j.entries(args.kind):
+            stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(e["time"]))
+            text = json.dumps(e["data"], separators=(",", ":"))
+            print(f"{e['seq']:6d} {stamp} {e['kind']:<18} {text[:160]}")
+    return 0
+
+
+def _journal_export(args) -> int:
+    with _open_journal(args.path) as j:
+        for e in j.entries():
+            print(json.dumps(e))
+        if args.blobs:
+            hashes = set()
+            for e in j.entries("scene"):
+                hashes.update(h for h in (e["data"].get("map"), e["data"].get("rewards")) if h)
+            for h in sorted(hashes):
+                print(json.dumps({"blob": h, "data": j.blob(h)}))
+    return 0
+
+
+# -- scenarios ----------------------------------------------------------------------------------
+
+_EXPECT = {
+    "replanned": ("plan", lambda m: m["state"] == "proposed"),
+    "held": ("event", lambda m: m["kind"] == "safety_hold"),
+    "plan_approved": ("plan", lambda m: m["state"] == "approved"),
+    "landed": ("state", lambda m: m["state"] == "done"),
+    "executing": ("state", lambda m: m["state"] == "executing"),
+    "awaiting_approval": ("state", lambda m: m["state"] == "awaiting_approval"),
+    "failed": ("state", lambda m: m["state"] == "failed"),
+}
+
+
+def _scenario(args) -> int:
+    try:
+        spec = tomllib.loads(Path(args.file).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ScenarioError(f"cannot read scenario {args.file}: {e}") from None
+    results = run_scenario(spec, base=Path(args.file).parent)
+    failed = [r for r in results if not r[1]]
+    for text, ok in results:
+        print(f"{'ok  ' if ok else 'FAIL'} {text}")
+    print(f"{len(results) - len(failed)} of {len(results)} steps held")
+    return 1 if failed else 0
+
+
+def run_scenario(spec: dict, base: Path = Path("."), out=None) -> list[tuple[str, bool]]:
+    """Run a scenario (docs/deployment.md): returns ``(step, held)`` per step; stops
+    at the first expectation that fails."""
+    import numpy as np
+
+    from .scenes import load_scene
+    from .testing import MissionStack
+
+    scene = load_scene(str(base / spec["scene"]) if (base / spec.get("scene", "")).is_file() else spec["scene"])
+    results = []
+    with MissionStack(scene, approval=spec.get("approve", "operator"), speedup=float(spec.get("speedup", 4)),
+                      hold_seconds=float(spec.get("hold", 1.0))) as stack:
+        client = stack.client
+        marks = {"plan": 0, "state": 0, "event": 0}  # where expectations start looking
+        blocked = np.array(scene.blocked)
+        for k, step in enumerate(spec.get("steps", [])):
+            label = f"step {k + 1}: " + ", ".join(f"{a}={b}" for a, b in step.items())
+            if "publish" in step:
+                what = step["publish"]
+                if what == "scene":
+                    stack.publish_scene()
+                elif what == "map":
+                    for cell in step.get("block", []):
+                        blocked[tuple(cell)] = True
+                    for cell in step.get("free", []):
+                        blocked[tuple(cell)] = False
+                    fields, _, _ = P.scene_to_payload(scene)
+                    fields["occupancy"] = ["".join("#" if b else "." for b in row) for row in blocked]
+                    client.publish("map", P.map_to_payload(fields))
+                elif what == "poi":
+                    client.publish("poi", {"format": "vantage.poi/1", "position": step["position"],
+                                           **({"facing": step["facing"]} if "facing" in step else {})})
+                elif what == "pose":
+                    client.publish("pose", {"format": "vantage.pose/1", "position": step["position"]})
+                elif what == "raw":
+                    client.publish(step["topic"], step["payload"].encode())
+                else:
+                    raise ScenarioError(f"{label}: unknown publish {what!r}")
+                results.append((label, True))
+            elif "command" in step:
+                plan_id = step.get("plan_id")
+                if plan_id == "latest" or (plan_id is None and step["command"] in ("approve", "reject")):
+                    latest = [p for p in client.plans if p["state"] == "proposed"]
+                    plan_id = latest[-1]["id"] if latest else None
+                reply = client.command(step["command"], plan_id)
+                ok = reply["ok"] == step.get("ok", True)
+                results.append((f"{label} -> {reply.get('reason') or 'ok'}", ok))
+            elif "expect" in step:
+                name = step["expect"]
+                if name not in _EXPECT:
+                    raise ScenarioError(f"{label}: unknown expectation; known: {', '.join(_EXPECT)}")
+                kind, pred = _EXPECT[name]
+                within = float(step.get("within", 30))
+                if step.get("not"):
+                    time.sleep(within)
+                    target = {"plan": client.plans, "state": client.states, "event": client.events}[kind]
+                    ok = not any(pred(m) for m in target[marks[kind]:])
+                else:
+                    try:
+                        client.wait(kind, pred, within, since=marks[kind])
+                        ok = True
+                    except TimeoutError:
+                        ok = False
+                results.append((label, ok))
+                if not ok:
+                    break
+            elif "wait" in step:
+                time.sleep(float(step["wait"]))
+                results.append((label, True))
+            else:
+                raise ScenarioError(f"{label}: a step needs publish, command, expect or wait")
+            if "expect" not in step:  # expectations look from the last action on
+                marks = {"plan": len(client.plans), "state": len(client.states), "event": len(client.events)}
+            if out:
+                out(results[-1])
+    return results
