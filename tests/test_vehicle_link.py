@@ -223,6 +223,23 @@ def test_params_and_takeoff_altitude_over_param_protocol():
 # -- failures -----------------------------------------------------------------------------
 
 
+def test_a_lossy_link_still_flies_the_path():
+    scene = open_scene()
+    path = np.array([[0.0, 0.0, 1.5], [1.5, 0.0, 1.5], [1.5, 1.0, 1.5]])
+
+    async def body(url):
+        async with VehicleLink(home_enu=scene_home_enu(scene)) as link:
+            await airborne(link, url, 1.5)  # commands survive loss: MAVSDK resends them
+            result = await link.fly(path, **FAST)
+            assert result.reached == len(path)
+            await link.land()
+
+    with running_sim(scene, speedup=SPEEDUP, faults=["packet-loss=20"], seed=3) as (sim, url):
+        run(body(url))
+        assert sim.packets_lost > 0
+    assert sim.state().collisions == ()
+
+
 def test_link_drop_mid_flight_is_detected_within_2_s_and_the_vehicle_holds():
     scene = open_scene()
     path = np.array([[0.0, 0.0, 1.5], [4.5, 0.0, 1.5], [4.5, 2.5, 1.5]])

@@ -573,29 +573,46 @@ class VehicleLink:
         texts = [t for when, sev, t in self._status if now - when <= seconds and sev != "INFO"]
         return f" (vehicle says: {'; '.join(texts[-3:])})" if texts else ""
 
-    async def _call(self, step: str, coro) -> None:
-        """Await a MAVSDK request; turn its failure into our error naming ``step``."""
+    async def _call(self, step: str, request, retries: int = 2, done: Callable[[], bool] | None = None) -> None:
+        """Run a MAVSDK request (``request()`` makes the coroutine); turn its failure into
+        our error naming ``step``.
+
+        MAVSDK resends an unacknowledged command a few times, then gives up with TIMEOUT
+        although the vehicle may have obeyed; on a lossy link that happens. Our commands
+        are idempotent, so a timeout is retried ``retries`` more times, and ``done()``
+        (when given) says whether the effect is already visible, which counts as success.
+        """
         from mavsdk.exceptions import MavsdkError
 
-        try:
-            await coro
-        except MavsdkError as e:
-            result = getattr(getattr(e, "result", None), "name", "UNKNOWN")
-            await asyncio.sleep(0.15)  # the STATUSTEXT explaining a refusal trails the ACK
-            recent = self._recent_status()
-            if result in ("TIMEOUT",):
-                raise CommandTimeout(step, "the vehicle did not acknowledge the command (timeout)" + recent) from None
-            if result.startswith("COMMAND_DENIED") or result in ("DENIED", "NO_SETPOINT_SET"):
-                why = {
-                    "COMMAND_DENIED_NOT_LANDED": "the vehicle is not landed",
-                    "NO_SETPOINT_SET": "no setpoint was set before starting offboard",
-                }.get(result, "")
-                raise CommandDenied(step, "denied by the vehicle" + (f": {why}" if why else "") + recent) from None
-            if result == "UNSUPPORTED":
-                raise CommandUnsupported(step, "the vehicle does not support this command" + recent) from None
-            if result in ("NO_SYSTEM", "CONNECTION_ERROR"):
-                raise LinkLost(step, f"no connection to the vehicle ({result})") from None
-            raise VehicleError(step, f"failed: {result}" + recent) from None
+        for attempt in range(retries + 1):
+            try:
+                await request()
+                return
+            except MavsdkError as e:
+                result = getattr(getattr(e, "result", None), "name", "UNKNOWN")
+                if result == "TIMEOUT" and done is not None and done():
+                    return
+                if result != "TIMEOUT" or attempt == retries or not self._poll_link():
+                    await self._raise_for(step, result)
+                log.info("%s: no acknowledgement, retrying (%d of %d)", step, attempt + 1, retries)
+
+    async def _raise_for(self, step: str, result: str) -> None:
+        """Raise the error for a failed MAVSDK request with result ``result``."""
+        await asyncio.sleep(0.15)  # the STATUSTEXT explaining a refusal trails the ACK
+        recent = self._recent_status()
+        if result in ("TIMEOUT",):
+            raise CommandTimeout(step, "the vehicle did not acknowledge the command (timeout)" + recent)
+        if result.startswith("COMMAND_DENIED") or result in ("DENIED", "NO_SETPOINT_SET"):
+            why = {
+                "COMMAND_DENIED_NOT_LANDED": "the vehicle is not landed",
+                "NO_SETPOINT_SET": "no setpoint was set before starting offboard",
+            }.get(result, "")
+            raise CommandDenied(step, "denied by the vehicle" + (f": {why}" if why else "") + recent)
+        if result == "UNSUPPORTED":
+            raise CommandUnsupported(step, "the vehicle does not support this command" + recent)
+        if result in ("NO_SYSTEM", "CONNECTION_ERROR"):
+            raise LinkLost(step, f"no connection to the vehicle ({result})")
+        raise VehicleError(step, f"failed: {result}" + recent)
 
     async def _wait_for(self, step: str, condition: Callable[[], bool], timeout: float, what: str) -> None:
         deadline = time.monotonic() + timeout
@@ -621,16 +638,16 @@ class VehicleLink:
         CommandTimeout, LinkLost
         """
         self._require_link("arm")
-        await self._call("arm", self._action.arm())
-        await self._wait_for("arm", lambda: self._t.armed, 3.0, "armed")
+        await self._call("arm", self._action.arm, done=lambda: self._t.armed)
+        await self._wait_for("arm", lambda: self._t.armed, 4.0, "armed")
 
     async def disarm(self) -> None:
         """Disarm (no-op when already disarmed). Refused by the vehicle in the air."""
         self._require_link("disarm")
         if not self._t.armed:
             return
-        await self._call("disarm", self._action.disarm())
-        await self._wait_for("disarm", lambda: not self._t.armed, 3.0, "disarmed")
+        await self._call("disarm", self._action.disarm, done=lambda: not self._t.armed)
+        await self._wait_for("disarm", lambda: not self._t.armed, 4.0, "disarmed")
 
     async def takeoff(self, altitude: float, timeout: float | None = None) -> None:
         """Take off to ``altitude`` metres above home and wait until there (within
@@ -646,8 +663,8 @@ class VehicleLink:
         self._require_link(step)
         if not self._t.armed:
             raise NotReady(step, "the vehicle is not armed")
-        await self._call(step, self._action.set_takeoff_altitude(float(altitude)))
-        await self._call(step, self._action.takeoff())
+        await self._call(step, lambda: self._action.set_takeoff_altitude(float(altitude)))
+        await self._call(step, self._action.takeoff)
         target_z = self.frame.home_enu[2] + altitude
 
         def reached() -> bool:
@@ -670,7 +687,7 @@ class VehicleLink:
         """
         step = "hold"
         self._require_link(step)
-        await self._call(step, self._action.hold())
+        await self._call(step, self._action.hold)
         if duration <= 0:
             return
         t0 = time.monotonic()
@@ -694,7 +711,12 @@ class VehicleLink:
         disarmed, which PX4 does by itself shortly after touching down)."""
         step = "land"
         self._require_link(step)
-        await self._call(step, self._action.land())
+        try:
+            await self._call(step, self._action.land, done=lambda: self._t.mode == "land")
+        except CommandDenied:
+            if not (self._t.armed and self._t.in_air):
+                return  # already down: a resent land arrived after touchdown and disarm
+            raise
         if not wait:
             return
         p = self._t.position_enu
@@ -703,7 +725,7 @@ class VehicleLink:
 
     async def return_to_launch(self) -> None:
         """The autopilot's own return (straight home, then land)."""
-        await self._call("return to launch", self._action.return_to_launch())
+        await self._call("return to launch", self._action.return_to_launch)
 
     # -- flying a path --------------------------------------------------------------------
     async def fly(
@@ -789,7 +811,7 @@ class VehicleLink:
             last_yaw[0] = yaw
             await self._call(
                 step,
-                self._offboard.set_position_velocity_ned(
+                lambda: self._offboard.set_position_velocity_ned(
                     PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw),
                     VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw),
                 ),
@@ -798,7 +820,7 @@ class VehicleLink:
         finished = False
         try:
             await send(carrot, np.zeros(3))
-            await self._call(f"{step}: start offboard", self._offboard.start())
+            await self._call(f"{step}: start offboard", self._offboard.start)
             started = time.monotonic()
             last_tick = started
             while True:
@@ -1062,7 +1084,7 @@ class VehicleLink:
                     mission_type=0,
                 )
             )
-        await self._call(step, self._mission.upload_mission(items))
+        await self._call(step, lambda: self._mission.upload_mission(items))
         return len(items)
 
     async def download_mission(self) -> np.ndarray:
@@ -1102,4 +1124,4 @@ class VehicleLink:
 
     async def start_mission(self) -> None:
         """Fly the uploaded mission (the vehicle must be armed)."""
-        await self._call("start mission", self._mission.start_mission())
+        await self._call("start mission", self._mission.start_mission)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
 import os
 import queue
@@ -92,7 +93,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "NAV_ACC_RAD": 0.15,  # mission acceptance radius, m
     "COM_OF_LOSS_T": 0.5,  # offboard setpoint timeout, WALL seconds
     "COM_DISARM_LAND": 2.0,  # auto-disarm after landing, s
-    "COM_DISARM_PRFLT": 10.0,  # auto-disarm when armed but not taking off, s
+    "COM_DISARM_PRFLT": 10.0,  # auto-disarm when armed but not taking off, WALL seconds
     "BAT_LOW_THR": 0.15,  # low battery warning, fraction
     "BAT_CRIT_THR": 0.07,  # critical battery: return (failsafe), fraction
     "BAT_DRAIN": 0.0008,  # battery use while armed, fraction per s (about 20 min)
@@ -108,6 +109,8 @@ _SENSORS = (
 _PREARM = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
 _FORCE_MAGIC = 21196  # ARM_DISARM param2 that skips checks
 _DT = 0.02  # physics step, simulated seconds
+
+log = logging.getLogger(__name__)
 
 
 # -- faults --------------------------------------------------------------------------------
@@ -632,6 +635,14 @@ class SimVehicle:
         self._send(self._conn.mav.statustext_encode(severity, text.encode()[:50]))
 
     def _ack(self, msg, result: int, reason: str | None = None) -> None:
+        log.debug(
+            "command %d from %d/%d -> result %d %s",
+            msg.command,
+            msg.get_srcSystem(),
+            msg.get_srcComponent(),
+            result,
+            reason or "",
+        )
         if reason:
             self._statustext(
                 mav.MAV_SEVERITY_WARNING if result != mav.MAV_RESULT_ACCEPTED else mav.MAV_SEVERITY_INFO,
@@ -941,7 +952,7 @@ class SimVehicle:
     def _arm(self) -> None:
         self._heartbeat_now = True
         self.armed = True
-        self._armed_since = self.sim_time
+        self._armed_since = time.monotonic()  # wall: it waits for the ground station
         self._landed_since = None
         if self.mode in ("land", "return", "takeoff"):
             self.mode = "hold"
@@ -1055,7 +1066,7 @@ class SimVehicle:
             elif (
                 self._armed_since is not None
                 and self.mode not in ("takeoff", "mission")
-                and self.sim_time - self._armed_since >= p["COM_DISARM_PRFLT"]
+                and now - self._armed_since >= p["COM_DISARM_PRFLT"]
             ):
                 self._disarm("no takeoff")
 
