@@ -1,0 +1,218 @@
+"""The console offline: Textual's Pilot drives the app, fed protocol payloads of a real
+plan of demo-2d; commands go to a recording sender instead of Zenoh."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+
+import numpy as np
+import pytest
+
+from mission import protocol as P
+from tests.test_ui_payloads import demo, demo_app, plan_payload, state_payload
+from ui.app import ConfirmScreen, HelpScreen, Liveliness
+from ui.map_view import MapView, heading_arrow
+
+
+def sync(test):
+    """Run an async test in a fresh event loop (no asyncio plugin needed)."""
+    @functools.wraps(test)
+    def run(*args, **kwargs):
+        asyncio.run(asyncio.wait_for(test(*args, **kwargs), 20))
+
+    return run
+
+
+class Recorder:
+    """A sender that records commands and answers like the service would."""
+
+    def __init__(self, reply=None):
+        self.calls = []
+        self.reply = reply or {}
+
+    def __call__(self, command, plan_id):
+        self.calls.append((command, plan_id))
+        base = {"format": "vantage.reply/1", "command": command, "ok": True, "state": "executing",
+                "plan_id": plan_id}
+        return {**base, **self.reply}
+
+
+def screen_text(app) -> str:
+    return "\n".join(strip.text for strip in app.screen._compositor.render_strips())
+
+
+@sync
+async def test_map_draws_obstacles_path_vehicle_and_poi_where_they_are():
+    scene, plan = demo()
+    app = demo_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        rows = app.query_one(MapView).text_rows()
+        nx, ny = scene.shape
+
+        def at(cell):  # north up: row ny-1-j; east right: two columns per cell at this size
+            i, j = cell[:2]
+            return rows[ny - 1 - j][2 * i: 2 * i + 2]
+
+        for i, j in np.argwhere(scene.blocked):
+            assert at((i, j)) == "##", (i, j)
+        for i, j in np.argwhere(~scene.blocked):
+            assert "#" not in at((i, j)), (i, j)
+        for cell in plan.cells[1:-1]:
+            assert at(cell) == "oo", cell
+        assert at(plan.cells[-1])[0] == "G"
+        assert at(scene.start)[0] == heading_arrow(0.0) == "→"
+        assert at(scene.world_to_cell(scene.poi.position))[0] == "P"
+        # the vehicle moves: a state with the vehicle one cell north, heading north
+        x, y = scene.cell_to_world((3, 3))
+        app.feed("state", P.encode(state_payload(position=[x, y, 1.5], yaw=np.pi / 2, seq=2)))
+        await pilot.pause()
+        rows = app.query_one(MapView).text_rows()
+        assert at((3, 3))[0] == "↑" and at(scene.start)[0] != "↑"
+        # inside an obstacle (a bad pose) it is still drawn
+        x, y = scene.cell_to_world((5, 4))
+        assert scene.blocked[5, 4]
+        app.feed("state", P.encode(state_payload(position=[x, y, 1.5], yaw=np.pi, seq=3)))
+        await pilot.pause()
+        rows = app.query_one(MapView).text_rows()
+        assert at((5, 4)) == "←#"
+
+
+@sync
+async def test_approve_names_the_plan_and_sends_its_id():
+    sender = Recorder()
+    app = demo_app(sender=sender)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("a")
+        await pilot.pause()
+        assert isinstance(app.screen, ConfirmScreen)
+        assert "Approve plan p0001?" in screen_text(app)
+        await pilot.press("y")
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        assert sender.calls == [("approve", "p0001")]
+        assert "approve p0001 accepted" in screen_text(app)
+
+
+@sync
+async def test_cancelled_approval_sends_nothing():
+    sender = Recorder()
+    app = demo_app(sender=sender)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("a", "n")
+        await pilot.pause()
+        assert sender.calls == [] and not isinstance(app.screen, ConfirmScreen)
+
+
+@sync
+async def test_reject_is_confirmed_and_sent():
+    sender = Recorder({"state": "idle"})
+    app = demo_app(sender=sender)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("r")
+        await pilot.pause()
+        assert "Reject plan p0001?" in screen_text(app)
+        await pilot.press("y")
+        await app.workers.wait_for_complete()
+        assert sender.calls == [("reject", "p0001")]
+
+
+@sync
+async def test_stale_approval_refusal_stands_out():
+    sender = Recorder({"ok": False, "reason": "stale plan p0001: it is superseded", "state": "awaiting_approval"})
+    app = demo_app(sender=sender)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("a", "y")
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        line = app.model.log[-1]
+        assert line.level == "warn" and "REFUSED: stale plan p0001" in line.text
+        assert "REFUSED: stale plan p0001" in screen_text(app)
+
+
+@sync
+async def test_plan_replaced_while_confirming_is_not_approved():
+    sender = Recorder()
+    app = demo_app(sender=sender)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("a")
+        await pilot.pause()
+        app.feed("plan", P.encode(plan_payload("p0002")))
+        app.feed("state", P.encode(state_payload(pending="p0002", seq=2)))
+        await pilot.press("y")
+        await pilot.pause()
+        assert sender.calls == []
+        assert "replaced while confirming" in app.model.log[-1].text
+
+
+@pytest.mark.parametrize("key,command", [("h", "hold"), ("l", "land"), ("b", "return")])
+@sync
+async def test_flight_commands_are_confirmed(key, command):
+    sender = Recorder()
+    app = demo_app(sender=sender)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press(key)
+        await pilot.pause()
+        assert f"Send {command.upper()}" in screen_text(app)
+        await pilot.press("y")
+        await app.workers.wait_for_complete()
+        assert sender.calls == [(command, None)]
+
+
+@sync
+async def test_banner_when_service_gone_or_state_stale():
+    app = demo_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        assert "SERVICE GONE" not in screen_text(app)
+        app.post_message(Liveliness(False))
+        await pilot.pause()
+        assert "SERVICE GONE" in screen_text(app)
+        app.model.set_alive(True)
+        app.model.clock = lambda: 130.0  # 30 s after the last state
+        app.refresh_panels()
+        await pilot.pause()
+        assert "STALE: no state for 30 s" in screen_text(app)
+
+
+@sync
+async def test_events_filter_and_refused_payloads():
+    app = demo_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        app.feed("plan", b"{not json")
+        await pilot.pause()
+        assert app.model.log[-1].level == "warn" and "plan: garbage" in app.model.log[-1].text
+        await pilot.press("slash", *"rejected", "enter")
+        await pilot.pause()
+        text = screen_text(app)
+        assert "events (filter: rejected)" in text and "topic=pose" in text and "service_star" not in text
+
+
+@sync
+async def test_help_screen():
+    app = demo_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("question_mark")
+        await pilot.pause()
+        assert isinstance(app.screen, HelpScreen) and "approve the plan on screen" in screen_text(app)
+        await pilot.press("escape")
+        assert not isinstance(app.screen, HelpScreen)
+
+
+@sync
+async def test_large_map_shrinks_into_the_widget():
+    from ui.app import ConsoleApp
+    from ui.model import ConsoleModel
+
+    occupancy = ["." * 120 for _ in range(300)]
+    occupancy[150] = "#" * 120  # a wall across x = 150 m
+    model = ConsoleModel(clock=lambda: 0.0)
+    assert model.apply("map", P.encode({"format": "vantage.map/1", "resolution": 1.0, "occupancy": occupancy}))
+    app = ConsoleApp(model, tick=0, wall_clock=None)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        rows = app.query_one(MapView).text_rows()
+        assert all(len(r) == app.query_one(MapView).size.width for r in rows)
+        columns = {k for r in rows for k, ch in enumerate(r) if ch == "#"}
+        assert len(columns) == 1  # the wall is one column of the shrunk map
