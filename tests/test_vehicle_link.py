@@ -153,7 +153,7 @@ def test_cli_fly_against_simulator_process(capsys):
     scene = load_scene("demo-2d")
     vehicle_url, ground_url = sim_pair_urls()
     with SimProcess(scene, vehicle_url, ["--speedup", str(SPEEDUP)]) as proc:
-        code = main(["fly", "demo-2d", "--url", ground_url, "--hold", "0.5", "--speed", "2"])
+        code = main(["fly", "demo-2d", "--url", ground_url, "--hold", "0.2", "--speed", "2"])
         status = proc.status()
     out = capsys.readouterr().out
     assert code == 0, out
@@ -252,14 +252,14 @@ def test_link_drop_mid_flight_is_detected_within_2_s_and_the_vehicle_holds():
             while sim.state().position_enu[0] < 0.5:
                 await asyncio.sleep(0.02)
             dropped = time.monotonic()
-            sim.inject("link-drop=2.5")
+            sim.inject("link-drop=2.0")
             with pytest.raises(LinkLost) as err:
                 await fly
             detected = time.monotonic() - dropped
             assert detected < 2.0
             assert "waypoint" in str(err.value)
             assert any(isinstance(e, LinkDown) for e in events)
-            await asyncio.sleep(1.0)  # past the offboard timeout: the vehicle holds
+            await asyncio.sleep(0.7)  # past the offboard timeout: the vehicle holds
             s1 = sim.state()
             assert s1.mode == "hold" and s1.in_air
             await asyncio.sleep(0.5)

@@ -651,7 +651,7 @@ class VehicleLink:
 
     async def takeoff(self, altitude: float, timeout: float | None = None) -> None:
         """Take off to ``altitude`` metres above home and wait until there (within
-        0.15 m) and hovering.
+        0.15 m) and hovering (climb rate below 0.2 m/s).
 
         Raises
         ------
@@ -671,7 +671,9 @@ class VehicleLink:
             p = self._t.position_enu
             if not self._t.armed:
                 raise FlightAborted(step, "the vehicle disarmed during takeoff" + self._recent_status(5))
-            return p is not None and abs(p[2] - target_z) < 0.15 and self._t.in_air
+            v = self._t.velocity_enu
+            climbing = v is not None and abs(v[2]) > 0.2
+            return p is not None and abs(p[2] - target_z) < 0.15 and self._t.in_air and not climbing
 
         await self._wait_for(step, reached, timeout or self.command_timeout + altitude * 3, "at altitude")
 
