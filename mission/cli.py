@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "mission.cmd_plan",
     "mission.cmd_vehicle",
     "mission.cmd_mission",
+    "mission.cmd_console",
 )
 
 

@@ -1,0 +1,116 @@
+"""The console's Zenoh side: subscribe to one vehicle's topics, watch the service's
+liveliness, send commands as queries (docs/protocol.md).
+
+Zenoh calls back on its own threads; every callback only posts a message to the app
+(``App.post_message`` is thread-safe), so the app's state is touched on its own loop only.
+
+Example
+-------
+>>> source = ZenohSource("vantage/vehicle1/", connect=["tcp/127.0.0.1:7447"])  # doctest: +SKIP
+>>> ConsoleApp(sender=source.command, source=source).run()                     # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+
+from mission import protocol as P
+
+from .app import Liveliness, Received
+from .model import TOPICS
+
+__all__ = ["ZenohSource", "zenoh_config"]
+
+
+def zenoh_config(connect, mode: str = "peer", lease_ms: int = 3000) -> str:
+    """JSON5 text of the console's session: explicit endpoints only, nothing listened
+    on, no scouting, the service's lease (so a gone service is noticed in seconds)."""
+    if mode not in ("peer", "client"):
+        raise ValueError(f"zenoh mode must be peer or client, got {mode!r}")
+    return json.dumps({
+        "mode": mode,
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": int(lease_ms)}}},
+    })
+
+
+class ZenohSource:
+    """One Zenoh session for one console.
+
+    Parameters
+    ----------
+    prefix : str
+        ``vantage/<vehicle_id>/`` (with the trailing slash).
+    connect : list of str
+        Endpoints of the service (its ``zenoh.listen``), e.g. ``tcp/127.0.0.1:7447``.
+    mode : str
+        ``peer`` or ``client`` (connect to a router).
+    console_id : str
+        Names this console in commands and in its liveliness token.
+    timeout : float
+        Seconds to wait for a command's reply.
+    """
+
+    def __init__(self, prefix: str, connect, *, mode: str = "peer", console_id: str = "console",
+                 lease_ms: int = 3000, timeout: float = 10.0):
+        import zenoh
+
+        self.prefix = prefix if prefix.endswith("/") else prefix + "/"
+        self.console_id = console_id
+        self.timeout = timeout
+        self.session = zenoh.open(zenoh.Config.from_json5(zenoh_config(connect, mode, lease_ms)))
+        self._handles: list = []
+        self._app = None
+
+    def attach(self, app) -> None:
+        """Start delivering to ``app`` (called by the app once it is mounted)."""
+        import zenoh
+
+        self._app = app
+        for topic in TOPICS:
+            self._handles.append(self.session.declare_subscriber(self.prefix + topic, self._deliver(topic)))
+
+        def alive(sample) -> None:
+            self._post(Liveliness(sample.kind == zenoh.SampleKind.PUT))
+
+        self._handles.append(self.session.liveliness().declare_subscriber(
+            self.prefix + "alive/service", alive, history=True))
+        self._handles.append(self.session.liveliness().declare_token(f"{self.prefix}alive/console/{self.console_id}"))
+
+    def _deliver(self, topic: str):
+        def handler(sample) -> None:
+            self._post(Received(topic, sample.payload.to_bytes()))
+
+        return handler
+
+    def _post(self, message) -> None:
+        app = self._app
+        if app is not None:
+            with contextlib.suppress(Exception):  # the app is closing
+                app.post_message(message)
+
+    def command(self, name: str, plan_id: str | None = None) -> dict:
+        """Send one command and return the service's ``vantage.reply/1`` (blocking).
+
+        Raises
+        ------
+        TimeoutError
+            Nobody answered within ``timeout`` (the service is gone).
+        """
+        payload = P.encode(P.command_to_payload(plan_id, console=self.console_id))
+        for reply in self.session.get(self.prefix + "cmd/" + name, payload=payload, timeout=self.timeout):
+            if reply.ok is not None:
+                return P.decode_input("reply", reply.ok.payload.to_bytes())
+        raise TimeoutError(f"no reply to {name} within {self.timeout:g} s")
+
+    def close(self) -> None:
+        self._app = None
+        for handle in reversed(self._handles):
+            with contextlib.suppress(Exception):
+                handle.undeclare()
+        self._handles.clear()
+        with contextlib.suppress(Exception):
+            self.session.close()
