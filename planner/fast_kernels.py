@@ -28,22 +28,26 @@ TURNS, LENGTH, TETHER_LENGTH, TETHER_CONTACTS = 0, 1, 2, 3
 # order of pops does not depend on the heap's shape, only on the keys.
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _less(k1, s1, k2, s2):
     return k1 < k2 or (k1 == k2 and s1 < s2)
 
 
 @njit(cache=True)
+def _heap_grow(hk, hs, hl):
+    cap = 2 * hk.shape[0]
+    nk = np.empty(cap, np.float64)
+    ns = np.empty(cap, np.int64)
+    nl = np.empty(cap, np.int64)
+    nk[: hk.shape[0]] = hk
+    ns[: hk.shape[0]] = hs
+    nl[: hk.shape[0]] = hl
+    return nk, ns, nl
+
+
+@njit(cache=True)
 def _heap_push(hk, hs, hl, size, key, seq, lid):
-    if size == hk.shape[0]:
-        cap = 2 * hk.shape[0]
-        nk = np.empty(cap, np.float64)
-        ns = np.empty(cap, np.int64)
-        nl = np.empty(cap, np.int64)
-        nk[:size] = hk[:size]
-        ns[:size] = hs[:size]
-        nl[:size] = hl[:size]
-        hk, hs, hl = nk, ns, nl
+    """Push into a heap with room for one more (see :func:`_heap_grow`); the new size."""
     i = size
     while i > 0:
         p = (i - 1) >> 1
@@ -57,13 +61,13 @@ def _heap_push(hk, hs, hl, size, key, seq, lid):
     hk[i] = key
     hs[i] = seq
     hl[i] = lid
-    return hk, hs, hl, size + 1
+    return size + 1
 
 
 @njit(cache=True)
 def _heap_pop(hk, hs, hl, size):
-    """Remove the minimum; return it and the new size."""
-    key, seq, lid = hk[0], hs[0], hl[0]
+    """Remove the minimum; return its label and the new size."""
+    lid = hl[0]
     size -= 1
     lk, ls, ll = hk[size], hs[size], hl[size]
     i = 0
@@ -84,7 +88,7 @@ def _heap_pop(hk, hs, hl, size):
         hk[i] = lk
         hs[i] = ls
         hl[i] = ll
-    return key, seq, lid, size
+    return lid, size
 
 
 # -- an open-addressing cache of segment and triangle tests ------------------------------
@@ -341,7 +345,6 @@ def _level(code, turns, length_cells, tmax, cmax, turns_ref, resolution, length_
     return min(1.0, cmax / contacts_ref)
 
 
-@njit(cache=True)
 def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
                        w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
                        contacts_ref, has_tether, max_length, blocked, shape, coords, init_stack, all_labels):
@@ -360,6 +363,21 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
         Parent label of each label (-1 for the root and for labels never reached).
     n_closed, relaxations : int
     """
+    if not has_tether:
+        return _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
+                            w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
+                            all_labels)
+    return _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
+                            w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
+                            contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels)
+
+
+@njit(cache=True)
+def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
+                     w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
+                     contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels):
+    """The search with a tether: each label carries its contact-point stack."""
+    has_tether = True
     n, D = nb.shape
     L = D + 1
     N = n * L
@@ -418,12 +436,12 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
     hk = np.empty(1024, np.float64)
     hs = np.empty(1024, np.int64)
     hl = np.empty(1024, np.int64)
-    hk, hs, hl, hsize = _heap_push(hk, hs, hl, 0, risk[s_id], 0, s_id)
+    hsize = _heap_push(hk, hs, hl, 0, risk[s_id], 0, s_id)
     seq = 1
     n_closed = 0
     relaxations = 0
     while hsize > 0:
-        _, _, lid, hsize = _heap_pop(hk, hs, hl, hsize)
+        lid, hsize = _heap_pop(hk, hs, hl, hsize)
         if closed[lid]:
             continue
         closed[lid] = True
@@ -434,6 +452,9 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
         if last == D:
             last = -1
         closed_at_vertex[u] = True
+        acc_l = acc[lid]
+        turns_l = turns[lid]
+        length_l = length[lid]
         for d in range(D):
             v = nb[u, d]
             if v < 0:
@@ -504,11 +525,11 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
                 if tlen > max_length + 1e-9:
                     continue
             if weighted:
-                nacc = acc[lid] + state_cost[v] * step
+                nacc = acc_l + state_cost[v] * step
             else:
-                nacc = acc[lid] + step * state_cost[v]
-            nturns = turns[lid] + (1 if last >= 0 and d != last else 0)
-            nlength = length[lid] + step
+                nacc = acc_l + step * state_cost[v]
+            nturns = turns_l + (1 if last >= 0 and d != last else 0)
+            nlength = length_l + step
             ntmax = 0.0
             ncmax = 0
             if has_tether:
@@ -556,10 +577,114 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
                 lab_top[tid] = new_top
                 lab_tmax[tid] = ntmax
                 lab_cmax[tid] = ncmax
-            hk, hs, hl, hsize = _heap_push(hk, hs, hl, hsize, nr, seq, tid)
+            if hsize == hk.shape[0]:
+                hk, hs, hl = _heap_grow(hk, hs, hl)
+            hsize = _heap_push(hk, hs, hl, hsize, nr, seq, tid)
             seq += 1
     # lower stage: the unit path first, then candidates in closing order; ties keep the
     # earlier candidate
+    best = s_id
+    best_u = reward[s_id] / risk[s_id]
+    seen = np.zeros(n, np.bool_)
+    seen[start] = True
+    for k in range(1, n_closed):
+        lid = order[k]
+        if not all_labels:
+            v = lid // L
+            if seen[v]:
+                continue
+            seen[v] = True
+        ut = reward[lid] / risk[lid]
+        if ut > best_u:
+            best_u = ut
+            best = lid
+    return best, parent, n_closed, relaxations
+
+
+@njit(cache=True)
+def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
+                 w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, all_labels):
+    """The search without a tether (the same as :func:`_search_tethered` less the stack)."""
+    max_length = 1.0
+    contacts_ref = 1.0
+    n, D = nb.shape
+    L = D + 1
+    N = n * L
+    risk = np.full(N, np.inf)
+    parent = np.full(N, -1, np.int64)
+    closed = np.zeros(N, np.bool_)
+    closed_at_vertex = np.zeros(n, np.bool_)
+    acc = np.zeros(N)
+    turns = np.zeros(N, np.int64)
+    length = np.zeros(N)
+    reward = np.zeros(N)
+    order = np.empty(N, np.int64)
+    s_id = start * L + D
+    acc[s_id] = state_cost[start]
+    reward[s_id] = rewards[start]
+    risk[s_id] = _risk(acc[s_id], 0, 0.0, 0.0, 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
+                       risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+    hk = np.empty(1024, np.float64)
+    hs = np.empty(1024, np.int64)
+    hl = np.empty(1024, np.int64)
+    hsize = _heap_push(hk, hs, hl, 0, risk[s_id], 0, s_id)
+    seq = 1
+    n_closed = 0
+    relaxations = 0
+    while hsize > 0:
+        lid, hsize = _heap_pop(hk, hs, hl, hsize)
+        if closed[lid]:
+            continue
+        closed[lid] = True
+        order[n_closed] = lid
+        n_closed += 1
+        u = lid // L
+        last = lid - u * L
+        if last == D:
+            last = -1
+        closed_at_vertex[u] = True
+        acc_l = acc[lid]
+        turns_l = turns[lid]
+        len_l = length[lid]
+        for d in range(D):
+            v = nb[u, d]
+            if v < 0:
+                continue
+            tid = v * L + d
+            if closed[tid]:
+                continue
+            relaxations += 1
+            step = step_len[d]
+            if weighted:
+                nacc = acc_l + state_cost[v] * step
+            else:
+                nacc = acc_l + step * state_cost[v]
+            nturns = turns_l + (1 if last >= 0 and d != last else 0)
+            nlength = len_l + step
+            nr = _risk(nacc, nturns, nlength, 0.0, 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
+                       risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+            if not nr < risk[tid]:
+                continue
+            if closed_at_vertex[v]:
+                on_path = False
+                x = lid
+                while x >= 0:
+                    if x // L == v:
+                        on_path = True
+                        break
+                    x = parent[x]
+                if on_path:
+                    continue
+            risk[tid] = nr
+            parent[tid] = lid
+            acc[tid] = nacc
+            turns[tid] = nturns
+            length[tid] = nlength
+            reward[tid] = gamma * reward[lid] + rewards[v]
+            if hsize == hk.shape[0]:
+                hk, hs, hl = _heap_grow(hk, hs, hl)
+            hsize = _heap_push(hk, hs, hl, hsize, nr, seq, tid)
+            seq += 1
     best = s_id
     best_u = reward[s_id] / risk[s_id]
     seen = np.zeros(n, np.bool_)

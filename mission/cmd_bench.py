@@ -1,0 +1,40 @@
+"""``vantage bench``: the planner benchmark suite (bench/), printed as a table and
+optionally saved as JSON."""
+
+from __future__ import annotations
+
+import sys
+
+__all__ = ["register"]
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "bench", help="benchmark the planners against their baselines",
+        description="Run the benchmark suite of the planners: approx against scipy's Dijkstra on the expanded "
+                    "(vertex, direction) graph, exact against bruteforce's path count, approx/exact solution "
+                    "quality, and simple-path counting against networkx. Medians of several runs; ratios to "
+                    "baselines measured in the same run.")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="a small run (well under a minute)")
+    size.add_argument("--tiny", action="store_true", help="toy sizes that only exercise the suite (for tests)")
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON to FILE")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from bench.suite import dump, format_table
+    from bench.suite import run as run_suite
+
+    mode = "tiny" if args.tiny else "quick" if args.quick else "full"
+
+    def log(msg):
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    results = run_suite(mode, log)
+    print(format_table(results))
+    if args.json:
+        dump(results, args.json)
+    return 0

@@ -1,0 +1,41 @@
+"""``vantage bench`` runs and writes the documented JSON structure (toy sizes: this
+checks the suite, not the timings)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from mission import cli, cmd_bench
+
+
+def _parse(argv):
+    if "mission.cmd_bench" in cli.COMMAND_MODULES:
+        return cli.build_parser().parse_args(argv)
+    parser = argparse.ArgumentParser(prog="vantage")
+    cmd_bench.register(parser.add_subparsers())
+    return parser.parse_args(argv)
+
+
+def test_bench_tiny_writes_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    args = _parse(["bench", "--tiny", "--quiet", "--json", str(out)])
+    assert args.func(args) == 0
+    table = capsys.readouterr().out
+    assert "approx-2d" in table and "networkx" in table
+    data = json.loads(out.read_text())
+    assert data["format"] == "vantage.bench/1" and data["mode"] == "tiny"
+    assert {"cores", "python", "numpy", "scipy", "numba"} <= set(data["machine"])
+    assert [r["case"] for r in data["approx"]] == ["approx-2d", "approx-2d-tether", "approx-3d"]
+    for r in data["approx"]:
+        assert {"median_s", "first_call_s", "baseline_median_s", "ratio", "target", "holds", "labels"} <= set(r)
+        assert r["ratio"] == r["median_s"] / r["baseline_median_s"]
+        assert r["engine"] == "compiled"
+    for r in data["exact"]:
+        assert {"mean_s", "max_s", "nodes_mean", "bruteforce_paths_mean", "proven", "instances", "holds"} <= set(r)
+    variants = {(r["gamma"], r["variant"]) for r in data["quality"]}
+    assert variants == {(g, v) for g in (0.9, 1.0) for v in ("per-vertex", "all-labels")}
+    for r in data["quality"]:
+        assert 0 < r["worst_ratio"] <= r["mean_ratio"] <= 1 + 1e-9
+    count = data["count"]
+    assert count["agree"] and count["paths"] == count["networkx_paths"] > 0
