@@ -30,6 +30,7 @@ import math
 import time
 
 import numpy as np
+from scipy.signal import lfilter
 
 from .base import Planner, Problem
 
@@ -64,32 +65,44 @@ class _Bounder:
         self.nb = problem.neighbours
 
     def reachable(self, v: int, on_path: np.ndarray) -> np.ndarray:
-        """Mask of vertices reachable from ``v`` without touching the path (v excluded)."""
+        """Steps from ``v`` to every vertex reachable without touching the path (-1 where
+        unreachable, and at ``v`` itself), by breadth-first flood fill."""
         seen = on_path.copy()
         frontier = np.array([v])
-        out = np.zeros(len(on_path), dtype=bool)
+        steps = np.full(len(on_path), -1, dtype=np.int64)
         nb = self.nb
+        level = 0
         while len(frontier):
+            level += 1
             nxt = nb[frontier].ravel()
             nxt = nxt[nxt >= 0]
             nxt = np.unique(nxt[~seen[nxt]])
             if len(nxt) == 0:
                 break
             seen[nxt] = True
-            out[nxt] = True
+            steps[nxt] = level
             frontier = nxt
-        return out
+        return steps
 
-    def bound(self, lab, reward: float, available: np.ndarray) -> float:
+    def bound(self, lab, reward: float, steps: np.ndarray) -> float:
         """Upper bound on the utility of the path ending in ``lab`` and every extension
-        of it into the ``available`` vertices."""
+        of it into the vertices ``steps`` marks reachable (see :meth:`reachable`)."""
         m = self.model
+        available = steps > 0
         q = self.rewards_desc[available[self.order_reward]]
         K = len(q)
         k = np.arange(K + 1)
         gp = self.gamma_pow[: K + 1]
         best_sum = np.concatenate(([0.0], np.cumsum(gp[:K] * q)))
-        reward_ub = gp * reward + best_sum
+        # The vertex collected j steps before the end of a k-step extension is at most
+        # k - j steps away: its reward is at most M(k - j), the best within that reach.
+        # Each position's bound holds on its own, so their discounted sum bounds too.
+        by_level = np.zeros(K + 1)
+        np.maximum.at(by_level, np.minimum(steps[available], K), self.rewards[available])
+        within = np.maximum.accumulate(by_level)  # M(d), d = 0..K
+        # near_sum[k] = sum_{j<k} gamma^j M(k - j) = sum_{i=1..k} gamma^(k-i) M(i)
+        near_sum = np.concatenate(([0.0], lfilter([1.0], [1.0, -self.gamma], within[1:])))
+        reward_ub = gp * reward + np.minimum(best_sum, near_sum)
         inc = self.state_asc[available[self.order_state]]
         inc_sum = np.concatenate(([0.0], np.cumsum(inc)))
         levels = np.array(m.path_levels(lab), dtype=np.float64)
@@ -116,6 +129,45 @@ class _Bounder:
             survival = (1.0 - p.risk_floor) * np.exp(lab.state_acc - inc_sum) * survival_path
             risk_lb = 1.0 - survival
         return float(np.max(reward_ub / risk_lb))
+
+
+    def may_beat(self, lab, reward: float, steps: np.ndarray, target: float) -> bool:
+        """Whether some extension of the path ending in ``lab`` could reach utility above
+        ``target`` (weighted combination; always True otherwise).
+
+        Utility > target means reward - target * risk > 0. Over k more steps that is at
+        most ``gamma^k R - target * risk_lb_k(without state increments)`` plus, for each
+        position j from the end, the best ``gamma^j q(w) - target * w_state * r_state(w)``
+        over reachable w: each cell's reward is paired with its own risk, unlike the
+        ratio bound, which pairs the best rewards with the least risks of other cells.
+        """
+        if not self.weighted:
+            return True
+        available = steps > 0
+        q = self.rewards[available]
+        if len(q) == 0:
+            return True
+        K = len(q)
+        p = self.params
+        c = target * p.w_state * self.state_flat[available]
+        gp = self.gamma_pow[:K]
+        best = np.max(gp[:, None] * q[None, :] - c[None, :], axis=1)  # position j = 0..K-1
+        gain = np.concatenate(([0.0], np.cumsum(best)))
+        k = np.arange(K + 1)
+        levels = np.array(self.model.path_levels(lab), dtype=np.float64)
+        if self.wsum > 0:
+            base = levels @ self.weights
+            if self.length_index >= 0:
+                w = self.weights[self.length_index]
+                len_level = np.minimum(1.0, (lab.elements[self.length_index] + k) * self.res / p.length_ref)
+                r_path = (base - w * levels[self.length_index] + w * len_level) / self.wsum
+            else:
+                r_path = base / self.wsum
+        else:
+            r_path = 0.0
+        fixed_risk = p.w_state * lab.state_acc + p.w_path * r_path + p.risk_floor
+        margin = self.gamma_pow[: K + 1] * reward - target * fixed_risk + gain
+        return bool(np.max(margin) > -1e-9 * max(1.0, target * float(np.max(fixed_risk))))
 
 
 class BranchAndBound(Planner):
@@ -197,7 +249,7 @@ class BranchAndBound(Planner):
                 available = bounder.reachable(w, on_path)
                 on_path[w] = False
                 ub = bounder.bound(child, r, available)
-                if ub * (1 + 1e-9) <= best_u:
+                if ub * (1 + 1e-9) <= best_u or not bounder.may_beat(child, r, available, best_u):
                     pruned += 1
                     continue
                 out.append((ub, d, child, r))
