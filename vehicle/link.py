@@ -841,26 +841,22 @@ class VehicleLink:
                         f"{reached} of {n}; the vehicle stopped",
                     )
                 vehicle = self.frame.to_ned(self._t.position_enu)
-                # waypoints reached: the vehicle passed within the radius since last tick
-                while (
-                    reached < n
-                    and reached + 1 <= seg + (1 if np.allclose(carrot, route[seg + 1]) else 0)
-                    and _seg_point_distance(prev_vehicle, vehicle, route[reached + 1]) <= acceptance_radius
-                ):
-                    reached += 1
-                    last_progress = now
-                    enu = tuple(float(c) for c in path[reached - 1])
-                    if record:
-                        self._flown.append(enu)
-                    self._emit(
-                        Progress(
-                            now,
-                            f"waypoint {reached} of {n} reached",
-                            index=reached,
-                            total=n,
-                            position_enu=enu,
-                        )
-                    )
+                # waypoints reached: the vehicle passed within the radius of one the
+                # carrot has passed, since the last tick (waypoint j is route[j]); one
+                # reached counts every earlier one too, which the vehicle followed past
+                passed = min(seg + (1 if np.allclose(carrot, route[seg + 1]) else 0), n)
+                for j in range(passed, reached, -1):
+                    if _seg_point_distance(prev_vehicle, vehicle, route[j]) <= acceptance_radius:
+                        for k in range(reached + 1, j + 1):
+                            enu = tuple(float(c) for c in path[k - 1])
+                            if record:
+                                self._flown.append(enu)
+                            self._emit(
+                                Progress(now, f"waypoint {k} of {n} reached", index=k, total=n, position_enu=enu)
+                            )
+                        reached = j
+                        last_progress = now
+                        break
                 prev_vehicle = vehicle
                 if reached == n:
                     speed_now = float(np.linalg.norm(self._t.velocity_enu or (0, 0, 0)))
