@@ -32,11 +32,11 @@ SIZES = {
     "full": dict(repeats=5, approx_2d=(100, 100), approx_3d=(48, 48, 16), tether_m=30.0,
                  exact=((6, 6), (7, 7), (8, 8)), exact_instances=10, exact_time_limit=20.0,
                  quality=((5, 5), (6, 6), (7, 7), (8, 8)), quality_instances=10,
-                 count_limit=2_000_000_000, count_shape=(5, 5), compile_check=True),
+                 count_limit=200_000_000, count_shape=(5, 5), compile_check=True),
     "quick": dict(repeats=3, approx_2d=(100, 100), approx_3d=(48, 48, 16), tether_m=30.0,
                   exact=((6, 6), (7, 7), (8, 8)), exact_instances=10, exact_time_limit=3.0,
                   quality=((5, 5), (6, 6)), quality_instances=3,
-                  count_limit=50_000_000, count_shape=(5, 5), compile_check=False),
+                  count_limit=20_000_000, count_shape=(5, 5), compile_check=False),
     "tiny": dict(repeats=2, approx_2d=(12, 12), approx_3d=(6, 6, 4), tether_m=6.0,
                  exact=((3, 3), (4, 4)), exact_instances=2, exact_time_limit=2.0,
                  quality=((3, 3),), quality_instances=2,
@@ -68,37 +68,34 @@ def _times(fn, repeats):
     return out
 
 
-def _baseline(problem, repeats):
-    """scipy's Dijkstra on the expanded (vertex, direction) graph with the additive
-    weights of the same risk model (no tether): build once, time the search."""
+def _approx_case(name, scene, baseline_problem, repeats, target_ratio, seconds_target=None):
+    """Time approx on ``scene`` and the baseline, scipy's Dijkstra on the expanded
+    (vertex, direction) graph of ``baseline_problem`` (the same scene without tether)
+    with the same additive weights. Runs alternate, so both see the same machine load;
+    the graph is built once, outside the timing (its build time is reported)."""
     from scipy.sparse.csgraph import dijkstra
 
-    from planner.fast import expanded_graph
-
-    t0 = time.perf_counter()
-    graph, source, _ = expanded_graph(problem)
-    build = time.perf_counter() - t0
-    times = _times(lambda: dijkstra(graph, directed=True, indices=source, return_predecessors=True), repeats)
-    return {"median_s": statistics.median(times), "times_s": times, "build_s": build, "nodes": graph.shape[0],
-            "edges": int(graph.nnz)}
-
-
-def _approx_case(name, scene, baseline_problem, repeats, target_ratio, seconds_target=None):
     from planner import fast_kernels
+    from planner.fast import expanded_graph
 
     problem = Problem(scene)
     problem.risk_model, problem.neighbours  # noqa: B018  (scene preparation is not the search)
     kernel = fast_kernels._search_tethered if scene.tether is not None else fast_kernels._search_free
-    misses = kernel.stats.cache_misses.copy() if hasattr(kernel, "stats") else {}
+    misses = dict(kernel.stats.cache_misses)
     planner = get_planner("approx")
     t0 = time.perf_counter()
     plan = planner.solve(problem)
     first = time.perf_counter() - t0
-    compiled = hasattr(kernel, "stats") and kernel.stats.cache_misses != misses
-    times = _times(lambda: planner.solve(problem), repeats)
-    base = _baseline(baseline_problem, repeats)
-    median = statistics.median(times)
-    ratio = median / base["median_s"]
+    compiled = dict(kernel.stats.cache_misses) != misses
+    t0 = time.perf_counter()
+    graph, source, _ = expanded_graph(baseline_problem)
+    build = time.perf_counter() - t0
+    times, base = [], []
+    for _ in range(repeats):
+        times += _times(lambda: planner.solve(problem), 1)
+        base += _times(lambda: dijkstra(graph, directed=True, indices=source, return_predecessors=True), 1)
+    median, base_median = statistics.median(times), statistics.median(base)
+    ratio = median / base_median
     holds = ratio <= target_ratio and (seconds_target is None or median < seconds_target)
     target = f"<= {target_ratio:g}x baseline" + (f" and < {seconds_target:g} s" if seconds_target else "")
     return {"case": name, "shape": list(scene.shape), "connectivity": scene.connectivity,
@@ -106,8 +103,8 @@ def _approx_case(name, scene, baseline_problem, repeats, target_ratio, seconds_t
             "first_call_compiled": bool(compiled), "labels": plan.stats["labels"],
             "relaxations": plan.stats["relaxations"], "engine": plan.stats["engine"],
             "baseline": "scipy.sparse.csgraph.dijkstra on the expanded (vertex, direction) graph",
-            "baseline_median_s": base["median_s"], "baseline_build_s": base["build_s"],
-            "baseline_nodes": base["nodes"], "baseline_edges": base["edges"], "ratio": ratio,
+            "baseline_median_s": base_median, "baseline_times_s": base, "baseline_build_s": build,
+            "baseline_nodes": graph.shape[0], "baseline_edges": int(graph.nnz), "ratio": ratio,
             "target": target, "holds": bool(holds)}
 
 

@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "mission.cmd_vehicle",
     "mission.cmd_mission",
     "mission.cmd_console",
+    "mission.cmd_bench",
 )
 
 
