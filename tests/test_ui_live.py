@@ -1,0 +1,107 @@
+"""The console against a real mission service and simulated vehicle over Zenoh on
+loopback (mission.testing.MissionStack): approve and fly, hold, reject, a stale approval
+refused, and the banner when the service goes away."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import time
+
+import pytest
+
+from mission import protocol as P
+from mission.scenes import load_scene
+from mission.testing import MissionStack, scene_messages
+from ui.app import ConsoleApp
+from ui.client import ZenohSource
+from ui.model import ConsoleModel
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def sync(test):
+    @functools.wraps(test)
+    def run(*args, **kwargs):
+        asyncio.run(asyncio.wait_for(test(*args, **kwargs), 80))
+
+    return run
+
+
+async def until(pilot, condition, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await pilot.pause(0.05)
+
+
+def feed_scene(app, scene):
+    """The map the service plans on. Zenoh peers do not route between two other peers,
+    and the service does not republish its scene, so the console cannot get the map the
+    test client published (docs/console.md, protocol proposal): hand it over here."""
+    for topic, msg in zip(("map", "poi", "rewards"), scene_messages(scene)):
+        if msg is not None:
+            app.feed(topic, P.encode(msg))
+
+
+def console(stack):
+    source = ZenohSource(stack.config.prefix, stack.config.zenoh.listen, console_id="ui-test",
+                         lease_ms=stack.config.zenoh.lease_ms)
+    model = ConsoleModel(clock=time.monotonic, console_id="ui-test")
+    return ConsoleApp(model, sender=source.command, source=source, tick=0.2)
+
+
+@sync
+async def test_approve_fly_hold_then_service_gone(tmp_path):
+    with MissionStack(load_scene("demo-2d"), journal=str(tmp_path / "j.sqlite")) as st:
+        app = console(st)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
+            st.publish_scene()
+            await until(pilot, lambda: app.model.plan is not None and app.model.plan["state"] == "proposed",
+                        30, "a proposed plan")
+            feed_scene(app, st.scene)
+            plan_id = app.model.plan["id"]
+            await pilot.press("a", "y")
+            await until(pilot, lambda: (app.model.state or {}).get("plan_id") == plan_id, 10, "the approval")
+            assert st.client.wait_event("plan_state", predicate=lambda e: e["data"]["state"] == "approved")[
+                "data"]["reason"] == "approved by ui-test"
+            # flown: the vehicle reaches the last waypoint and the map shows it on the approved path
+            await until(pilot, lambda: (app.model.state or {}).get("progress", [0, 1])[0]
+                        == len(app.model.approved_plan["path"]), 40, "the last waypoint")
+            rows = app.query_one("#map").text_rows()
+            assert any("*" in r for r in rows)
+            await pilot.press("h", "y")
+            await until(pilot, lambda: any("hold accepted" in line.text for line in app.model.log), 10,
+                        "the hold reply")
+            await until(pilot, lambda: st.sim.state().mode == "hold", 5, "the vehicle holding")
+            # the service goes away: the banner says so within the lease
+            t0 = time.monotonic()
+            st.service.stop()
+            await until(pilot, lambda: app.model.banner() and "SERVICE GONE" in app.model.banner(),
+                        st.config.zenoh.lease_ms / 1000 + 1, "the service-gone banner")
+            assert time.monotonic() - t0 < st.config.zenoh.lease_ms / 1000 + 1
+
+
+@sync
+async def test_reject_and_stale_approval_refused(tmp_path):
+    scene = load_scene("demo-2d")
+    with MissionStack(scene, journal=str(tmp_path / "j.sqlite")) as st:
+        app = console(st)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
+            st.publish_scene()
+            await until(pilot, lambda: app.model.plan is not None and app.model.plan["state"] == "proposed",
+                        30, "a proposed plan")
+            first = app.model.plan["id"]
+            await pilot.press("r", "y")
+            await until(pilot, lambda: app.model.plans[first]["state"] == "rejected", 10, "the rejection")
+            await pilot.press("p")  # replan: a new plan awaits approval
+            await until(pilot, lambda: app.model.plan["id"] != first and app.model.plan["state"] == "proposed",
+                        30, "a second plan")
+            # an approval that was in flight for the old plan is refused and shown
+            app.send_command("approve", first)
+            await until(pilot, lambda: any("REFUSED" in line.text for line in app.model.log), 10, "the refusal")
+            line = next(line for line in app.model.log if "REFUSED" in line.text)
+            assert line.level == "warn" and "stale plan" in line.text and first in line.text
