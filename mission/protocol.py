@@ -326,7 +326,8 @@ def decode_input(kind: str, raw: bytes, max_bytes: int | None = None) -> dict:
         msg = json.loads(text)
     except json.JSONDecodeError as e:
         stripped = text.rstrip()
-        cut = stripped[:1] in ("{", "[") and e.pos >= len(stripped)
+        # cut short: the parser ran out of text (also inside a string it was reading)
+        cut = stripped[:1] in ("{", "[") and (e.pos >= len(stripped) or e.msg.startswith("Unterminated string"))
         reason = "truncated" if cut else "garbage"
         raise ProtocolError(reason, "$", f"not valid JSON: {e.msg} at character {e.pos}") from None
     if not isinstance(msg, dict):

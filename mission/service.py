@@ -43,9 +43,11 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int):
     return plan
 
 
-def _warm_up() -> bool:
-    import planner.approx  # noqa: F401
-
+def _warm_up(algorithm: str) -> bool:
+    """Plan a tiny scene once, so that compiled planners are compiled before the first map."""
+    tiny = {"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", ".#.", "..."], "start": [0, 0],
+            "connectivity": 8, "rewards": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]}
+    plan_job(tiny, algorithm, 100)
     return True
 
 
@@ -114,9 +116,9 @@ class MissionService:
         self.machine = MissionMachine(self._on_transition, state="idle")
         if cfg.planner.worker == "process":
             executor = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-            await self._loop.run_in_executor(executor, _warm_up)
         else:
             executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vantage-planner")
+        await self._loop.run_in_executor(executor, _warm_up, cfg.planner.algorithm)
         self._executor = executor
         self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
         self.session = zenoh.open(zenoh.Config.from_json5(zenoh_config_json(cfg.zenoh)))

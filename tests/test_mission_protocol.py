@@ -1,0 +1,137 @@
+"""The mission protocol, journal, state machine and config, without a network."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mission import protocol as P
+from mission.config import ConfigError, apply_overrides, config_from_dict, documented_fields, load_config
+from mission.journal import Journal
+from mission.machine import TRANSITIONS, IllegalTransition, MissionMachine, mermaid
+from mission.scenes import load_scene
+from planner import plan_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return load_scene("demo-2d")
+
+
+def test_scene_round_trip(demo):
+    fields, poi, rewards = P.scene_to_payload(demo)
+    msg = P.decode_input("map", P.encode(P.map_to_payload(fields)))
+    back = P.scene_from_payload(P.map_from_payload(msg), start=demo.start,
+                                poi=P.poi_from_payload(P.decode_input("poi", P.encode(P.poi_to_payload(poi)))))
+    assert P.scene_revision(back) == P.scene_revision(dataclasses.replace(demo, description=""))
+    assert np.array_equal(back.blocked, demo.blocked)
+
+
+def test_binary_map_and_rewards_round_trip(demo):
+    fields, _, _ = P.scene_to_payload(demo)
+    msg = P.decode_input("map", P.encode(P.map_to_payload(fields, binary=True)))
+    assert "occupancy_b64" in msg
+    assert P.map_from_payload(msg)["occupancy"] == fields["occupancy"]
+    values = np.random.default_rng(0).random(demo.shape).astype(np.float32).astype(float)
+    for binary in (False, True):
+        got = P.rewards_from_payload(P.decode_input("rewards", P.encode(P.rewards_to_payload(values, binary=binary))))
+        assert np.array_equal(got, values)
+
+
+def test_pose_and_plan_round_trip(demo):
+    msg = P.decode_input("pose", P.encode(P.pose_to_payload((1.0, 2.0, 1.5), yaw=0.3)))
+    assert P.pose_from_payload(msg) == (1.0, 2.0, 1.5)
+    plan = plan_scene(demo, "approx")
+    payload = P.plan_to_payload(plan, plan_id="abc", scene_revision="r1")
+    P.validate(json.loads(P.encode(payload)), P.SCHEMAS["plan"])
+    back, plan_id, rev, state = P.plan_from_payload(payload)
+    assert (plan_id, rev, state) == ("abc", "r1", "proposed")
+    assert back.cells == plan.cells and back.utility == pytest.approx(plan.utility)
+
+
+@pytest.mark.parametrize("topic", P.INPUT_TOPICS)
+@pytest.mark.parametrize("raw, reason", [
+    (b"\x00\xff garbage", "garbage"),
+    (b"hello world", "garbage"),
+    (b'{"format": "vantage.map/1", "resol', "truncated"),
+    (b"[1, 2]", "garbage"),
+    (b'{"format": "vantage.TOPIC/2"}', "wrong_version"),
+    (b'{"format": "something/1"}', "wrong_format"),
+    (b'{"format": "vantage.TOPIC/1", "bogus": 1}', "invalid"),
+])
+def test_bad_input_is_refused_with_a_reason(topic, raw, reason):
+    with pytest.raises(P.ProtocolError) as e:
+        P.decode_input(topic, raw.replace(b"TOPIC", topic.encode()))
+    assert e.value.reason == reason
+
+
+def test_oversized_and_field_names():
+    with pytest.raises(P.ProtocolError) as e:
+        P.decode_input("poi", b" " * 20000)
+    assert e.value.reason == "oversized"
+    with pytest.raises(P.ProtocolError) as e:
+        P.decode_input("poi", b'{"format": "vantage.poi/1", "position": [1, "x"]}')
+    assert e.value.field == "$.position[1]" and '"x"' in e.value.message
+    msg = {"format": "vantage.map/1", "resolution": 1.0, "occupancy": ["..", ".x"]}
+    with pytest.raises(P.ProtocolError) as e:
+        P.map_from_payload(P.decode_input("map", P.encode(msg)))
+    assert e.value.field.startswith("$.occupancy") and "'x'" in e.value.message
+
+
+def test_docs_quote_every_schema():
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    blocks = re.findall(r"```json schema=(\w+)\n(.*?)```", text, re.S)
+    documented = {name: json.loads(body) for name, body in blocks}
+    assert documented == P.SCHEMAS
+
+
+def test_journal_appends_and_stores_blobs_once(tmp_path):
+    with Journal(tmp_path / "j.sqlite") as j:
+        h1 = j.put_blob("map", {"occupancy": ["..."]})
+        h2 = j.put_blob("map", {"occupancy": ["..."]})
+        assert h1 == h2 and j.blob_count() == 1
+        for k in range(5):
+            j.append("state", {"k": k})
+    with Journal(tmp_path / "j.sqlite") as j:
+        entries = j.entries()
+        assert [e["seq"] for e in entries] == [1, 2, 3, 4, 5]
+        assert j.last("state")["data"] == {"k": 4}
+        assert j.blob(h1) == {"occupancy": ["..."]}
+
+
+def test_machine_journals_every_transition_and_refuses_illegal_ones():
+    seen = []
+    m = MissionMachine(lambda a, b, r: seen.append((a, b)))
+    m.move("planning")
+    m.move("awaiting_approval")
+    m.move("executing")
+    with pytest.raises(IllegalTransition):
+        m.move("done")
+    assert seen == [("idle", "planning"), ("planning", "awaiting_approval"), ("awaiting_approval", "executing")]
+    doc = (ROOT / "docs" / "mission.md").read_text()
+    assert mermaid() in doc
+    assert set(TRANSITIONS) == set(P.MISSION_STATES)
+
+
+def test_config_fields_documented_and_overrides(tmp_path):
+    doc = (ROOT / "docs" / "deployment.md").read_text()
+    for name, _, _ in documented_fields():
+        assert f"`{name}`" in doc, f"{name} is not documented in docs/deployment.md"
+    path = tmp_path / "c.toml"
+    path.write_text('[mission]\napproval = "auto-below-risk=5"\n[zenoh]\nlisten = ["tcp/127.0.0.1:7600"]\n')
+    cfg = load_config(path)
+    assert cfg.mission.approval == "auto-below-risk=5" and cfg.zenoh.listen == ["tcp/127.0.0.1:7600"]
+    apply_overrides(cfg, ["vehicle.speed=1.0", "zenoh.listen=tcp/127.0.0.1:7601"])
+    assert cfg.vehicle.speed == 1.0 and cfg.zenoh.listen == ["tcp/127.0.0.1:7601"]
+    assert cfg.zenoh.multicast_scouting is False
+    with pytest.raises(ConfigError, match="mission.approval"):
+        config_from_dict({"mission": {"approval": "sometimes"}})
+    with pytest.raises(ConfigError, match="vehicle.bogus"):
+        config_from_dict({"vehicle": {"bogus": 1}})
