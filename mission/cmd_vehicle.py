@@ -94,6 +94,9 @@ def _sim(args) -> int:
 
 
 def _fly(args) -> int:
+    from vehicle.link import check_url
+
+    check_url(args.url)  # before planning: a typo should not cost a plan
     scene = load_scene(args.scene)
     plan = plan_scene(scene, algorithm=args.algorithm)
     print(f"plan: {len(plan.cells)} cells, utility {plan.utility:.4g} (reward {plan.reward:.4g}, "

@@ -214,6 +214,14 @@ def test_params_and_takeoff_altitude_over_param_protocol():
             await airborne(link, url, 1.2)
             assert sim.params["MIS_TAKEOFF_ALT"] == pytest.approx(1.2)
             assert sim.state().position_enu[2] == pytest.approx(1.2, abs=0.1)
+            snapshots = []
+            async for t in link.telemetry_stream():
+                snapshots.append(t)
+                if len(snapshots) == 3:
+                    break
+            assert all(t.armed and t.in_air and t.link_alive and t.mode == "hold" for t in snapshots)
+            assert snapshots[-1].position_enu[2] == pytest.approx(1.2, abs=0.1)
+            assert 0.9 < snapshots[-1].battery <= 1.0
             await link.land()
 
     with running_sim(scene, speedup=SPEEDUP) as (sim, url):
@@ -307,6 +315,15 @@ def test_bad_url_raises_url_error(url):
     with pytest.raises(UrlError) as err:
         run(body())
     assert err.value.exit_code == 2 and url in str(err.value)
+
+
+def test_cli_bad_url_exits_2_with_one_line(capsys):
+    from mission.cli import main
+
+    assert main(["sim", "demo-2d", "--url", "udp://127.0.0.1:14540"]) == 2
+    assert main(["fly", "demo-2d", "--url", "http://127.0.0.1:14540"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("not a MAVLink URL" in line for line in err)
 
 
 def test_no_vehicle_raises_connect_error_after_the_timeout():
