@@ -21,7 +21,7 @@ def test_every_tunable_is_documented():
             assert f"`{f.name}`" in text, f"{cls.__name__}.{f.name} is not in docs/risk-model.md"
 
 
-def test_readme_quick_start_plans_the_bundled_demo():
+def test_readme_quick_start_runs_the_demo_mission():
     readme = (ROOT / "README.md").read_text()
     block = readme.split("## Quick start", 1)[1].split("```sh", 1)[1].split("```", 1)[0]
     first, second = [line for line in block.strip().splitlines() if line.strip()][:2]
@@ -30,11 +30,23 @@ def test_readme_quick_start_plans_the_bundled_demo():
     assert main_job[0] == "vantage"
     proc = subprocess.run([sys.executable, "-m", "mission.cli", *main_job[1:]], capture_output=True, text=True,
                           timeout=300, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    assert "utility" in proc.stdout and "G" in proc.stdout
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "collisions: none" in proc.stdout and "utility" in proc.stdout
     # The second command is what CI runs.
     ci = (ROOT / ".ci" / "run").read_text()
     assert second.strip() in ci
+
+
+def test_readme_plan_example_is_what_plan_prints():
+    proc = subprocess.run([sys.executable, "-m", "mission.cli", "plan", "demo-2d"], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    readme = (ROOT / "README.md").read_text()
+    example = readme.split("## Reading `vantage plan`", 1)[1].split("```", 2)[1]
+    for line in example.splitlines():
+        if line.startswith(("utility", "reward", "risk", "  state", "  turns")):
+            assert line.strip() in proc.stdout, line
+    assert "|   SooooooooG   |" in proc.stdout
 
 
 def test_plan_json_has_the_promised_fields():
