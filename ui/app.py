@@ -232,19 +232,22 @@ class ConsoleApp(App):
 
     def refresh_panels(self) -> None:
         model = self.model
-        banner = self.query_one("#banner", Static)
+        if not self.screen_stack:
+            return
+        main = self.screen_stack[0]  # the panels live there, under any dialog
+        banner = main.query_one("#banner", Static)
         text = model.banner()
         banner.update(text or "")
         banner.set_class(bool(text), "shown")
-        view = self.query_one(MapView)
+        view = main.query_one(MapView)
         view.border_title = view.title()
         view.refresh()
-        self.query_one(PlanCard).refresh_from(model, self.wall_clock)
-        self.query_one(FlightPanel).refresh_from(model)
-        self.query_one(EventsLog).refresh_from(model, self.needle)
-        self.query_one("#events-box").border_title = f"events (filter: {self.needle})" if self.needle else "events"
-        self.query_one(HealthBar).refresh_from(model)
-        box = self.query_one("#events-box", VerticalScroll)
+        main.query_one(PlanCard).refresh_from(model, self.wall_clock)
+        main.query_one(FlightPanel).refresh_from(model)
+        main.query_one(EventsLog).refresh_from(model, self.needle)
+        main.query_one("#events-box").border_title = f"events (filter: {self.needle})" if self.needle else "events"
+        main.query_one(HealthBar).refresh_from(model)
+        box = main.query_one("#events-box", VerticalScroll)
         box.scroll_end(animate=False)
 
     # -- actions ------------------------------------------------------------------------------
