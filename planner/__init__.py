@@ -10,11 +10,12 @@
 
 from .base import PLANNERS, Plan, Planner, Problem, get_planner, plan_scene
 from .errors import InfeasiblePath, PlanningError, SceneError, VantageError
+from .greedy import greedy_plan
 from .risk import Evaluation, RiskModel
 from .scene import Poi, Scene, TetherSpec, scene_from_dict, scene_to_dict
 
 __all__ = [
-    "PLANNERS", "Plan", "Planner", "Problem", "get_planner", "plan_scene",
+    "PLANNERS", "Plan", "Planner", "Problem", "get_planner", "plan_scene", "greedy_plan",
     "InfeasiblePath", "PlanningError", "SceneError", "VantageError",
     "Evaluation", "RiskModel", "Poi", "Scene", "TetherSpec", "scene_from_dict", "scene_to_dict",
 ]

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mission.scenes import load_scene
-from planner import Problem, RiskModel, get_planner, plan_scene, scene_from_dict
+from planner import Problem, RiskModel, get_planner, greedy_plan, plan_scene, scene_from_dict
 from planner.bruteforce import count_simple_paths
 from planner.errors import InfeasiblePath
 from planner.reward import discounted_reward
@@ -206,11 +206,7 @@ def test_demo_plan_avoids_the_narrow_passage_to_the_best_viewpoint():
     assert plan.cells[-1] != best and q[plan.cells[-1]] < q[best]
     # The greedy choice: the minimum-risk path to the best viewpoint. With a reward only
     # there, approx's lower stage must return exactly that path.
-    import dataclasses
-
-    one_hot = np.zeros(q.shape)
-    one_hot[best] = 1.0
-    greedy = plan_scene(dataclasses.replace(scene, rewards=one_hot, poi=None), "approx")
+    greedy = greedy_plan(Problem(scene))
     assert greedy.cells[-1] == best
     assert set(greedy.cells) & (pocket | passage)
     greedy_utility = oracle_utility(scene, greedy.cells)
@@ -222,3 +218,29 @@ def test_3d_demo_plans_a_legal_path():
     plan = plan_scene(scene, "approx")
     RiskModel(scene).check_path(plan.cells)
     assert plan.utility > oracle_utility(scene, [tuple(scene.start)])
+
+
+def test_greedy_is_the_minimum_risk_path_to_the_best_cell():
+    for seed in range(5):
+        scene = random_scene(seed, (4, 4), 8, tether=3.0)
+        problem = Problem(scene)
+        greedy = greedy_plan(problem)
+        q = problem.rewards
+        best = scene.grid.cell(int(np.argmax(q)))
+        if greedy is None:  # unreachable: no legal path ends there
+            g = scene.grid.to_networkx()
+            assert best not in g or not nx.has_path(g, tuple(scene.start), best) or best == tuple(scene.start)
+            continue
+        assert greedy.cells[-1] == best
+        assert greedy.risk == pytest.approx(oracle_risk(scene, greedy.cells))
+        # no simple path to that cell is less risky than ... at least the exhaustive minimum
+        g = scene.grid.to_networkx()
+        least = min(oracle_risk(scene, [tuple(c) for c in p]) for p in nx.all_simple_paths(g, tuple(scene.start), best))
+        assert greedy.risk >= least * (1 - 1e-12)
+        # and the literal Alg. 2 oracle, asked the same one-hot question, picks the same path
+        import dataclasses
+
+        one_hot = np.zeros(scene.shape)
+        one_hot[best] = 1.0
+        ref = plan_scene(dataclasses.replace(scene, rewards=one_hot, poi=None), "approx-reference")
+        assert ref.cells == greedy.cells
