@@ -14,7 +14,7 @@ from mission.scenes import load_scene
 from planner import Problem, RiskModel, get_planner, greedy_plan, plan_scene, scene_from_dict
 from planner.bruteforce import count_simple_paths
 from planner.errors import InfeasiblePath
-from planner.reward import discounted_reward
+from planner.risk import PathElement
 from tests.helpers import oracle_risk, oracle_utility, random_scene, random_walk
 
 EXACT = ["bruteforce", "exact"]
@@ -22,20 +22,43 @@ ALL = ["bruteforce", "exact", "approx", "approx-reference"]
 SLOW = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-def test_inverse_utility_example_from_the_paper():
-    # Fig. 4: risk 5, reward 5 -> inverse utility 1; risk 8, reward 16 -> 0.5.
-    assert 5 / 5 == 1
-    # The same numbers through our utility: reward / risk.
+class _Fig4Cost(PathElement):
+    """A path element whose level depends on the number of cells: the paper's Fig. 4
+    risks (5 to reach vertex 2, 8 to reach vertex 3 via 2) with w_path = 10."""
+
+    name = "fig4_cost"
+    weight = "w_turn"
+    unit = "cells"
+    LEVELS = (0.0, 0.5, 0.8)
+
+    def initial(self, start, stack, tether_length):
+        return 1
+
+    def step(self, state, ctx):
+        return state + 1
+
+    def measure(self, state):
+        return float(state)
+
+    def risk(self, state):
+        return self.LEVELS[min(state, 3) - 1]
+
+
+@pytest.mark.parametrize("name", ["bruteforce", "exact", "approx", "approx-reference"])
+def test_inverse_utility_example_from_the_paper(name):
+    # Fig. 4: going to vertex 2 has risk 5 and reward 5 (inverse utility 1); going on to
+    # vertex 3 has risk 8 and reward 16 (inverse utility 0.5), so the longer path wins.
     scene = scene_from_dict({
         "format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["..."], "start": [0, 0],
         "connectivity": 4, "gamma": 1.0, "rewards": [[0, 5, 11]],
-        "risk": {"w_state": 0, "w_path": 0, "risk_floor": 1.0},
+        "risk": {"w_state": 0, "w_path": 10, "risk_floor": 1e-12},
     })
-    problem = Problem(scene)
-    # with a flat risk of 1 the utility is the reward; rescale to the paper's risks
-    for path, risk, expected_inverse in (([(0, 0), (0, 1)], 5.0, 1.0), ([(0, 0), (0, 1), (0, 2)], 8.0, 0.5)):
-        reward = discounted_reward(problem.rewards[[scene.grid.index(c) for c in path]], 1.0)
-        assert risk / reward == pytest.approx(expected_inverse)
+    model = RiskModel(scene, path_elements=("fig4_cost",))
+    assert model.evaluate([(0, 0), (0, 1)]).risk == pytest.approx(5.0)
+    assert model.evaluate([(0, 0), (0, 1), (0, 2)]).risk == pytest.approx(8.0)
+    plan = get_planner(name).solve(Problem(scene, risk_model=model))
+    assert plan.cells == [(0, 0), (0, 1), (0, 2)]
+    assert plan.reward == 16 and plan.risk / plan.reward == pytest.approx(0.5)
 
 
 @pytest.mark.parametrize("combination", ["weighted", "probabilistic"])
