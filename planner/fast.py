@@ -23,21 +23,28 @@ length_ref)`` (W the sum of the path weights), and the risk of a path is the sta
 ``w_state r(s_0) + risk_floor`` plus its edge weights. :func:`expanded_search` runs
 ``scipy.sparse.csgraph.dijkstra`` on it; it is also the benchmark's baseline.
 
-It gives the same plan as the directional search exactly when all of these hold:
+What it computes is a relaxation of the directional search: it minimises over all walks
+of the expanded graph, the directional search over the simple paths it builds (it skips a
+relaxation into a vertex already on the label's path). Each label's expanded distance is
+therefore at most the directional risk of the same label (up to rounding), whenever:
 
 * the combination is ``weighted``, there is no tether, and the active path elements are
-  among ``turns`` and ``length`` (otherwise the risk is not a sum of edge weights);
-* no path the search compares has more than ``turns_ref`` turns or is longer than
-  ``length_ref`` (past that the levels saturate at 1, and an additive weight
-  overestimates the risk);
-* no label's least-weight path revisits a vertex (the directional search skips such
-  relaxations; the expanded graph knows nothing of paths; non-simple tree paths are
-  dropped from the candidates here, not replaced);
-* no two labels tie, or nearly tie, in risk: the edge-weight sums round differently from
-  the evaluator's running state, and scipy breaks ties its own way.
+  among ``turns`` and ``length`` (otherwise the risk is not a sum of edge weights;
+  :func:`expanded_graph` refuses);
+* no path compared has more than ``turns_ref`` turns or is longer than ``length_ref``
+  (past that the levels saturate at 1 and an additive weight overestimates the risk).
 
-On field-sized maps the saturation condition usually fails (turns_ref = 10 turns), so
-this is an option and a baseline, not the default.
+The two give the same label risks, and then the same plan, exactly when in addition
+every label's least-weight walk is a simple path and no two candidate labels tie or
+nearly tie in risk (the edge-weight sums round differently from the evaluator's running
+state, and scipy breaks ties its own way). The first condition fails on almost every
+grid: a label at the start vertex, or one entering a vertex "backwards", is reached most
+cheaply by a walk through a U-turn, and its descendants inherit that. The lower stage
+here drops labels whose tree path is not simple, so the plan is always a legal simple
+path, but it may differ from the directional search's (usually a little worse).
+
+It is an option and the benchmark's baseline (the cost of one plain shortest-path search
+over the same labels), not the default.
 """
 
 from __future__ import annotations
@@ -49,7 +56,8 @@ import numpy as np
 from .errors import PlanningError
 from .risk import Length, RiskModel, TetherContacts, TetherLength, Turns
 
-__all__ = ["FAST_ELEMENTS", "fast_path_available", "directional_search", "expanded_graph", "expanded_search"]
+__all__ = ["FAST_ELEMENTS", "fast_path_available", "directional_search", "label_risks", "expanded_graph",
+           "expanded_search"]
 
 #: Built-in path elements the compiled search implements, by element class.
 FAST_ELEMENTS = {Turns: 0, Length: 1, TetherLength: 2, TetherContacts: 3}
@@ -84,6 +92,19 @@ def directional_search(problem, all_labels: bool = False) -> tuple[list[int], di
     PlanningError
         When :func:`fast_path_available` is false for the problem's risk model.
     """
+    t0 = time.perf_counter()
+    best, parent, _, n_closed, relaxations = _run(problem, all_labels)
+    stats = {"labels": int(n_closed), "relaxations": int(relaxations), "search_s": time.perf_counter() - t0}
+    return _backtrack(parent, int(best), problem.neighbours.shape[1] + 1), stats
+
+
+def label_risks(problem) -> np.ndarray:
+    """The risk of every label's path after the compiled search (label id ``v * (D + 1)
+    + d``; inf where never reached): for analysis and tests."""
+    return _run(problem, False)[2]
+
+
+def _run(problem, all_labels):
     from . import fast_kernels
 
     model = problem.risk_model
@@ -91,7 +112,6 @@ def directional_search(problem, all_labels: bool = False) -> tuple[list[int], di
         raise PlanningError("the compiled search implements only the built-in risk elements")
     p = model.params
     nb = np.ascontiguousarray(problem.neighbours, dtype=np.int64)
-    D = nb.shape[1]
     start = problem.start
     weighted = model.combination == "weighted"
     state_cost = model.state_risk_flat if weighted else model.log_survival_flat
@@ -106,8 +126,7 @@ def directional_search(problem, all_labels: bool = False) -> tuple[list[int], di
         max_length = 1.0
     grid = problem.grid
     coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
-    t0 = time.perf_counter()
-    best, parent, n_closed, relaxations = fast_kernels.directional_search(
+    return fast_kernels.directional_search(
         nb, np.ascontiguousarray(model.move_lengths, dtype=np.float64),
         np.ascontiguousarray(state_cost, dtype=np.float64), np.ascontiguousarray(problem.rewards, dtype=np.float64),
         float(problem.gamma), int(start), weighted, codes, weights, float(model.path_weight_sum),
@@ -115,8 +134,6 @@ def directional_search(problem, all_labels: bool = False) -> tuple[list[int], di
         float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
         np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), np.array(grid.shape, dtype=np.int64), coords,
         stack, bool(all_labels))
-    stats = {"labels": int(n_closed), "relaxations": int(relaxations), "search_s": time.perf_counter() - t0}
-    return _backtrack(parent, int(best), D + 1), stats
 
 
 def _expanded_supported(model: RiskModel) -> str | None:

@@ -361,6 +361,8 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
         path).
     parent : ndarray of int64
         Parent label of each label (-1 for the root and for labels never reached).
+    risk : ndarray of float64
+        Risk of each label's path (inf for labels never reached).
     n_closed, relaxations : int
     """
     if not has_tether:
@@ -598,7 +600,7 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
         if ut > best_u:
             best_u = ut
             best = lid
-    return best, parent, n_closed, relaxations
+    return best, parent, risk, n_closed, relaxations
 
 
 @njit(cache=True)
@@ -700,7 +702,7 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem
         if ut > best_u:
             best_u = ut
             best = lid
-    return best, parent, n_closed, relaxations
+    return best, parent, risk, n_closed, relaxations
 
 
 # -- lower stage on an expanded-graph shortest-path tree ----------------------------------

@@ -149,14 +149,82 @@ def _unsaturated(scene, seed):
     return model
 
 
+def _maze(seed, cells, connectivity):
+    """A perfect maze (its free cells form a tree) on a grid of ``2 * cells + 1`` per axis,
+    from a random depth-first walk; the start at the first room. In a tree every label
+    that a simple path reaches has a simple least-weight walk: the case where the
+    expanded-graph search is documented to equal the directional one."""
+    from planner import scene_from_dict
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(2 * c + 1 for c in cells)
+    blocked = np.ones(shape, dtype=bool)
+    ndim = len(cells)
+    first = (0,) * ndim
+    blocked[tuple(2 * c + 1 for c in first)] = False
+    stack, seen = [first], {first}
+    while stack:
+        room = stack[-1]
+        options = []
+        for axis in range(ndim):
+            for step in (-1, 1):
+                nxt = tuple(c + (step if a == axis else 0) for a, c in enumerate(room))
+                if all(0 <= c < n for c, n in zip(nxt, cells)) and nxt not in seen:
+                    options.append(nxt)
+        if not options:
+            stack.pop()
+            continue
+        nxt = options[int(rng.integers(len(options)))]
+        wall = tuple(r + n + 1 for r, n in zip(room, nxt))
+        blocked[wall] = False
+        blocked[tuple(2 * c + 1 for c in nxt)] = False
+        seen.add(nxt)
+        stack.append(nxt)
+    rewards = np.round(rng.random(shape), 3)
+    occupancy = (["".join("#" if b else "." for b in row) for row in blocked] if ndim == 2
+                 else blocked.astype(int).tolist())
+    return scene_from_dict({"format": "vantage.scene/1", "resolution": 0.5, "occupancy": occupancy,
+                            "start": [1] * ndim, "connectivity": connectivity, "rewards": rewards.tolist()})
+
+
+def _expanded_distances(problem):
+    from scipy.sparse.csgraph import dijkstra
+
+    from planner.fast import expanded_graph
+
+    graph, source, offset = expanded_graph(problem)
+    return dijkstra(graph, directed=True, indices=source) + offset
+
+
 @SETTINGS
 @given(seed=st.integers(0, 100_000), case=st.sampled_from([((6, 6), 4), ((6, 6), 8), ((3, 4, 3), 6),
-                                                          ((3, 3, 3), 18), ((3, 3, 3), 26)]),
-       all_labels=st.booleans())
-def test_expanded_graph_equals_directional_search_when_additive(seed, case, all_labels):
+                                                          ((3, 3, 3), 18), ((3, 3, 3), 26)]))
+def test_expanded_graph_is_a_relaxation_of_the_directional_search(seed, case):
+    from planner.fast import label_risks
+
     shape, conn = case
     scene = random_scene(seed, shape, conn, obstacles=0.1)
     problem = Problem(scene, _unsaturated(scene, seed))
+    risk = label_risks(problem)
+    reached = np.isfinite(risk)
+    assert (_expanded_distances(problem)[reached] <= risk[reached] * (1 + 1e-12)).all()
+    plan = get_planner("approx", expanded_graph=True).solve(problem)
+    RiskModel(scene).check_path(plan.cells)  # always a legal simple path
+
+
+@SETTINGS
+@given(seed=st.integers(0, 100_000), case=st.sampled_from([((5, 5), 4), ((5, 5), 8), ((3, 3, 2), 6),
+                                                          ((3, 2, 2), 26)]),
+       all_labels=st.booleans())
+def test_expanded_graph_equals_directional_search_on_trees(seed, case, all_labels):
+    from planner.fast import label_risks
+
+    cells, conn = case
+    scene = _maze(seed, cells, conn)
+    problem = Problem(scene, _unsaturated(scene, seed))
+    risk = label_risks(problem)
+    reached = np.isfinite(risk)
+    assert np.allclose(_expanded_distances(problem)[reached], risk[reached], rtol=1e-12, atol=0)
     directional = get_planner("approx", all_labels=all_labels).solve(problem)
     expanded = get_planner("approx", all_labels=all_labels, expanded_graph=True).solve(problem)
     assert expanded.stats["engine"] == "expanded-graph"
