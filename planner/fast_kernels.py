@@ -604,6 +604,18 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
 
 
 @njit(cache=True)
+def _r_path(turns, length_cells, elem_code, elem_w, wsum, turns_ref, resolution, length_ref):
+    """The weighted combination's r_path without tether (the operations of _risk)."""
+    r_path = 0.0
+    if wsum > 0:
+        for k in range(elem_code.shape[0]):
+            r_path = r_path + elem_w[k] * _level(elem_code[k], turns, length_cells, 0.0, 0, turns_ref, resolution,
+                                                 length_ref, 1.0, 1.0)
+        r_path = r_path / wsum
+    return r_path
+
+
+@njit(cache=True)
 def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
                  w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, all_labels):
     """The search without a tether (the same as :func:`_search_tethered` less the stack)."""
@@ -620,12 +632,16 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem
     turns = np.zeros(N, np.int64)
     length = np.zeros(N)
     reward = np.zeros(N)
+    # weighted: each label's r_path, for a lower bound of its children's risk
+    path_term = np.zeros(N if weighted else 1)
     order = np.empty(N, np.int64)
     s_id = start * L + D
     acc[s_id] = state_cost[start]
     reward[s_id] = rewards[start]
     risk[s_id] = _risk(acc[s_id], 0, 0.0, 0.0, 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
                        risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+    if weighted:
+        path_term[s_id] = _r_path(0, 0.0, elem_code, elem_w, wsum, turns_ref, resolution, length_ref)
     hk = np.empty(1024, np.float64)
     hs = np.empty(1024, np.int64)
     hl = np.empty(1024, np.int64)
@@ -648,6 +664,7 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem
         acc_l = acc[lid]
         turns_l = turns[lid]
         len_l = length[lid]
+        rp_l = path_term[lid] if weighted else 0.0
         for d in range(D):
             v = nb[u, d]
             if v < 0:
@@ -663,8 +680,18 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem
                 nacc = acc_l + step * state_cost[v]
             nturns = turns_l + (1 if last >= 0 and d != last else 0)
             nlength = len_l + step
-            nr = _risk(nacc, nturns, nlength, 0.0, 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
-                       risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+            rp = 0.0
+            if weighted:
+                # r_path never decreases along a path and every operation below is monotone,
+                # so this is a lower bound of the child's risk, bitwise: when it cannot
+                # improve the label, neither can the risk (the same decision, cheaper)
+                if not w_state * nacc + w_path * rp_l + risk_floor < risk[tid]:
+                    continue
+                rp = _r_path(nturns, nlength, elem_code, elem_w, wsum, turns_ref, resolution, length_ref)
+                nr = w_state * nacc + w_path * rp + risk_floor
+            else:
+                nr = _risk(nacc, nturns, nlength, 0.0, 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
+                           risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
             if not nr < risk[tid]:
                 continue
             if closed_at_vertex[v]:
@@ -682,6 +709,8 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem
             acc[tid] = nacc
             turns[tid] = nturns
             length[tid] = nlength
+            if weighted:
+                path_term[tid] = rp
             reward[tid] = gamma * reward[lid] + rewards[v]
             if hsize == hk.shape[0]:
                 hk, hs, hl = _heap_grow(hk, hs, hl)
