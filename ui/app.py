@@ -24,6 +24,7 @@ from textual import on, work
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical, VerticalScroll
+from textual.css.query import NoMatches
 from textual.message import Message
 from textual.screen import ModalScreen
 from textual.widgets import Button, Footer, Input, Label, Static
@@ -231,10 +232,17 @@ class ConsoleApp(App):
         self.refresh_panels()
 
     def refresh_panels(self) -> None:
-        model = self.model
         if not self.screen_stack:
             return
-        main = self.screen_stack[0]  # the panels live there, under any dialog
+        try:
+            self._refresh_panels(self.screen_stack[0])  # the panels live there, under any dialog
+        except NoMatches:
+            # Bus messages keep arriving while the app composes its screen or tears it
+            # down at exit; there is nothing to draw on then.
+            return
+
+    def _refresh_panels(self, main) -> None:
+        model = self.model
         banner = main.query_one("#banner", Static)
         text = model.banner()
         banner.update(text or "")
