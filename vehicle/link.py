@@ -310,10 +310,16 @@ class VehicleLink:
         self._sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:
             await self._sdk.add_any_connection(url)
+            system = await self._sdk.first_autopilot(timeout_s=timeout)
         except MavsdkConnectionError as e:
             await self.close()
             raise ConnectError("connect", f"MAVSDK cannot open {url}: {e}") from None
-        system = await self._sdk.first_autopilot(timeout_s=timeout)
+        except BaseException:
+            # Cancelled (the caller is shutting down): release MAVSDK here and now. Left
+            # to the garbage collector, Mavsdk.__del__ destroys it on whatever thread
+            # collects it, and the C++ side aborts the process.
+            await self.close()
+            raise
         if system is None:
             await self.close()
             raise ConnectError("connect", f"no vehicle answered on {url} within {timeout:g} s")
