@@ -40,6 +40,20 @@ from .base import Planner, Problem
 __all__ = ["Approx", "ApproxPython", "ApproxReference"]
 
 
+def _lower_stage_labels(order, risk, L, all_labels: bool) -> list[int]:
+    """Labels whose paths the lower stage scores, in closing order: every label but the
+    start's, or (default) each vertex's minimum-risk label, the first closed on ties."""
+    if all_labels:
+        return list(order[1:])
+    best_at: dict[int, int] = {}
+    for lid in order[1:]:
+        v = lid // L
+        if v not in best_at or risk[lid] < risk[best_at[v]]:
+            best_at[v] = lid
+    rank = {lid: k for k, lid in enumerate(order)}
+    return sorted(best_at.values(), key=rank.__getitem__)
+
+
 def _select(problem: Problem, candidates, name, stats):
     """Lower stage: the maximum-utility (vertex path, reward, risk) among candidates,
     the unit path first (ties keep the earlier candidate)."""
@@ -113,16 +127,7 @@ class ApproxPython(Planner):
                     heapq.heappush(heap, (nr, seq, tid))
                     seq += 1
         # lower stage
-        rank = {lid: k for k, lid in enumerate(order)}
-        if self.config["all_labels"]:
-            chosen = order[1:]
-        else:
-            best_at: dict[int, int] = {}
-            for lid in order[1:]:
-                v = lid // L
-                if v not in best_at or risk[lid] < risk[best_at[v]]:
-                    best_at[v] = lid
-            chosen = sorted(best_at.values(), key=rank.__getitem__)
+        chosen = _lower_stage_labels(order, risk, L, self.config["all_labels"])
 
         def candidates():
             yield [start], reward_of[s_id], risk[s_id]
@@ -231,16 +236,7 @@ class ApproxReference(Planner):
                     parent[tid] = lid
                     heapq.heappush(heap, (nr, seq, tid))
                     seq += 1
-        rank = {lid: k for k, lid in enumerate(order)}
-        if self.config["all_labels"]:
-            chosen = order[1:]
-        else:
-            best_at: dict[int, int] = {}
-            for lid in order[1:]:
-                v = lid // L
-                if v not in best_at or risk[lid] < risk[best_at[v]]:
-                    best_at[v] = lid
-            chosen = sorted(best_at.values(), key=rank.__getitem__)
+        chosen = _lower_stage_labels(order, risk, L, self.config["all_labels"])
         rewards, gamma = problem.rewards, problem.gamma
         from .reward import discounted_reward
 

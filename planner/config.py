@@ -17,6 +17,15 @@ __all__ = ["RiskConfig", "RewardConfig", "COMBINATIONS", "describe"]
 COMBINATIONS = ("weighted", "probabilistic")
 
 
+def _resolved(config, resolution: float):
+    updates = {}
+    for f in dataclasses.fields(config):
+        scale = f.metadata.get("scale")
+        if scale is not None and getattr(config, f.name) is None:
+            updates[f.name] = scale * resolution
+    return dataclasses.replace(config, **updates)
+
+
 def _f(default, unit, doc, scale=None):
     return field(default=default, metadata={"unit": unit, "doc": doc, "scale": scale})
 
@@ -50,12 +59,7 @@ class RiskConfig:
 
     def resolved(self, resolution: float) -> RiskConfig:
         """A copy with every resolution-scaled default filled in (metres)."""
-        updates = {}
-        for f in dataclasses.fields(self):
-            scale = f.metadata.get("scale")
-            if scale is not None and getattr(self, f.name) is None:
-                updates[f.name] = scale * resolution
-        return dataclasses.replace(self, **updates)
+        return _resolved(self, resolution)
 
     def validate(self) -> list[tuple[str, str]]:
         """Problems as ``(field, message)`` pairs; empty when the config is usable.
@@ -103,12 +107,8 @@ class RewardConfig:
     angle_table: tuple = _f(DEFAULT_ANGLE_TABLE, "deg, -", "view-angle preference against the POI facing")
 
     def resolved(self, resolution: float) -> RewardConfig:
-        updates = {}
-        for f in dataclasses.fields(self):
-            scale = f.metadata.get("scale")
-            if scale is not None and getattr(self, f.name) is None:
-                updates[f.name] = scale * resolution
-        return dataclasses.replace(self, **updates)
+        """A copy with every resolution-scaled default filled in (metres)."""
+        return _resolved(self, resolution)
 
 
 def describe(cls) -> list[tuple[str, object, str, str]]:
