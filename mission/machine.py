@@ -21,7 +21,7 @@ TRANSITIONS: dict[str, frozenset[str]] = {
     "planning": frozenset({"awaiting_approval", "executing", "idle", "holding", "failed", "landing", "returning"}),
     "awaiting_approval": frozenset({"executing", "planning", "idle", "holding", "landing", "returning", "failed"}),
     "executing": frozenset({"holding", "planning", "returning", "landing", "failed"}),
-    "holding": frozenset({"planning", "awaiting_approval", "executing", "returning", "landing", "failed"}),
+    "holding": frozenset({"idle", "planning", "awaiting_approval", "executing", "returning", "landing", "failed"}),
     "returning": frozenset({"landing", "holding", "failed"}),
     "landing": frozenset({"done", "failed", "holding"}),
     "done": frozenset({"planning", "idle"}),

@@ -89,6 +89,8 @@ class MissionService:
         self._flight_task: asyncio.Task | None = None
         self._tasks: list[asyncio.Task] = []
         self._state_seq = 0
+        self._connecting = False
+        self._resuming = False  # restarted, and the vehicle's telemetry not seen yet
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closers: list = []
         self.journal: Journal | None = None
@@ -384,7 +386,7 @@ class MissionService:
             with contextlib.suppress(BaseException):
                 await asyncio.wait_for(asyncio.shield(task), 3.0)
         link = self.link
-        if link is not None and link.link_alive and link.telemetry.in_air and link.telemetry.mode != "hold":
+        if link is not None and link.link_alive and self._may_be_airborne() and link.telemetry.mode != "hold":
             try:
                 await link.hold()
             except VantageError as e:
@@ -449,6 +451,8 @@ class MissionService:
         """Ask for a plan of the scene in force; requests coalesce, the latest wins."""
         self._plan_seq += 1
         self._plan_reason = reason
+        if self._resuming and self.machine.state == "holding":
+            return  # restarted in the air: plan from where the vehicle is, once the link says so
         if self._planning_task is None or self._planning_task.done():
             self._planning_task = asyncio.create_task(self._plan_loop(), name="planning")
 
@@ -488,7 +492,13 @@ class MissionService:
             return
 
     def _airborne(self) -> bool:
+        """The vehicle says it is in the air (the link's telemetry is settled)."""
         return self.link is not None and self.link.telemetry.in_air
+
+    def _may_be_airborne(self) -> bool:
+        """In the air by its own word or by its altitude above home: the safety side, for
+        deciding whether a restarted service must hold and ask."""
+        return self._airborne() or (self.link is not None and _above_home(self.link.telemetry, self.home_enu))
 
     def _on_plan(self, plan, revision: str, elapsed: float) -> None:
         plan_id = uuid.uuid4().hex[:10]
@@ -610,33 +620,82 @@ class MissionService:
         self._flight_task = asyncio.create_task(run(), name="flight")
 
     async def _connect_link(self) -> None:
-        if self.link is not None:
-            return
-        if self._link_factory is not None:
-            link = self._link_factory(self.home_enu)
-        else:
-            from vehicle.link import VehicleLink
+        """Connect to the vehicle (retrying until it answers), wait until its telemetry says
+        what the vehicle is doing, and only then hand the link to the rest of the service.
 
-            link = VehicleLink(home_enu=self.home_enu, on_event=self._on_vehicle_event)
-        try:
-            await link.connect(self.config.vehicle.url, timeout=self.config.vehicle.connect_timeout)
-        except VantageError as e:
-            self._record("vehicle_error", {"step": "connect", "error": str(e)})
-            await link.close()
+        Right after :meth:`VehicleLink.connect` returns, only the position is known: armed
+        and the flight mode come with the next HEARTBEAT (1 Hz), in-air with the next
+        EXTENDED_SYS_STATE, and until then the snapshot shows their defaults (disarmed, on
+        the ground, mode ``unknown``). Acting on those read an airborne vehicle as landed
+        after a restart (no hold commanded) and refused the first flight ("take off
+        first"), so nothing reads ``self.link`` before :meth:`_settle` returns.
+        """
+        if self.link is not None or self._connecting:
             return
-        self.link = link
+        self._connecting = True
+        try:
+            link = await self._open_link()
+            try:
+                await self._settle(link)
+            except BaseException:
+                # Stopping while it settles: close it here, or MAVSDK is destroyed later
+                # by the garbage collector on an arbitrary thread and aborts the process.
+                await link.close()
+                raise
+            self.link = link
+        finally:
+            self._connecting = False
+        t = link.telemetry
         self._record("vehicle_connected", {"url": self.config.vehicle.url, "home_enu": list(self.home_enu),
-                                           "in_air": link.telemetry.in_air})
-        if self._resumed_airborne is not None:
-            if link.telemetry.in_air:
+                                           "in_air": t.in_air, "armed": t.armed, "mode": t.mode,
+                                           "may_be_airborne": self._may_be_airborne()})
+        if self._resuming:
+            self._resuming = False
+            if self._may_be_airborne():
+                if self.machine.state != "holding":
+                    self.machine.move("holding", "resumed after a restart: the vehicle is in the air")
                 self._tasks.append(asyncio.create_task(self._ensure_hold(), name="hold"))
             elif self.machine.state == "holding":
-                self.machine.move("planning", "resumed: the vehicle is on the ground")
-                self.machine.move("idle", "resumed: the vehicle is on the ground")
+                self.machine.move("idle", "resumed after a restart: the vehicle is on the ground")
             if self.map_fields is not None and (self.poi is not None or self.rewards is not None):
                 self.request_plan("resumed after a restart")
 
-    _resumed_airborne = None
+    async def _open_link(self):
+        """A connected link; retries with a growing pause, journaling the first failure
+        and the recovery (an absent vehicle must not flood the journal)."""
+        pause, failed = 1.0, False
+        while True:
+            if self._link_factory is not None:
+                link = self._link_factory(self.home_enu)
+            else:
+                from vehicle.link import VehicleLink
+
+                link = VehicleLink(home_enu=self.home_enu, on_event=self._on_vehicle_event)
+            try:
+                await link.connect(self.config.vehicle.url, timeout=self.config.vehicle.connect_timeout)
+                return link
+            except VantageError as e:
+                await link.close()
+                if not failed:
+                    self._record("vehicle_error", {"step": "connect", "error": str(e),
+                                                   "retry": "every few seconds until the vehicle answers"})
+                failed = True
+            await asyncio.sleep(pause)
+            pause = min(2 * pause, 15.0)
+
+    async def _settle(self, link) -> None:
+        """Wait (a few seconds at most) until the link's snapshot describes the vehicle:
+        a heartbeat arrived (mode known, so armed too) and, if the altitude says it is
+        off the ground, the vehicle confirms being armed and in the air."""
+        deadline = time.monotonic() + min(self.config.vehicle.connect_timeout, _SETTLE_S)
+        while time.monotonic() < deadline:
+            t = link.telemetry
+            if t.mode != "unknown" and (not _above_home(t, self.home_enu) or (t.in_air and t.armed)):
+                return
+            await asyncio.sleep(0.05)
+        t = link.telemetry
+        self._record("vehicle_error", {"step": "telemetry", "error": (
+            f"incomplete after {_SETTLE_S:g} s: mode {t.mode}, armed {t.armed}, in air {t.in_air}")})
 
     def _on_vehicle_event(self, event) -> None:
         from vehicle.link import LinkDown, LinkUp, ModeChange, Progress, StatusMessage
@@ -674,7 +733,7 @@ class MissionService:
                 await asyncio.sleep(0.1)
             link = self.link
             path = scene_path_enu(plan.points, scene)
-            if not link.telemetry.in_air:
+            if not self._airborne():
                 self.flown.clear()
                 await link.wait_ready(self.config.vehicle.connect_timeout)
                 await link.arm()
@@ -748,11 +807,11 @@ class MissionService:
             if e["data"]["id"] in self.plans:
                 self.plans[e["data"]["id"]]["state"] = e["data"]["state"]
         takeoff = j.last("takeoff")
-        last_done = j.last("state")
+        landed = True
         if takeoff is not None:
             for e in j.entries("progress", since=takeoff["seq"]):
                 self.flown.append(tuple(e["data"]["position"]))
-        del last_done
+            landed = any(e["data"].get("to") in ("done", "idle") for e in j.entries("state", since=takeoff["seq"]))
         for plan_id, msg in self.plans.items():
             if msg["state"] == "approved":
                 self.current_plan_id = plan_id
@@ -763,16 +822,32 @@ class MissionService:
 
             base = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), max_cells=10**9)
             self.home_enu = scene_home_enu(base)
-        airborne = previous_state in AIRBORNE_STATES
-        self._resumed_airborne = airborne
+        # planning or awaiting approval mid-flight are airborne too: the journal's
+        # take-off without a landing after it says so
+        airborne = previous_state in AIRBORNE_STATES or not landed
+        self._resuming = True
         self.require_operator = True
         self._record("resume", {"previous_state": previous_state, "entries": len(j.entries()),
-                                "flown_points": len(self.flown), "plan_id": self.current_plan_id})
+                                "flown_points": len(self.flown), "plan_id": self.current_plan_id,
+                                "may_be_airborne": airborne})
         self.machine.state = previous_state
         if airborne:
             self.machine.resume("holding", "resumed after a restart: the vehicle may be airborne; hold and ask")
         else:
             self.machine.resume("idle", "resumed after a restart")
+
+
+#: Seconds to wait after connecting for the vehicle's telemetry to be complete (two
+#: heartbeats at PX4's 1 Hz, with a margin).
+_SETTLE_S = 3.0
+#: Metres above home from which a vehicle counts as possibly in the air, whatever its
+#: in-air flag says.
+_AIRBORNE_HEIGHT = 0.1
+
+
+def _above_home(t, home_enu) -> bool:
+    p = t.position_enu
+    return p is not None and home_enu is not None and p[2] - home_enu[2] > _AIRBORNE_HEIGHT
 
 
 def _map_start(fields: dict) -> list[int]:

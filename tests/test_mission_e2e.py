@@ -125,8 +125,6 @@ def test_bad_messages_on_every_topic_are_counted_and_change_nothing(tmp_path, de
         assert second["scene_revision"] != first["scene_revision"]
 
 
-@pytest.mark.xfail(reason="the restarted service does not reach awaiting_approval yet (being debugged)", strict=False,
-                   run=False)
 def test_kill_9_mid_flight_then_restart_resumes_from_the_journal(tmp_path, demo):
     from vehicle.testing import running_sim
 
@@ -164,10 +162,18 @@ def test_kill_9_mid_flight_then_restart_resumes_from_the_journal(tmp_path, demo)
             from mission.journal import Journal
 
             with Journal(journal) as j:
-                seqs = [e["seq"] for e in j.entries()]
-                kinds = [e["kind"] for e in j.entries()]
+                entries = j.entries()
+            seqs = [e["seq"] for e in entries]
+            kinds = [e["kind"] for e in entries]
             assert seqs == list(range(1, len(seqs) + 1))
             assert "resume" in kinds
+            # resumed in the air: hold, replan, ask; never "on the ground" (the telemetry right
+            # after connecting says disarmed and landed until the first heartbeat)
+            resumed = kinds.index("resume")
+            moves = [e["data"]["to"] for e in entries[resumed:] if e["kind"] == "state"]
+            assert moves[:3] == ["holding", "planning", "awaiting_approval"], moves
+            connected = next(e["data"] for e in entries[resumed:] if e["kind"] == "vehicle_connected")
+            assert connected["in_air"] and connected["armed"] and connected["mode"] != "unknown"
             assert seen <= set(seqs), "an entry published before the kill is missing from the journal"
             assert not sim.state().collisions
         finally:
