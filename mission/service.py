@@ -421,12 +421,13 @@ class MissionService:
     def _planning_scene(self):
         start = _map_start(self.map_fields)
         contacts = None
-        airborne = self.link is not None and self.link.telemetry.in_air
         pos = self._position()
         base = P.scene_from_payload(self.map_fields, start=start, max_cells=10**9)
-        if airborne and pos is not None:
+        # wherever the vehicle is, in the air or landed away from home (a `land` command):
+        # a plan from the map's start would fly it there in a straight line first
+        if pos is not None:
             cell = base.world_to_cell(pos[: base.ndim])
-            if all(0 <= c < n for c, n in zip(cell, base.shape)):
+            if all(0 <= c < n for c, n in zip(cell, base.shape)) and not base.grid.is_blocked(cell):
                 start = list(cell)
             if base.tether is not None:
                 contacts = self._contacts(base, start)
@@ -587,7 +588,9 @@ class MissionService:
             self._safety_hold("hold command")
             return True, ""
         if name in ("land", "return", "abort"):
-            self.pending_plan_id = None
+            if self.pending_plan_id is not None:  # say so on `plan`, or a console shows it proposed forever
+                dropped, self.pending_plan_id = self.pending_plan_id, None
+                self._set_plan_state(dropped, "rejected", f"dropped by the {name} command")
             if not self._airborne():
                 if state in ("awaiting_approval", "planning", "holding", "executing", "failed"):
                     self.machine.move("idle" if state != "executing" else "failed", f"{name} command on the ground")
@@ -734,7 +737,8 @@ class MissionService:
             link = self.link
             path = scene_path_enu(plan.points, scene)
             if not self._airborne():
-                self.flown.clear()
+                # self.flown is kept: empty after a return home, else (landed elsewhere) it
+                # is where the tether lies, for the tether checks and a later `return`
                 await link.wait_ready(self.config.vehicle.connect_timeout)
                 await link.arm()
                 altitude = float(path[0][2] - self.home_enu[2])
@@ -809,9 +813,10 @@ class MissionService:
         takeoff = j.last("takeoff")
         landed = True
         if takeoff is not None:
-            for e in j.entries("progress", since=takeoff["seq"]):
-                self.flown.append(tuple(e["data"]["position"]))
             landed = any(e["data"].get("to") in ("done", "idle") for e in j.entries("state", since=takeoff["seq"]))
+            if not landed:  # after a landing the flown path no longer matters (see docs/mission.md)
+                for e in j.entries("progress", since=takeoff["seq"]):
+                    self.flown.append(tuple(e["data"]["position"]))
         for plan_id, msg in self.plans.items():
             if msg["state"] == "approved":
                 self.current_plan_id = plan_id

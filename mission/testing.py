@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from . import protocol as P
-from .config import ServiceConfig, ZenohConfig, zenoh_config_json
+from .config import ServiceConfig, ZenohConfig, apply_overrides, zenoh_config_json
 
 __all__ = ["free_tcp_port", "zenoh_session", "MissionClient", "ServiceThread", "MissionStack", "service_config"]
 
@@ -252,10 +252,14 @@ class MissionStack:
         The simulator's speed-up.
     journal : str, optional
         Journal file (default: a fresh temporary one).
+    settings : list of str, optional
+        Further config fields as ``SECTION.FIELD=VALUE`` (what ``vantage serve --set``
+        takes), e.g. ``["vehicle.deviation_limit=0.3"]``.
     """
 
     def __init__(self, scene, *, approval: str = "operator", speedup: float = 4.0, journal: str | None = None,
-                 hold_seconds: float = 0.0, speed: float = 1.5, worker: str = "thread", max_bytes=None):
+                 hold_seconds: float = 0.0, speed: float = 1.5, worker: str = "thread", max_bytes=None,
+                 settings=()):
         self.scene = scene
         self.approval = approval
         self.speedup = speedup
@@ -268,6 +272,7 @@ class MissionStack:
         self.speed = speed
         self.worker = worker
         self.max_bytes = dict(max_bytes or {})
+        self.settings = list(settings)
         self._stack = contextlib.ExitStack()
         self.sim = None
         self.service: ServiceThread | None = None
@@ -281,6 +286,7 @@ class MissionStack:
             self.config = service_config(self.journal, ground, approval=self.approval,
                                          hold_seconds=self.hold_seconds, speed=self.speed, worker=self.worker)
             self.config.mission.max_bytes = self.max_bytes
+            apply_overrides(self.config, self.settings)
             self.service = self._stack.enter_context(ServiceThread(self.config))
             self.client = self._stack.enter_context(MissionClient(self.config.prefix, self.config.zenoh.listen))
             self.client.wait_service()

@@ -185,3 +185,173 @@ def test_kill_9_mid_flight_then_restart_resumes_from_the_journal(tmp_path, demo)
                     except subprocess.TimeoutExpired:
                         p.kill()
                         p.wait()
+
+
+def _with(scene, **changes):
+    """``scene`` with some scene-format fields replaced (a new POI, a shorter tether...)."""
+    from planner.scene import scene_from_dict, scene_to_dict
+
+    data = scene_to_dict(scene)
+    data.update(changes)
+    return scene_from_dict(data)
+
+
+def _tether_lengths(scene, cells):
+    """The taut tether's length at each cell of a route, recomputed with the tether model
+    from the anchor (not read from the service)."""
+    from planner.tether import TetherModel
+
+    t = scene.tether
+    tm = TetherModel(np.array(scene.blocked), scene.resolution, tuple(t.anchor), float(t.max_length))
+    cells = [tuple(c) for c in cells]
+    stack = tm.initial(tm.index(tuple(t.anchor)))
+    out, previous = [], tuple(t.anchor)
+    for c in cells:
+        if c != previous:
+            stack = tm.step(stack, tm.index(previous), tm.index(c))
+        out.append(tm.length(stack, tm.index(c)))
+        previous = c
+    return out
+
+
+def _wait_hold(sim, t0, limit, what):
+    while sim.state().mode != "hold":
+        assert time.monotonic() - t0 < limit, f"the vehicle did not hold within {limit} s of {what}"
+        time.sleep(0.01)
+    return time.monotonic() - t0
+
+
+def test_leaving_the_plan_holds_and_replans_from_where_the_vehicle_is_then_land(tmp_path, demo):
+    import threading
+
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speed=0.5,
+                      settings=["vehicle.deviation_limit=0.3"]) as st:
+        c = st.client
+        st.publish_scene()
+        first = c.wait_plan("proposed", timeout=20)
+        assert c.command("approve", first["id"])["ok"]
+        c.wait_event("progress", timeout=30, predicate=lambda e: e["data"]["index"] >= 2)
+        # external localisation puts the vehicle 0.5 m off its plan (which runs along y = 0.5)
+        x = st.sim.state().position_enu[0]
+        off = (x, 0.0, float(demo.altitude))
+        mark_plans, mark_events = len(c.plans), len(c.events)
+        stop = threading.Event()
+
+        def localise():
+            while not stop.is_set():
+                c.publish("pose", P.pose_to_payload(off))
+                stop.wait(0.1)
+
+        t0 = time.monotonic()
+        feeder = threading.Thread(target=localise, daemon=True)
+        feeder.start()
+        try:
+            _wait_hold(st.sim, t0, 1.0, "the pose leaving the plan")
+            hold = c.wait_event("safety_hold", timeout=5, since=mark_events)
+            assert "left its plan" in hold["data"]["reason"]
+            new = c.wait_plan("proposed", timeout=10, since=mark_plans)
+            assert tuple(new["path"][0]) == demo.world_to_cell(off[:2])  # planned from where the vehicle is
+            c.wait_state("awaiting_approval", timeout=5)
+        finally:
+            stop.set()
+            feeder.join()
+        # land where it is: landing, done, on the ground away from home
+        mark = len(c.states)
+        assert c.command("land")["ok"]
+        c.wait_state("landing", timeout=5, since=mark)
+        c.wait_state("done", timeout=20, since=mark)
+        s = st.sim.state()
+        assert not s.in_air and not s.collisions
+        assert np.hypot(s.position_enu[0] - st.sim.home_enu[0], s.position_enu[1] - st.sim.home_enu[1]) > 0.2
+        rejected = [p for p in c.plans if p["id"] == new["id"] and p["state"] == "rejected"]
+        assert rejected, "the plan awaiting approval is dropped by land"
+        assert not c.command("return")["ok"]  # on the ground
+        # a plan made on the ground starts where the vehicle landed (localisation agrees
+        # again), not at the map's start
+        c.publish("pose", P.pose_to_payload(s.position_enu))
+        time.sleep(0.2)
+        assert c.command("replan")["ok"]
+        again = c.wait_plan("proposed", timeout=10, since=len(c.plans))
+        assert tuple(again["path"][0]) == demo.world_to_cell(s.position_enu[:2]) != tuple(demo.start)
+
+
+def test_tether_over_its_limit_after_a_scene_change_holds_at_once(tmp_path, demo):
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speed=0.5) as st:
+        c = st.client
+        st.publish_scene()
+        first = c.wait_plan("proposed", timeout=20)
+        lengths = _tether_lengths(demo, first["path"])
+        assert lengths[-1] > 1.9, lengths  # the demo's path needs some tether
+        assert c.command("approve", first["id"])["ok"]
+        c.wait_event("progress", timeout=30, predicate=lambda e: e["data"]["index"] >= 3)
+        # the tether is now 0.5-1 m out; 1.6 m is still enough here but not for the rest of the path
+        limit = 1.6
+        shorter = _with(demo, tether={"anchor": list(demo.tether.anchor), "max_length": limit})
+        fields, _, _ = P.scene_to_payload(shorter)
+        mark_plans, mark_events = len(c.plans), len(c.events)
+        t0 = time.monotonic()
+        c.publish("map", P.map_to_payload(fields))
+        held = _wait_hold(st.sim, t0, 0.5, "the shorter tether")
+        hold = c.wait_event("safety_hold", timeout=5, since=mark_events)
+        assert "tether" in hold["data"]["reason"] and f"{limit:g} m" in hold["data"]["reason"]
+        new = c.wait_plan("proposed", timeout=10, since=mark_plans)
+        # the new plan fits the new tether (recomputed here, from the anchor)
+        assert max(_tether_lengths(shorter, new["path"])) <= limit + 1e-9
+        c.wait_state("awaiting_approval", timeout=5)
+        assert held < 0.5
+        assert st.sim.state().tether_length <= limit + 0.05
+        assert not st.sim.state().collisions
+
+
+def test_auto_below_risk_asks_above_approves_below_and_return_abort(tmp_path, demo):
+    from planner import plan_scene
+
+    far = _with(demo, poi={"position": [1.0, 3.5]})
+    risky, safe = plan_scene(far, "approx").risk, plan_scene(demo, "approx").risk
+    assert risky > safe + 1.0, (risky, safe)
+    threshold = (risky + safe) / 2
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), approval=f"auto-below-risk={threshold:g}",
+                      speed=1.0) as st:
+        c = st.client
+        # above the threshold: it asks
+        st.publish_scene(far)
+        high = c.wait_plan("proposed", timeout=20)
+        assert high["risk"] > threshold
+        c.wait_state("awaiting_approval", timeout=5)
+        time.sleep(0.3)
+        assert not [p for p in c.plans if p["id"] == high["id"] and p["state"] == "approved"]
+        # below: approved by the policy and flown
+        c.publish("poi", P.poi_to_payload(demo.poi))
+        low = c.wait("plan", lambda p: p["state"] == "approved" and p["id"] != high["id"], 10)
+        assert low["risk"] <= threshold and "policy" in low["reason"]
+        c.wait("plan", lambda p: p["id"] == high["id"] and p["state"] == "superseded", 5)
+        # return mid-flight: back along the flown path, land at home
+        c.wait_event("progress", timeout=30, predicate=lambda e: e["data"]["index"] >= 3)
+        mark = len(c.states)
+        assert c.command("return")["ok"]
+        c.wait_state("returning", timeout=5, since=mark)
+        c.wait_state("done", timeout=30, since=mark)
+        s = st.sim.state()
+        assert not s.in_air and not s.collisions
+        assert np.hypot(s.position_enu[0] - st.sim.home_enu[0], s.position_enu[1] - st.sim.home_enu[1]) < 0.2
+        # again (replan on the ground, auto-approved): abort mid-flight is a return too
+        mark_plans = len(c.plans)
+        assert c.command("replan")["ok"]
+        c.wait("plan", lambda p: p["state"] == "approved", 10, since=mark_plans)
+        c.wait_event("progress", timeout=30, predicate=lambda e: e["data"]["index"] >= 3, since=len(c.events))
+        mark = len(c.states)
+        assert c.command("abort")["ok"]
+        c.wait_state("returning", timeout=5, since=mark)
+        c.wait_state("done", timeout=30, since=mark)
+        s = st.sim.state()
+        assert not s.in_air and not s.collisions
+        assert np.hypot(s.position_enu[0] - st.sim.home_enu[0], s.position_enu[1] - st.sim.home_enu[1]) < 0.2
+        # on the ground, a plan awaiting approval: abort drops it (rejected) and goes idle
+        c.publish("poi", P.poi_to_payload(far.poi))
+        assert c.command("replan")["ok"]
+        waiting = c.wait_plan("proposed", timeout=10, since=len(c.plans))
+        c.wait_state("awaiting_approval", timeout=5)
+        assert c.command("abort")["ok"]
+        c.wait_state("idle", timeout=5, since=len(c.states))
+        c.wait("plan", lambda p: p["id"] == waiting["id"] and p["state"] == "rejected", 5)
+        assert not c.command("approve", waiting["id"])["ok"]
