@@ -1,11 +1,26 @@
 """Mission service latency: map published -> plan published, and the state rate while planning.
 
     python -m bench.service_latency [--updates 50] [--worker process|thread] [--algorithm approx]
+                                    [--idle 3] [--stages]
 
 For the bundled demo-2d scene and a 100x100 2-D scene: the service runs in this process
-(its own thread and loop) behind real Zenoh sessions on 127.0.0.1; each update toggles one
-obstacle cell away from the start, so every map is new and replans. Prints median and p99
-latency (ms) over the updates and the state topic's measured rate against its setting.
+(its own thread and loop) behind real Zenoh sessions on 127.0.0.1. Each update blocks a
+different free cell away from the start (the previous one is freed again), so every map
+is new: nothing cached from an earlier update can answer it. Prints median and p99
+latency (ms) over the updates.
+
+State rate: only the steady-rate messages count (``periodic`` true; a transition sends an
+extra one, which is not the rate). It is measured twice, from the receive times: idle
+(``--idle`` seconds with nothing to plan) and during the updates (published back to back,
+so the service is planning most of the time; the share of periodic messages that say
+``planning`` is printed). For each: messages per second over the window, and the gaps
+between consecutive periodic messages (median, p99, max, ms). The rate holds when it is
+within 10% of ``mission.state_rate`` while planning (issue 5's target).
+
+``--stages`` also splits the latency by the journal's timestamps: publish -> scene entry
+(decode, validation, map blob), scene -> planning entry (the planning scene, its revision),
+planning -> plan entry (hand-off to the worker and back; the worker's own time apart),
+plan entry -> received.
 """
 
 from __future__ import annotations
@@ -33,7 +48,24 @@ def big_scene(n: int = 100):
                             "start": [1, 1], "connectivity": 8, "poi": {"position": [12.0, 12.0]}})
 
 
-def measure(scene, updates: int, worker: str, algorithm: str) -> dict:
+def _pct(values, q: float) -> float:
+    v = sorted(values)
+    return v[min(len(v) - 1, int(q * len(v)))]
+
+
+def state_rate(states: list[dict]) -> dict:
+    """Rate and inter-arrival gaps of the periodic ``state`` messages in ``states``."""
+    periodic = [s for s in states if s.get("periodic")]
+    t = [s["_received"] for s in periodic]
+    gaps = np.diff(t) * 1000 if len(t) > 1 else np.array([0.0])
+    span = t[-1] - t[0] if len(t) > 1 else float("nan")
+    return {"rate": (len(t) - 1) / span if len(t) > 1 else float("nan"), "messages": len(t),
+            "extra": len(states) - len(periodic), "gap_median_ms": float(np.median(gaps)),
+            "gap_p99_ms": float(_pct(gaps, 0.99)), "gap_max_ms": float(gaps.max()),
+            "planning_share": sum(bool(s.get("planning")) for s in periodic) / max(1, len(periodic))}
+
+
+def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = service_config(str(Path(tmp) / "j.sqlite"), f"udpin://127.0.0.1:{free_tcp_port()}", worker=worker)
         cfg.planner.algorithm = algorithm
@@ -42,26 +74,48 @@ def measure(scene, updates: int, worker: str, algorithm: str) -> dict:
             c.wait_service()
             fields, poi, _ = P.scene_to_payload(scene)
             c.publish("poi", P.poi_to_payload(poi))
-            time.sleep(0.3)
+            time.sleep(1.5)  # past the first (failing) connect attempt to the absent vehicle
+            s0 = len(c.states)
+            time.sleep(idle)
+            idle_rate = state_rate(c.states[s0:])
             blocked = np.array(scene.blocked)
             free = [tuple(x) for x in np.argwhere(~blocked) if sum(x) > 8]
-            toggle = free[len(free) // 2]
-            latencies = []
-            t_start, s_start = time.monotonic(), len(c.states)
+            step = max(1, len(free) // (updates + 1))
+            latencies, stages = [], []
+            s_start = len(c.states)
             for k in range(updates + 1):
-                blocked[toggle] = not blocked[toggle]
+                cell = free[(k * step) % len(free)]
+                blocked[cell] = True
                 fields["occupancy"] = ["".join("#" if b else "." for b in row) for row in blocked]
-                mark = len(c.plans)
-                t0 = time.monotonic()
-                c.publish("map", P.map_to_payload(fields, binary=blocked.size > 2000))
+                blocked[cell] = False
+                payload = P.map_to_payload(fields, binary=blocked.size > 2000)
+                mark, mark_events = len(c.plans), len(c.events)
+                t0, wall0 = time.monotonic(), time.time()
+                c.publish("map", payload)
                 plan = c.wait("plan", lambda p: p["state"] == "proposed", 60, since=mark)
-                if k > 0:  # the first includes a connect attempt to the (absent) vehicle
-                    latencies.append((plan["_received"] - t0) * 1000)
-            elapsed = time.monotonic() - t_start
-            rate = (len(c.states) - s_start) / elapsed
-    lat = sorted(latencies)
-    return {"median_ms": statistics.median(lat), "p99_ms": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
-            "state_rate": rate, "state_rate_set": cfg.mission.state_rate, "updates": len(lat)}
+                if k == 0:  # the first map also builds the start-up caches
+                    continue
+                latencies.append((plan["_received"] - t0) * 1000)
+                c.wait_event("plan", timeout=5, since=mark_events)
+                first = {}
+                for e in c.events[mark_events:]:
+                    first.setdefault(e["kind"], e)
+                received = wall0 + (plan["_received"] - t0)
+                worker_s = first["plan"]["data"]["stats"].get("service_planning_s", 0.0)
+                stages.append((first["scene"]["time"] - wall0, first["planning"]["time"] - first["scene"]["time"],
+                               first["plan"]["time"] - first["planning"]["time"] - worker_s, worker_s,
+                               received - first["plan"]["time"]))
+            planning_rate = state_rate(c.states[s_start:])
+    return {"median_ms": statistics.median(latencies), "p99_ms": _pct(latencies, 0.99), "updates": len(latencies),
+            "idle": idle_rate, "planning": planning_rate, "state_rate_set": cfg.mission.state_rate,
+            "stages_ms": {name: float(np.median(col) * 1000) for name, col in zip(
+                ("publish->scene", "scene->planning", "hand-off", "worker", "plan->received"), np.array(stages).T)}}
+
+
+def _rate_line(label: str, r: dict, target: float) -> str:
+    return (f"  state {label:8s} {r['rate']:5.2f}/s ({(r['rate'] / target - 1) * 100:+5.1f}%), gaps median "
+            f"{r['gap_median_ms']:6.1f} p99 {r['gap_p99_ms']:6.1f} max {r['gap_max_ms']:6.1f} ms, "
+            f"{r['messages']} periodic + {r['extra']} at transitions, {r['planning_share'] * 100:3.0f}% planning")
 
 
 def main(argv=None) -> int:
@@ -69,12 +123,20 @@ def main(argv=None) -> int:
     ap.add_argument("--updates", type=int, default=50)
     ap.add_argument("--worker", default="process", choices=("process", "thread"))
     ap.add_argument("--algorithm", default="approx")
+    ap.add_argument("--idle", type=float, default=3.0, help="seconds of idle state messages to compare with")
+    ap.add_argument("--stages", action="store_true", help="also print where the latency goes")
     args = ap.parse_args(argv)
     for name, scene in (("demo-2d", load_scene("demo-2d")), ("100x100", big_scene())):
-        r = measure(scene, args.updates, args.worker, args.algorithm)
+        r = measure(scene, args.updates, args.worker, args.algorithm, args.idle)
+        target = r["state_rate_set"]
+        holds = abs(r["planning"]["rate"] / target - 1) <= 0.10
         print(f"{name:8s} map->plan median {r['median_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  "
-              f"state rate {r['state_rate']:.2f}/s (set {r['state_rate_set']:g}/s)  "
               f"[{r['updates']} updates, {args.worker} worker, {args.algorithm}]", flush=True)
+        print(_rate_line("idle", r["idle"], target))
+        print(_rate_line("planning", r["planning"], target)
+              + f"  -> {'holds' if holds else 'DOES NOT hold'} within 10% of {target:g}/s", flush=True)
+        if args.stages:
+            print("  stages (median ms): " + ", ".join(f"{k} {v:.1f}" for k, v in r["stages_ms"].items()))
     return 0
 
 

@@ -219,6 +219,7 @@ SCHEMAS: dict[str, dict] = {
             "pending_plan_id": {"type": ["string", "null"]},
             "scene_revision": {"type": ["string", "null"]},
             "planning": {"type": "boolean"},
+            "periodic": {"type": "boolean"},
             "progress": {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2},
             "vehicle": {"type": ["object", "null"]},
             "rejected": {"type": "object"},

@@ -190,7 +190,8 @@ class MissionService:
         self._record("plan_state", {"id": plan_id, "state": state, "reason": reason})
         self._publish_plan(plan_id)
 
-    def state_payload(self) -> dict:
+    def state_payload(self, periodic: bool = False) -> dict:
+        """The ``state`` message; ``periodic`` for the steady-rate ones (not a transition's)."""
         self._state_seq += 1
         vehicle = None
         if self.link is not None:
@@ -206,20 +207,20 @@ class MissionService:
             "format": "vantage.state/1", "seq": self._state_seq, "time": time.time(),
             "state": self.machine.state, "reason": self.machine.reason, "plan_id": self.current_plan_id,
             "pending_plan_id": self.pending_plan_id, "scene_revision": self.revision,
-            "planning": self._planning_task is not None and not self._planning_task.done(),
+            "planning": self._planning_task is not None and not self._planning_task.done(), "periodic": periodic,
             "progress": list(self.progress), "vehicle": vehicle, "rejected": self.rejected,
         }
 
-    def _publish_state(self) -> None:
+    def _publish_state(self, periodic: bool = False) -> None:
         pub = getattr(self, "_pub", {}).get("state")
         if pub is not None:
-            pub.put(P.encode(self.state_payload()))
+            pub.put(P.encode(self.state_payload(periodic)))
 
     async def _state_loop(self) -> None:
         period = 1.0 / self.config.mission.state_rate
         next_at = time.monotonic()
         while True:
-            self._publish_state()
+            self._publish_state(periodic=True)
             next_at += period
             delay = next_at - time.monotonic()
             if delay < -period:  # fell behind (suspended): restart the grid, don't burst
