@@ -7,7 +7,8 @@ For the bundled demo-2d scene and a 100x100 2-D scene: the service runs in this 
 (its own thread and loop) behind real Zenoh sessions on 127.0.0.1. Each update blocks a
 different free cell away from the start (the previous one is freed again), so every map
 is new: nothing cached from an earlier update can answer it. Prints median and p99
-latency (ms) over the updates.
+latency (ms) over the updates; then the same for ``replan`` commands on an unchanged map
+(query sent -> plan received), where the worker's cached viewpoint quality is reused.
 
 State rate: only the steady-rate messages count (``periodic`` true; a transition sends an
 extra one, which is not the rate). It is measured twice, from the receive times: idle
@@ -106,7 +107,18 @@ def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0)
                                first["plan"]["time"] - first["planning"]["time"] - worker_s, worker_s,
                                received - first["plan"]["time"]))
             planning_rate = state_rate(c.states[s_start:])
+            # the same map again (a `replan` command; likewise a vehicle that left its plan):
+            # the worker's cached viewpoint quality answers the line-of-sight part
+            replans = []
+            for _ in range(max(5, updates // 2)):
+                mark = len(c.plans)
+                t0 = time.monotonic()
+                assert c.command("replan")["ok"]
+                plan = c.wait("plan", lambda p: p["state"] == "proposed", 60, since=mark)
+                replans.append((plan["_received"] - t0) * 1000)
     return {"median_ms": statistics.median(latencies), "p99_ms": _pct(latencies, 0.99), "updates": len(latencies),
+            "replan_median_ms": statistics.median(replans), "replan_p99_ms": _pct(replans, 0.99),
+            "replans": len(replans),
             "idle": idle_rate, "planning": planning_rate, "state_rate_set": cfg.mission.state_rate,
             "stages_ms": {name: float(np.median(col) * 1000) for name, col in zip(
                 ("publish->scene", "scene->planning", "hand-off", "worker", "plan->received"), np.array(stages).T)}}
@@ -132,6 +144,8 @@ def main(argv=None) -> int:
         holds = abs(r["planning"]["rate"] / target - 1) <= 0.10
         print(f"{name:8s} map->plan median {r['median_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  "
               f"[{r['updates']} updates, {args.worker} worker, {args.algorithm}]", flush=True)
+        print(f"  replan (same map) median {r['replan_median_ms']:7.1f} ms  p99 {r['replan_p99_ms']:7.1f} ms  "
+              f"[{r['replans']} replan commands]")
         print(_rate_line("idle", r["idle"], target))
         print(_rate_line("planning", r["planning"], target)
               + f"  -> {'holds' if holds else 'DOES NOT hold'} within 10% of {target:g}/s", flush=True)

@@ -10,8 +10,11 @@ used. Every decision is journaled (:mod:`mission.journal`) before it is publishe
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import contextlib
+import dataclasses
+import hashlib
 import logging
 import math
 import multiprocessing
@@ -32,14 +35,45 @@ __all__ = ["MissionService", "plan_job"]
 log = logging.getLogger(__name__)
 
 
+#: The POI's viewpoint quality per cell for the last few (map, POI, reward tunables),
+#: kept in the worker between jobs. Its line-of-sight test is about 2/3 of planning a
+#: 100x100 map, and a replan on the same map and POI (the vehicle left its plan, a
+#: ``replan`` command, a restart, a tether change) needs the same values again. A new map
+#: or POI misses: nothing about the previous map is reused for it.
+_QUALITY_CACHE: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
+_QUALITY_CACHE_SIZE = 4
+
+
+def _quality_key(scene) -> str | None:
+    """What the POI-derived viewpoint quality depends on, hashed; None when the scene
+    gives its rewards (or has no POI)."""
+    if scene.rewards is not None or scene.poi is None:
+        return None
+    h = hashlib.sha256(np.ascontiguousarray(scene.blocked, dtype=bool).tobytes())
+    h.update(repr((scene.blocked.shape, float(scene.resolution), tuple(scene.origin_array.tolist()),
+                   float(scene.altitude), scene.poi, scene.reward_config)).encode())
+    return h.hexdigest()
+
+
 def plan_job(scene_data: dict, algorithm: str, max_cells: int):
     """Plan a scene given as ``vantage.scene/1`` data (runs in the worker)."""
     from planner import plan_scene, scene_from_dict
 
     t0 = time.perf_counter()
-    plan = plan_scene(scene_from_dict(scene_data, max_cells=max_cells), algorithm)
+    scene = scene_from_dict(scene_data, max_cells=max_cells)
+    key = _quality_key(scene)
+    quality = _QUALITY_CACHE.get(key) if key is not None else None
+    if quality is not None:
+        _QUALITY_CACHE.move_to_end(key)
+        scene = dataclasses.replace(scene, rewards=quality)  # the same values, without the line of sight
+    elif key is not None:
+        _QUALITY_CACHE[key] = scene.viewpoint_quality
+        while len(_QUALITY_CACHE) > _QUALITY_CACHE_SIZE:
+            _QUALITY_CACHE.popitem(last=False)
+    plan = plan_scene(scene, algorithm)
     plan.evaluation = None  # not needed across the border, and heavy to pickle
     plan.stats["service_planning_s"] = time.perf_counter() - t0
+    plan.stats["viewpoint_quality"] = "cached" if quality is not None else "computed"
     return plan
 
 

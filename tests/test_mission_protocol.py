@@ -135,3 +135,23 @@ def test_config_fields_documented_and_overrides(tmp_path):
         config_from_dict({"mission": {"approval": "sometimes"}})
     with pytest.raises(ConfigError, match="vehicle.bogus"):
         config_from_dict({"vehicle": {"bogus": 1}})
+
+
+def test_worker_reuses_viewpoint_quality_only_for_the_same_map_and_poi():
+    from mission import service as S
+    from planner.scene import scene_to_dict
+
+    data = scene_to_dict(load_scene("demo-2d"))
+    S._QUALITY_CACHE.clear()
+    first = S.plan_job(data, "approx", 10**6)
+    again = S.plan_job(dict(data, start=list(first.cells[2])), "approx", 10**6)  # a replan from further on
+    assert (first.stats["viewpoint_quality"], again.stats["viewpoint_quality"]) == ("computed", "cached")
+    S._QUALITY_CACHE.clear()
+    fresh = S.plan_job(dict(data, start=list(first.cells[2])), "approx", 10**6)
+    assert (again.cells, again.reward, again.risk) == (fresh.cells, fresh.reward, fresh.risk)
+    # a new map or a moved POI is computed afresh
+    occupancy = list(data["occupancy"])
+    occupancy[0] = "#" + occupancy[0][1:]
+    assert S.plan_job(dict(data, occupancy=occupancy), "approx", 10**6).stats["viewpoint_quality"] == "computed"
+    moved = dict(data, poi=dict(data["poi"], position=[1.0, 3.5]))
+    assert S.plan_job(moved, "approx", 10**6).stats["viewpoint_quality"] == "computed"
