@@ -14,6 +14,7 @@ Quality of a free cell as a viewpoint on the POI (all lengths in metres):
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 __all__ = ["poi_rewards", "line_of_sight", "discounted_reward"]
@@ -23,11 +24,13 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
     """For every cell, whether the segment from its centre to ``target`` (continuous
     cell coordinates) crosses no blocked cell other than the target's own.
 
-    The segment is sampled ``samples_per_cell`` times per cell of length (a soft test:
-    reward is a preference, not a safety check; the tether uses the exact test in
-    :mod:`planner.geometry`). Cells outside the grid count as blocked.
+    The segment is sampled at ``n`` evenly spaced points, ``n`` being
+    ``samples_per_cell`` per cell of the longest such segment (a soft test: reward is a
+    preference, not a safety check; the tether uses the exact test in
+    :mod:`planner.geometry`). Cells outside the grid count as blocked. Compiled; each
+    ray stops at its first blocked sample.
     """
-    shape = np.array(blocked.shape)
+    shape = np.array(blocked.shape, dtype=np.int64)
     ndim = blocked.ndim
     target = np.asarray(target, dtype=np.float64)[:ndim]
     target_cell = np.floor(target + 0.5).astype(np.int64)
@@ -38,18 +41,37 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
     span = float(np.abs(cells - target).max(initial=0.0))
     n = max(2, int(np.ceil(span * samples_per_cell)) + 1)
     t = np.linspace(0.0, 1.0, n)
-    chunk = max(1, 2_000_000 // (n * ndim))
-    for lo in range(0, len(cells), chunk):
-        c = cells[lo : lo + chunk].astype(np.float64)
-        pts = c[:, None, :] + (target - c)[:, None, :] * t[None, :, None]
-        idx = np.floor(pts + 0.5).astype(np.int64)
-        own = (idx == target_cell).all(axis=2)
-        outside = ((idx < 0) | (idx >= shape)).any(axis=2)
-        clipped = np.clip(idx, 0, shape - 1)
-        hit = blocked[tuple(clipped[..., k] for k in range(ndim))]
-        bad = ((hit | outside) & ~own).any(axis=1)
-        visible[tuple(cells[lo : lo + chunk].T)] = ~bad
+    strides = np.array([int(np.prod(blocked.shape[k + 1 :])) for k in range(ndim)], dtype=np.int64)
+    out = np.zeros(len(cells), dtype=np.bool_)
+    _los_kernel(np.ascontiguousarray(blocked).ravel(), shape, strides, cells.astype(np.float64), target,
+                target_cell, t, out)
+    visible[tuple(cells.T)] = out
     return visible
+
+
+@numba.njit(cache=True)
+def _los_kernel(blocked_flat, shape, strides, cells, target, target_cell, t, out):  # pragma: no cover (compiled)
+    ndim = len(shape)
+    for i in range(cells.shape[0]):
+        ok = True
+        for k in range(len(t)):
+            own = True
+            outside = False
+            flat = 0
+            for a in range(ndim):
+                c = cells[i, a]
+                ix = np.int64(np.floor(c + (target[a] - c) * t[k] + 0.5))
+                if ix != target_cell[a]:
+                    own = False
+                if ix < 0 or ix >= shape[a]:
+                    outside = True
+                flat += ix * strides[a]
+            if own:
+                continue
+            if outside or blocked_flat[flat]:
+                ok = False
+                break
+        out[i] = ok
 
 
 def poi_rewards(scene) -> np.ndarray:

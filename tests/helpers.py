@@ -139,3 +139,27 @@ def random_walk(scene, rng, max_len=12):
         path.append(w)
         seen.add(w)
     return [grid.cell(v) for v in path]
+
+
+def oracle_line_of_sight(blocked, target, samples_per_cell=4):
+    """The sampled line-of-sight test, vectorised over every cell with numpy: no early
+    exit, so it is an independent check of the compiled kernel in planner.reward."""
+    shape = np.array(blocked.shape)
+    ndim = blocked.ndim
+    target = np.asarray(target, dtype=np.float64)[:ndim]
+    target_cell = np.floor(target + 0.5).astype(np.int64)
+    cells = np.argwhere(~blocked)
+    visible = np.zeros(blocked.shape, dtype=bool)
+    if len(cells) == 0:
+        return visible
+    span = float(np.abs(cells - target).max(initial=0.0))
+    n = max(2, int(np.ceil(span * samples_per_cell)) + 1)
+    t = np.linspace(0.0, 1.0, n)
+    c = cells.astype(np.float64)
+    pts = c[:, None, :] + (target - c)[:, None, :] * t[None, :, None]
+    idx = np.floor(pts + 0.5).astype(np.int64)
+    own = (idx == target_cell).all(axis=2)
+    outside = ((idx < 0) | (idx >= shape)).any(axis=2)
+    hit = blocked[tuple(np.clip(idx, 0, shape - 1)[..., k] for k in range(ndim))]
+    visible[tuple(cells.T)] = ~((hit | outside) & ~own).any(axis=1)
+    return visible

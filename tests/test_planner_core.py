@@ -267,3 +267,18 @@ def test_greedy_is_the_minimum_risk_path_to_the_best_cell():
         one_hot[best] = 1.0
         ref = plan_scene(dataclasses.replace(scene, rewards=one_hot, poi=None), "approx-reference")
         assert ref.cells == greedy.cells
+
+
+@pytest.mark.parametrize("shape", [(30, 40), (12, 10, 6)])
+def test_compiled_line_of_sight_equals_the_vectorised_oracle(shape):
+    from planner.reward import line_of_sight
+    from tests.helpers import oracle_line_of_sight
+
+    rng = np.random.default_rng(len(shape))
+    for density in (0.05, 0.2):
+        blocked = rng.random(shape) < density
+        for _ in range(3):
+            target = rng.random(len(shape)) * (np.array(shape) - 1)
+            expected = oracle_line_of_sight(blocked, target)
+            assert (line_of_sight(blocked, target) == expected).all()
+            assert expected.any()
