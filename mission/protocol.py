@@ -52,15 +52,21 @@ __all__ = [
     "scene_from_payload",
     "scene_to_payload",
     "scene_revision",
+    "current_scene_to_payload",
+    "current_scene_from_payload",
+    "plans_to_payload",
+    "plans_from_payload",
 ]
 
 VERSION = 1
 INPUT_TOPICS = ("map", "poi", "pose", "rewards")
 COMMANDS = ("approve", "reject", "abort", "hold", "land", "return", "replan")
-PLAN_STATES = ("proposed", "approved", "rejected", "superseded", "flown")
+PLAN_STATES = ("proposed", "approved", "rejected", "superseded", "flown", "aborted")
 MISSION_STATES = (
     "idle", "planning", "awaiting_approval", "executing", "holding", "returning", "landing", "done", "failed",
 )
+#: Grids larger than this (cells) go as base64 in the service's own ``scene`` messages.
+BINARY_CELLS = 10_000
 #: Largest accepted payload per input topic, bytes (a 1000 x 1000 grid as base64 fits).
 DEFAULT_MAX_BYTES = {"map": 4_000_000, "poi": 16_384, "pose": 16_384, "rewards": 16_000_000, "command": 16_384}
 
@@ -201,6 +207,18 @@ SCHEMAS: dict[str, dict] = {
             "stats": {"type": "object"},
             "reason": {"type": "string"},
             "time": _NUM,
+            "greedy": {
+                "type": "object",
+                "required": ["path", "reward", "risk", "utility", "risk_breakdown"],
+                "additionalProperties": False,
+                "properties": {
+                    "path": {"type": "array", "items": _CELL, "minItems": 1},
+                    "reward": _NUM,
+                    "risk": _NUM,
+                    "utility": _NUM,
+                    "risk_breakdown": {"type": "array", "items": {"type": "object"}},
+                },
+            },
         },
     },
     "state": {
@@ -223,6 +241,31 @@ SCHEMAS: dict[str, dict] = {
             "progress": {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2},
             "vehicle": {"type": ["object", "null"]},
             "rejected": {"type": "object"},
+        },
+    },
+    "current_scene": {
+        "title": "vantage.current_scene/1: the scene in force (the last accepted map, poi and rewards)",
+        "type": "object",
+        "required": ["format", "seq", "revision", "map", "poi", "rewards"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("current_scene"),
+            "seq": {"type": "integer", "minimum": 0},
+            "time": _NUM,
+            "revision": {"type": ["string", "null"]},
+            "map": {"type": ["object", "null"]},
+            "poi": {"type": ["object", "null"]},
+            "rewards": {"type": ["object", "null"]},
+        },
+    },
+    "plans": {
+        "title": "vantage.plans/1: every plan still proposed or approved, for a console that attaches late",
+        "type": "object",
+        "required": ["format", "plans"],
+        "additionalProperties": False,
+        "properties": {
+            "format": _fmt("plans"),
+            "plans": {"type": "array", "items": {"type": "object"}},
         },
     },
     "event": {
@@ -554,12 +597,83 @@ def scene_revision(scene: Scene) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def current_scene_to_payload(map_fields: dict | None, poi: Poi | None, rewards, *, seq: int,
+                             time: float | None = None) -> dict:
+    """The scene in force as a ``vantage.current_scene/1`` message: the ``map``, ``poi``
+    and ``rewards`` messages the service accepted (each null when it has none; large grids
+    as base64) and ``revision``, a content hash of the three.
+
+    ``seq`` rises with every accepted change, so a consumer can drop an older answer
+    that arrives after a newer publication.
+    """
+    m = None
+    if map_fields is not None:
+        occ = np.asarray(_blocked_of(map_fields["occupancy"]))
+        m = map_to_payload(map_fields, binary=occ.size > BINARY_CELLS)
+    r = None
+    if rewards is not None:
+        r = rewards_to_payload(rewards, binary=np.size(rewards) > BINARY_CELLS)
+    p = poi_to_payload(poi) if poi is not None else None
+    revision = None
+    if m is not None:
+        h = hashlib.sha256(encode({"map": m, "poi": p, "rewards": r}))
+        revision = h.hexdigest()[:16]
+    msg = {"format": f"vantage.current_scene/{VERSION}", "seq": int(seq), "revision": revision, "map": m,
+           "poi": p, "rewards": r}
+    if time is not None:
+        msg["time"] = float(time)
+    return msg
+
+
+def current_scene_from_payload(msg: dict) -> tuple[dict | None, Poi | None, np.ndarray | None]:
+    """A checked ``vantage.current_scene/1`` message as ``(map_fields, poi, rewards)``;
+    each inner message is checked against its own schema.
+
+    Raises
+    ------
+    ProtocolError
+        ``invalid``, naming the field (``$.map.resolution``).
+    """
+    out = []
+    for key, kind, convert in (("map", "map", map_from_payload), ("poi", "poi", poi_from_payload),
+                               ("rewards", "rewards", rewards_from_payload)):
+        inner = msg[key]
+        if inner is None:
+            out.append(None)
+            continue
+        validate(inner, SCHEMAS[kind], f"$.{key}")
+        try:
+            out.append(convert(inner))
+        except ProtocolError as e:
+            raise ProtocolError(e.reason, "$." + key + e.field[1:], e.message) from None
+    return tuple(out)
+
+
+def plans_to_payload(plans) -> dict:
+    """Plan messages (``vantage.plan/1``) as one ``vantage.plans/1`` answer."""
+    return {"format": f"vantage.plans/{VERSION}", "plans": list(plans)}
+
+
+def plans_from_payload(msg: dict) -> list[dict]:
+    """The plan messages of a checked ``vantage.plans/1`` answer, each checked."""
+    for k, plan in enumerate(msg["plans"]):
+        validate(plan, SCHEMAS["plan"], f"$.plans[{k}]")
+    return list(msg["plans"])
+
+
+def _blocked_of(occ):
+    if occ and isinstance(occ[0], str):
+        return [[ch == "#" for ch in row] for row in occ]
+    return occ
+
+
 # -- plans, commands, replies -------------------------------------------------------------------
 
 
 def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "proposed", time: float | None = None,
-                    reason: str | None = None) -> dict:
-    """A :class:`planner.Plan` as a ``vantage.plan/1`` message."""
+                    reason: str | None = None, greedy=None) -> dict:
+    """A :class:`planner.Plan` as a ``vantage.plan/1`` message; ``greedy`` (a Plan, from
+    :func:`planner.greedy_plan` on the same problem) goes in as the comparison."""
     d = plan.to_dict()
     msg = {
         "format": f"vantage.plan/{VERSION}",
@@ -580,6 +694,9 @@ def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "pr
         msg["time"] = float(time)
     if reason:
         msg["reason"] = reason
+    if greedy is not None and all(math.isfinite(v) for v in (greedy.reward, greedy.risk, greedy.utility)):
+        g = greedy.to_dict()
+        msg["greedy"] = {k: g[k] for k in ("path", "reward", "risk", "utility", "risk_breakdown")}
     return msg
 
 

@@ -55,9 +55,17 @@ def _quality_key(scene) -> str | None:
     return h.hexdigest()
 
 
-def plan_job(scene_data: dict, algorithm: str, max_cells: int):
-    """Plan a scene given as ``vantage.scene/1`` data (runs in the worker)."""
-    from planner import plan_scene, scene_from_dict
+def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool = True):
+    """Plan a scene given as ``vantage.scene/1`` data (runs in the worker).
+
+    Returns
+    -------
+    (Plan, Plan or None)
+        The plan, and with ``greedy`` the minimum-risk path to the single best viewpoint
+        on the same problem (:func:`planner.greedy_plan`, the operator's comparison);
+        None when there is none (no reward anywhere, unreachable, or not asked).
+    """
+    from planner import PlanningError, Problem, greedy_plan, plan_scene, scene_from_dict
 
     t0 = time.perf_counter()
     scene = scene_from_dict(scene_data, max_cells=max_cells)
@@ -70,11 +78,22 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int):
         _QUALITY_CACHE[key] = scene.viewpoint_quality
         while len(_QUALITY_CACHE) > _QUALITY_CACHE_SIZE:
             _QUALITY_CACHE.popitem(last=False)
-    plan = plan_scene(scene, algorithm)
+    problem = Problem(scene)
+    plan = plan_scene(scene, algorithm, problem=problem)
     plan.evaluation = None  # not needed across the border, and heavy to pickle
     plan.stats["service_planning_s"] = time.perf_counter() - t0
     plan.stats["viewpoint_quality"] = "cached" if quality is not None else "computed"
-    return plan
+    comparison = None
+    if greedy:
+        t1 = time.perf_counter()
+        try:
+            comparison = greedy_plan(problem)
+        except PlanningError:  # e.g. the best viewpoint is beyond the tether: no comparison
+            comparison = None
+        if comparison is not None:
+            comparison.evaluation = None
+        plan.stats["greedy_s"] = time.perf_counter() - t1
+    return plan, comparison
 
 
 def _warm_up(algorithm: str) -> bool:
@@ -123,6 +142,11 @@ class MissionService:
         self._flight_task: asyncio.Task | None = None
         self._tasks: list[asyncio.Task] = []
         self._state_seq = 0
+        self._scene_seq = 0
+        # What the `scene` and `plans` queryables answer, encoded on the loop whenever it
+        # changes: Zenoh's threads only read these references, never the service's state.
+        self._scene_bytes = P.encode(P.current_scene_to_payload(None, None, None, seq=0))
+        self._plans_bytes = P.encode(P.plans_to_payload([]))
         self._connecting = False
         self._resuming = False  # restarted, and the vehicle's telemetry not seen yet
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -159,7 +183,8 @@ class MissionService:
         self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
         self.session = zenoh.open(zenoh.Config.from_json5(zenoh_config_json(cfg.zenoh)))
         self._closers.append(self.session.close)
-        self._pub = {name: self.session.declare_publisher(self.prefix + name) for name in ("plan", "state", "events")}
+        self._pub = {name: self.session.declare_publisher(self.prefix + name)
+                     for name in ("plan", "state", "events", "scene")}
         for pub in self._pub.values():
             self._closers.append(pub.undeclare)
         for topic in P.INPUT_TOPICS:
@@ -168,12 +193,17 @@ class MissionService:
         for name in P.COMMANDS:
             q = self.session.declare_queryable(self.prefix + "cmd/" + name, self._query_handler(name))
             self._closers.append(q.undeclare)
+        for name in ("scene", "plans"):
+            q = self.session.declare_queryable(self.prefix + name, self._snapshot_handler(name))
+            self._closers.append(q.undeclare)
         token = self.session.liveliness().declare_token(self.prefix + "alive/service")
         self._closers.append(token.undeclare)
         self._record("service_started", {"prefix": self.prefix, "approval": cfg.mission.approval,
                                          "algorithm": cfg.planner.algorithm, "journal": cfg.journal.path})
         if previous is not None:
             self._resume(previous["data"].get("to", "idle"))
+            self._publish_scene()
+            self._update_plans_answer()
         self._tasks.append(asyncio.create_task(self._state_loop(), name="state"))
         self._tasks.append(asyncio.create_task(self._monitor_loop(), name="monitor"))
         if self.home_enu is not None:
@@ -214,7 +244,29 @@ class MissionService:
         self._publish_state()
 
     def _publish_plan(self, plan_id: str) -> None:
+        self._update_plans_answer()
         self._pub["plan"].put(P.encode(self.plans[plan_id]))
+
+    def _update_plans_answer(self) -> None:
+        live = [msg for msg in self.plans.values() if msg["state"] in ("proposed", "approved")]
+        self._plans_bytes = P.encode(P.plans_to_payload(live))
+
+    def _publish_scene(self) -> None:
+        """The scene in force on ``scene`` (and as the queryable's answer): peers do not
+        route between two other peers, so a console hears the publisher of the map only
+        through the service."""
+        self._scene_seq += 1
+        self._scene_bytes = P.encode(P.current_scene_to_payload(self.map_fields, self.poi, self.rewards,
+                                                                seq=self._scene_seq, time=time.time()))
+        pub = getattr(self, "_pub", {}).get("scene")
+        if pub is not None:
+            pub.put(self._scene_bytes)
+
+    def _snapshot_handler(self, name: str):
+        def handler(query) -> None:
+            query.reply(self.prefix + name, self._scene_bytes if name == "scene" else self._plans_bytes)
+
+        return handler
 
     def _set_plan_state(self, plan_id: str, state: str, reason: str = "") -> None:
         msg = dict(self.plans[plan_id], state=state, time=time.time())
@@ -337,6 +389,7 @@ class MissionService:
             "changed": changed, "map": self.map_hash, "rewards": rewards_hash,
             "poi": P.poi_to_payload(self.poi) if self.poi is not None else None,
         })
+        self._publish_scene()
         if self.home_enu is None and self.map_fields is not None:
             self._set_home_from_map()
         self._scene_changed(", ".join(changed))
@@ -512,8 +565,9 @@ class MissionService:
             self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
             t0 = time.perf_counter()
             try:
-                plan = await self._loop.run_in_executor(self._executor, plan_job, scene_to_dict(scene),
-                                                        self.config.planner.algorithm, self.config.planner.max_cells)
+                plan, greedy = await self._loop.run_in_executor(
+                    self._executor, plan_job, scene_to_dict(scene), self.config.planner.algorithm,
+                    self.config.planner.max_cells)
             except asyncio.CancelledError:
                 raise
             except Exception as e:
@@ -524,7 +578,7 @@ class MissionService:
             if seq != self._plan_seq:
                 self._record("plan_discarded", {"scene_revision": revision, "reason": "a newer scene arrived"})
                 continue
-            self._on_plan(plan, revision, time.perf_counter() - t0)
+            self._on_plan(plan, revision, time.perf_counter() - t0, greedy)
             return
 
     def _airborne(self) -> bool:
@@ -536,12 +590,12 @@ class MissionService:
         deciding whether a restarted service must hold and ask."""
         return self._airborne() or (self.link is not None and _above_home(self.link.telemetry, self.home_enu))
 
-    def _on_plan(self, plan, revision: str, elapsed: float) -> None:
+    def _on_plan(self, plan, revision: str, elapsed: float, greedy=None) -> None:
         plan_id = uuid.uuid4().hex[:10]
         if self.pending_plan_id is not None:
             old, self.pending_plan_id = self.pending_plan_id, None
             self._set_plan_state(old, "superseded", f"replaced by {plan_id}")
-        msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time())
+        msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time(), greedy=greedy)
         self.plans[plan_id] = msg
         self.plan_objects[plan_id] = plan
         self._record("plan", {**msg, "planning_s": elapsed})
@@ -630,9 +684,17 @@ class MissionService:
                 if state in ("awaiting_approval", "planning", "holding", "executing", "failed"):
                     self.machine.move("idle" if state != "executing" else "failed", f"{name} command on the ground")
                 return (True, "") if name == "abort" else (False, "the vehicle is not in the air")
+            self._abort_current(f"interrupted by the {name} command")
             self._start_flight(self._finish(land_only=name == "land", reason=f"{name} command"))
             return True, ""
         return False, f"unknown command {name}"
+
+    def _abort_current(self, reason: str) -> None:
+        """The plan being flown will not reach its end: say so on ``plan`` (``aborted``),
+        or every console shows it approved for ever."""
+        plan_id = self.current_plan_id
+        if plan_id is not None and self.plans.get(plan_id, {}).get("state") == "approved":
+            self._set_plan_state(plan_id, "aborted", reason)
 
     def _approve(self, plan_id: str, by: str) -> None:
         self.pending_plan_id = None
@@ -785,14 +847,17 @@ class MissionService:
             raise
         except Collision as e:
             self._record("vehicle_error", {"step": e.step, "error": str(e)})
+            self._abort_current(f"flight failed: {e}")
             self.machine.move("failed", str(e))
             return
         except LinkLost as e:
             self._record("vehicle_error", {"step": e.step, "error": str(e)})
+            self._abort_current(f"link lost: {e.reason}")
             self.machine.move("holding", f"link lost: {e.reason}")
             return
         except (VantageError, ValueError) as e:
             self._record("vehicle_error", {"step": getattr(e, "step", "fly"), "error": str(e)})
+            self._abort_current(f"flight failed: {e}")
             self.machine.move("failed", str(e))
             return
         self._set_plan_state(plan_id, "flown")

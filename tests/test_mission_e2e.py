@@ -330,6 +330,9 @@ def test_auto_below_risk_asks_above_approves_below_and_return_abort(tmp_path, de
         mark = len(c.states)
         assert c.command("return")["ok"]
         c.wait_state("returning", timeout=5, since=mark)
+        # the plan interrupted mid-way is no longer approved on the wire
+        ended = c.wait("plan", lambda p: p["id"] == low["id"] and p["state"] == "aborted", 5)
+        assert ended["reason"] == "interrupted by the return command"
         c.wait_state("done", timeout=30, since=mark)
         s = st.sim.state()
         assert not s.in_air and not s.collisions
@@ -337,11 +340,12 @@ def test_auto_below_risk_asks_above_approves_below_and_return_abort(tmp_path, de
         # again (replan on the ground, auto-approved): abort mid-flight is a return too
         mark_plans = len(c.plans)
         assert c.command("replan")["ok"]
-        c.wait("plan", lambda p: p["state"] == "approved", 10, since=mark_plans)
+        second = c.wait("plan", lambda p: p["state"] == "approved", 10, since=mark_plans)
         c.wait_event("progress", timeout=30, predicate=lambda e: e["data"]["index"] >= 3, since=len(c.events))
         mark = len(c.states)
         assert c.command("abort")["ok"]
         c.wait_state("returning", timeout=5, since=mark)
+        c.wait("plan", lambda p: p["id"] == second["id"] and p["state"] == "aborted", 5)
         c.wait_state("done", timeout=30, since=mark)
         s = st.sim.state()
         assert not s.in_air and not s.collisions

@@ -143,15 +143,65 @@ def test_worker_reuses_viewpoint_quality_only_for_the_same_map_and_poi():
 
     data = scene_to_dict(load_scene("demo-2d"))
     S._QUALITY_CACHE.clear()
-    first = S.plan_job(data, "approx", 10**6)
-    again = S.plan_job(dict(data, start=list(first.cells[2])), "approx", 10**6)  # a replan from further on
+    first, _ = S.plan_job(data, "approx", 10**6, greedy=False)
+    again, _ = S.plan_job(dict(data, start=list(first.cells[2])), "approx", 10**6, greedy=False)  # a replan on
     assert (first.stats["viewpoint_quality"], again.stats["viewpoint_quality"]) == ("computed", "cached")
     S._QUALITY_CACHE.clear()
-    fresh = S.plan_job(dict(data, start=list(first.cells[2])), "approx", 10**6)
+    fresh, _ = S.plan_job(dict(data, start=list(first.cells[2])), "approx", 10**6, greedy=False)
     assert (again.cells, again.reward, again.risk) == (fresh.cells, fresh.reward, fresh.risk)
     # a new map or a moved POI is computed afresh
     occupancy = list(data["occupancy"])
     occupancy[0] = "#" + occupancy[0][1:]
-    assert S.plan_job(dict(data, occupancy=occupancy), "approx", 10**6).stats["viewpoint_quality"] == "computed"
+    assert S.plan_job(dict(data, occupancy=occupancy), "approx", 10**6)[0].stats["viewpoint_quality"] == "computed"
     moved = dict(data, poi=dict(data["poi"], position=[1.0, 3.5]))
-    assert S.plan_job(moved, "approx", 10**6).stats["viewpoint_quality"] == "computed"
+    assert S.plan_job(moved, "approx", 10**6)[0].stats["viewpoint_quality"] == "computed"
+
+
+def test_worker_sends_the_greedy_comparison_with_the_plan():
+    from mission import service as S
+    from planner import Problem
+    from planner.scene import scene_to_dict
+
+    scene = load_scene("demo-2d")
+    plan, greedy = S.plan_job(scene_to_dict(scene), "approx", 10**6)
+    q = scene.viewpoint_quality
+    assert greedy is not None and tuple(greedy.cells[-1]) == np.unravel_index(int(np.argmax(q)), q.shape)
+    assert greedy.cells[0] == plan.cells[0] == tuple(scene.start)
+    # its numbers, recomputed from its path on a fresh problem
+    problem = Problem(scene)
+    check = problem.plan_from_vertices([problem.grid.index(c) for c in greedy.cells], "check")
+    assert (greedy.reward, greedy.risk) == pytest.approx((check.reward, check.risk))
+    msg = P.plan_to_payload(plan, plan_id="p1", scene_revision="r1", greedy=greedy)
+    P.validate(json.loads(P.encode(msg)), P.SCHEMAS["plan"])
+    assert msg["greedy"]["path"] == [list(c) for c in greedy.cells]
+    assert msg["greedy"]["utility"] == pytest.approx(greedy.reward / greedy.risk)
+    assert {row["element"] for row in msg["greedy"]["risk_breakdown"]} == {row["element"] for row in
+                                                                             msg["risk_breakdown"]}
+
+
+def test_current_scene_and_plans_round_trip(demo):
+    fields, poi, rewards = P.scene_to_payload(demo)
+    msg = P.decode_input("current_scene", P.encode(P.current_scene_to_payload(fields, poi, None, seq=3, time=1.0)))
+    back_fields, back_poi, back_rewards = P.current_scene_from_payload(msg)
+    assert back_fields["occupancy"] == fields["occupancy"] and back_poi == poi and back_rewards is None
+    assert msg["seq"] == 3 and len(msg["revision"]) == 16
+    # a large grid and rewards go as base64, and come back the same
+    big = np.zeros((120, 100), dtype=bool)
+    big[5, 7] = True
+    big_fields = dict(fields, occupancy=["".join("#" if b else "." for b in row) for row in big])
+    values = np.random.default_rng(1).random(big.shape).astype(np.float32).astype(float)
+    msg = P.current_scene_to_payload(big_fields, None, values, seq=4)
+    assert "occupancy_b64" in msg["map"] and "values_b64" in msg["rewards"]
+    got_fields, _, got_rewards = P.current_scene_from_payload(P.decode_input("current_scene", P.encode(msg), 10**8))
+    assert got_fields["occupancy"] == big_fields["occupancy"] and np.array_equal(got_rewards, values)
+    # nothing accepted yet: nulls, no revision
+    empty = P.decode_input("current_scene", P.encode(P.current_scene_to_payload(None, None, None, seq=0)))
+    assert P.current_scene_from_payload(empty) == (None, None, None) and empty["revision"] is None
+    # an inner message is checked against its own schema, naming the field
+    bad = dict(P.current_scene_to_payload(fields, poi, None, seq=5), poi={"format": "vantage.poi/1", "position": [1]})
+    with pytest.raises(P.ProtocolError) as e:
+        P.current_scene_from_payload(P.decode_input("current_scene", P.encode(bad)))
+    assert e.value.field == "$.poi.position"
+    plan = plan_scene(demo, "approx")
+    answer = P.plans_to_payload([P.plan_to_payload(plan, plan_id="a", scene_revision="r")])
+    assert [m["id"] for m in P.plans_from_payload(P.decode_input("plans", P.encode(answer)))] == ["a"]

@@ -216,3 +216,31 @@ async def test_large_map_shrinks_into_the_widget():
         assert all(len(r) == app.query_one(MapView).size.width for r in rows)
         columns = {k for r in rows for k, ch in enumerate(r) if ch == "#"}
         assert len(columns) == 1  # the wall is one column of the shrunk map
+
+
+def test_model_takes_the_connect_answers_without_undoing_newer_publications():
+    from tests.test_ui_payloads import scene_payloads
+    from ui.model import ConsoleModel
+
+    scene, _ = demo()
+    fields, poi, _ = P.scene_to_payload(scene)
+    m = ConsoleModel(clock=lambda: 0.0)
+    moved = P.poi_to_payload(type(poi)((1.0, 3.5)))
+    newer = P.current_scene_to_payload(fields, P.poi_from_payload(moved), None, seq=2)
+    older = P.current_scene_to_payload(fields, poi, None, seq=1)
+    assert m.apply("scene", P.encode(newer)) and m.apply("scene", P.encode(older))
+    assert m.scene.poi.position == (1.0, 3.5) and m.seen["map"] == 0.0
+    assert not [name for name, _ in scene_payloads() if name not in ("map", "poi", "rewards")]
+    # plans: the answer brings the pending plan; a newer state from `plan` is kept
+    approved = dict(plan_payload("p7", state="approved"), time=20.0)
+    m.apply("plan", P.encode(approved))
+    m.apply("plans", P.encode(P.plans_to_payload([dict(plan_payload("p7"), time=10.0),
+                                                   dict(plan_payload("p8"), time=15.0)])))
+    assert m.plans["p7"]["state"] == "approved" and m.plans["p8"]["state"] == "proposed"
+    m.apply("state", P.encode(state_payload(pending="p8")))
+    assert m.plan["id"] == "p8"
+    # a restarted service counts its scene messages from 1 again
+    m.set_alive(False)
+    m.set_alive(True)
+    assert m.apply("scene", P.encode(P.current_scene_to_payload(fields, poi, None, seq=1)))
+    assert m.scene.poi.position == poi.position

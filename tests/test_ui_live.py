@@ -10,9 +10,8 @@ import time
 
 import pytest
 
-from mission import protocol as P
 from mission.scenes import load_scene
-from mission.testing import MissionStack, scene_messages
+from mission.testing import MissionStack
 from ui.app import ConsoleApp
 from ui.client import ZenohSource
 from ui.model import ConsoleModel
@@ -36,15 +35,6 @@ async def until(pilot, condition, timeout: float, what: str):
         await pilot.pause(0.05)
 
 
-def feed_scene(app, scene):
-    """The map the service plans on. Zenoh peers do not route between two other peers,
-    and the service does not republish its scene, so the console cannot get the map the
-    test client published (docs/console.md, protocol proposal): hand it over here."""
-    for topic, msg in zip(("map", "poi", "rewards"), scene_messages(scene)):
-        if msg is not None:
-            app.feed(topic, P.encode(msg))
-
-
 def console(stack):
     source = ZenohSource(stack.config.prefix, stack.config.zenoh.listen, console_id="ui-test",
                          lease_ms=stack.config.zenoh.lease_ms)
@@ -61,8 +51,13 @@ async def test_approve_fly_hold_then_service_gone(tmp_path):
             st.publish_scene()
             await until(pilot, lambda: app.model.plan is not None and app.model.plan["state"] == "proposed",
                         30, "a proposed plan")
-            feed_scene(app, st.scene)
+            # the map the test client published reaches the console through the service
+            # (peers do not route between two other peers): the scene in force, republished
+            await until(pilot, lambda: app.model.scene is not None, 5, "the scene in force")
+            assert app.model.scene.blocked.tolist() == st.scene.blocked.tolist()
+            assert app.model.scene.poi.position == st.scene.poi.position
             plan_id = app.model.plan["id"]
+            assert app.model.plan.get("greedy"), "the service sends the greedy comparison"
             await pilot.press("a", "y")
             await until(pilot, lambda: (app.model.state or {}).get("plan_id") == plan_id, 10, "the approval")
             assert st.client.wait_event("plan_state", predicate=lambda e: e["data"]["state"] == "approved")[
@@ -88,13 +83,19 @@ async def test_approve_fly_hold_then_service_gone(tmp_path):
 async def test_reject_and_stale_approval_refused(tmp_path):
     scene = load_scene("demo-2d")
     with MissionStack(scene, journal=str(tmp_path / "j.sqlite")) as st:
+        # the console attaches late: the scene and the plan were published before it existed
+        st.publish_scene()
+        waiting = st.client.wait_plan("proposed", timeout=30)
+        st.client.wait_state("awaiting_approval", timeout=5)
         app = console(st)
         async with app.run_test(size=(80, 24)) as pilot:
-            await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
-            st.publish_scene()
-            await until(pilot, lambda: app.model.plan is not None and app.model.plan["state"] == "proposed",
-                        30, "a proposed plan")
+            await until(pilot, lambda: app.model.plan is not None and app.model.scene is not None, 10,
+                        "the scene and the pending plan, asked for on connect")
             first = app.model.plan["id"]
+            assert first == waiting["id"] and app.model.plan["state"] == "proposed"
+            assert app.model.scene.blocked.tolist() == scene.blocked.tolist()
+            rows = app.query_one("#map").text_rows()
+            assert any("o" in r for r in rows) and any("#" in r for r in rows)
             await pilot.press("r", "y")
             await until(pilot, lambda: app.model.plans[first]["state"] == "rejected", 10, "the rejection")
             await pilot.press("p")  # replan: a new plan awaits approval

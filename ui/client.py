@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 
 from mission import protocol as P
 
 from .app import Liveliness, Received
-from .model import TOPICS
+from .model import SNAPSHOTS, TOPICS
 
 __all__ = ["ZenohSource", "zenoh_config"]
 
@@ -74,11 +75,34 @@ class ZenohSource:
             self._handles.append(self.session.declare_subscriber(self.prefix + topic, self._deliver(topic)))
 
         def alive(sample) -> None:
-            self._post(Liveliness(sample.kind == zenoh.SampleKind.PUT))
+            up = sample.kind == zenoh.SampleKind.PUT
+            self._post(Liveliness(up))
+            if up and self._handles:  # a restarted service: ask what it has in force now
+                threading.Thread(target=self._requery, name="console-requery", daemon=True).start()
 
         self._handles.append(self.session.liveliness().declare_subscriber(
             self.prefix + "alive/service", alive, history=True))
         self._handles.append(self.session.liveliness().declare_token(f"{self.prefix}alive/console/{self.console_id}"))
+        self.query_snapshots()
+
+    def query_snapshots(self) -> None:
+        """Ask the service for the scene in force and the plans still open (answers
+        arrive as :class:`Received` ``scene`` / ``plans``; subscribed first, so nothing
+        published meanwhile is missed, and the model drops an answer older than what the
+        subscription already brought). Also called when the service's token reappears."""
+        for name in SNAPSHOTS:
+            self.session.get(self.prefix + name, self._answer(name), timeout=self.timeout)
+
+    def _requery(self) -> None:
+        with contextlib.suppress(Exception):  # closing
+            self.query_snapshots()
+
+    def _answer(self, name: str):
+        def handler(reply) -> None:
+            if reply.ok is not None:
+                self._post(Received(name, reply.ok.payload.to_bytes()))
+
+        return handler
 
     def _deliver(self, topic: str):
         def handler(sample) -> None:

@@ -30,17 +30,22 @@ import numpy as np
 
 from mission import protocol
 
-__all__ = ["ConsoleModel", "LogLine", "TOPICS", "OUTPUT_TOPICS", "STALE_AFTER", "best_viewpoint_path"]
+__all__ = ["ConsoleModel", "LogLine", "TOPICS", "OUTPUT_TOPICS", "SNAPSHOTS", "STALE_AFTER", "best_viewpoint_path"]
 
-#: Topics the console subscribes to, under the vehicle prefix.
-OUTPUT_TOPICS = ("plan", "state", "events")
-TOPICS = protocol.INPUT_TOPICS + OUTPUT_TOPICS
+#: Topics the console subscribes to, under the vehicle prefix: the service's outputs,
+#: the scene in force as the service republishes it (not the raw inputs, which may be
+#: refused), and the external pose (the service does not republish it).
+OUTPUT_TOPICS = ("scene", "plan", "state", "events")
+TOPICS = ("pose",) + OUTPUT_TOPICS
+#: Queryables asked once on connect, so that a console attaching late sees the scene and
+#: the plan awaiting approval (docs/protocol.md).
+SNAPSHOTS = ("scene", "plans")
 #: Seconds without a state message after which the console says the data is stale
 #: (the service publishes state at a steady rate, 5 Hz by default).
 STALE_AFTER = 2.0
 #: Largest payload the console decodes, bytes (plans of big maps are large).
 MAX_BYTES = 16_000_000
-_KIND = {"events": "event"}
+_KIND = {"events": "event", "scene": "current_scene"}
 #: Event kinds and words that make a log line stand out.
 _FAULT_WORDS = ("fault", "fail", "error", "collision", "crash", "refused", "rejected", "lost", "down", "stale")
 
@@ -83,6 +88,7 @@ class ConsoleModel:
     seen: dict = field(default_factory=dict)
     log: deque = field(default_factory=lambda: deque(maxlen=1000))
     revision: int = 0
+    scene_seq: int = -1
     _scene: object = None
     _scene_key: int = -1
     _scene_inputs: int = 0
@@ -129,13 +135,32 @@ class ConsoleModel:
             self.pose = msg
         elif topic == "state":
             self.state = msg
+        elif topic == "scene":
+            if msg["seq"] < self.scene_seq:
+                return  # an answer to the connect query overtaken by a newer publication
+            self.map_fields, self.poi, self.rewards = protocol.current_scene_from_payload(msg)
+            self.scene_seq = msg["seq"]
+            self._scene_inputs += 1
+            for key in ("map", "poi", "rewards"):
+                if msg[key] is not None:
+                    self.seen[key] = self.clock()
         elif topic == "plan":
-            self.plans[msg["id"]] = msg
-            self.latest_plan_id = msg["id"]
-            while len(self.plans) > 50:
-                self.plans.pop(next(iter(self.plans)))
+            self._take_plan(msg)
+        elif topic == "plans":
+            for plan in protocol.plans_from_payload(msg):
+                self._take_plan(plan)
         elif topic == "events":
             self._take_event(msg)
+
+    def _take_plan(self, msg: dict) -> None:
+        known = self.plans.get(msg["id"])
+        if known is not None and known.get("time", 0.0) > msg.get("time", 0.0):
+            return  # the connect query's answer arrived after a newer state of this plan
+        self.plans[msg["id"]] = msg
+        if known is None:
+            self.latest_plan_id = msg["id"]
+        while len(self.plans) > 50:
+            self.plans.pop(next(iter(self.plans)))
 
     def _take_event(self, msg: dict) -> None:
         kind, data = msg["kind"], msg["data"]
@@ -155,6 +180,8 @@ class ConsoleModel:
         """The service's liveliness token appeared (True) or went away (False)."""
         if alive != self.service_alive:
             self.note("service", "service is up" if alive else "service is gone", level="info" if alive else "fault")
+        if not alive:
+            self.scene_seq = -1  # a restarted service counts its scene messages from 1 again
         self.service_alive = alive
         self.revision += 1
 
