@@ -30,7 +30,7 @@ from .config import ServiceConfig, parse_policy, zenoh_config_json
 from .journal import Journal
 from .machine import AIRBORNE_STATES, MissionMachine
 
-__all__ = ["MissionService", "plan_job"]
+__all__ = ["MissionService", "TetherTrack", "plan_job"]
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +104,54 @@ def _warm_up(algorithm: str) -> bool:
     return True
 
 
+class TetherTrack:
+    """Where the tether touches obstacles, as the service's model sees it: the taut-tether
+    model (:mod:`planner.tether`, the one the planner and the simulator use) stepped along
+    the cells the vehicle passes, from what the service knows of its track.
+
+    Modelled, not measured: the vehicle reports only the count and the length
+    (``TETH_CP``, ``TETH_LEN``). A vehicle seen every 0.2 s (the state rate) moves a cell
+    or two at a time; the cells in between are filled in on a straight line.
+
+    Parameters
+    ----------
+    scene : planner.scene.Scene
+        The map in force (its ``tether`` must not be None).
+    route : list of tuple of int
+        Cells the vehicle went through so far, from its home; the last one is where it is.
+    """
+
+    def __init__(self, scene, route):
+        from planner.tether import TetherModel
+
+        t = scene.tether
+        self.scene = scene
+        self.model = TetherModel(scene.blocked, scene.resolution, tuple(t.anchor), float(t.max_length))
+        self.cell = tuple(int(c) for c in route[0])
+        given = [self.model.index(c) for c in t.contacts] if self.cell == tuple(scene.start) else []
+        self.stack = self.model.initial(self.model.index(self.cell), given)
+        for cell in route[1:]:
+            self.move(cell)
+
+    def move(self, cell) -> None:
+        """The vehicle is now in ``cell``; cells outside the grid or blocked are skipped
+        (the tether stays as it was at the last free cell, as in the simulator)."""
+        cell = tuple(int(c) for c in cell)
+        for nxt in _cells_between(self.cell, cell)[1:]:
+            if not all(0 <= c < n for c, n in zip(nxt, self.scene.shape)) or self.scene.grid.is_blocked(nxt):
+                continue
+            self.stack = self.model.step(self.stack, self.model.index(self.cell), self.model.index(nxt))
+            self.cell = nxt
+
+    def contact_points(self) -> list[list[float]]:
+        """The contact points, anchor side first, as map ENU positions (metres)."""
+        return [[float(v) for v in self.scene.cell_to_world(self.model.cell(u))] for u in self.stack[1:]]
+
+    def length(self) -> float:
+        """Taut length from the anchor through the contacts to the vehicle's cell, metres."""
+        return float(self.model.length(self.stack, self.model.index(self.cell)))
+
+
 class MissionService:
     """The service. ``await service.run(stop_event)``; everything it opens is closed
     when ``run`` returns, in reverse order.
@@ -153,6 +201,7 @@ class MissionService:
         self._closers: list = []
         self.journal: Journal | None = None
         self.machine: MissionMachine | None = None
+        self._tether_track: tuple[str, TetherTrack] | None = None  # (map hash, track)
         self.started = asyncio.Event()
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -289,6 +338,10 @@ class MissionService:
                 "tether_length": t.tether_length, "tether_contacts": t.tether_contacts,
                 "tether_at_limit": t.tether_at_limit, "link_alive": t.link_alive,
             }
+            track = self._track_tether(t.position_enu)
+            if track is not None:
+                vehicle["tether_contacts_modelled"] = track.contact_points()
+                vehicle["tether_length_modelled"] = track.length()
         return {
             "format": "vantage.state/1", "seq": self._state_seq, "time": time.time(),
             "state": self.machine.state, "reason": self.machine.reason, "plan_id": self.current_plan_id,
@@ -296,6 +349,25 @@ class MissionService:
             "planning": self._planning_task is not None and not self._planning_task.done(), "periodic": periodic,
             "progress": list(self.progress), "vehicle": vehicle, "rejected": self.rejected,
         }
+
+    def _track_tether(self, position) -> TetherTrack | None:
+        """The modelled tether, moved to the vehicle's cell (None without a tethered map or
+        a position). Rebuilt from the flown path when the map changes."""
+        if self.map_fields is None or not self.map_fields.get("tether") or position is None:
+            return None
+        try:
+            if self._tether_track is None or self._tether_track[0] != self.map_hash:
+                base = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), max_cells=10**9)
+                if base.tether is None:
+                    return None
+                route = _dedupe(self._flown_cells(base) + [base.world_to_cell(position[: base.ndim])])
+                self._tether_track = (self.map_hash, TetherTrack(base, route))
+            track = self._tether_track[1]
+            track.move(track.scene.world_to_cell(position[: track.scene.ndim]))
+            return track
+        except (ValueError, IndexError, SceneError):  # the tether's shape is unknown on this map
+            self._tether_track = None
+            return None
 
     def _publish_state(self, periodic: bool = False) -> None:
         pub = getattr(self, "_pub", {}).get("state")
@@ -957,6 +1029,17 @@ def _above_home(t, home_enu) -> bool:
 
 def _map_start(fields: dict) -> list[int]:
     return list(fields["start"]) if "start" in fields else P._first_free(fields)
+
+
+def _cells_between(a, b) -> list[tuple[int, ...]]:
+    """Cells on the straight line from cell ``a`` to cell ``b``, both included."""
+    n = max(max(abs(int(q) - int(p)) for p, q in zip(a, b)), 1)
+    out = []
+    for k in range(n + 1):
+        c = tuple(int(round(p + (q - p) * k / n)) for p, q in zip(a, b))
+        if not out or out[-1] != c:
+            out.append(c)
+    return out
 
 
 def _dedupe(cells):

@@ -205,3 +205,29 @@ def test_current_scene_and_plans_round_trip(demo):
     plan = plan_scene(demo, "approx")
     answer = P.plans_to_payload([P.plan_to_payload(plan, plan_id="a", scene_revision="r")])
     assert [m["id"] for m in P.plans_from_payload(P.decode_input("plans", P.encode(answer)))] == ["a"]
+
+
+def test_tether_track_follows_the_planners_tether_model(demo):
+    """The service's modelled contact points, stepped cell by cell (and across the skipped
+    cells of a coarse track), agree with the risk model's tether along the same path."""
+    from mission.service import TetherTrack
+    from planner import Problem
+    from planner.scene import scene_from_dict, scene_to_dict
+
+    far = scene_from_dict(dict(scene_to_dict(demo), poi={"position": [1.0, 3.5]}))
+    plan = plan_scene(far, "approx")
+    evaluation = Problem(far).risk_model.evaluate(plan.cells)
+    assert max(evaluation.contacts) >= 1, "this path must wrap the tether around an obstacle"
+    for route in (plan.cells, plan.cells[::2] + [plan.cells[-1]]):
+        track = TetherTrack(far, [plan.cells[0]])
+        seen = []
+        for cell in route[1:]:
+            track.move(cell)
+            seen.append(len(track.contact_points()))
+        assert len(track.contact_points()) == evaluation.contacts[-1]
+        assert track.length() == pytest.approx(evaluation.tether_length[-1])
+        if route is plan.cells:
+            assert seen == evaluation.contacts[1:]
+    points = track.contact_points()
+    assert all(far.grid.is_blocked(far.world_to_cell(p)) is False for p in points)
+    assert all(len(p) == 2 for p in points)  # map ENU on a 2-D map

@@ -244,3 +244,47 @@ def test_model_takes_the_connect_answers_without_undoing_newer_publications():
     m.set_alive(True)
     assert m.apply("scene", P.encode(P.current_scene_to_payload(fields, poi, None, seq=1)))
     assert m.scene.poi.position == poi.position
+
+
+@sync
+async def test_greedy_comparison_from_the_plan_is_on_the_card_and_the_map():
+    from tests.test_ui_payloads import demo_greedy
+
+    scene, plan = demo()
+    greedy = demo_greedy()
+    app = demo_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        text = screen_text(app)
+        assert (f"greedy {len(greedy.cells)} cells: reward {greedy.reward - plan.reward:+.3f} "
+                f"for risk {greedy.risk - plan.risk:+.3f}") in text
+        rows = app.query_one(MapView).text_rows()
+        ny = scene.shape[1]
+        drawn = [c for c in greedy.cells if c not in plan.cells and c != scene.world_to_cell(scene.poi.position)]
+        assert drawn and all(rows[ny - 1 - j][2 * i: 2 * i + 2] == "~~" for i, j in drawn)
+
+
+@sync
+async def test_tether_is_drawn_through_the_modelled_contact_points():
+    scene, _ = demo()
+    anchor = tuple(scene.tether.anchor)
+    # a contact point six cells east of the anchor, the vehicle three cells north of it
+    contact = (anchor[0] + 6, anchor[1])
+    vehicle = (anchor[0] + 6, anchor[1] + 3)
+    assert not scene.grid.is_blocked(contact) and not scene.grid.is_blocked(vehicle)
+    app = demo_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        app.feed("state", P.encode(state_payload(
+            position=[*scene.cell_to_world(vehicle), 1.5], contacts=[scene.cell_to_world(contact)], seq=2)))
+        await pilot.pause()
+        rows = app.query_one(MapView).text_rows()
+        ny = scene.shape[1]
+
+        def at(cell):
+            return rows[ny - 1 - cell[1]][2 * cell[0]: 2 * cell[0] + 2]
+
+        assert at(contact)[0] == "c" and at(anchor)[0] == "A"
+        between = (contact[0], contact[1] + 1)  # on the segment contact -> vehicle, not anchor -> vehicle
+        assert at(between) in ("tt", "oo", "~~"), at(between)
+        # the measured count (0) and the model's (1) disagree: the flight panel says so
+        assert "0 cp (model 1)" in screen_text(app)

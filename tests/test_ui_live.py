@@ -67,6 +67,10 @@ async def test_approve_fly_hold_then_service_gone(tmp_path):
                         == len(app.model.approved_plan["path"]), 40, "the last waypoint")
             rows = app.query_one("#map").text_rows()
             assert any("*" in r for r in rows)
+            # the tether: measured by the vehicle, modelled by the service, and they agree
+            v = app.model.vehicle
+            assert len(v["tether_contacts_modelled"]) == v["tether_contacts"]
+            assert v["tether_length_modelled"] == pytest.approx(v["tether_length"], abs=0.3)
             await pilot.press("h", "y")
             await until(pilot, lambda: any("hold accepted" in line.text for line in app.model.log), 10,
                         "the hold reply")

@@ -21,6 +21,14 @@ def demo():
     return scene, plan_scene(scene, "approx-reference")
 
 
+@functools.cache
+def demo_greedy():
+    """The greedy comparison the service's worker sends with a plan of demo-2d."""
+    from planner import Problem, greedy_plan
+
+    return greedy_plan(Problem(demo()[0]))
+
+
 def scene_payloads() -> list[tuple[str, dict]]:
     scene, _ = demo()
     m, poi, rewards = scene_messages(scene)
@@ -32,15 +40,19 @@ def scene_payloads() -> list[tuple[str, dict]]:
     return out
 
 
-def plan_payload(plan_id: str = "p0001", state: str = "proposed") -> dict:
+def plan_payload(plan_id: str = "p0001", state: str = "proposed", greedy: bool = True) -> dict:
     scene, plan = demo()
-    msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=P.scene_revision(scene), state=state)
+    msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=P.scene_revision(scene), state=state,
+                            greedy=demo_greedy() if greedy else None)
     msg["stats"] = {}  # timings differ run to run; the console does not show them
     return msg
 
 
 def state_payload(state: str = "awaiting_approval", *, pending: str | None = "p0001", plan_id: str | None = None,
-                  position=None, yaw: float = 0.0, progress=(0, 0), seq: int = 1) -> dict:
+                  position=None, yaw: float = 0.0, progress=(0, 0), seq: int = 1, contacts=(),
+                  measured_contacts: int = 0) -> dict:
+    """A state message; ``contacts`` are the modelled contact points (ENU), the measured
+    count is ``measured_contacts``."""
     scene, _ = demo()
     if position is None:
         position = [*scene.cell_to_world(scene.start), 0.0]
@@ -50,7 +62,9 @@ def state_payload(state: str = "awaiting_approval", *, pending: str | None = "p0
         "planning": False, "progress": list(progress),
         "vehicle": {"position": [float(c) for c in position], "velocity": [0.0, 0.0, 0.0], "yaw": yaw,
                     "mode": "hold", "armed": False, "in_air": False, "battery": 0.87, "tether_length": 0.0,
-                    "tether_contacts": 0, "tether_at_limit": False, "link_alive": True},
+                    "tether_contacts": measured_contacts, "tether_at_limit": False, "link_alive": True,
+                    "tether_contacts_modelled": [[float(v) for v in p] for p in contacts],
+                    "tether_length_modelled": 0.0},
         "rejected": {"map": {}, "poi": {}, "pose": {}, "rewards": {}, "command": {}},
     }
 

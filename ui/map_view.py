@@ -105,9 +105,11 @@ def cell_marks(model, layer: int = 0):
     tether = scene.tether
     if tether is not None and (vehicle_cell is not None or plan is not None):
         end = vehicle_cell if vehicle_cell is not None else tuple(plan["path"][0])
-        points = [tuple(tether.anchor), *[tuple(c) for c in tether.contacts], tuple(end)]
-        path(points, "tether")
-        for c in tether.contacts:
+        contacts = model.tether_contacts()
+        if contacts is None:  # no vehicle snapshot with them: the map's own contacts
+            contacts = [tuple(c) for c in tether.contacts]
+        path([tuple(tether.anchor), *contacts, tuple(end)], "tether")
+        for c in contacts:
             put(c, "contact")
         put(tether.anchor, "anchor")
     if plan is not None and plan["state"] in ("proposed",):

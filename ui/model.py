@@ -232,6 +232,16 @@ class ConsoleModel:
             pos = self.pose["position"]
         return tuple(float(c) for c in pos) if pos is not None else None
 
+    def tether_contacts(self) -> list[tuple[int, ...]] | None:
+        """Cells of the tether's contact points from the state's vehicle snapshot (the
+        service's model along the vehicle's track, ``tether_contacts_modelled``), anchor
+        side first; None when the snapshot has none (no tether, older service)."""
+        points = self.vehicle.get("tether_contacts_modelled")
+        scene = self.scene
+        if points is None or scene is None:
+            return None
+        return [scene.world_to_cell(p) for p in points]
+
     def vehicle_yaw(self) -> float | None:
         """Heading, radians counter-clockwise from East."""
         v = self.vehicle

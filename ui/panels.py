@@ -40,7 +40,7 @@ class PlanCard(Static):
         t = Text(no_wrap=True, overflow="ellipsis")
         state = plan["state"]
         colour = {"proposed": "bold yellow", "approved": "bold green", "rejected": "bold red",
-                  "superseded": "dim", "flown": "green"}.get(state, "")
+                  "superseded": "dim", "flown": "green", "aborted": "bold magenta"}.get(state, "")
         t.append("plan ", style="bold")
         t.append(plan["id"], style="bold reverse")
         t.append(f" {state}\n", style=colour)
@@ -65,9 +65,11 @@ class PlanCard(Static):
         greedy = model.greedy()
         if greedy:
             d_reward = greedy["reward"] - plan["reward"]
+            # what the single best viewpoint would gain (or lose) in reward, for how much
+            # more (or less) risk than this plan
             line = f"greedy {len(greedy['path'])} cells: reward {d_reward:+.3f}"
             if greedy.get("risk") is not None:
-                line += f", risk {greedy['risk'] - plan['risk']:+.3f}"
+                line += f" for risk {greedy['risk'] - plan['risk']:+.3f}"
             else:
                 line += ", risk n/a"
             t.append(line, style="magenta")
@@ -104,8 +106,14 @@ class FlightPanel(Static):
             link = v.get("link_alive")
             t.append("link ", style="")
             t.append("ok" if link else "LOST", style="green" if link else "bold red")
-            t.append(f"  tether {_num(v.get('tether_length'), '.2f', ' m')} / {v.get('tether_contacts', '-')} cp"
-                     f"{'  AT LIMIT' if v.get('tether_at_limit') else ''}\n")
+            measured = v.get("tether_contacts")
+            count = "-" if measured is None else measured
+            t.append(f"  tether {_num(v.get('tether_length'), '.2f', ' m')} / {count} cp"
+                     f"{'  AT LIMIT' if v.get('tether_at_limit') else ''}")
+            modelled = v.get("tether_contacts_modelled")
+            if modelled is not None and len(modelled) != measured:  # the service's model disagrees: say so
+                t.append(f" (model {len(modelled)})", style="yellow")
+            t.append("\n")
         k, n = (state.get("progress") or [0, 0])[:2]
         t.append(f"waypoint {k} of {n}")
         rejected = {topic: sum(c.values()) for topic, c in (state.get("rejected") or {}).items() if c}
