@@ -16,7 +16,7 @@ from planner.errors import VantageError
 from . import protocol as P
 from .config import ConfigError, ServiceConfig, apply_overrides, load_config, parse_policy
 
-__all__ = ["register", "run_scenario", "ScenarioError"]
+__all__ = ["register", "run_scenario", "ScenarioError", "demo_console"]
 
 
 class ScenarioError(VantageError):
@@ -38,12 +38,14 @@ def register(sub) -> None:
 
     d = sub.add_parser("demo", help="the whole system in one process, on the bundled demo scene",
                        description="Start a Zenoh peer, the simulated vehicle, the mission service and a "
-                       "publisher of the bundled demo scene. With --headless --approve auto the mission is "
-                       "flown to the end and a summary printed; exit 0 only when it landed with no collision.")
+                       "publisher of the bundled demo scene. Without --headless the operator console opens on "
+                       "it (approve with a, quit with q: the demo stops). With --headless --approve auto the "
+                       "mission is flown to the end and a summary printed; exit 0 only when it landed with no "
+                       "collision.")
     d.add_argument("--scene", default="demo-2d", help="scene file or bundled name (default demo-2d)")
-    d.add_argument("--headless", action="store_true", help="no prompts: print progress lines only")
+    d.add_argument("--headless", action="store_true", help="no console: print progress lines only")
     d.add_argument("--approve", default="operator", metavar="POLICY",
-                   help="operator (ask on stdin, or over Zenoh when headless), auto, auto-below-risk=X")
+                   help="operator (from the console, or over Zenoh when headless), auto, auto-below-risk=X")
     d.add_argument("--speedup", type=float, default=4.0, help="simulator speed-up (default 4)")
     d.add_argument("--hold", type=float, default=1.0, metavar="S", help="seconds at the viewpoint (default 1)")
     d.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds")
@@ -126,12 +128,28 @@ def _serve(args) -> int:
 # -- demo ---------------------------------------------------------------------------------------
 
 
+def demo_console(stack, console_id: str = "demo", **app_options):
+    """The operator console (ui/) attached over Zenoh to a running :class:`MissionStack`,
+    as a console on another machine would be: it sees the scene and the plans through the
+    service only. Closing the app closes its session; the stack is the caller's."""
+    from ui.app import ConsoleApp
+    from ui.client import ZenohSource
+    from ui.model import ConsoleModel
+
+    source = ZenohSource(stack.config.prefix, stack.config.zenoh.listen, console_id=console_id,
+                         lease_ms=stack.config.zenoh.lease_ms)
+    model = ConsoleModel(clock=time.monotonic, console_id=console_id)
+    return ConsoleApp(model, sender=source.command, source=source, **app_options)
+
+
 def _demo(args) -> int:
     from .scenes import load_scene
     from .testing import MissionStack
 
     parse_policy(args.approve)
     scene = load_scene(args.scene)
+    if not args.headless:
+        return _demo_console(args, scene)
     t0 = time.monotonic()
     with MissionStack(scene, approval=args.approve, speedup=args.speedup, hold_seconds=args.hold) as stack:
         client = stack.client
@@ -155,13 +173,8 @@ def _demo(args) -> int:
             pending = state.get("pending_plan_id")
             if pending and pending not in asked and state["state"] == "awaiting_approval":
                 asked.add(pending)
-                if not args.headless:
-                    answer = input(f"approve plan {pending}? [y/N] ").strip().lower()
-                    reply = client.command("approve" if answer in ("y", "yes") else "reject", pending)
-                    print(f"{reply['command']}: {'ok' if reply['ok'] else reply.get('reason')}", flush=True)
-                else:
-                    print(f"plan {pending} awaits approval: vantage command approve {pending} "
-                          f"--connect {stack.config.zenoh.listen[0]} --prefix {stack.config.prefix}", flush=True)
+                print(f"plan {pending} awaits approval: vantage command approve {pending} "
+                      f"--connect {stack.config.zenoh.listen[0]} --prefix {stack.config.prefix}", flush=True)
             if state["state"] in ("done", "failed"):
                 final = state
                 break
@@ -183,6 +196,22 @@ def _demo(args) -> int:
         print(f"  collisions: {'none' if not collisions else '; '.join(str(c) for c in collisions)}")
         print(f"  final state {final['state']}: {final.get('reason', '')}")
         return 0 if final["state"] == "done" and not collisions and flown else 1
+
+
+def _demo_console(args, scene) -> int:
+    """The demo with the console in the foreground: the stack runs in its own threads, the
+    console in this one; quitting the console stops the stack (in reverse order)."""
+    from .testing import MissionStack
+
+    with MissionStack(scene, approval=args.approve, speedup=args.speedup, hold_seconds=args.hold) as stack:
+        stack.publish_scene()
+        app = demo_console(stack)
+        app.run()
+        state = stack.client.states[-1]["state"] if stack.client.states else "unknown"
+        collisions = stack.sim.state().collisions
+    print(f"demo: console closed, mission {state}; collisions: "
+          f"{'none' if not collisions else '; '.join(str(c) for c in collisions)}")
+    return 0 if not collisions else 1
 
 
 def _event_line(e: dict) -> str:

@@ -110,3 +110,39 @@ async def test_reject_and_stale_approval_refused(tmp_path):
             await until(pilot, lambda: any("REFUSED" in line.text for line in app.model.log), 10, "the refusal")
             line = next(line for line in app.model.log if "REFUSED" in line.text)
             assert line.level == "warn" and "stale plan" in line.text and first in line.text
+
+
+def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monkeypatch, capsys):
+    """`vantage demo` (no --headless): the stack in the background, the console in the
+    foreground over Zenoh; approve from the console, watch it fly, quit: the demo stops."""
+    import threading
+
+    from mission.cli import main
+
+    seen = {}
+
+    async def operator(pilot):
+        app = pilot.app
+        await until(pilot, lambda: app.model.scene is not None and app.model.plan is not None
+                    and app.model.plan["state"] == "proposed", 30, "the demo's scene and plan")
+        seen["plan"] = app.model.plan["id"]
+        await pilot.press("a", "y")
+        await until(pilot, lambda: (app.model.state or {}).get("state") == "executing"
+                    and (app.model.state or {}).get("plan_id") == seen["plan"], 10, "the flight")
+        await until(pilot, lambda: (app.model.state or {}).get("progress", [0])[0] >= 2, 20, "a waypoint")
+        seen["progress"] = app.model.state["progress"]
+        await pilot.press("q")
+
+    real_run = ConsoleApp.run
+
+    def headless_run(self, **options):
+        seen["app"] = self
+        return real_run(self, headless=True, size=(80, 24), auto_pilot=operator)
+
+    monkeypatch.setattr(ConsoleApp, "run", headless_run)
+    assert main(["demo", "--speedup", "4"]) == 0
+    assert seen["progress"][0] >= 2 and seen["app"].sent == [("approve", seen["plan"])]
+    out = capsys.readouterr().out
+    assert "console closed, mission " in out and "collisions: none" in out
+    # everything the demo started is gone
+    assert not [t for t in threading.enumerate() if t.name == "mission-service" and t.is_alive()]
