@@ -368,6 +368,10 @@ class MissionService:
         except (ValueError, IndexError, SceneError):  # the tether's shape is unknown on this map
             self._tether_track = None
             return None
+        except Exception:  # a bug here must not stop the state stream it decorates
+            log.exception("tether track")
+            self._tether_track = None
+            return None
 
     def _publish_state(self, periodic: bool = False) -> None:
         pub = getattr(self, "_pub", {}).get("state")
