@@ -232,7 +232,12 @@ class MissionService:
         self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
         self.session = zenoh.open(zenoh.Config.from_json5(zenoh_config_json(cfg.zenoh)))
         self._closers.append(self.session.close)
-        self._pub = {name: self.session.declare_publisher(self.prefix + name)
+        # Plans, events and the scene must not be lost: block when the queue is full (put's
+        # default is to drop). The 5 Hz state may drop a message; the next one replaces it.
+        self._pub = {name: self.session.declare_publisher(
+                         self.prefix + name,
+                         congestion_control=zenoh.CongestionControl.DROP if name == "state"
+                         else zenoh.CongestionControl.BLOCK)
                      for name in ("plan", "state", "events", "scene")}
         for pub in self._pub.values():
             self._closers.append(pub.undeclare)
@@ -903,6 +908,16 @@ class MissionService:
         scene = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), poi=self.poi,
                                      max_cells=10**9)
         speed, radius = self._flight_params()
+        blocked = [list(c) for c in plan.cells if scene.grid.is_blocked(c)]
+        if blocked:
+            # Defence in depth: approving a superseded plan is refused and a map change under
+            # a flight holds at once, but whatever the path to here, no path through a
+            # blocked cell is ever sent to the vehicle.
+            reason = f"plan {plan_id} crosses blocked cell(s) {blocked[:3]} on the scene in force; not flown"
+            self._record("plan_refused", {"plan_id": plan_id, "reason": reason})
+            self._set_plan_state(plan_id, "rejected", reason)
+            self.request_plan(reason)
+            return
         self.machine.move("executing", f"flying plan {plan_id}")
         try:
             while self.link is None:

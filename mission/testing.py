@@ -111,7 +111,10 @@ class MissionClient:
         import zenoh
 
         payload = message if isinstance(message, (bytes, bytearray)) else P.encode(message)
-        self.session.put(self.prefix + topic, bytes(payload), encoding=zenoh.Encoding.APPLICATION_JSON)
+        # Block rather than drop when the queue is full: put's default drops, and a map
+        # or a POI silently lost is a scene that never changed.
+        self.session.put(self.prefix + topic, bytes(payload), encoding=zenoh.Encoding.APPLICATION_JSON,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def command(self, name: str, plan_id: str | None = None, timeout: float = 10.0) -> dict:
         """Send a command query; return the service's reply (raises TimeoutError)."""

@@ -3,6 +3,7 @@ ports) and real MAVLink to the simulated vehicle. Every test stops what it start
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -359,3 +360,28 @@ def test_auto_below_risk_asks_above_approves_below_and_return_abort(tmp_path, de
         c.wait_state("idle", timeout=5, since=len(c.states))
         c.wait("plan", lambda p: p["id"] == waiting["id"] and p["state"] == "rejected", 5)
         assert not c.command("approve", waiting["id"])["ok"]
+
+
+def test_an_approved_plan_through_a_blocked_cell_is_never_sent(tmp_path, demo):
+    # The normal paths (stale approvals refused, safety holds) never let this happen; the
+    # guard in the flight start must hold even so. Block a cell of the proposed plan in
+    # the scene in force behind the service's back, then approve the plan.
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite")) as st:
+        c = st.client
+        st.publish_scene()
+        plan = c.wait_plan("proposed", timeout=20)
+        cell = tuple(plan["path"][len(plan["path"]) // 2])
+        blocked = demo.blocked.copy()
+        blocked[cell] = True
+        fields, _, _ = P.scene_to_payload(dataclasses.replace(demo, blocked=blocked))
+
+        def swap(service):
+            service.map_fields = fields
+
+        st.service.call(swap)
+        reply = c.command("approve", plan["id"])
+        assert reply["ok"], reply
+        refused = c.wait_event("plan_refused", timeout=10)
+        assert refused["data"]["plan_id"] == plan["id"] and str(list(cell)) in refused["data"]["reason"]
+        c.wait("plan", lambda p: p["id"] == plan["id"] and p["state"] == "rejected", 10)
+        assert not st.sim.state().armed and not st.sim.state().in_air
