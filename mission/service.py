@@ -855,8 +855,10 @@ class MissionService:
             try:
                 await link.connect(self.config.vehicle.url, timeout=self.config.vehicle.connect_timeout)
                 return link
-            except VantageError as e:
-                await link.close()
+            except BaseException as e:
+                await link.close()  # also when cancelled: never leave MAVSDK to the GC
+                if not isinstance(e, VantageError):
+                    raise
                 if not failed:
                     self._record("vehicle_error", {"step": "connect", "error": str(e),
                                                    "retry": "every few seconds until the vehicle answers"})

@@ -379,3 +379,31 @@ def test_flying_into_a_blocked_cell_is_a_collision_and_the_vehicle_lands():
         s = sim.state()
     assert len(s.collisions) == 1 and s.collisions[0].cell == (2, 4)
     assert not s.armed and not s.in_air
+
+
+def test_a_connect_cancelled_at_any_point_releases_mavsdk():
+    # A Mavsdk left to the garbage collector is destroyed on whichever thread collects it
+    # and aborts the process; a service shutting down cancels connects mid-way.
+    import gc
+
+    scene = open_scene()
+
+    async def attempt(url, delay):
+        link = VehicleLink()
+        task = asyncio.create_task(link.connect(url, timeout=5.0))
+        await asyncio.sleep(delay)
+        task.cancel()
+        try:
+            await task
+        except asyncio.CancelledError:
+            assert link._sdk is None  # released by connect itself
+        else:  # connected before the cancel arrived: close as usual
+            await link.close()
+        return link
+
+    with running_sim(scene, speedup=SPEEDUP) as (sim, url):
+        for delay in (0.0, 0.05, 0.3, 0.8):
+            link = run(attempt(url, delay))
+            assert link._sdk is None
+            del link
+            gc.collect()

@@ -309,19 +309,22 @@ class VehicleLink:
         self.url = url
         self._sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:
-            await self._sdk.add_any_connection(url)
-            system = await self._sdk.first_autopilot(timeout_s=timeout)
-        except MavsdkConnectionError as e:
-            await self.close()
-            raise ConnectError("connect", f"MAVSDK cannot open {url}: {e}") from None
+            await self._connect(url, timeout, MavsdkConnectionError)
         except BaseException:
-            # Cancelled (the caller is shutting down): release MAVSDK here and now. Left
-            # to the garbage collector, Mavsdk.__del__ destroys it on whatever thread
-            # collects it, and the C++ side aborts the process.
+            # Whatever ends the attempt (no vehicle, a bad port, or the caller cancelling us
+            # while it shuts down), release MAVSDK here and now. Left to the garbage
+            # collector, Mavsdk.__del__ destroys it on whatever thread collects it, and the
+            # C++ side aborts the process.
             await self.close()
             raise
+
+    async def _connect(self, url: str, timeout: float, connection_error) -> None:
+        try:
+            await self._sdk.add_any_connection(url)
+        except connection_error as e:
+            raise ConnectError("connect", f"MAVSDK cannot open {url}: {e}") from None
+        system = await self._sdk.first_autopilot(timeout_s=timeout)
         if system is None:
-            await self.close()
             raise ConnectError("connect", f"no vehicle answered on {url} within {timeout:g} s")
         self._system = system
         self._make_plugins(system)
