@@ -583,8 +583,15 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
                 hk, hs, hl = _heap_grow(hk, hs, hl)
             hsize = _heap_push(hk, hs, hl, hsize, nr, seq, tid)
             seq += 1
-    # lower stage: the unit path first, then candidates in closing order; ties keep the
-    # earlier candidate
+    best = _lower_stage(order, n_closed, reward, risk, s_id, start, n, L, all_labels)
+    return best, parent, risk, n_closed, relaxations
+
+
+@njit(cache=True)
+def _lower_stage(order, n_closed, reward, risk, s_id, start, n, L, all_labels):
+    """Alg. 3 on the closed labels: the unit path first, then candidates in closing order
+    (each vertex's first closed label is its minimum-risk one, or every label with
+    ``all_labels``); ties keep the earlier candidate. Returns the winning label."""
     best = s_id
     best_u = reward[s_id] / risk[s_id]
     seen = np.zeros(n, np.bool_)
@@ -600,7 +607,7 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
         if ut > best_u:
             best_u = ut
             best = lid
-    return best, parent, risk, n_closed, relaxations
+    return best
 
 
 @njit(cache=True)
@@ -716,21 +723,7 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem
                 hk, hs, hl = _heap_grow(hk, hs, hl)
             hsize = _heap_push(hk, hs, hl, hsize, nr, seq, tid)
             seq += 1
-    best = s_id
-    best_u = reward[s_id] / risk[s_id]
-    seen = np.zeros(n, np.bool_)
-    seen[start] = True
-    for k in range(1, n_closed):
-        lid = order[k]
-        if not all_labels:
-            v = lid // L
-            if seen[v]:
-                continue
-            seen[v] = True
-        ut = reward[lid] / risk[lid]
-        if ut > best_u:
-            best_u = ut
-            best = lid
+    best = _lower_stage(order, n_closed, reward, risk, s_id, start, n, L, all_labels)
     return best, parent, risk, n_closed, relaxations
 
 
