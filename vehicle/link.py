@@ -830,8 +830,19 @@ class VehicleLink:
 
         finished = False
         try:
-            await send(carrot, np.zeros(3))
-            await self._call(f"{step}: start offboard", self._offboard.start)
+            # PX4 switches to offboard only while setpoints are streaming, and a lossy link
+            # can eat a lone one ("no offboard setpoints"): stream a few first, and on a
+            # denial stream again and retry twice before giving up.
+            for attempt in range(3):
+                for _ in range(5):
+                    await send(carrot, np.zeros(3))
+                    await asyncio.sleep(0.05)
+                try:
+                    await self._call(f"{step}: start offboard", self._offboard.start)
+                    break
+                except CommandDenied:
+                    if attempt == 2:
+                        raise
             started = time.monotonic()
             last_tick = started
             while True:
