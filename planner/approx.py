@@ -132,7 +132,7 @@ class ApproxPython(Planner):
         def candidates():
             yield [start], reward_of[s_id], risk[s_id]
             for lid in chosen:
-                yield _backtrack(parent, lid, L), reward_of[lid], risk[lid]
+                yield backtrack(parent, lid, L), reward_of[lid], risk[lid]
 
         stats = {"labels": len(order), "relaxations": relaxations, "time_s": time.perf_counter() - t0,
                  "all_labels": bool(self.config["all_labels"]), "engine": "python"}
@@ -178,7 +178,9 @@ def _on_path(parent, lid, v, L) -> bool:
     return False
 
 
-def _backtrack(parent, lid, L) -> list[int]:
+def backtrack(parent, lid: int, L: int) -> list[int]:
+    """Vertex path of label ``lid`` from its parent pointers (array or dict; -1 ends),
+    label ids being ``vertex * L + direction``."""
     out = []
     while lid >= 0:
         out.append(lid // L)
@@ -218,7 +220,7 @@ class ApproxReference(Planner):
             closed.add(lid)
             order.append(lid)
             u = lid // L
-            path_u = _backtrack_dict(parent, lid, L)
+            path_u = backtrack(parent, lid, L)
             on_path = set(path_u)
             for d in range(D):
                 v = int(nb[u, d])
@@ -243,17 +245,9 @@ class ApproxReference(Planner):
         def candidates():
             yield [start], float(rewards[start]), risk[start * L + D]
             for lid in chosen:
-                path = _backtrack_dict(parent, lid, L)
+                path = backtrack(parent, lid, L)
                 yield path, discounted_reward(rewards[path], gamma), risk[lid]
 
         stats = {"labels": len(order), "time_s": time.perf_counter() - t0,
                  "all_labels": bool(self.config["all_labels"])}
         return _select(problem, candidates(), self.name, stats)
-
-
-def _backtrack_dict(parent, lid, L) -> list[int]:
-    out = []
-    while lid >= 0:
-        out.append(lid // L)
-        lid = parent[lid]
-    return out[::-1]

@@ -53,6 +53,7 @@ import time
 
 import numpy as np
 
+from .approx import backtrack
 from .errors import PlanningError
 from .risk import Length, RiskModel, TetherContacts, TetherLength, Turns
 
@@ -76,14 +77,6 @@ def fast_path_available(model: RiskModel) -> bool:
     return all(type(e) in FAST_ELEMENTS for e in model.path_elements)
 
 
-def _backtrack(parent: np.ndarray, lid: int, L: int) -> list[int]:
-    out = []
-    while lid >= 0:
-        out.append(lid // L)
-        lid = int(parent[lid])
-    return out[::-1]
-
-
 def directional_search(problem, all_labels: bool = False) -> tuple[list[int], dict]:
     """Alg. 2 + 3 compiled: the best candidate's vertex path and search statistics.
 
@@ -95,7 +88,7 @@ def directional_search(problem, all_labels: bool = False) -> tuple[list[int], di
     t0 = time.perf_counter()
     best, parent, _, n_closed, relaxations = _run(problem, all_labels)
     stats = {"labels": int(n_closed), "relaxations": int(relaxations), "search_s": time.perf_counter() - t0}
-    return _backtrack(parent, int(best), problem.neighbours.shape[1] + 1), stats
+    return backtrack(parent, int(best), problem.neighbours.shape[1] + 1), stats
 
 
 def label_risks(problem) -> np.ndarray:
@@ -241,7 +234,7 @@ def expanded_search(problem, all_labels: bool = False) -> tuple[list[int], dict]
         utility = rewards / (dist[labels] + offset)
         k = int(np.argmax(utility))  # the first of equal maxima
         if utility[k] > unit_u:
-            best = _backtrack(pred, int(labels[k]), D + 1)
+            best = backtrack(pred, int(labels[k]), D + 1)
     stats = {"labels": int(np.isfinite(dist).sum()), "edges": int(graph.nnz), "build_s": t1 - t0,
              "dijkstra_s": t2 - t1, "search_s": time.perf_counter() - t0}
     return best, stats
