@@ -73,6 +73,13 @@ def register(sub) -> None:
     je.add_argument("path", metavar="JOURNAL")
     je.add_argument("--blobs", action="store_true", help="also export the stored maps and rewards")
     je.set_defaults(func=_journal_export)
+    jr = jsub.add_parser("recover", help="copy every readable entry of a damaged journal into a new one",
+                         description="Copy every readable entry and blob of the journal SRC (only read) into "
+                         "the new journal DST, keeping their sequence numbers; say how many were recovered "
+                         "and how many lost (docs/reliability.md).")
+    jr.add_argument("src", metavar="SRC", help="the damaged journal")
+    jr.add_argument("dst", metavar="DST", help="the new journal (must not exist)")
+    jr.set_defaults(func=_journal_recover)
 
     sc = sub.add_parser("scenario", help="scripted replanning tests against the simulated vehicle")
     scsub = sc.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
@@ -118,7 +125,7 @@ def _serve(args) -> int:
                            return_when=asyncio.FIRST_COMPLETED)
         if service.started.is_set():
             print(f"vantage serve: listening on {', '.join(cfg.zenoh.listen)}, prefix {cfg.prefix}, "
-                  f"journal {cfg.journal.path}", flush=True)
+                  f"journal {cfg.journal.path}{' (new)' if service.journal.created else ''}", flush=True)
         await runner
 
     asyncio.run(main())
@@ -283,32 +290,73 @@ def _command(args) -> int:
 
 
 def _open_journal(path):
+    """A journal opened read-only and checked; missing, empty or damaged is a one-line error."""
     from .journal import Journal
 
-    if not Path(path).is_file():
-        raise ConfigError(f"no journal at {path}")
-    return Journal(path)
+    return Journal(path, readonly=True)
+
+
+def _blob_notes(j, e) -> str:
+    """`` [map pruned]`` and the like for a scene entry whose blobs are gone."""
+    if e["kind"] != "scene" or not isinstance(e["data"], dict):
+        return ""
+    notes = []
+    for name in ("map", "rewards"):
+        digest = e["data"].get(name)
+        if isinstance(digest, str) and not j.has_blob(digest):
+            gone = j.blob_gone(digest)
+            notes.append(f"{name} {'pruned' if gone and 'pruned' in gone[1] else 'lost'}")
+    return f" [{', '.join(notes)}]" if notes else ""
 
 
 def _journal_show(args) -> int:
     with _open_journal(args.path) as j:
         for e in j.entries(args.kind):
             stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(e["time"]))
-            text = json.dumps(e["data"], separators=(",", ":"))
-            print(f"{e['seq']:6d} {stamp} {e['kind']:<18} {text[:160]}")
+            text = e["error"] if "error" in e else json.dumps(e["data"], separators=(",", ":"))
+            print(f"{e['seq']:6d} {stamp} {e['kind']:<18} {text[:160]}{_blob_notes(j, e)}")
     return 0
 
 
 def _journal_export(args) -> int:
+    """JSON lines, strict (RFC 8259): NaN and infinities an older version journaled go out
+    as null, said once on stderr."""
+    from .journal import BlobPruned, strict_json
+
+    replaced = 0
+
+    def line(obj) -> str:
+        nonlocal replaced
+        obj, n = strict_json(obj)
+        replaced += n
+        return json.dumps(obj, allow_nan=False)
+
     with _open_journal(args.path) as j:
         for e in j.entries():
-            print(json.dumps(e))
+            print(line(e))
         if args.blobs:
             hashes = set()
             for e in j.entries("scene"):
-                hashes.update(h for h in (e["data"].get("map"), e["data"].get("rewards")) if h)
+                if isinstance(e["data"], dict):
+                    hashes.update(h for h in (e["data"].get("map"), e["data"].get("rewards")) if isinstance(h, str))
             for h in sorted(hashes):
-                print(json.dumps({"blob": h, "data": j.blob(h)}))
+                try:
+                    print(line({"blob": h, "data": j.blob(h)}))
+                except BlobPruned as gone:
+                    print(line({"blob": h, "kind": gone.kind, "gone": gone.reason}))
+                except KeyError:
+                    print(line({"blob": h, "gone": "never stored in this journal"}))
+    if replaced:
+        print(f"vantage journal export: note: {replaced} non-finite numbers (NaN/Infinity, written by an older "
+              "version) exported as null", file=sys.stderr)
+    return 0
+
+
+def _journal_recover(args) -> int:
+    from .journal import recover
+
+    report = recover(args.src, args.dst)
+    print(report.summary(args.src, args.dst))
     return 0
 
 

@@ -74,6 +74,8 @@ class MissionConfig:
 @dataclass
 class JournalConfig:
     path: str = _f("vantage-journal.sqlite", "the journal file (SQLite, append-only, fsync'd)")
+    keep_scenes: int = _f(20, "blobs (maps, rewards) of the last this many scene entries are never pruned (1-10000)")
+    prune_every: int = _f(10, "prune the blobs no longer kept after this many new ones (1-100000)")
 
 
 @dataclass
@@ -101,6 +103,10 @@ class ServiceConfig:
             raise ConfigError(f"vehicle.home: must be [x, y, z] metres or empty, got {self.vehicle.home!r}")
         if not self.vehicle.speed > 0:
             raise ConfigError(f"vehicle.speed: must be > 0 m/s, got {self.vehicle.speed!r}")
+        if not 1 <= self.journal.keep_scenes <= 10_000:
+            raise ConfigError(f"journal.keep_scenes: must be 1 to 10000 scenes, got {self.journal.keep_scenes!r}")
+        if not 1 <= self.journal.prune_every <= 100_000:
+            raise ConfigError(f"journal.prune_every: must be 1 to 100000 blobs, got {self.journal.prune_every!r}")
         return self
 
 

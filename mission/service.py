@@ -28,7 +28,7 @@ from planner.errors import SceneError, VantageError
 from . import protocol as P
 from .config import ServiceConfig, parse_policy, zenoh_config_json
 from .journal import Journal
-from .machine import AIRBORNE_STATES, MissionMachine
+from .machine import AIRBORNE_STATES, STATES, MissionMachine
 
 __all__ = ["MissionService", "TetherTrack", "plan_job"]
 
@@ -219,8 +219,14 @@ class MissionService:
         import zenoh
 
         cfg = self.config
-        self.journal = Journal(cfg.journal.path)
+        # first, before anything else is opened: a damaged journal is a JournalError (one line)
+        self.journal = Journal(cfg.journal.path, keep_scenes=cfg.journal.keep_scenes,
+                               prune_every=cfg.journal.prune_every)
         self._closers.append(self.journal.close)
+        if self.journal.was_empty:
+            notice = f"the journal at {cfg.journal.path} was empty (0 bytes): its history is gone, it starts anew"
+            log.warning("vantage serve: warning: %s", notice)
+            self._record("journal_empty", {"path": cfg.journal.path, "reason": notice})
         previous = self.journal.last("state")
         self.machine = MissionMachine(self._on_transition, state="idle")
         if cfg.planner.worker == "process":
@@ -255,7 +261,7 @@ class MissionService:
         self._record("service_started", {"prefix": self.prefix, "approval": cfg.mission.approval,
                                          "algorithm": cfg.planner.algorithm, "journal": cfg.journal.path})
         if previous is not None:
-            self._resume(previous["data"].get("to", "idle"))
+            self._resume(previous["data"].get("to") if isinstance(previous["data"], dict) else None)
             self._publish_scene()
             self._update_plans_answer()
         self._tasks.append(asyncio.create_task(self._state_loop(), name="state"))
@@ -986,40 +992,85 @@ class MissionService:
             self.machine.move("failed", str(e))
 
     # -- restart ------------------------------------------------------------------------------
-    def _resume(self, previous_state: str) -> None:
-        """Read the journal back: scene, plans, flown path; resume in a safe state."""
+    def _resume(self, previous_state: str | None) -> None:
+        """Read the journal back: scene, plans, flown path; resume in a safe state.
+
+        An entry that cannot be parsed or re-validated (an older version journaled an
+        infinite reward, a blob was lost in a recovery...) is skipped with a
+        ``resume_warning`` naming it: a bad entry must never stop the service from
+        starting, which under systemd would be a restart loop with the vehicle maybe
+        in the air.
+        """
         j = self.journal
+
+        def skip(entry, what: str, error) -> None:
+            reason = str(error) if isinstance(error, (VantageError, KeyError)) else f"{type(error).__name__}: {error}"
+            self._record("resume_warning", {"seq": entry["seq"], "kind": entry["kind"], "skipped": what,
+                                            "reason": entry.get("error") or reason})
+
+        def data_of(entry) -> dict:
+            if not isinstance(entry["data"], dict):
+                raise ValueError("the entry's data is not a JSON object")
+            return entry["data"]
+
         scene = j.last("scene")
+        base = None
         if scene is not None:
-            d = scene["data"]
-            self.map_fields = j.blob(d["map"]) if d.get("map") else None
-            self.map_hash = d.get("map")
-            self.rewards = np.array(j.blob(d["rewards"])) if d.get("rewards") else None
-            self.poi = P.poi_from_payload(d["poi"]) if d.get("poi") else None
+            try:
+                d = data_of(scene)
+                map_fields = j.blob(d["map"]) if d.get("map") else None
+                rewards = np.array(j.blob(d["rewards"]), dtype=np.float64) if d.get("rewards") else None
+                poi = P.poi_from_payload(d["poi"]) if d.get("poi") else None
+                if rewards is not None and not np.isfinite(rewards).all():
+                    raise ValueError("the rewards hold a non-finite number")
+                if map_fields is not None:  # what was accepted then must still be a scene now
+                    base = P.scene_from_payload(map_fields, start=_map_start(map_fields), poi=poi, rewards=rewards,
+                                                max_cells=10**9)
+                self.map_fields, self.map_hash, self.rewards, self.poi = map_fields, d.get("map"), rewards, poi
+            except Exception as e:  # whatever is wrong with it: start without a scene
+                skip(scene, "the last scene: the service starts with no scene", e)
+                base = None
         for e in j.entries("plan"):
-            msg = {k: v for k, v in e["data"].items() if k != "planning_s"}
+            try:
+                msg = {k: v for k, v in data_of(e).items() if k != "planning_s"}
+                plan = P.plan_from_payload(msg)[0]
+            except Exception as err:  # not a plan this version can publish or fly
+                skip(e, f"plan {e['data'].get('id') if isinstance(e['data'], dict) else '?'}", err)
+                continue
             self.plans[msg["id"]] = msg
-            self.plan_objects[msg["id"]] = P.plan_from_payload(msg)[0]
+            self.plan_objects[msg["id"]] = plan
         for e in j.entries("plan_state"):
-            if e["data"]["id"] in self.plans:
-                self.plans[e["data"]["id"]]["state"] = e["data"]["state"]
+            d = e["data"] if isinstance(e["data"], dict) else {}
+            if d.get("id") in self.plans and d.get("state") in P.PLAN_STATES:
+                self.plans[d["id"]]["state"] = d["state"]
         takeoff = j.last("takeoff")
         landed = True
         if takeoff is not None:
-            landed = any(e["data"].get("to") in ("done", "idle") for e in j.entries("state", since=takeoff["seq"]))
+            landed = any(isinstance(e["data"], dict) and e["data"].get("to") in ("done", "idle")
+                         for e in j.entries("state", since=takeoff["seq"]))
             if not landed:  # after a landing the flown path no longer matters (see docs/mission.md)
                 for e in j.entries("progress", since=takeoff["seq"]):
-                    self.flown.append(tuple(e["data"]["position"]))
+                    try:
+                        point = tuple(float(v) for v in data_of(e)["position"])
+                        if len(point) != 3 or not all(math.isfinite(v) for v in point):
+                            raise ValueError(f"position {point} is not three finite numbers")
+                    except Exception as err:  # a waypoint the return path cannot use
+                        skip(e, "a flown waypoint", err)
+                        continue
+                    self.flown.append(point)
         for plan_id, msg in self.plans.items():
             if msg["state"] == "approved":
                 self.current_plan_id = plan_id
             if msg["state"] == "proposed":
                 self._set_plan_state(plan_id, "superseded", "the service restarted")
-        if self.home_enu is None and self.map_fields is not None:
+        if self.home_enu is None and base is not None:
             from vehicle.frames import scene_home_enu
 
-            base = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), max_cells=10**9)
             self.home_enu = scene_home_enu(base)
+        if previous_state not in STATES:
+            self._record("resume_warning", {"seq": None, "kind": "state", "skipped": "the last state",
+                                            "reason": f"unknown state {previous_state!r}: resuming as if airborne"})
+            previous_state = "holding"
         # planning or awaiting approval mid-flight are airborne too: the journal's
         # take-off without a landing after it says so
         airborne = previous_state in AIRBORNE_STATES or not landed
