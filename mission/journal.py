@@ -31,7 +31,9 @@ import dataclasses
 import hashlib
 import json
 import math
+import shutil
 import sqlite3
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -357,7 +359,7 @@ class Journal:
 # -- opening and checking -----------------------------------------------------------------------
 
 
-def _check_file(path: Path, readonly: bool) -> None:
+def _check_file(path: Path, readonly: bool, header: bool = True) -> None:
     """What can be said before SQLite opens the file: missing, empty, not SQLite."""
     if path.is_dir():
         raise JournalError(f"journal {path} is a folder, not a file")
@@ -375,7 +377,7 @@ def _check_file(path: Path, readonly: bool) -> None:
         if readonly:
             raise JournalError(f"journal {path} is empty (0 bytes): it holds no entries")
         return
-    if head != _SQLITE_MAGIC:
+    if header and head != _SQLITE_MAGIC:
         raise JournalError(f"journal {path} does not start with the SQLite header (not an SQLite file, or its "
                            f"header is damaged): {_recover_hint(path)}")
 
@@ -534,18 +536,22 @@ def recover(src, dst) -> Recovery:
         ``src`` is missing, empty or not an SQLite file at all; ``dst`` exists.
     """
     src, dst = Path(src), Path(dst)
-    _check_file(src, readonly=True)
+    _check_file(src, readonly=True, header=False)  # missing or empty: nothing to salvage
     if dst.exists() or dst.is_symlink():
         raise JournalError(f"{dst} exists: recover writes a new journal; give a path that does not exist")
-    db = _connect_readonly(src)
-    try:
-        rows, upper = _salvage_entries(db)
-        blobs = _salvage_blobs(db)
-        gone = _try(db, "SELECT hash, kind, bytes, time, reason FROM gone_blobs") or []
-    finally:
-        db.close()
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".vantage-recover-", dir=dst.parent) as scratch:
+        db = _open_for_salvage(src, Path(scratch))
+        try:
+            rows, upper = _salvage_entries(db)
+            blobs = _salvage_blobs(db)
+            gone = _try(db, "SELECT hash, kind, bytes, time, reason FROM gone_blobs") or []
+        finally:
+            db.close()
     if not rows and not blobs:
         raise JournalError(f"journal {src}: nothing readable (not a journal, or damaged beyond its entries)")
+    # a row SQLite still reads from a half-overwritten page can hold garbage: it counts as lost
+    rows = {seq: row for seq, row in rows.items() if _sound(*row)}
     seqs = sorted(rows)
     upper = max(upper, seqs[-1] if seqs else 0)
     lost_ranges = _missing_ranges(seqs, upper)
@@ -568,7 +574,8 @@ def recover(src, dst) -> Recovery:
         db.executemany("INSERT OR IGNORE INTO gone_blobs (hash, kind, bytes, time, reason) VALUES (?, ?, 0, ?, ?)",
                        ((h, "unknown", now, "lost when the journal was recovered") for h in lost_blobs))
         # the lost entries' numbers are not given again
-        db.execute("INSERT OR REPLACE INTO sqlite_sequence (name, seq) VALUES ('entries', ?)", (upper,))
+        if not db.execute("UPDATE sqlite_sequence SET seq = max(seq, ?) WHERE name = 'entries'", (upper,)).rowcount:
+            db.execute("INSERT INTO sqlite_sequence (name, seq) VALUES ('entries', ?)", (upper,))
         db.execute("COMMIT")
     report = Recovery(entries=len(seqs), lost=sum(b - a + 1 for a, b in lost_ranges), lost_ranges=lost_ranges,
                       blobs=len(blobs), blobs_lost=len(lost_blobs))
@@ -577,6 +584,75 @@ def recover(src, dst) -> Recovery:
                                        "lost_ranges": [list(r) for r in lost_ranges[:1000]],
                                        "blobs": report.blobs, "blobs_lost": report.blobs_lost})
     return report
+
+
+def _open_for_salvage(src: Path, scratch: Path):
+    """``src`` opened read-only for salvage; a damaged 100-byte SQLite header is
+    rebuilt in a copy under ``scratch`` (the original is never written)."""
+    if _has_magic(src):
+        db = _connect_readonly(src)
+        db.execute("PRAGMA writable_schema=ON")  # read a truncated file up to its end instead of refusing it
+        if _try(db, "SELECT name FROM sqlite_master") is not None:
+            return db
+        db.close()
+    copy = scratch / "journal.sqlite"
+    shutil.copyfile(src, copy)
+    wal = src.with_name(src.name + "-wal")
+    if wal.exists():
+        shutil.copyfile(wal, copy.with_name(copy.name + "-wal"))
+    if not _rebuild_header(copy, wal=wal.exists()):
+        raise JournalError(f"journal {src}: its SQLite header and first page are unreadable; nothing can be salvaged")
+    db = _connect_readonly(copy)
+    db.execute("PRAGMA writable_schema=ON")
+    if _try(db, "SELECT name FROM sqlite_master") is None:
+        db.close()
+        raise JournalError(f"journal {src}: its first page (the table of tables) is unreadable; "
+                           "nothing can be salvaged")
+    return db
+
+
+def _has_magic(path: Path) -> bool:
+    with path.open("rb") as f:
+        return f.read(len(_SQLITE_MAGIC)) == _SQLITE_MAGIC
+
+
+#: Page sizes to try when the header that gives it is damaged, likeliest first.
+_PAGE_SIZES = (4096, 1024, 2048, 8192, 16384, 32768, 65536, 512)
+
+
+def _rebuild_header(path: Path, *, wal: bool) -> bool:
+    """Write a fresh 100-byte SQLite header (https://sqlite.org/fileformat.html) over a
+    damaged one: the page size is the one at which page 1 and page 2 both start like
+    b-tree pages. False when none fits."""
+    size = path.stat().st_size
+    with path.open("r+b") as f:
+        for page_size in _PAGE_SIZES:
+            if size % page_size or size < page_size:
+                continue
+            f.seek(100)
+            first = f.read(1)
+            f.seek(page_size)
+            second = f.read(1) or b"\x0d"
+            if first in (b"\x05", b"\x0d") and second in (b"\x02", b"\x05", b"\x0a", b"\x0d", b"\x00"):
+                break
+        else:
+            return False
+        version = 2 if wal else 1
+        header = bytearray(100)
+        header[0:16] = _SQLITE_MAGIC
+        header[16:18] = (1 if page_size == 65536 else page_size).to_bytes(2, "big")
+        header[18], header[19], header[20], header[21], header[22], header[23] = version, version, 0, 64, 32, 32
+        header[24:28] = (1).to_bytes(4, "big")  # change counter
+        header[28:32] = (size // page_size).to_bytes(4, "big")
+        header[40:44] = (1).to_bytes(4, "big")  # schema cookie
+        header[44:48] = (4).to_bytes(4, "big")  # schema format
+        header[56:60] = (1).to_bytes(4, "big")  # UTF-8
+        header[92:96] = (1).to_bytes(4, "big")  # valid for change counter 1
+        major, minor, patch = sqlite3.sqlite_version_info
+        header[96:100] = (major * 1_000_000 + minor * 1000 + patch).to_bytes(4, "big")
+        f.seek(0)
+        f.write(bytes(header))
+    return True
 
 
 def _try(db, query, params=()):
@@ -609,6 +685,13 @@ def _salvage_entries(db) -> tuple[dict, int]:
                 chunk += _try(db, "SELECT seq, time, kind, data FROM entries WHERE seq = ?", (seq,)) or []
         rows.update((s, (t, k, d)) for s, t, k, d in chunk)
     return rows, upper
+
+
+def _sound(t, kind, text) -> bool:
+    """An entry row as the journal writes them: a time, a kind, JSON data (an older
+    version's ``Infinity`` included)."""
+    return (isinstance(t, (int, float)) and math.isfinite(t) and isinstance(kind, str) and kind.isprintable()
+            and isinstance(text, str) and _loads(text)[1] is None)
 
 
 def _salvage_blobs(db) -> dict:
