@@ -499,3 +499,32 @@ def test_journal_size_stays_bounded_under_many_distinct_maps(tmp_path):
     one_map = len(json.dumps(_map_fields(0, n=120)))
     assert sizes["unbounded"] > 150 * one_map
     assert sizes["pruned"] < 20 * one_map, sizes
+
+
+def test_the_service_prunes_old_maps_and_resumes_on_the_last_one(tmp_path):
+    from mission.testing import ServiceThread, service_config
+
+    path = tmp_path / "journal.sqlite"
+    cfg = service_config(str(path), f"udpin://127.0.0.1:{_free_udp_port()}", vehicle_id="prune")
+    cfg.journal.keep_scenes, cfg.journal.prune_every = 2, 2
+    published = []
+    with ServiceThread(cfg), MissionClient(cfg.prefix, cfg.zenoh.listen) as c:
+        c.wait_service(30)
+        for k in range(12):
+            mark = len(c.events)
+            published.append(_map_fields(k, n=12))
+            c.publish("map", P.map_to_payload(published[-1]))
+            c.wait_event("scene", timeout=20, since=mark)
+        with Journal(path, readonly=True) as j:
+            scenes = j.entries("scene")
+            assert len(scenes) == 12 and j.blob_count() <= 2 + 2
+            assert j.blob(scenes[-1]["data"]["map"])["occupancy"] == published[-1]["occupancy"]
+            with pytest.raises(BlobPruned):
+                j.blob(scenes[0]["data"]["map"])
+    with ServiceThread(cfg), MissionClient(cfg.prefix, cfg.zenoh.listen) as c:
+        c.wait_service(30)
+        replies = [r.ok for r in c.session.get(cfg.prefix + "scene", timeout=5) if r.ok is not None]
+        scene = json.loads(bytes(replies[0].payload.to_bytes()))
+        assert scene["map"]["occupancy"] == published[-1]["occupancy"]
+    with Journal(path, readonly=True) as j:
+        assert not [e for e in j.entries() if e["kind"] == "resume_warning"]
