@@ -261,7 +261,7 @@ class MissionService:
         self._record("service_started", {"prefix": self.prefix, "approval": cfg.mission.approval,
                                          "algorithm": cfg.planner.algorithm, "journal": cfg.journal.path})
         if previous is not None:
-            self._resume(previous["data"].get("to") if isinstance(previous["data"], dict) else None)
+            self._resume(previous["data"].get("to", "idle") if isinstance(previous["data"], dict) else None)
             self._publish_scene()
             self._update_plans_answer()
         self._tasks.append(asyncio.create_task(self._state_loop(), name="state"))
@@ -1004,7 +1004,12 @@ class MissionService:
         j = self.journal
 
         def skip(entry, what: str, error) -> None:
-            reason = str(error) if isinstance(error, (VantageError, KeyError)) else f"{type(error).__name__}: {error}"
+            if type(error) is KeyError:  # a blob (or a field) the journal does not have
+                reason = f"{error.args[0]!r} is missing from the journal"
+            elif isinstance(error, (VantageError, KeyError)):
+                reason = str(error)
+            else:
+                reason = f"{type(error).__name__}: {error}"
             self._record("resume_warning", {"seq": entry["seq"], "kind": entry["kind"], "skipped": what,
                                             "reason": entry.get("error") or reason})
 

@@ -528,3 +528,33 @@ def test_the_service_prunes_old_maps_and_resumes_on_the_last_one(tmp_path):
         assert scene["map"]["occupancy"] == published[-1]["occupancy"]
     with Journal(path, readonly=True) as j:
         assert not [e for e in j.entries() if e["kind"] == "resume_warning"]
+
+
+def test_resume_skips_a_lost_map_and_unreadable_entries_and_holds_when_it_may_be_airborne(tmp_path):
+    from mission.testing import ServiceThread, service_config
+
+    path = tmp_path / "journal.sqlite"
+    db = sqlite3.connect(path, isolation_level=None)
+    db.executescript("""
+        CREATE TABLE entries (seq INTEGER PRIMARY KEY AUTOINCREMENT, time REAL NOT NULL, kind TEXT NOT NULL,
+                              data TEXT NOT NULL);
+        CREATE TABLE blobs (hash TEXT PRIMARY KEY, kind TEXT NOT NULL, data TEXT NOT NULL);
+    """)
+    for kind, text in [("scene", '{"changed":["map"],"map":"' + "0" * 64 + '","poi":null,"rewards":null}'),
+                       ("takeoff", '{"altitude":1.5}'),
+                       ("progress", '{"index":1,"total":3,"position":[1.0,NaN,1.5],"plan_id":"p1"}'),
+                       ("plan", '{"id": "p1", "reward": '),  # cut short
+                       ("state", '{"from":"approved","to":"executing","reason":"go"}')]:
+        db.execute("INSERT INTO entries (time, kind, data) VALUES (?, ?, ?)", (time.time(), kind, text))
+    db.close()
+    cfg = service_config(str(path), f"udpin://127.0.0.1:{_free_udp_port()}", vehicle_id="skip")
+    with ServiceThread(cfg), MissionClient(cfg.prefix, cfg.zenoh.listen) as c:
+        c.wait_service(30)
+        c.wait_state("holding", timeout=20)  # the last state was airborne: hold and ask
+    with Journal(path, readonly=True) as j:
+        warnings = {e["data"]["seq"]: e["data"] for e in j.entries("resume_warning")}
+    assert sorted(warnings) == [1, 3, 4], warnings
+    assert warnings[1]["reason"] == f"'{'0' * 64}' is missing from the journal"
+    assert warnings[1]["skipped"] == "the last scene: the service starts with no scene"
+    assert warnings[3]["reason"] == "ValueError: position (1.0, nan, 1.5) is not three finite numbers"
+    assert warnings[4]["reason"].startswith("unreadable data: Expecting value")
