@@ -1,0 +1,139 @@
+"""The check before any setpoint: is a whole route safe on a scene?
+
+A route is where the vehicle really is (its own measured position) followed by every
+waypoint it is about to fly through. The planner's own legs are safe by construction, but
+the leg from the measured position to the first waypoint is not: a plan made from a
+wrong start (a bad pose, a stale position, a changed map) may put a wall between the two.
+:func:`route_problem` checks every straight leg, the first one included, against the map
+(every cell it passes through free and inside the grid), the tether (never longer than
+its maximum along the route, by the taut-tether model of :mod:`planner.tether`) and the
+altitude. It is pure: the mission service and ``vantage fly`` call it before sending
+anything to the vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .geometry import segment_cells
+from .tether import TetherModel
+
+__all__ = ["route_problem", "line_cells"]
+
+#: Samples per cell along a leg that starts off a cell centre (the measured position).
+_SAMPLES_PER_CELL = 8
+
+
+def line_cells(a, b) -> list[tuple[int, ...]]:
+    """Cells on the straight line from cell ``a`` to cell ``b`` in order, both included
+    (one cell per step of the longest axis; the order the tether model steps through)."""
+    n = max(max(abs(int(q) - int(p)) for p, q in zip(a, b)), 1)
+    out: list[tuple[int, ...]] = []
+    for k in range(n + 1):
+        c = tuple(int(round(p + (q - p) * k / n)) for p, q in zip(a, b))
+        if not out or out[-1] != c:
+            out.append(c)
+    return out
+
+
+def _inside(cell, shape) -> bool:
+    return all(0 <= c < n for c, n in zip(cell, shape))
+
+
+def _fmt(point) -> str:
+    return "(" + ", ".join(f"{float(v):.2f}" for v in point) + ")"
+
+
+def route_problem(scene, points, *, contacts=None, altitude: float | None = None) -> str:
+    """Why flying the straight legs through ``points`` is unsafe on ``scene`` ('' if safe).
+
+    Parameters
+    ----------
+    scene : planner.scene.Scene
+        The scene in force. Its tether (if any) is anchored at ``scene.tether.anchor``.
+    points : sequence of sequence of float
+        World positions (map ENU, metres): the vehicle's measured position first, then
+        every waypoint in flying order. Coordinates past the scene's dimension (the z of
+        a 2-D scene) are ignored here; see ``altitude``.
+    contacts : sequence of cells, optional
+        The tether's contact points (anchor side first) with the vehicle at
+        ``points[0]``; default: the scene's ``tether.contacts`` if the vehicle is at the
+        start cell, else none (the tether straight from the anchor).
+    altitude : float, optional
+        For a 2-D scene, the flight altitude in metres above the map origin: it must be
+        >= 0 and, with a tether, no more than the tether's maximum length.
+
+    Returns
+    -------
+    str
+        '' when every cell each leg touches (closed cell boxes, :func:`segment_cells`,
+        plus a dense sampling of the first leg, which starts off a cell centre) is inside
+        the grid and free, the tether stays within its maximum length along the route and
+        the altitude is within limits; otherwise the first problem found, naming the leg,
+        the cells and the numbers.
+
+    Examples
+    --------
+    >>> from planner.scene import scene_from_dict
+    >>> s = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0,
+    ...     "occupancy": ["...", ".#.", "..."], "start": [0, 0], "rewards": [[0] * 3] * 3})
+    >>> route_problem(s, [(0.0, 0.0), (2.0, 2.0)])
+    'leg 1 from (0.00, 0.00) to (2.00, 2.00) passes through blocked cell(s) [[1, 1]]'
+    >>> route_problem(s, [(0.0, 0.0), (0.0, 2.0), (2.0, 2.0)])
+    ''
+    """
+    pts = [np.asarray(p, dtype=np.float64)[: scene.ndim] for p in points]
+    if not pts:
+        return "the route is empty"
+    for k, p in enumerate(pts):
+        if len(p) < scene.ndim or not np.all(np.isfinite(p)):
+            return f"route point {k} {_fmt(p)} is not a finite {scene.ndim}-D position"
+    shape = scene.shape
+    cells = [scene.world_to_cell(p) for p in pts]
+    for k, (p, c) in enumerate(zip(pts, cells)):
+        if not _inside(c, shape):
+            what = "the vehicle's measured position" if k == 0 else f"waypoint {k}"
+            return f"{what} {_fmt(p)} is outside the map (cell {list(c)}, grid {list(shape)})"
+    if altitude is not None and scene.ndim == 2:
+        if not math.isfinite(altitude) or altitude < 0:
+            return f"altitude {altitude:g} m is below the map origin"
+        if scene.tether is not None and altitude > scene.tether.max_length:
+            return f"altitude {altitude:g} m is beyond the tether's maximum length of {scene.tether.max_length:g} m"
+    blocked = scene.blocked
+    for k in range(1, len(cells)):
+        touched = {tuple(int(v) for v in c) for c in segment_cells(cells[k - 1], cells[k])}
+        if k == 1:  # from the measured position, which is not a cell centre
+            a, b = pts[0], pts[1]
+            n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / scene.resolution * _SAMPLES_PER_CELL)))
+            for t in np.linspace(0.0, 1.0, n + 1):
+                touched.add(scene.world_to_cell(a + t * (b - a)))
+        outside = sorted(c for c in touched if not _inside(c, shape))
+        hit = sorted(c for c in touched if _inside(c, shape) and blocked[c])
+        if outside or hit:
+            what = (f"blocked cell(s) {[list(c) for c in hit[:4]]}" if hit
+                    else f"cell(s) outside the map {[list(c) for c in outside[:4]]}")
+            return f"leg {k} from {_fmt(pts[k - 1])} to {_fmt(pts[k])} passes through {what}"
+    if scene.tether is None:
+        return ""
+    t = scene.tether
+    tm = TetherModel(blocked, scene.resolution, tuple(t.anchor), float(t.max_length))
+    if contacts is None:
+        contacts = t.contacts if tuple(cells[0]) == tuple(scene.start) else ()
+    try:
+        stack = tm.initial(tm.index(cells[0]), [tm.index(c) for c in contacts])
+    except (ValueError, IndexError) as e:
+        return f"the tether's shape at the vehicle's measured position is unknown: {e}"
+    longest, where = tm.length(stack, tm.index(cells[0])), 0
+    for k in range(1, len(cells)):
+        line = line_cells(cells[k - 1], cells[k])  # inside the cells checked free above
+        for a, b in zip(line[:-1], line[1:]):
+            stack = tm.step(stack, tm.index(a), tm.index(b))
+            length = tm.length(stack, tm.index(b))
+            if length > longest:
+                longest, where = length, k
+    if longest > t.max_length + 1e-9:
+        return (f"the tether would reach {longest:.2f} m on leg {where}, over its maximum length of "
+                f"{t.max_length:g} m")
+    return ""
