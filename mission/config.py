@@ -52,6 +52,10 @@ class VehicleConfig:
     acceptance: float = _f(0.0, "waypoint acceptance radius, metres; 0: 0.3 cells, at most 0.1 m")
     connect_timeout: float = _f(10.0, "seconds to wait for the vehicle to answer and be ready")
     deviation_limit: float = _f(0.0, "metres off the plan's path that count as leaving it (replan); 0: 2 cells")
+    max_speed: float = _f(3.0, "fastest the vehicle can move, m/s: an external pose that jumps further than this "
+                          "allows (plus 0.5 m) since the last accepted one is refused as implausible")
+    pose_tolerance: float = _f(0.0, "metres an external pose may differ from the vehicle's own telemetry before it "
+                               "is refused as implausible; 0: max(2 cells, 1 m)")
 
 
 @dataclass
@@ -68,6 +72,8 @@ class MissionConfig:
     approval: str = _f("operator", "approval policy: `operator`, `auto`, or `auto-below-risk=X` (auto when risk <= X)")
     hold_seconds: float = _f(0.0, "seconds to hold at the viewpoint before returning; 0: hold until a command")
     state_rate: float = _f(5.0, "state topic rate, messages per second")
+    low_battery: float = _f(0.25, "battery fraction (0..1) below which the vehicle returns along the flown path "
+                            "and lands, whatever the approval policy; 0: never")
     max_bytes: dict = _f({}, "per-topic payload limits in bytes, e.g. {map = 4000000}; missing topics keep defaults")
 
 
@@ -101,6 +107,12 @@ class ServiceConfig:
             raise ConfigError(f"vehicle.home: must be [x, y, z] metres or empty, got {self.vehicle.home!r}")
         if not self.vehicle.speed > 0:
             raise ConfigError(f"vehicle.speed: must be > 0 m/s, got {self.vehicle.speed!r}")
+        if not self.vehicle.max_speed > 0:
+            raise ConfigError(f"vehicle.max_speed: must be > 0 m/s, got {self.vehicle.max_speed!r}")
+        if not self.vehicle.pose_tolerance >= 0:
+            raise ConfigError(f"vehicle.pose_tolerance: must be >= 0 m, got {self.vehicle.pose_tolerance!r}")
+        if not 0 <= self.mission.low_battery < 1:
+            raise ConfigError(f"mission.low_battery: must be a fraction in [0, 1), got {self.mission.low_battery!r}")
         return self
 
 

@@ -24,7 +24,7 @@ TRANSITIONS: dict[str, frozenset[str]] = {
     "holding": frozenset({"idle", "planning", "awaiting_approval", "executing", "returning", "landing", "failed"}),
     "returning": frozenset({"landing", "holding", "failed"}),
     "landing": frozenset({"done", "failed", "holding"}),
-    "done": frozenset({"planning", "idle"}),
+    "done": frozenset({"planning", "idle", "failed"}),
     "failed": frozenset({"planning", "idle", "holding", "landing", "returning"}),
 }
 

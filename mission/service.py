@@ -196,6 +196,7 @@ class MissionService:
         self._scene_bytes = P.encode(P.current_scene_to_payload(None, None, None, seq=0))
         self._plans_bytes = P.encode(P.plans_to_payload([]))
         self._connecting = False
+        self._ending: str | None = None  # "returning"/"landing": a return or landing was ordered
         self._resuming = False  # restarted, and the vehicle's telemetry not seen yet
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closers: list = []
@@ -416,7 +417,11 @@ class MissionService:
             limit = self.config.mission.max_bytes.get(topic)
             msg = P.decode_input(topic, raw, limit)
             if topic == "pose":
-                self.pose = (P.pose_from_payload(msg), time.monotonic())
+                position = P.pose_from_payload(msg)
+                problem = self._pose_problem(position)
+                if problem:  # the vehicle's own telemetry is the authority on where it is
+                    raise P.ProtocolError("implausible", "$.position", problem)
+                self.pose = (position, time.monotonic())
                 return
             if topic == "map":
                 fields = P.map_from_payload(msg, max_cells=self.config.planner.max_cells)
@@ -546,8 +551,9 @@ class MissionService:
                                      "progress": list(self.progress)})
         if self._flight_task is not None and not self._flight_task.done():
             self._flight_task.cancel()  # VehicleLink.fly freezes the setpoint and commands hold
+        self._ending = None
         self._tasks.append(asyncio.create_task(self._ensure_hold(), name="hold"))
-        self.machine.move("holding", reason)
+        self._move("holding", reason)
 
     async def _ensure_hold(self) -> None:
         task = self._flight_task
@@ -565,26 +571,93 @@ class MissionService:
         """Watch the vehicle against its plan (10 Hz): leaving the plan holds and replans."""
         while True:
             await asyncio.sleep(0.1)
-            if self.machine.state != "executing" or self.link is None or self.map_fields is None:
-                continue
-            pos = self._position()
-            plan = self.plan_objects.get(self.current_plan_id)
-            if pos is None or plan is None:
-                continue
-            res = float(self.map_fields["resolution"])
-            limit = self.config.vehicle.deviation_limit or 2 * res
-            pts = np.asarray(plan.points)[:, :2]
-            d = _polyline_distance(pts, np.asarray(pos[:2]))
-            if d > limit and self.link.telemetry.in_air:
-                self._safety_hold(f"the vehicle left its plan by {d:.2f} m (limit {limit:.2f} m)")
-                self.request_plan("the vehicle left its plan")
+            try:
+                self._check_battery()
+                self._check_deviation()
+            except Exception as e:  # the watch must go on
+                log.exception("monitor")
+                self._record("monitor_error", {"error": repr(e), "state": self.machine.state})
+
+    def _check_battery(self) -> None:
+        """Below ``mission.low_battery`` in the air: return along the flown path and land,
+        whatever the approval policy (a hold or a new plan would only drain it)."""
+        level = self._battery_low()
+        if level is None or not self._may_be_airborne():
+            return
+        if self._ending or self.machine.state in ("returning", "landing"):
+            return
+        threshold = self.config.mission.low_battery
+        reason = f"low battery: {100 * level:.0f} % < {100 * threshold:.0f} %"
+        self._record("low_battery", {"battery": level, "threshold": threshold, "state": self.machine.state,
+                                     "action": "return along the flown path and land"})
+        self._drop_pending("low-battery")
+        self._abort_current(reason)
+        self.require_operator = True
+        self._ending = "returning"
+        self._start_flight(self._finish(land_only=False, reason=reason))
+
+    def _check_deviation(self) -> None:
+        """Leaving the plan being flown holds at once and replans from where the vehicle is."""
+        if self.machine.state != "executing" or not self._link_alive() or self.map_fields is None:
+            return
+        pos = self._position()
+        plan = self.plan_objects.get(self.current_plan_id)
+        if pos is None or plan is None:
+            return
+        res = float(self.map_fields["resolution"])
+        limit = self.config.vehicle.deviation_limit or 2 * res
+        pts = np.asarray(plan.points)[:, :2]
+        d = _polyline_distance(pts, np.asarray(pos[:2]))
+        if d > limit and self.link.telemetry.in_air:
+            self._safety_hold(f"the vehicle left its plan by {d:.2f} m (limit {limit:.2f} m)")
+            self.request_plan("the vehicle left its plan")
 
     def _position(self):
-        if self.pose is not None and time.monotonic() - self.pose[1] < 2.0:
+        """Where the vehicle is: a fresh accepted external pose, unless the vehicle's own
+        telemetry has since moved away from it by more than the pose tolerance; else the
+        telemetry."""
+        measured = self._measured_position()
+        fresh = self.pose is not None and time.monotonic() - self.pose[1] < 2.0
+        if fresh and (measured is None or _distance(self.pose[0], measured) <= self._pose_tolerance()):
             return self.pose[0]
         if self.link is not None and self.link.telemetry.position_enu is not None:
             return self.link.telemetry.position_enu
         return None
+
+    def _measured_position(self):
+        """The vehicle's own telemetry position while the link is alive, else None."""
+        link = self.link
+        if link is None or not link.link_alive:
+            return None
+        return link.telemetry.position_enu
+
+    def _pose_tolerance(self) -> float:
+        """Metres an external pose may differ from the telemetry (docs/protocol.md)."""
+        if self.config.vehicle.pose_tolerance > 0:
+            return self.config.vehicle.pose_tolerance
+        res = float(self.map_fields["resolution"]) if self.map_fields is not None else 0.0
+        return max(2 * res, _POSE_TOLERANCE_MIN)
+
+    def _pose_problem(self, position) -> str:
+        """Why an external pose is implausible ('' if it is not): it disagrees with the
+        vehicle's own telemetry by more than the tolerance, or it jumped further from
+        the last accepted pose than the vehicle could have flown since."""
+        measured = self._measured_position()
+        if measured is not None:
+            d = _distance(position, measured)
+            tolerance = self._pose_tolerance()
+            if d > tolerance:
+                return (f"pose {_fmt_point(position)} is {d:.2f} m from the vehicle's own position "
+                        f"{_fmt_point(measured)} (tolerance {tolerance:.2f} m)")
+        if self.pose is not None:
+            d = _distance(position, self.pose[0])
+            dt = time.monotonic() - self.pose[1]
+            reach = self.config.vehicle.max_speed * dt + _POSE_JUMP_MARGIN
+            if d > reach:
+                return (f"pose {_fmt_point(position)} jumped {d:.2f} m in {dt:.2f} s from the last accepted "
+                        f"pose; the vehicle can move at most {reach:.2f} m (vehicle.max_speed "
+                        f"{self.config.vehicle.max_speed:g} m/s plus {_POSE_JUMP_MARGIN:g} m)")
+        return ""
 
     # -- planning -------------------------------------------------------------------------------
     def _planning_scene(self):
@@ -729,6 +802,8 @@ class MissionService:
         return f"stale plan {plan_id}: it is {state}{newer}"
 
     def _do_command(self, cmd: dict) -> tuple[bool, str]:
+        """Run a command; ``(True, '')`` when it took effect, else ``(False, why)``.
+        docs/mission.md ("Commands in each state") has the table this implements."""
         name = cmd["command"]
         state = self.machine.state
         if name in ("approve", "reject"):
@@ -738,8 +813,8 @@ class MissionService:
             if state in ("returning", "landing"):
                 return False, f"the mission is {state}"
             if name == "approve":
-                self._approve(cmd["plan_id"], by=cmd.get("console") or "operator")
-                return True, ""
+                problem = self._approve(cmd["plan_id"], by=cmd.get("console") or "operator")
+                return not problem, problem
             self.pending_plan_id = None
             self._set_plan_state(cmd["plan_id"], "rejected", "rejected by the operator")
             if state in ("awaiting_approval", "planning"):
@@ -748,27 +823,90 @@ class MissionService:
         if name == "replan":
             if self.map_fields is None:
                 return False, "no map yet"
-            if state in ("returning", "landing"):
-                return False, f"the mission is {state}"
+            if state in ("returning", "landing") or self._ending:
+                return False, f"the mission is {self._ending or state}"
             self.request_plan("replan command")
             return True, ""
         if name == "hold":
+            if not self._link_alive():
+                return False, "no vehicle link"
             if not self._airborne():
                 return False, "the vehicle is not in the air"
             self._safety_hold("hold command")
             return True, ""
         if name in ("land", "return", "abort"):
-            if self.pending_plan_id is not None:  # say so on `plan`, or a console shows it proposed forever
-                dropped, self.pending_plan_id = self.pending_plan_id, None
-                self._set_plan_state(dropped, "rejected", f"dropped by the {name} command")
-            if not self._airborne():
-                if state in ("awaiting_approval", "planning", "holding", "executing", "failed"):
-                    self.machine.move("idle" if state != "executing" else "failed", f"{name} command on the ground")
-                return (True, "") if name == "abort" else (False, "the vehicle is not in the air")
+            ending = self._ending or (state if state in ("returning", "landing") else None)
+            if ending == "landing":
+                return False, "already landing"
+            if ending == "returning" and name != "land":
+                return False, "already returning (land to land where the vehicle is)"
+            active = self._vehicle_active()
+            if not self._link_alive() and (name != "abort" or active or state in AIRBORNE_STATES):
+                return False, "no vehicle link"
+            if not active:
+                if name != "abort":
+                    return False, "the vehicle is not in the air"
+                self._drop_pending(name)
+                if state not in ("idle", "done"):
+                    self._to_safe_state("abort command on the ground")
+                return True, ""
+            self._drop_pending(name)
             self._abort_current(f"interrupted by the {name} command")
-            self._start_flight(self._finish(land_only=name == "land", reason=f"{name} command"))
+            # armed but not yet in the air (taking off): nothing was flown; land at once
+            land_only = name == "land" or not self._may_be_airborne()
+            self._ending = "landing" if land_only else "returning"
+            self._start_flight(self._finish(land_only=land_only, reason=f"{name} command"))
             return True, ""
         return False, f"unknown command {name}"
+
+    def _drop_pending(self, by: str) -> None:
+        if self.pending_plan_id is not None:  # say so on `plan`, or a console shows it proposed forever
+            dropped, self.pending_plan_id = self.pending_plan_id, None
+            self._set_plan_state(dropped, "rejected", f"dropped by the {by} command")
+
+    def _link_alive(self) -> bool:
+        return self.link is not None and self.link.link_alive
+
+    def _vehicle_active(self) -> bool:
+        """The vehicle may be flying or about to: in the air (or above home), or a flight
+        task (take-off, path, hold at the viewpoint, return) running. Armed on the ground
+        after a landing is not flying (the autopilot disarms by itself)."""
+        task = self._flight_task
+        running = task is not None and not task.done()
+        return running or self._may_be_airborne()
+
+    def _move(self, new: str, reason: str) -> None:
+        """Move to ``new``, through ``failed`` when the table has no direct move (e.g. a
+        vehicle in the air again after ``done``)."""
+        m = self.machine
+        if m.state != new and not m.can(new) and m.can("failed"):
+            m.move("failed", reason)
+        m.move(new, reason)
+
+    def _battery_low(self) -> float | None:
+        """The battery fraction when the link reports it below ``mission.low_battery``."""
+        threshold = self.config.mission.low_battery
+        if threshold <= 0 or not self._link_alive():
+            return None
+        level = self.link.telemetry.battery
+        return level if level is not None and level < threshold else None
+
+    def _flight_blocker(self) -> str:
+        """Why a plan cannot be flown now ('' if it can): the state, the link, the battery."""
+        state = self.machine.state
+        if self._ending or state in ("returning", "landing"):
+            return f"the mission is {self._ending or state}"
+        if state != "executing" and not self.machine.can("executing"):
+            return f"the mission is {state}; replan first"
+        if self.link is None and not self._connecting:
+            return "no vehicle link"
+        if self.link is not None and not self.link.link_alive:
+            return "no vehicle link"
+        level = self._battery_low()
+        if level is not None:
+            return (f"battery at {100 * level:.0f} %, below the low-battery threshold of "
+                    f"{100 * self.config.mission.low_battery:.0f} %")
+        return ""
 
     def _abort_current(self, reason: str) -> None:
         """The plan being flown will not reach its end: say so on ``plan`` (``aborted``),
@@ -777,7 +915,19 @@ class MissionService:
         if plan_id is not None and self.plans.get(plan_id, {}).get("state") == "approved":
             self._set_plan_state(plan_id, "aborted", reason)
 
-    def _approve(self, plan_id: str, by: str) -> None:
+    def _approve(self, plan_id: str, by: str) -> str:
+        """Approve and fly ``plan_id``; returns '' or why it cannot be flown now (then the
+        plan stays pending and, approved by policy, waits for the operator)."""
+        problem = self._flight_blocker()
+        if problem:
+            if by == "policy":
+                self.require_operator = True
+                self._record("approval_withheld", {"plan_id": plan_id, "reason": problem})
+                if self.machine.state in ("planning", "holding"):
+                    self.machine.move("awaiting_approval", f"plan {plan_id} needs approval: {problem}")
+                else:
+                    self._publish_state()
+            return problem
         self.pending_plan_id = None
         if self.current_plan_id and self.plans[self.current_plan_id]["state"] == "approved":
             self._set_plan_state(self.current_plan_id, "superseded", f"replaced by {plan_id}")
@@ -786,19 +936,52 @@ class MissionService:
         self._set_plan_state(plan_id, "approved", f"approved by {by}")
         self.progress = (0, len(self.plan_objects[plan_id].cells))
         self._start_flight(self._fly(plan_id))
+        return ""
 
     # -- flight -------------------------------------------------------------------------------
     def _start_flight(self, coro) -> None:
         previous = self._flight_task
 
         async def run():
-            if previous is not None and not previous.done():
-                previous.cancel()
-                with contextlib.suppress(BaseException):
-                    await previous
-            await coro
+            try:
+                if previous is not None and not previous.done():
+                    previous.cancel()
+                    with contextlib.suppress(BaseException):
+                        await previous
+            except BaseException:
+                coro.close()  # replaced before it started
+                raise
+            try:
+                await coro
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:  # a bug must never leave the mission wedged in silence
+                log.exception("flight task")
+                self._record("flight_error", {"error": repr(e), "state": self.machine.state,
+                                              "plan_id": self.current_plan_id})
+                self._abort_current(f"flight error: {e!r}")
+                self._to_safe_state(f"flight error: {e!r}")
+            finally:
+                if self._flight_task is asyncio.current_task():
+                    self._ending = None
 
         self._flight_task = asyncio.create_task(run(), name="flight")
+
+    def _to_safe_state(self, reason: str) -> None:
+        """Move to a state that matches the vehicle: holding (and hold) when it may be in
+        the air, else idle; through ``failed`` when the table allows no direct move."""
+        try:
+            airborne = self._may_be_airborne()
+            target = "holding" if airborne else "idle"
+            m = self.machine
+            if m.state != target and not m.can(target) and m.can("failed"):
+                m.move("failed", reason)
+            if m.state == target or m.can(target):
+                m.move(target, reason)
+            if airborne:
+                self._tasks.append(asyncio.create_task(self._ensure_hold(), name="hold"))
+        except Exception:  # the last line of defence must not raise
+            log.exception("safe state")
 
     async def _connect_link(self) -> None:
         """Connect to the vehicle (retrying until it answers), wait until its telemetry says
@@ -893,6 +1076,11 @@ class MissionService:
         kind = {LinkDown: "link_down", LinkUp: "link_up", ModeChange: "mode", StatusMessage: "vehicle_status"}.get(
             type(event), "vehicle_event")
         data = {"text": event.text}
+        if isinstance(event, LinkDown):
+            # whatever answers when the link returns (the same vehicle or another), the
+            # next plan waits for the operator; commands that need a vehicle are refused
+            self.require_operator = True
+            data["next_plan"] = "waits for the operator's approval"
         if isinstance(event, StatusMessage):
             data["severity"] = event.severity
         self._record(kind, data)
@@ -901,6 +1089,27 @@ class MissionService:
         res = float(self.map_fields["resolution"])
         radius = self.config.vehicle.acceptance or min(0.1, 0.3 * res)
         return self.config.vehicle.speed, radius
+
+    def _route_problem(self, scene, here, path_enu) -> str:
+        """Why flying from ``here`` (the vehicle's measured map ENU position) through
+        ``path_enu`` is unsafe on ``scene`` (the scene in force, from the map's start):
+        :func:`planner.route.route_problem` with the tether's contacts from the flown path."""
+        from planner.route import route_problem
+
+        contacts = None
+        if scene.tether is not None:
+            contacts = self._contacts(scene, scene.world_to_cell(np.asarray(here)[: scene.ndim]))
+        altitude = float(path_enu[0][2]) if scene.ndim == 2 and len(path_enu) else None
+        return route_problem(scene, [here, *path_enu], contacts=contacts, altitude=altitude)
+
+    def _refuse_route(self, plan_id: str | None, reason: str, route: str = "plan") -> None:
+        """A route failed the check before any setpoint: journal it, reject the plan, hold
+        (or stay on the ground) and ask the operator for the next plan."""
+        self._record("plan_refused", {"plan_id": plan_id, "route": route, "reason": reason})
+        if plan_id is not None and self.plans.get(plan_id, {}).get("state") in ("approved", "proposed"):
+            self._set_plan_state(plan_id, "rejected", reason)
+        self.require_operator = True  # a plan made from the same start could fail the same way
+        self._to_safe_state(f"{route} refused: {reason}")
 
     async def _fly(self, plan_id: str) -> None:
         from vehicle.errors import Collision, LinkLost
@@ -916,16 +1125,31 @@ class MissionService:
             # a flight holds at once, but whatever the path to here, no path through a
             # blocked cell is ever sent to the vehicle.
             reason = f"plan {plan_id} crosses blocked cell(s) {blocked[:3]} on the scene in force; not flown"
-            self._record("plan_refused", {"plan_id": plan_id, "reason": reason})
-            self._set_plan_state(plan_id, "rejected", reason)
+            self._refuse_route(plan_id, reason)
             self.request_plan(reason)
+            return
+        deadline = time.monotonic() + self.config.vehicle.connect_timeout + _SETTLE_S
+        while self.link is None:  # approved while the first connection settles
+            if time.monotonic() > deadline:
+                self._refuse_route(plan_id, "no vehicle link")
+                return
+            await asyncio.sleep(0.1)
+        link = self.link
+        path = scene_path_enu(plan.points, scene)
+        here = link.telemetry.position_enu
+        if not link.link_alive or here is None:
+            self._refuse_route(plan_id, "no vehicle link" if not link.link_alive else "the vehicle reports no position")
+            return
+        problem = self._route_problem(scene, here, path)
+        if problem:  # the first leg, from where the vehicle really is, included
+            self._refuse_route(plan_id, f"route of plan {plan_id} from the vehicle's measured position: {problem}")
+            self.request_plan("the approved route was refused")
+            return
+        if self.machine.state != "executing" and not self.machine.can("executing"):
+            self._refuse_route(plan_id, f"the mission is {self.machine.state}")
             return
         self.machine.move("executing", f"flying plan {plan_id}")
         try:
-            while self.link is None:
-                await asyncio.sleep(0.1)
-            link = self.link
-            path = scene_path_enu(plan.points, scene)
             if not self._airborne():
                 # self.flown is kept: empty after a return home, else (landed elsewhere) it
                 # is where the tether lies, for the tether checks and a later `return`
@@ -934,6 +1158,12 @@ class MissionService:
                 altitude = float(path[0][2] - self.home_enu[2])
                 self._record("takeoff", {"altitude": altitude})
                 await link.takeoff(altitude)
+                here = link.telemetry.position_enu
+                problem = self._route_problem(scene, here, path) if here is not None else "no position"
+                if problem:  # drifted during the take-off
+                    self._abort_current(problem)
+                    self._refuse_route(plan_id, f"route of plan {plan_id} after the take-off: {problem}")
+                    return
             await link.fly(path, poi_enu=scene_poi_enu(scene), speed=speed, acceptance_radius=radius,
                            acceleration=speed)
         except asyncio.CancelledError:
@@ -946,6 +1176,7 @@ class MissionService:
         except LinkLost as e:
             self._record("vehicle_error", {"step": e.step, "error": str(e)})
             self._abort_current(f"link lost: {e.reason}")
+            self.require_operator = True
             self.machine.move("holding", f"link lost: {e.reason}")
             return
         except (VantageError, ValueError) as e:
@@ -958,24 +1189,41 @@ class MissionService:
         hold = self.config.mission.hold_seconds
         if hold > 0:
             await asyncio.sleep(hold)
+            self._ending = "returning"
             await self._finish(land_only=False, reason=f"held {hold:g} s at the viewpoint")
 
     async def _finish(self, *, land_only: bool, reason: str) -> None:
-        """Return along the flown path (unless ``land_only``), land, done."""
+        """Return along the flown path (unless ``land_only``; the route checked first,
+        as any other), land, done."""
+        from vehicle.errors import LinkLost
+
         link = self.link
         speed, radius = self._flight_params()
         try:
+            if link is None or not link.link_alive:
+                raise LinkLost("land" if land_only else "return", "no vehicle link")
             if not land_only and self.flown:
-                self.machine.move("returning", reason)
                 back = list(reversed(self.flown))
                 here = link.telemetry.position_enu
                 if here is not None and len(back) > 1 and np.allclose(back[0], here, atol=radius):
                     back = back[1:]
                 home = self.home_enu
                 back.append((home[0], home[1], back[-1][2]))
-                await link.fly(np.array(back), speed=speed, acceptance_radius=radius, acceleration=speed,
-                               record=False, label="return along the flown path")
-            self.machine.move("landing", reason if land_only else "returned")
+                scene = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), max_cells=10**9)
+                problem = (self._route_problem(scene, here, np.array(back)) if here is not None
+                           else "the vehicle reports no position")
+                if problem and self._battery_low() is None:
+                    self._refuse_route(None, f"return along the flown path: {problem}", route="return")
+                    return
+                if problem:  # no safe way back and little battery left: land where it is
+                    self._record("plan_refused", {"plan_id": None, "route": "return", "reason": problem})
+                    land_only, reason = True, f"{reason}; the return was refused ({problem})"
+                else:
+                    self._move("returning", reason)
+                    await link.fly(np.array(back), speed=speed, acceptance_radius=radius, acceleration=speed,
+                                   record=False, label="return along the flown path")
+            self._move("landing", reason if land_only else "returned")
+            self._ending = "landing"
             await link.land()
             self.flown.clear()
             self.machine.move("done", "landed")
@@ -983,7 +1231,10 @@ class MissionService:
             raise
         except VantageError as e:
             self._record("vehicle_error", {"step": getattr(e, "step", "finish"), "error": str(e)})
-            self.machine.move("failed", str(e))
+            if self.machine.can("failed"):
+                self.machine.move("failed", str(e))
+            else:
+                self._to_safe_state(str(e))
 
     # -- restart ------------------------------------------------------------------------------
     def _resume(self, previous_state: str) -> None:
@@ -1033,6 +1284,24 @@ class MissionService:
             self.machine.resume("holding", "resumed after a restart: the vehicle may be airborne; hold and ask")
         else:
             self.machine.resume("idle", "resumed after a restart")
+
+
+#: Smallest tolerance (metres) between an external pose and the vehicle's telemetry; the
+#: default tolerance is the larger of this and two cells.
+_POSE_TOLERANCE_MIN = 1.0
+#: Metres an external pose may jump on top of ``vehicle.max_speed`` times the time since
+#: the last accepted pose (localisation noise).
+_POSE_JUMP_MARGIN = 0.5
+
+
+def _distance(a, b) -> float:
+    """Euclidean distance over the coordinates both points have, metres."""
+    n = min(len(a), len(b))
+    return float(np.linalg.norm(np.asarray(a[:n], dtype=np.float64) - np.asarray(b[:n], dtype=np.float64)))
+
+
+def _fmt_point(p) -> str:
+    return "(" + ", ".join(f"{float(v):.2f}" for v in p) + ")"
 
 
 #: Seconds to wait after connecting for the vehicle's telemetry to be complete (two

@@ -70,7 +70,8 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
     str
         '' when every cell each leg touches (closed cell boxes, :func:`segment_cells`,
         plus a dense sampling of the first leg, which starts off a cell centre) is inside
-        the grid and free, the tether stays within its maximum length along the route and
+        the grid and free, the tether stays within its maximum length (or, if it is
+        already longer at ``points[0]``, never gets longer) along the route and
         the altitude is within limits; otherwise the first problem found, naming the leg,
         the cells and the numbers.
 
@@ -125,7 +126,11 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
         stack = tm.initial(tm.index(cells[0]), [tm.index(c) for c in contacts])
     except (ValueError, IndexError) as e:
         return f"the tether's shape at the vehicle's measured position is unknown: {e}"
-    longest, where = tm.length(stack, tm.index(cells[0])), 0
+    # A vehicle already beyond the limit (a shorter tether in a new map) may still fly
+    # routes that never make it longer: the way back, above all.
+    initial = tm.length(stack, tm.index(cells[0]))
+    limit = max(float(t.max_length), initial)
+    longest, where = initial, 0
     for k in range(1, len(cells)):
         line = line_cells(cells[k - 1], cells[k])  # inside the cells checked free above
         for a, b in zip(line[:-1], line[1:]):
@@ -133,7 +138,9 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
             length = tm.length(stack, tm.index(b))
             if length > longest:
                 longest, where = length, k
-    if longest > t.max_length + 1e-9:
-        return (f"the tether would reach {longest:.2f} m on leg {where}, over its maximum length of "
-                f"{t.max_length:g} m")
+    if longest > limit + 1e-9:
+        over = f"its maximum length of {t.max_length:g} m"
+        if limit > t.max_length:
+            over += f" and its {initial:.2f} m at the measured position"
+        return f"the tether would reach {longest:.2f} m on leg {where}, over {over}"
     return ""
