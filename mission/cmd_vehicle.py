@@ -108,9 +108,13 @@ def _fly(args) -> int:
 async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 0.5, acceptance=None,
                     timeout: float = 10.0, home=None, out=print) -> int:
     """Fly ``plan`` of ``scene`` on the vehicle at ``url``: take off, fly the path, hold
-    ``hold`` seconds, return along the flown path, land. Returns 0; raises a
-    :class:`~vehicle.errors.VehicleError` for any failure (a collision included)."""
-    from vehicle.errors import Collision
+    ``hold`` seconds, return along the flown path, land. Before arming, the whole route
+    from the vehicle's measured position through every waypoint is checked against the
+    scene (:func:`planner.route.route_problem`). Returns 0; raises a
+    :class:`~vehicle.errors.VehicleError` for any failure (a refused route and a
+    collision included)."""
+    from planner.route import route_problem
+    from vehicle.errors import Collision, VehicleError
     from vehicle.frames import scene_home_enu, scene_path_enu, scene_poi_enu
     from vehicle.link import LinkDown, LinkUp, Progress, StatusMessage, VehicleLink
 
@@ -131,6 +135,11 @@ async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 
         await link.connect(url, timeout=timeout)
         out(f"connected to {url}", flush=True)
         await link.wait_ready(timeout)
+        # before any setpoint: the whole route from where the vehicle says it is
+        here = link.telemetry.position_enu
+        problem = route_problem(scene, [here, *path], altitude=float(path[0][2]) if scene.ndim == 2 else None)
+        if problem:
+            raise VehicleError("route check", f"{problem}; not flown")
         await link.arm()
         altitude = float(path[0][2] - home[2])
         await link.takeoff(altitude)
