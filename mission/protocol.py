@@ -20,11 +20,12 @@ import base64
 import hashlib
 import json
 import math
+import re
 
 import numpy as np
 
 from planner.errors import SceneError, VantageError
-from planner.scene import Poi, Scene, scene_from_dict, scene_to_dict
+from planner.scene import MAX_COORDINATE, MAX_REWARD, Poi, Scene, scene_from_dict, scene_to_dict
 
 __all__ = [
     "ProtocolError",
@@ -36,6 +37,11 @@ __all__ = [
     "validate",
     "decode_input",
     "encode",
+    "first_non_finite",
+    "check_finite",
+    "preview",
+    "MAX_DEPTH",
+    "MAX_INTEGER_DIGITS",
     "map_from_payload",
     "map_to_payload",
     "poi_from_payload",
@@ -69,6 +75,16 @@ MISSION_STATES = (
 BINARY_CELLS = 10_000
 #: Largest accepted payload per input topic, bytes (a 1000 x 1000 grid as base64 fits).
 DEFAULT_MAX_BYTES = {"map": 4_000_000, "poi": 16_384, "pose": 16_384, "rewards": 16_000_000, "command": 16_384}
+#: Deepest nesting of arrays and objects accepted in a message. The deepest real one (an
+#: event carrying a plan's risk breakdown, a 3-D occupancy in a scene) is 6; far deeper
+#: JSON only serves to exhaust the parser's and the checker's recursion.
+MAX_DEPTH = 32
+#: Most digits accepted in one JSON integer: every integer of the protocol (cells, shapes,
+#: sequence numbers) fits in 64 bits (19 digits); longer ones cannot be converted to a
+#: float (and Python refuses to parse more than 4,300 digits at all).
+MAX_INTEGER_DIGITS = 20
+#: Characters of a refused payload kept in the journal (its ``preview``).
+PREVIEW_CHARS = 200
 
 
 class ProtocolError(VantageError):
@@ -79,7 +95,10 @@ class ProtocolError(VantageError):
     reason : str
         One of ``garbage`` (not JSON), ``truncated`` (JSON cut short), ``oversized``,
         ``wrong_version`` (a known kind at another version), ``wrong_format`` (another
-        kind), ``invalid`` (fails its schema or the scene checks).
+        kind), ``duplicate_key`` (an object names a key twice), ``too_deep`` (nested
+        deeper than :data:`MAX_DEPTH`), ``huge_number`` (an integer longer than
+        :data:`MAX_INTEGER_DIGITS` digits), ``invalid`` (fails its schema or the scene
+        checks); and, for what the service computes, ``non_finite``.
     field : str
         Dotted path of the offending field (``"$"`` for the whole message).
     message : str
@@ -366,14 +385,7 @@ def decode_input(kind: str, raw: bytes, max_bytes: int | None = None) -> dict:
         text = bytes(raw).decode("utf-8")
     except UnicodeDecodeError as e:
         raise ProtocolError("garbage", "$", f"not UTF-8 text (byte {e.start})") from None
-    try:
-        msg = json.loads(text)
-    except json.JSONDecodeError as e:
-        stripped = text.rstrip()
-        # cut short: the parser ran out of text (also inside a string it was reading)
-        cut = stripped[:1] in ("{", "[") and (e.pos >= len(stripped) or e.msg.startswith("Unterminated string"))
-        reason = "truncated" if cut else "garbage"
-        raise ProtocolError(reason, "$", f"not valid JSON: {e.msg} at character {e.pos}") from None
+    msg = _loads(text)
     if not isinstance(msg, dict):
         raise ProtocolError("garbage", "$", f"must be a JSON object, got {_short(msg)}")
     fmt = msg.get("format")
@@ -386,9 +398,114 @@ def decode_input(kind: str, raw: bytes, max_bytes: int | None = None) -> dict:
     return msg
 
 
+class _DuplicateKey(Exception):
+    pass
+
+
+def _loads(text: str):
+    """Strict JSON: ``json.loads`` refusing duplicate keys, nesting deeper than
+    :data:`MAX_DEPTH` and integers longer than :data:`MAX_INTEGER_DIGITS`, each as a
+    :class:`ProtocolError` (never a RecursionError or ValueError)."""
+    depth = _depth(text)
+    if depth > MAX_DEPTH:
+        raise ProtocolError("too_deep", "$", f"arrays and objects nested {depth} deep; at most {MAX_DEPTH} allowed")
+    calls = [0]
+    duplicates: list[tuple[int, str, object, object]] = []
+
+    def pairs_hook(pairs):
+        calls[0] += 1
+        out = {}
+        for key, value in pairs:
+            if key in out and not duplicates:
+                duplicates.append((calls[0], key, out[key], value))
+            out[key] = value
+        return out
+
+    def parse_int(digits: str) -> int:
+        if len(digits.lstrip("-")) > MAX_INTEGER_DIGITS:
+            raise ProtocolError("huge_number", "$", f"an integer of {len(digits.lstrip('-'))} digits "
+                                f"({digits[:12]}...); at most {MAX_INTEGER_DIGITS} digits allowed")
+        return int(digits)
+
+    try:
+        msg = json.loads(text, object_pairs_hook=pairs_hook, parse_int=parse_int)
+    except json.JSONDecodeError as e:
+        stripped = text.rstrip()
+        # cut short: the parser ran out of text (also inside a string it was reading)
+        cut = stripped[:1] in ("{", "[") and (e.pos >= len(stripped) or e.msg.startswith("Unterminated string"))
+        reason = "truncated" if cut else "garbage"
+        raise ProtocolError(reason, "$", f"not valid JSON: {e.msg} at character {e.pos}") from None
+    except RecursionError:  # defence in depth: _depth already refused what could recurse
+        raise ProtocolError("too_deep", "$", "nested too deep to parse") from None
+    except ValueError as e:  # e.g. a number Python will not convert
+        raise ProtocolError("garbage", "$", f"not valid JSON: {e}") from None
+    if duplicates:
+        call, key, first, second = duplicates[0]
+        # the object hook runs innermost first: the last call is the outermost object
+        where = f"$.{key}" if call == calls[0] and isinstance(msg, dict) else f"$..{key}"
+        raise ProtocolError("duplicate_key", where, f"key {key!r} appears more than once (values {_short(first, 30)} "
+                            f"and {_short(second, 30)}); each key may appear once")
+    return msg
+
+
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+
+
+def _depth(text: str) -> int:
+    """How deep arrays and objects nest in JSON ``text`` (brackets inside strings do not
+    count), without parsing it."""
+    if text.count("[") + text.count("{") <= MAX_DEPTH:
+        return 0  # too few brackets to nest too deep
+    bare = _STRING.sub('""', text) if '"' in text else text
+    codes = np.frombuffer(bare.encode("utf-8", "surrogatepass"), dtype=np.uint8)
+    step = ((codes == ord("[")) | (codes == ord("{"))).astype(np.int32)
+    step -= (codes == ord("]")) | (codes == ord("}"))
+    return int(np.cumsum(step).max(initial=0))
+
+
 def encode(message: dict) -> bytes:
-    """A message as compact UTF-8 JSON bytes."""
+    """A message as compact UTF-8 JSON bytes; non-finite numbers raise ValueError (strict
+    JSON: nothing non-finite ever goes on the wire)."""
     return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+
+
+def first_non_finite(value, where: str = "$"):
+    """The first number in ``value`` (nested dicts, lists, tuples, arrays) that is not
+    finite, as ``(field, value)``; None when every number is finite."""
+    stack = [(where, value)]
+    while stack:
+        path, v = stack.pop()
+        if isinstance(v, dict):
+            stack.extend((f"{path}.{k}", item) for k, item in reversed(list(v.items())))
+        elif isinstance(v, (list, tuple)):
+            stack.extend((f"{path}[{k}]", item) for k, item in reversed(list(enumerate(v))))
+        elif isinstance(v, np.ndarray):
+            bad = np.argwhere(~np.isfinite(v)) if v.dtype.kind in "fc" else ()
+            if len(bad):
+                idx = tuple(int(c) for c in bad[0])
+                return f"{path}{list(idx)}", float(v[idx])
+        elif isinstance(v, (float, np.floating)) and not math.isfinite(v):
+            return path, float(v)
+    return None
+
+
+def check_finite(message, where: str = "$") -> None:
+    """Refuse a message holding a non-finite number.
+
+    Raises
+    ------
+    ProtocolError
+        ``non_finite``, naming the field and the value.
+    """
+    bad = first_non_finite(message, where)
+    if bad is not None:
+        raise ProtocolError("non_finite", bad[0], f"is {bad[1]!r}; every number must be finite")
+
+
+def preview(raw: bytes, n: int = PREVIEW_CHARS) -> str:
+    """The start of a payload as text, for the journal (undecodable bytes replaced)."""
+    text = bytes(raw[: 4 * n]).decode("utf-8", "replace")
+    return text if len(text) <= n else text[: n - 3] + "..."
 
 
 # -- map --------------------------------------------------------------------------------------
@@ -397,17 +514,20 @@ _MAP_SCENE_FIELDS = ("name", "resolution", "origin", "start", "connectivity", "g
                      "reward", "tether")
 
 
-def _occupancy_from_b64(msg: dict) -> np.ndarray:
+def _occupancy_from_b64(msg: dict, max_cells: int) -> np.ndarray:
     if "shape" not in msg:
         raise ProtocolError("invalid", "$.shape", "is required with occupancy_b64")
     shape = tuple(msg["shape"])
+    cells = math.prod(shape)  # Python integers: no int64 wrap-around
+    if cells > max_cells:
+        raise ProtocolError("invalid", "$.shape", f"{cells} cells exceed the limit of {max_cells}")
     try:
         raw = base64.b64decode(msg["occupancy_b64"], validate=True)
     except ValueError as e:
         raise ProtocolError("invalid", "$.occupancy_b64", f"not base64: {e}") from None
-    if len(raw) != int(np.prod(shape)):
+    if len(raw) != cells:
         raise ProtocolError("invalid", "$.occupancy_b64",
-                            f"{len(raw)} bytes do not match shape {list(shape)} ({int(np.prod(shape))} cells)")
+                            f"{len(raw)} bytes do not match shape {list(shape)} ({cells} cells)")
     cells = np.frombuffer(raw, dtype=np.uint8)
     if np.any(cells > 1):
         raise ProtocolError("invalid", "$.occupancy_b64", "cells must be 0 (free) or 1 (blocked)")
@@ -432,9 +552,7 @@ def map_from_payload(msg: dict, *, max_cells: int = 1_000_000) -> dict:
         raise ProtocolError("invalid", "$.occupancy", "give exactly one of occupancy and occupancy_b64")
     fields = {k: msg[k] for k in _MAP_SCENE_FIELDS if k in msg}
     if has_b64:
-        blocked = _occupancy_from_b64(msg)
-        if blocked.size > max_cells:
-            raise ProtocolError("invalid", "$.shape", f"{blocked.size} cells exceed the limit of {max_cells}")
+        blocked = _occupancy_from_b64(msg, max_cells)
         fields["occupancy"] = (["".join("#" if b else "." for b in row) for row in blocked]
                                if blocked.ndim == 2 else blocked.astype(int).tolist())
     else:
@@ -481,11 +599,26 @@ def map_to_payload(fields: dict, *, binary: bool = False) -> dict:
 # -- poi, pose, rewards -------------------------------------------------------------------------
 
 
+#: Largest |coordinate| of a position (POI, pose), metres: twice the largest map origin
+#: (:data:`planner.scene.MAX_COORDINATE`), so no map reaches beyond it. A POI is further
+#: checked against the map when the scene is built (one map diagonal from its box).
+MAX_POSITION = 2 * MAX_COORDINATE
+
+
+def _check_position(field: str, values) -> None:
+    for k, v in enumerate(values):
+        if abs(v) > MAX_POSITION:
+            raise ProtocolError("invalid", f"{field}[{k}]", f"must be within +-{MAX_POSITION:g} m, got {v!r}")
+
+
 def poi_from_payload(msg: dict) -> Poi:
     """A checked ``vantage.poi/1`` message as a :class:`planner.scene.Poi`."""
     facing = msg.get("facing")
     if facing is not None and not any(facing[:2]):
         raise ProtocolError("invalid", "$.facing", f"must be a non-zero horizontal direction, got {facing}")
+    _check_position("$.position", msg["position"])
+    if facing is not None:
+        _check_position("$.facing", facing)
     return Poi(tuple(float(v) for v in msg["position"]), tuple(float(v) for v in facing) if facing else None)
 
 
@@ -498,6 +631,7 @@ def poi_to_payload(poi: Poi) -> dict:
 
 def pose_from_payload(msg: dict) -> tuple[float, float, float]:
     """A checked ``vantage.pose/1`` message as an ENU position, metres."""
+    _check_position("$.position", msg["position"])
     return tuple(float(v) for v in msg["position"])
 
 
@@ -511,7 +645,8 @@ def pose_to_payload(position, yaw: float | None = None, time: float | None = Non
 
 
 def rewards_from_payload(msg: dict) -> np.ndarray:
-    """A checked ``vantage.rewards/1`` message as a float array (values >= 0).
+    """A checked ``vantage.rewards/1`` message as a float array (values finite, >= 0 and
+    <= :data:`planner.scene.MAX_REWARD`).
 
     ``values`` holds nested lists; ``values_b64`` + ``shape`` float32 little-endian,
     row-major. The shape is checked against the map when the scene is built.
@@ -521,11 +656,13 @@ def rewards_from_payload(msg: dict) -> np.ndarray:
     if "values_b64" in msg:
         if "shape" not in msg:
             raise ProtocolError("invalid", "$.shape", "is required with values_b64")
+        n = math.prod(msg["shape"])  # Python integers: no int64 wrap-around
+        if 4 * n > DEFAULT_MAX_BYTES["rewards"]:
+            raise ProtocolError("invalid", "$.shape", f"{n} cells cannot fit in a rewards message")
         try:
             raw = base64.b64decode(msg["values_b64"], validate=True)
         except ValueError as e:
             raise ProtocolError("invalid", "$.values_b64", f"not base64: {e}") from None
-        n = int(np.prod(msg["shape"]))
         if len(raw) != 4 * n:
             raise ProtocolError("invalid", "$.values_b64", f"{len(raw)} bytes do not match shape {msg['shape']}")
         values = np.frombuffer(raw, dtype="<f4").astype(np.float64).reshape(msg["shape"])
@@ -536,10 +673,11 @@ def rewards_from_payload(msg: dict) -> np.ndarray:
             raise ProtocolError("invalid", "$.values", "must be nested lists of numbers of equal lengths") from None
         if values.ndim not in (2, 3):
             raise ProtocolError("invalid", "$.values", f"must be 2-D or 3-D, got {values.ndim}-D")
-    bad = ~np.isfinite(values) | (values < 0)
+    bad = ~np.isfinite(values) | (values < 0) | (values > MAX_REWARD)
     if bad.any():
         where = [int(c) for c in np.argwhere(bad)[0]]
-        raise ProtocolError("invalid", "$.values", f"cell {where} is {values[tuple(where)]!r}; must be finite, >= 0")
+        raise ProtocolError("invalid", "$.values", f"cell {where} is {float(values[tuple(where)])!r}; must be finite, "
+                            f">= 0 and <= {MAX_REWARD:g} (so no plan's reward can overflow)")
     return values
 
 
@@ -687,8 +825,10 @@ def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "pr
         "risk_breakdown": d["risk_breakdown"],
         "utility": d["utility"],
         "algorithm": d["algorithm"],
-        "gap": d["stats"].get("gap"),
-        "stats": {k: v for k, v in d["stats"].items() if isinstance(v, (int, float, str, bool, type(None)))},
+        "gap": _finite_or_none(d["stats"].get("gap")),
+        # informational: what is not a finite scalar is left out (strict JSON)
+        "stats": {k: v for k, v in d["stats"].items() if isinstance(v, (int, str, bool, type(None)))
+                  or isinstance(v, float) and math.isfinite(v)},
     }
     if time is not None:
         msg["time"] = float(time)
@@ -698,6 +838,12 @@ def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "pr
         g = greedy.to_dict()
         msg["greedy"] = {k: g[k] for k in ("path", "reward", "risk", "utility", "risk_breakdown")}
     return msg
+
+
+def _finite_or_none(value):
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isfinite(value):
+        return None
+    return value
 
 
 def plan_from_payload(msg: dict):
@@ -729,8 +875,9 @@ def command_from_payload(name: str, raw: bytes | None, parameters: str = "") -> 
         msg = decode_input("command", raw)
     for part in (parameters or "").split(";"):
         key, _, value = part.partition("=")
-        if key == "plan_id" and value:
-            msg.setdefault("plan_id", value)
+        if key == "plan_id" and value and "plan_id" not in msg:
+            validate(value, SCHEMAS["command"]["properties"]["plan_id"], "$.plan_id")
+            msg["plan_id"] = value
     return {"command": name, **{k: v for k, v in msg.items() if k != "format"}}
 
 

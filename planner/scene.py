@@ -22,6 +22,13 @@ __all__ = [
     "FORMAT",
     "DEFAULT_MAX_CELLS",
     "DEFAULT_ALTITUDE",
+    "MIN_RESOLUTION",
+    "MAX_RESOLUTION",
+    "MAX_COORDINATE",
+    "MAX_EXTENT",
+    "MAX_ALTITUDE",
+    "POI_MIN_MARGIN",
+    "MAX_REWARD",
     "Poi",
     "TetherSpec",
     "Scene",
@@ -35,6 +42,35 @@ DEFAULT_MAX_CELLS = 1_000_000
 #: Nominal flight altitude of a 2-D scene, metres above the map origin (the paper's
 #: physical demonstration flew at about this height).
 DEFAULT_ALTITUDE = 1.5
+
+# -- the physical envelope (docs/scene-format.md, docs/reliability.md "Input envelope") ----
+# Every scene, from a file or from the wire, is checked against these before anything is
+# built from it: a value outside them is a typo or an attack, and left in it makes the
+# service allocate without bound (a 1e-300 m resolution), overflow (an origin of 1.7e308,
+# a reward of 1e308) or fly where it must not (an altitude typed in centimetres).
+
+#: Finest resolution accepted, metres per cell: no occupancy sensor a tethered drone carries
+#: resolves less than a millimetre.
+MIN_RESOLUTION = 1e-3
+#: Coarsest resolution accepted, metres per cell: a 100 m cell is larger than the whole
+#: space a tethered drone flies in.
+MAX_RESOLUTION = 100.0
+#: Largest |coordinate| of a map origin, metres: admits UTM-style coordinates (northings
+#: below 10,000 km), where float64 still resolves 2 nanometres.
+MAX_COORDINATE = 1e7
+#: Largest extent of a map along any axis (cells x resolution), metres.
+MAX_EXTENT = 1e5
+#: Highest flight altitude accepted, metres above the map origin: the ceiling of small
+#: drones in most airspace (EU open category, FAA part 107: 120 m / 400 ft).
+MAX_ALTITUDE = 120.0
+#: A POI may lie at most one map diagonal, and never less than this many metres, outside the
+#: map's box: farther away it cannot be seen from the map, and the line-of-sight sampler's
+#: work grows with the distance.
+POI_MIN_MARGIN = 10.0
+#: Largest reward of one cell. The discounted reward of any path is at most (number of
+#: cells) x this (1e12 for a million cells), and its utility that over the risk floor: far
+#: below the largest float (1.8e308), so no sum, product or ratio of rewards overflows.
+MAX_REWARD = 1e6
 
 
 @dataclass(frozen=True)
@@ -158,8 +194,18 @@ class Scene:
             raise SceneError("occupancy", f"{b.size} cells exceed the limit of {max_cells}")
         if not (isinstance(self.resolution, (int, float)) and math.isfinite(self.resolution)) or self.resolution <= 0:
             raise SceneError("resolution", f"must be a number > 0, got {self.resolution!r}")
+        if not MIN_RESOLUTION <= self.resolution <= MAX_RESOLUTION:
+            raise SceneError("resolution", f"must be within [{MIN_RESOLUTION:g}, {MAX_RESOLUTION:g}] metres per cell, "
+                             f"got {self.resolution!r}")
         if self.origin is not None and (len(self.origin) != b.ndim or not all(math.isfinite(v) for v in self.origin)):
             raise SceneError("origin", f"must be {b.ndim} finite numbers, got {list(self.origin)!r}")
+        for k, v in enumerate(self.origin or ()):
+            if abs(v) > MAX_COORDINATE:
+                raise SceneError(f"origin[{k}]", f"must be within +-{MAX_COORDINATE:g} m, got {v!r}")
+        for axis, n in zip("xyz", b.shape):
+            if n * self.resolution > MAX_EXTENT:
+                raise SceneError("resolution", f"the map spans {n * self.resolution:g} m along {axis} ({n} cells of "
+                                 f"{self.resolution!r} m), more than {MAX_EXTENT:g} m")
         if self.connectivity not in CONNECTIVITIES[b.ndim]:
             allowed = " or ".join(map(str, CONNECTIVITIES[b.ndim]))
             raise SceneError("connectivity", f"must be {allowed} in {b.ndim}-D, got {self.connectivity!r}")
@@ -170,10 +216,11 @@ class Scene:
             r = np.asarray(self.rewards)
             if r.shape != b.shape:
                 raise SceneError("rewards", f"shape {r.shape} does not match occupancy shape {b.shape}")
-            bad = ~np.isfinite(r) | (r < 0)
+            bad = ~np.isfinite(r) | (r < 0) | (r > MAX_REWARD)
             if bad.any():
                 where = tuple(int(c) for c in np.argwhere(bad)[0])
-                raise SceneError("rewards", f"cell {list(where)} is {r[where]!r}; rewards must be finite and >= 0")
+                raise SceneError("rewards", f"cell {list(where)} is {r[where]!r}; rewards must be finite, >= 0 and "
+                                 f"<= {MAX_REWARD:g}")
         if self.poi is not None:
             if len(self.poi.position) != b.ndim and not (b.ndim == 2 and len(self.poi.position) == 3):
                 raise SceneError("poi.position", f"must have {b.ndim} coordinates, got {list(self.poi.position)!r}")
@@ -181,16 +228,29 @@ class Scene:
                 f = np.asarray(self.poi.facing, dtype=np.float64)
                 if len(f) not in (b.ndim, 3) or not np.all(np.isfinite(f)) or not np.any(f[:2] if b.ndim == 2 else f):
                     raise SceneError("poi.facing", f"must be a non-zero direction, got {list(self.poi.facing)!r}")
+                if np.any(np.abs(f) > MAX_COORDINATE):
+                    raise SceneError("poi.facing", f"components must be within +-{MAX_COORDINATE:g} (a direction; "
+                                     f"its length does not matter), got {list(self.poi.facing)!r}")
+            self._check_poi_distance()
         risk = self.risk_params
         for name, message in risk.validate():
             raise SceneError(f"risk.{name}", message)
         if not (isinstance(self.altitude, (int, float)) and math.isfinite(self.altitude)):
             raise SceneError("altitude", f"must be a finite number of metres, got {self.altitude!r}")
+        if not self.altitude > 0:
+            raise SceneError("altitude", f"must be > 0 m above the map origin, got {self.altitude!r}")
         if self.tether is not None:
             t = self.tether
             _check_cell("tether.anchor", t.anchor, b)
             if not (isinstance(t.max_length, (int, float)) and math.isfinite(t.max_length)) or t.max_length <= 0:
                 raise SceneError("tether.max_length", f"must be a number of metres > 0, got {t.max_length!r}")
+            if t.max_length > MAX_EXTENT:
+                raise SceneError("tether.max_length", f"must be <= {MAX_EXTENT:g} m, got {t.max_length!r}")
+            if b.ndim == 2 and self.altitude > t.max_length:
+                # the anchor is on the ground: a tether shorter than the flight altitude
+                # cannot reach it (an altitude typed in centimetres, say)
+                raise SceneError("altitude", f"{self.altitude!r} m is above the tether's max_length of "
+                                 f"{t.max_length!r} m; the vehicle could not reach it")
             for k, c in enumerate(t.contacts):
                 _check_cell(f"tether.contacts[{k}]", c, b)
             from .tether import TetherModel
@@ -206,7 +266,31 @@ class Scene:
                     "tether.max_length",
                     f"the tether at the start is already {length:.3f} m, beyond {t.max_length} m",
                 )
+        if self.altitude > MAX_ALTITUDE:
+            raise SceneError("altitude", f"must be <= {MAX_ALTITUDE:g} m above the map origin, got {self.altitude!r}")
         return self
+
+    def _check_poi_distance(self) -> None:
+        """The POI lies within :data:`MAX_COORDINATE` and at most one map diagonal (at
+        least :data:`POI_MIN_MARGIN`) from the map's box (a 2-D map's box spans heights
+        from the origin to the flight altitude)."""
+        p = np.asarray(self.poi.position, dtype=np.float64)
+        limit = 2 * MAX_COORDINATE
+        for k, v in enumerate(p):
+            if not math.isfinite(v) or abs(v) > limit:
+                raise SceneError("poi.position", f"coordinate {k} must be finite and within +-{limit:g} m, "
+                                 f"got {list(self.poi.position)!r}")
+        half = 0.5 * self.resolution
+        lo = self.origin_array - half
+        hi = self.origin_array + self.resolution * (np.asarray(self.shape) - 1) + half
+        if self.ndim == 2 and len(p) == 3:
+            lo, hi = np.append(lo, 0.0), np.append(hi, self.altitude)
+        p = p[: len(lo)]
+        outside = float(np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0)))
+        margin = max(float(np.linalg.norm(hi[: self.ndim] - lo[: self.ndim])), POI_MIN_MARGIN)
+        if outside > margin:
+            raise SceneError("poi.position", f"{list(self.poi.position)!r} is {outside:.4g} m outside the map, more "
+                             f"than {margin:.4g} m (one map diagonal, at least {POI_MIN_MARGIN:g} m)")
 
 
 def _check_cell(name: str, cell, blocked: np.ndarray) -> None:
@@ -295,8 +379,8 @@ def _rewards(value, shape) -> np.ndarray:
         where = [int(c) for c in np.unravel_index(k, shape)]
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             raise SceneError("rewards", f"cell {where} is {v!r}; rewards must be numbers")
-        if not math.isfinite(v) or v < 0:
-            raise SceneError("rewards", f"cell {where} is {v!r}; rewards must be finite and >= 0")
+        if not math.isfinite(v) or v < 0 or v > MAX_REWARD:
+            raise SceneError("rewards", f"cell {where} is {v!r}; rewards must be finite, >= 0 and <= {MAX_REWARD:g}")
         out.flat[k] = v
     return out
 
@@ -403,6 +487,11 @@ def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | Non
         contacts = tuple(_cell(f"tether.contacts[{k}]", c) for k, c in enumerate(contacts))
         tether = TetherSpec(anchor, _number("tether.max_length", t["max_length"]), contacts)
     altitude = _number("altitude", data.get("altitude", DEFAULT_ALTITUDE))
+    if blocked.ndim == 3 and "altitude" in data:
+        # 3-D scenes fly their cells' heights; an altitude given anyway must be one of them
+        top = (blocked.shape[2] - 0.5) * resolution
+        if altitude > top:
+            raise SceneError("altitude", f"{altitude!r} m is above the 3-D map's top at {top:g} m over the origin")
     text = data.get("name", name or "")
     if not isinstance(text, str):
         raise SceneError("name", f"must be a string, got {_short(text)}")
@@ -451,8 +540,9 @@ def scene_to_dict(scene: Scene) -> dict:
         start=list(scene.start),
         connectivity=scene.connectivity,
         gamma=scene.gamma,
-        altitude=scene.altitude,
     )
+    if scene.ndim == 2 or scene.altitude != DEFAULT_ALTITUDE:  # 3-D scenes fly their cells' heights
+        out["altitude"] = scene.altitude
     if scene.rewards is not None:
         out["rewards"] = np.asarray(scene.rewards, dtype=float).tolist()
     if scene.poi is not None:
