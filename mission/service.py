@@ -404,11 +404,16 @@ class MissionService:
 
         return handler
 
-    def _reject(self, topic: str, error: P.ProtocolError, size: int) -> None:
+    def _reject(self, topic: str, error: P.ProtocolError, size: int, raw: bytes | None = None, **extra) -> None:
+        """Count and journal a refused message; with ``raw``, the journal keeps the start of
+        it (``preview``, at most :data:`protocol.PREVIEW_CHARS` characters), never all of it."""
         counts = self.rejected.setdefault(topic, {})
         counts[error.reason] = counts.get(error.reason, 0) + 1
-        self._record("rejected", {"topic": topic, "reason": error.reason, "field": error.field,
-                                  "message": error.message, "bytes": size})
+        data = {"topic": topic, "reason": error.reason, "field": error.field, "message": error.message,
+                "bytes": size, **extra}
+        if raw is not None:
+            data["preview"] = P.preview(raw)
+        self._record("rejected", data)
 
     def on_input(self, topic: str, raw: bytes) -> None:
         """Handle one message from an input topic (on the loop). Never raises."""
@@ -632,35 +637,62 @@ class MissionService:
         while True:
             seq = self._plan_seq
             reason = self._plan_reason
+            revision = None
+            # Whatever goes wrong in here (a scene that cannot be built, an overflow, a bug)
+            # ends as `planning_failed` with its reason and a consistent state, never as a
+            # planning task that died without a trace with the mission left in `planning`.
             try:
                 scene = self._planning_scene()
-            except SceneError as e:
-                self._record("planning_failed", {"reason": str(e)})
-                if self.machine.state == "planning":
-                    self.machine.move("holding" if self._airborne() else "idle", f"cannot plan: {e}")
-                return
-            revision = P.scene_revision(scene)
-            self.revision = revision
-            if self.machine.state in ("idle", "awaiting_approval", "holding", "done", "failed"):
-                self.machine.move("planning", reason)
-            self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
-            t0 = time.perf_counter()
-            try:
+                revision = P.scene_revision(scene)
+                self.revision = revision
+                if self.machine.state in ("idle", "awaiting_approval", "holding", "done", "failed"):
+                    self.machine.move("planning", reason)
+                self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
+                t0 = time.perf_counter()
                 plan, greedy = await self._loop.run_in_executor(
                     self._executor, plan_job, scene_to_dict(scene), self.config.planner.algorithm,
                     self.config.planner.max_cells)
+                if seq != self._plan_seq:
+                    self._record("plan_discarded", {"scene_revision": revision, "reason": "a newer scene arrived"})
+                    continue
+                self._on_plan(plan, revision, time.perf_counter() - t0, greedy)
+                return
             except asyncio.CancelledError:
                 raise
             except Exception as e:
-                self._record("planning_failed", {"scene_revision": revision, "reason": repr(e)})
-                if self.machine.state == "planning":
-                    self.machine.move("holding" if self._airborne() else "idle", f"planning failed: {e}")
+                if seq != self._plan_seq:  # a newer request came meanwhile: plan that one
+                    continue
+                if isinstance(e, SceneError):
+                    why = f"cannot plan: {e}"
+                else:
+                    log.exception("planning")
+                    why = f"planning failed: {e!r}"
+                self._planning_failed(revision, why)
                 return
-            if seq != self._plan_seq:
-                self._record("plan_discarded", {"scene_revision": revision, "reason": "a newer scene arrived"})
-                continue
-            self._on_plan(plan, revision, time.perf_counter() - t0, greedy)
-            return
+
+    def _planning_failed(self, revision: str | None, reason: str) -> None:
+        """Journal a failed planning job and leave `planning` for a consistent state. A plan
+        still awaiting approval stays approvable only if it was planned on the very scene
+        (and start) that failed now; otherwise it is superseded: it belongs to an older map."""
+        try:
+            self._record("planning_failed", {"scene_revision": revision, "reason": reason})
+            log.warning("%s", reason)
+            pending = self.pending_plan_id
+            if pending is not None and (revision is None or self.plans[pending]["scene_revision"] != revision):
+                self.pending_plan_id = None
+                self._set_plan_state(pending, "superseded", f"the scene changed and could not be planned: {reason}")
+            if self.machine.state == "planning":
+                if self.pending_plan_id is not None:
+                    self.machine.move("awaiting_approval",
+                                      f"{reason}; plan {self.pending_plan_id} still awaits approval")
+                else:
+                    self.machine.move("holding" if self._airborne() else "idle", reason)
+            elif self.machine.state == "awaiting_approval" and self.pending_plan_id is None:
+                self.machine.move("holding" if self._airborne() else "idle", reason)
+            else:
+                self._publish_state()
+        except Exception:  # the last resort: never let a failure report kill the planning task
+            log.exception("reporting a planning failure")
 
     def _airborne(self) -> bool:
         """The vehicle says it is in the air (the link's telemetry is settled)."""
@@ -673,13 +705,24 @@ class MissionService:
 
     def _on_plan(self, plan, revision: str, elapsed: float, greedy=None) -> None:
         plan_id = uuid.uuid4().hex[:10]
+        msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time(), greedy=greedy)
+        # Nothing non-finite is journaled or published: the journal could not be read back
+        # and the wire refuses it. The greedy comparison is only informative: drop it; a
+        # non-finite plan is a failed planning job.
+        bad = P.first_non_finite(msg)
+        if bad is not None and bad[0].startswith("$.greedy"):
+            msg.pop("greedy")
+            bad = P.first_non_finite(msg)
+        if bad is not None:
+            self._planning_failed(revision, f"planning failed: the plan's {bad[0][2:]} is {bad[1]!r}, not a finite "
+                                            "number; it is not proposed")
+            return
         if self.pending_plan_id is not None:
             old, self.pending_plan_id = self.pending_plan_id, None
             self._set_plan_state(old, "superseded", f"replaced by {plan_id}")
-        msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time(), greedy=greedy)
         self.plans[plan_id] = msg
         self.plan_objects[plan_id] = plan
-        self._record("plan", {**msg, "planning_s": elapsed})
+        self._record("plan", {**msg, "planning_s": float(elapsed)})
         self._publish_plan(plan_id)
         self.pending_plan_id = plan_id
         kind, threshold = self.policy
@@ -694,26 +737,49 @@ class MissionService:
     # -- commands -----------------------------------------------------------------------------
     def _query_handler(self, name: str):
         def handler(query) -> None:
-            raw = query.payload.to_bytes() if query.payload is not None else b""
+            # Every query gets a reply, whatever it holds and whatever happens on the loop.
             try:
+                raw = query.payload.to_bytes() if query.payload is not None else b""
                 fut = asyncio.run_coroutine_threadsafe(self.command(name, raw, str(query.parameters)), self._loop)
-                reply = fut.result(10.0)
+                reply = fut.result(_COMMAND_REPLY_S)
+            except concurrent.futures.TimeoutError:
+                reply = P.reply_to_payload(name, False, self.machine.state,
+                                           f"service busy: no answer within {_COMMAND_REPLY_S:g} s; "
+                                           "the command may still take effect (see events)")
             except Exception as e:
                 reply = P.reply_to_payload(name, False, self.machine.state, f"service error: {e!r}")
-            query.reply(query.key_expr, P.encode(reply))
+            try:
+                payload = P.encode(reply)
+            except (TypeError, ValueError) as e:
+                payload = P.encode(P.reply_to_payload(name, False, self.machine.state, f"service error: {e!r}"))
+            query.reply(query.key_expr, payload)
 
         return handler
 
     async def command(self, name: str, raw: bytes = b"", parameters: str = "") -> dict:
-        """Run one command and return its reply payload (journaled both ways)."""
+        """Run one command and return its reply payload (journaled both ways). Never
+        raises: a malformed command is refused (journaled as ``rejected`` with a preview of
+        the payload, counted, and answered)."""
         try:
             cmd = P.command_from_payload(name, raw, parameters)
         except P.ProtocolError as e:
-            self._reject("command", e, len(raw))
-            return P.reply_to_payload(name, False, self.machine.state, str(e))
+            return self._refuse_command(name, e, raw)
+        except Exception as e:  # a bug must not leave a query unanswered; journal it
+            log.exception("command %s", name)
+            return self._refuse_command(name, P.ProtocolError("invalid", "$", f"internal error: {e!r}"), raw)
         self._record("command", cmd)
-        ok, reason = self._do_command(cmd)
+        try:
+            ok, reason = self._do_command(cmd)
+        except Exception as e:
+            log.exception("command %s", name)
+            ok, reason = False, f"service error: {e!r}"
         reply = P.reply_to_payload(name, ok, self.machine.state, reason, cmd.get("plan_id"))
+        self._record("reply", reply)
+        return reply
+
+    def _refuse_command(self, name: str, error: P.ProtocolError, raw: bytes) -> dict:
+        self._reject("command", error, len(raw), raw, command=name)
+        reply = P.reply_to_payload(name, False, self.machine.state, str(error))
         self._record("reply", reply)
         return reply
 
@@ -1035,6 +1101,8 @@ class MissionService:
             self.machine.resume("idle", "resumed after a restart")
 
 
+#: Seconds a command query waits for the loop's answer before it is told the service is busy.
+_COMMAND_REPLY_S = 10.0
 #: Seconds to wait after connecting for the vehicle's telemetry to be complete (two
 #: heartbeats at PX4's 1 Hz, with a margin).
 _SETTLE_S = 3.0
