@@ -294,7 +294,8 @@ def served(tmp_path_factory, demo):
     ("poi", lambda d: {"format": "vantage.poi/1", "position": [1000.0, 1000.0]}, "$.poi.position", "1000.0"),
     ("poi", lambda d: b'{"format":"vantage.poi/1","position":[1,1],"position":[2.5,1.75]}', "$.position", "[2.5"),
     ("poi", lambda d: b'{"format":"vantage.poi/1","position":[1,' + b"7" * 5000 + b"]}", "$", "5000 digits"),
-])
+], ids=["rewards-1e308", "origin-1.7e308", "resolution-1e-300", "altitude-150-on-6m-tether", "poi-1000-1000",
+        "duplicate-key", "5000-digits"])
 def test_service_refuses_and_keeps_the_scene_in_force(served, demo, topic, make, field, text):
     svc, c, first = served
     before = _current_scene(c)
@@ -317,7 +318,7 @@ def test_service_refuses_and_keeps_the_scene_in_force(served, demo, topic, make,
     (bytes(range(256)) * 8, "garbage"),
     (b'{"format":"vantage.command/1","plan_id":{"x":[1,2,3]}}', "invalid"),
     (b'{"format":"vantage.command/1","plan_id":"' + b"x" * 20_000 + b'"}', "oversized"),
-])
+], ids=["nested-1000", "5000-digits", "duplicate-key", "binary", "wrong-type", "20-kB"])
 def test_every_malformed_command_gets_a_reply_a_journal_entry_and_a_count(served, raw, reason):
     svc, c, first = served
     mark = len(c.events)
