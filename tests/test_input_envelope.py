@@ -167,6 +167,20 @@ def test_the_reward_cap_keeps_every_plan_finite():
     assert math.isfinite(total / smallest_risk) and total / smallest_risk < 1e30
 
 
+def test_docs_quote_the_envelope():
+    text = (ROOT / "docs" / "reliability.md").read_text().split("## Input envelope", 1)[1].split("\n## ", 1)[0]
+    quoted = {"MIN_RESOLUTION": (S.MIN_RESOLUTION, "0.001"), "MAX_RESOLUTION": (S.MAX_RESOLUTION, "100 m"),
+              "MAX_COORDINATE": (S.MAX_COORDINATE, "+-1e7 m"), "MAX_EXTENT": (S.MAX_EXTENT, "1e5 m"),
+              "MAX_ALTITUDE": (S.MAX_ALTITUDE, "120 m"), "POI_MIN_MARGIN": (S.POI_MIN_MARGIN, "10 m"),
+              "MAX_REWARD": (S.MAX_REWARD, "1e6"), "MAX_POSITION": (P.MAX_POSITION, "+-2e7 m"),
+              "MAX_DEPTH": (P.MAX_DEPTH, "32"), "MAX_INTEGER_DIGITS": (P.MAX_INTEGER_DIGITS, "20"),
+              "PREVIEW_CHARS": (P.PREVIEW_CHARS, "200 characters")}
+    for name, (value, shown) in quoted.items():
+        assert float(shown.split()[0].lstrip("+-")) == value, name
+        assert shown in text, f"{name} = {value} is not quoted as {shown!r} in docs/reliability.md"
+    assert "`" + "DEFAULT_MAX_BYTES" + "`" in text and all(f"{n:,} B" in text for n in (4_000_000, 16_384))
+
+
 # -- unit: strict JSON ------------------------------------------------------------------------
 
 
