@@ -661,6 +661,8 @@ class MissionService:
                 raise
             except Exception as e:
                 if seq != self._plan_seq:  # a newer request came meanwhile: plan that one
+                    self._record("plan_discarded", {"scene_revision": revision,
+                                                    "reason": f"a newer scene arrived (this one failed: {e!r})"})
                     continue
                 if isinstance(e, SceneError):
                     why = f"cannot plan: {e}"
