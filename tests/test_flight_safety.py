@@ -69,7 +69,7 @@ def test_route_problem_checks_the_first_leg_from_the_measured_position(demo):
     assert problem.startswith("leg 1 ") and "blocked cell" in problem, problem
     assert "outside the map" in route_problem(demo, [(-3.0, 0.5), *plan.points])
     assert "altitude" in route_problem(demo, [home, *plan.points], altitude=150.0)
-    short = scene_from_dict({**scene_to_dict(demo), "tether": {"max_length": 1.0}})
+    short = scene_from_dict({**scene_to_dict(demo), "tether": {"max_length": 1.0}, "altitude": 0.5})
     assert "tether would reach" in route_problem(short, [home, *plan.points], altitude=0.5)
 
 
