@@ -24,48 +24,60 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
     """For every cell, whether the segment from its centre to ``target`` (continuous
     cell coordinates) crosses no blocked cell other than the target's own.
 
-    The segment is sampled at ``n`` evenly spaced points, ``n`` being
-    ``samples_per_cell`` per cell of the longest such segment (a soft test: reward is a
-    preference, not a safety check; the tether uses the exact test in
-    :mod:`planner.geometry`). Cells outside the grid count as blocked. Compiled; each
-    ray stops at its first blocked sample.
+    The segment is sampled at ``n`` evenly spaced points (those of
+    ``numpy.linspace(0, 1, n)``), ``n`` being ``samples_per_cell`` per cell of the longest
+    such segment (a soft test: reward is a preference, not a safety check; the tether
+    uses the exact test in :mod:`planner.geometry`). Cells outside the grid count as
+    blocked. Compiled; each ray stops at its first blocked sample.
+
+    Memory and time are bounded by the grid whatever the target: the samples are made
+    one at a time, not stored, and a ray stops at its first sample outside the grid
+    (outside is blocked), so a target far away costs what one at the grid's border does.
     """
     shape = np.array(blocked.shape, dtype=np.int64)
     ndim = blocked.ndim
     target = np.asarray(target, dtype=np.float64)[:ndim]
-    target_cell = np.floor(target + 0.5).astype(np.int64)
     cells = np.argwhere(~blocked)
     visible = np.zeros(blocked.shape, dtype=bool)
-    if len(cells) == 0:
-        return visible
+    if len(cells) == 0 or not np.all(np.isfinite(target)):
+        return visible  # no target cell to see (nothing is visible from nowhere)
     span = float(np.abs(cells - target).max(initial=0.0))
-    n = max(2, int(np.ceil(span * samples_per_cell)) + 1)
-    t = np.linspace(0.0, 1.0, n)
+    # past 2**60 samples (a target 2.9e17 cells away) the count is capped: no ray gets that far
+    n = max(2, int(min(np.ceil(span * samples_per_cell) + 1, _MAX_SAMPLES)))
+    target_cell = np.floor(target + 0.5)
     strides = np.array([int(np.prod(blocked.shape[k + 1 :])) for k in range(ndim)], dtype=np.int64)
     out = np.zeros(len(cells), dtype=np.bool_)
     _los_kernel(np.ascontiguousarray(blocked).ravel(), shape, strides, cells.astype(np.float64), target,
-                target_cell, t, out)
+                target_cell, n, out)
     visible[tuple(cells.T)] = out
     return visible
 
 
+#: Most samples per ray (a bound on the count only: rays stop where they leave the grid).
+_MAX_SAMPLES = float(2**60)
+
+
 @numba.njit(cache=True)
-def _los_kernel(blocked_flat, shape, strides, cells, target, target_cell, t, out):  # pragma: no cover (compiled)
+def _los_kernel(blocked_flat, shape, strides, cells, target, target_cell, n, out):  # pragma: no cover (compiled)
     ndim = len(shape)
+    step = 1.0 / (n - 1)  # sample k is at k * step, the last at 1: numpy.linspace(0, 1, n) exactly
     for i in range(cells.shape[0]):
         ok = True
-        for k in range(len(t)):
+        for k in range(n):
+            tk = 1.0 if k == n - 1 else k * step
             own = True
             outside = False
             flat = 0
             for a in range(ndim):
                 c = cells[i, a]
-                ix = np.int64(np.floor(c + (target[a] - c) * t[k] + 0.5))
-                if ix != target_cell[a]:
+                # the cell as a float: an int64 would overflow for a target far away
+                x = np.floor(c + (target[a] - c) * tk + 0.5)
+                if x != target_cell[a]:
                     own = False
-                if ix < 0 or ix >= shape[a]:
+                if x < 0.0 or x >= shape[a]:
                     outside = True
-                flat += ix * strides[a]
+                else:
+                    flat += np.int64(x) * strides[a]
             if own:
                 continue
             if outside or blocked_flat[flat]:
@@ -86,9 +98,10 @@ def poi_rewards(scene) -> np.ndarray:
         np.meshgrid(*[np.arange(n) for n in scene.shape], indexing="ij"), axis=-1
     )
     offset = centres - poi[:ndim]
-    dist2 = (offset**2).sum(axis=-1)
-    if ndim == 2 and len(poi) == 3:
-        dist2 = dist2 + (scene.altitude - poi[2]) ** 2
+    with np.errstate(over="ignore"):  # a POI ~1e154 m away: inf, quality 0 (and invisible anyway)
+        dist2 = (offset**2).sum(axis=-1)
+        if ndim == 2 and len(poi) == 3:
+            dist2 = dist2 + (scene.altitude - poi[2]) ** 2
     d = np.sqrt(dist2)
     outside_band = np.maximum(np.maximum(cfg.near - d, d - cfg.far), 0.0)
     f_dist = np.clip(1.0 - outside_band / cfg.falloff, 0.0, 1.0)
