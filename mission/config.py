@@ -61,6 +61,10 @@ class PlannerConfig:
     max_cells: int = _f(1_000_000, "largest map accepted, cells")
     risk: dict = _f({}, "risk weights and thresholds (docs/risk-model.md), applied to maps that give none")
     reward: dict = _f({}, "viewpoint-reward tunables (docs/risk-model.md), applied to maps that give none")
+    time_limit: float = _f(60.0, "planning budget, seconds per job (0 < s <= 3600): over it `exact` returns its best "
+                           "plan so far, any other job is stopped with `planning_failed`")
+    max_labels: int = _f(20_000_000, "planning budget of `approx`, search labels (cells x (moves + 1)); a bigger "
+                         "search is refused with `planning_failed` before it starts")
 
 
 @dataclass
@@ -94,6 +98,10 @@ class ServiceConfig:
             raise ConfigError(f"zenoh.mode: must be 'peer' or 'client', got {self.zenoh.mode!r}")
         if self.planner.worker not in ("process", "thread"):
             raise ConfigError(f"planner.worker: must be 'process' or 'thread', got {self.planner.worker!r}")
+        if not 0 < self.planner.time_limit <= 3600:
+            raise ConfigError(f"planner.time_limit: must be > 0 and <= 3600 seconds, got {self.planner.time_limit!r}")
+        if not self.planner.max_labels >= 1:
+            raise ConfigError(f"planner.max_labels: must be >= 1 labels, got {self.planner.max_labels!r}")
         parse_policy(self.mission.approval)
         if not self.mission.state_rate > 0:
             raise ConfigError(f"mission.state_rate: must be > 0 per second, got {self.mission.state_rate!r}")

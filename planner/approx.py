@@ -54,6 +54,27 @@ def _lower_stage_labels(order, risk, L, all_labels: bool) -> list[int]:
     return sorted(best_at.values(), key=rank.__getitem__)
 
 
+def check_label_budget(problem: Problem, max_labels, name: str) -> None:
+    """Refuse a search with more labels than ``max_labels`` (None: no budget) before it
+    starts: its time and memory grow with the labels, one per (vertex, incoming move)
+    plus the start's, and the compiled search cannot be stopped half way.
+
+    Raises
+    ------
+    PlanningBudgetExceeded
+        Naming the label count and the budget.
+    """
+    if max_labels is None:
+        return
+    n, moves = problem.neighbours.shape
+    labels = n * (moves + 1)
+    if labels > max_labels:
+        from .errors import PlanningBudgetExceeded
+
+        raise PlanningBudgetExceeded(f"{name}: the search has {labels} labels ({n} cells x {moves + 1}), over the "
+                                     f"planning budget of {max_labels} labels")
+
+
 def _select(problem: Problem, candidates, name, stats):
     """Lower stage: the maximum-utility (vertex path, reward, risk) among candidates,
     the unit path first (ties keep the earlier candidate)."""
@@ -72,9 +93,10 @@ class ApproxPython(Planner):
 
     name = "approx-python"
     summary = "Alg. 2+3 with the Python incremental evaluator (any risk element)"
-    options = {"all_labels": False}
+    options = {"all_labels": False, "max_labels": None}
 
     def solve(self, problem: Problem):
+        check_label_budget(problem, self.config["max_labels"], self.name)
         t0 = time.perf_counter()
         model = problem.risk_model
         nb = problem.neighbours
@@ -146,16 +168,19 @@ class Approx(ApproxPython):
     Options: ``all_labels`` (score every label, not only each vertex's minimum-risk one),
     ``expanded_graph`` (search the expanded (vertex, direction) graph with scipy's
     Dijkstra instead; only for the weighted combination without tether, and equal to the
-    default search only under the conditions in :mod:`planner.fast`).
+    default search only under the conditions in :mod:`planner.fast`), ``max_labels`` (the
+    planning budget: a search with more labels is refused before it starts,
+    :func:`check_label_budget`).
     """
 
     name = "approx"
     summary = "the paper's Alg. 2+3: directional dynamical Dijkstra, then max utility (compiled)"
-    options = {"all_labels": False, "expanded_graph": False}
+    options = {"all_labels": False, "expanded_graph": False, "max_labels": None}
 
     def solve(self, problem: Problem):
         from . import fast
 
+        check_label_budget(problem, self.config["max_labels"], self.name)
         t0 = time.perf_counter()
         all_labels = bool(self.config["all_labels"])
         if self.config["expanded_graph"]:

@@ -4,7 +4,7 @@ Each error says what was wrong and where. The command line maps them to exit cod
 in one place (``mission.cli``); the service maps them to replies and events.
 """
 
-__all__ = ["VantageError", "SceneError", "PlanningError", "InfeasiblePath"]
+__all__ = ["VantageError", "SceneError", "PlanningError", "PlanningBudgetExceeded", "InfeasiblePath"]
 
 
 class VantageError(Exception):
@@ -39,6 +39,11 @@ class PlanningError(VantageError):
     """A planner was asked something it cannot answer (unknown name, bad option)."""
 
     exit_code = 2
+
+
+class PlanningBudgetExceeded(PlanningError):
+    """A planning job would take, or took, more than its budget (labels or seconds);
+    the message says which budget and its value."""
 
 
 class InfeasiblePath(VantageError):
