@@ -14,6 +14,7 @@ import collections
 import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import logging
 import math
@@ -55,8 +56,19 @@ def _quality_key(scene) -> str | None:
     return h.hexdigest()
 
 
-def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool = True):
+def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool = True,
+             time_limit: float | None = None, max_labels: int | None = None):
     """Plan a scene given as ``vantage.scene/1`` data (runs in the worker).
+
+    Parameters
+    ----------
+    time_limit : float, optional
+        The planning budget, seconds. ``exact`` gets what is left of it after the
+        viewpoint quality (less a margin) and returns its best plan so far when it runs
+        out (``stats.stopped``); the greedy comparison is skipped when the plan took more
+        than half of it. The service stops any job that is still running at the limit.
+    max_labels : int, optional
+        The label budget of ``approx`` (:func:`planner.approx.check_label_budget`).
 
     Returns
     -------
@@ -64,8 +76,14 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
         The plan, and with ``greedy`` the minimum-risk path to the single best viewpoint
         on the same problem (:func:`planner.greedy_plan`, the operator's comparison);
         None when there is none (no reward anywhere, unreachable, or not asked).
+
+    Raises
+    ------
+    PlanningBudgetExceeded
+        When the search is over the label budget.
     """
     from planner import PlanningError, Problem, greedy_plan, plan_scene, scene_from_dict
+    from planner.errors import PlanningBudgetExceeded
 
     t0 = time.perf_counter()
     scene = scene_from_dict(scene_data, max_cells=max_cells)
@@ -79,15 +97,31 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
         while len(_QUALITY_CACHE) > _QUALITY_CACHE_SIZE:
             _QUALITY_CACHE.popitem(last=False)
     problem = Problem(scene)
-    plan = plan_scene(scene, algorithm, problem=problem)
+    options = {}
+    if algorithm == "exact" and time_limit is not None:
+        _ = scene.viewpoint_quality  # part of the budget: the search gets what is left
+        left = time_limit * (1 - _BUDGET_MARGIN) - (time.perf_counter() - t0)
+        options["time_limit"] = max(0.0, left)
+    elif algorithm in ("approx", "approx-python") and max_labels is not None:
+        options["max_labels"] = max_labels
+    plan = plan_scene(scene, algorithm, problem=problem, **options)
     plan.evaluation = None  # not needed across the border, and heavy to pickle
-    plan.stats["service_planning_s"] = time.perf_counter() - t0
+    elapsed = plan.stats["service_planning_s"] = time.perf_counter() - t0
     plan.stats["viewpoint_quality"] = "cached" if quality is not None else "computed"
+    if time_limit is not None:
+        plan.stats["budget_s"] = time_limit
+        if plan.stats.get("stopped") == "time_limit":
+            plan.stats["cut"] = f"over the planning budget of {time_limit:g} s: the best plan so far"
     comparison = None
+    if greedy and time_limit is not None and elapsed > time_limit / 2:
+        plan.stats["greedy"] = f"skipped: the plan took {elapsed:.1f} s of the {time_limit:g} s budget"
+        greedy = False
     if greedy:
         t1 = time.perf_counter()
         try:
             comparison = greedy_plan(problem)
+        except PlanningBudgetExceeded:
+            raise
         except PlanningError:  # e.g. the best viewpoint is beyond the tether: no comparison
             comparison = None
         if comparison is not None:
@@ -96,11 +130,21 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
     return plan, comparison
 
 
+#: Share of the planning budget kept back for what follows the search (the greedy
+#: comparison's check, returning the plan), so that a planner that stops by itself
+#: returns before the service stops the job.
+_BUDGET_MARGIN = 0.1
+#: Seconds the service waits past the planning budget before it stops the job.
+_BUDGET_GRACE_S = 2.0
+
+
 def _warm_up(algorithm: str) -> bool:
     """Plan a tiny scene once, so that compiled planners are compiled before the first map."""
     tiny = {"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", ".#.", "..."], "start": [0, 0],
             "connectivity": 8, "rewards": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]}
     plan_job(tiny, algorithm, 100)
+    # the line-of-sight kernel is compiled on the first POI otherwise (seconds, in a job's budget)
+    plan_job(dict(tiny, rewards=None, poi={"position": [2.0, 2.0]}), algorithm, 100, greedy=False)
     return True
 
 
@@ -133,15 +177,22 @@ class TetherTrack:
         for cell in route[1:]:
             self.move(cell)
 
-    def move(self, cell) -> None:
+    def move(self, cell, limit: int | None = None) -> bool:
         """The vehicle is now in ``cell``; cells outside the grid or blocked are skipped
-        (the tether stays as it was at the last free cell, as in the simulator)."""
+        (the tether stays as it was at the last free cell, as in the simulator).
+
+        Only the part of the line inside the grid is walked, so the work is bounded by the
+        grid whatever ``cell`` says (a position 400 km away, a resolution of 1e-300 m);
+        with ``limit``, at most that many cells per call. Returns whether the walk got to
+        the end (False: the rest is walked by the next calls)."""
         cell = tuple(int(c) for c in cell)
-        for nxt in _cells_between(self.cell, cell)[1:]:
-            if not all(0 <= c < n for c, n in zip(nxt, self.scene.shape)) or self.scene.grid.is_blocked(nxt):
+        line = _cells_between(self.cell, cell, self.scene.shape, limit)
+        for nxt in line:
+            if nxt == self.cell or self.scene.grid.is_blocked(nxt):
                 continue
             self.stack = self.model.step(self.stack, self.model.index(self.cell), self.model.index(nxt))
             self.cell = nxt
+        return limit is None or len(line) < limit
 
     def contact_points(self) -> list[list[float]]:
         """The contact points, anchor side first, as map ENU positions (metres)."""
@@ -150,6 +201,12 @@ class TetherTrack:
     def length(self) -> float:
         """Taut length from the anchor through the contacts to the vehicle's cell, metres."""
         return float(self.model.length(self.stack, self.model.index(self.cell)))
+
+
+#: Most cells the modelled tether is stepped through per state message. A vehicle seen
+#: five times a second moves a cell or two between two; a longer jump (a position far
+#: off the map) is walked this many cells at a time, so no state message waits for it.
+_TRACK_STEP_CELLS = 32
 
 
 class MissionService:
@@ -202,6 +259,11 @@ class MissionService:
         self.journal: Journal | None = None
         self.machine: MissionMachine | None = None
         self._tether_track: tuple[str, TetherTrack] | None = None  # (map hash, track)
+        self._base: tuple[str, object] | None = None  # (map hash, the map's Scene): see _base_scene
+        self._scene_inputs: asyncio.Queue | None = None  # map/poi/rewards waiting to be checked, in order
+        self._scene_input_bytes = 0
+        self._checker = None  # the thread that decodes and checks them
+        self._warming = None  # a replaced planning worker's warm-up (see _replace_worker)
         self.started = asyncio.Event()
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -362,15 +424,16 @@ class MissionService:
             return None
         try:
             if self._tether_track is None or self._tether_track[0] != self.map_hash:
-                base = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), max_cells=10**9)
+                base = self._base_scene()
                 if base.tether is None:
                     return None
-                route = _dedupe(self._flown_cells(base) + [base.world_to_cell(position[: base.ndim])])
-                self._tether_track = (self.map_hash, TetherTrack(base, route))
+                self._tether_track = (self.map_hash, TetherTrack(base, _dedupe(self._flown_cells(base))))
             track = self._tether_track[1]
-            track.move(track.scene.world_to_cell(position[: track.scene.ndim]))
+            # a bounded step per state message: a vehicle far off the map (a map origin 400
+            # km away, a resolution of 1e-300 m) costs what a vehicle on it does
+            track.move(track.scene.world_to_cell(position[: track.scene.ndim]), limit=_TRACK_STEP_CELLS)
             return track
-        except (ValueError, IndexError, SceneError):  # the tether's shape is unknown on this map
+        except (ValueError, IndexError, OverflowError, SceneError):  # the tether's shape is unknown on this map
             self._tether_track = None
             return None
         except Exception:  # a bug here must not stop the state stream it decorates
@@ -413,48 +476,110 @@ class MissionService:
     def on_input(self, topic: str, raw: bytes) -> None:
         """Handle one message from an input topic (on the loop). Never raises."""
         try:
+            if topic in _SCENE_TOPICS:
+                self._queue_scene_input(topic, raw)
+                return
             limit = self.config.mission.max_bytes.get(topic)
             msg = P.decode_input(topic, raw, limit)
             if topic == "pose":
                 self.pose = (P.pose_from_payload(msg), time.monotonic())
                 return
-            if topic == "map":
-                fields = P.map_from_payload(msg, max_cells=self.config.planner.max_cells)
-                for key, value in (("risk", self.config.planner.risk), ("reward", self.config.planner.reward)):
-                    if value and key not in fields:
-                        fields[key] = value
-                self._accept_scene(map_fields=fields)
-            elif topic == "poi":
-                self._accept_scene(poi=P.poi_from_payload(msg))
-            elif topic == "rewards":
-                self._accept_scene(rewards=P.rewards_from_payload(msg))
         except P.ProtocolError as e:
             self._reject(topic, e, len(raw))
         except Exception as e:  # a bug must not stop the service; journal it
             log.exception("input %s", topic)
             self._reject(topic, P.ProtocolError("invalid", "$", f"internal error: {e!r}"), len(raw))
 
-    def _accept_scene(self, map_fields=None, poi=None, rewards=None) -> None:
-        new_map = map_fields if map_fields is not None else self.map_fields
-        new_poi = poi if poi is not None else self.poi
-        new_rewards = rewards if rewards is not None else self.rewards
-        if new_map is not None:
-            if rewards is None and new_rewards is not None and map_fields is not None:
-                shape = np.shape(new_rewards)
-                probe = P.scene_from_payload(new_map, start=_map_start(new_map), max_cells=10**9)
-                if shape != probe.shape:
-                    new_rewards = None  # the old rewards belong to another grid
+    def _queue_scene_input(self, topic: str, raw: bytes) -> None:
+        """Queue a map, POI or rewards message for :meth:`_scene_input_loop` (on the loop)."""
+        if self._scene_input_bytes + len(raw) > _SCENE_BACKLOG_BYTES:
+            raise P.ProtocolError("busy", "$", f"{self._scene_input_bytes} bytes of earlier map, poi and rewards "
+                                               f"messages are still being checked (limit {_SCENE_BACKLOG_BYTES})")
+        if self._scene_inputs is None:
+            self._scene_inputs = asyncio.Queue()
+            self._tasks.append(asyncio.create_task(self._scene_input_loop(), name="scene-inputs"))
+        self._scene_input_bytes += len(raw)
+        self._scene_inputs.put_nowait((topic, raw))
+
+    async def _scene_input_loop(self) -> None:
+        """Check map, POI and rewards messages one at a time, in the order they arrived,
+        in a thread (a 4 MB map takes about a second to decode and check), then make each
+        good one the scene in force here on the loop. Nothing changes on a bad one."""
+        if self._checker is None:
+            checker = self._checker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vantage-inputs")
+            self._closers.append(lambda: checker.shutdown(wait=False, cancel_futures=True))
+        while True:
+            topic, raw = await self._scene_inputs.get()
             try:
-                P.scene_from_payload(new_map, start=_map_start(new_map), poi=new_poi, rewards=new_rewards,
-                                     max_cells=self.config.planner.max_cells)
+                update = await self._loop.run_in_executor(
+                    self._checker, self._check_scene_input, topic, raw, self.map_fields,
+                    self._base_scene() if self.map_fields is not None else None, self.poi, self.rewards)
+                self._accept_scene(**update)
+            except P.ProtocolError as e:
+                self._reject(topic, e, len(raw))
+            except Exception as e:  # a bug must not stop the service; journal it
+                log.exception("input %s", topic)
+                self._reject(topic, P.ProtocolError("invalid", "$", f"internal error: {e!r}"), len(raw))
+            finally:
+                self._scene_input_bytes -= len(raw)
+
+    def _check_scene_input(self, topic: str, raw: bytes, map_fields, base, poi, rewards) -> dict:
+        """Decode one map, POI or rewards message and check the scene it makes with the rest
+        of the scene in force (given: this runs in the checker thread and reads nothing of
+        the service's state). Returns the keyword arguments of :meth:`_accept_scene`.
+
+        Raises
+        ------
+        ProtocolError
+            Naming the field; a scene that does not fit together is ``invalid``.
+        """
+        msg = P.decode_input(topic, raw, self.config.mission.max_bytes.get(topic))
+        update = {}
+        if topic == "map":
+            fields = P.map_from_payload(msg, max_cells=self.config.planner.max_cells)
+            for key, value in (("risk", self.config.planner.risk), ("reward", self.config.planner.reward)):
+                if value and key not in fields:
+                    fields[key] = value
+            try:
+                base = P.scene_from_payload(fields, start=_map_start(fields), max_cells=10**9)
             except SceneError as e:
                 raise P.ProtocolError("invalid", f"$.{e.field}", e.message) from None
+            map_fields = fields
+            update.update(map_fields=fields, base=base)
+            if rewards is not None and np.shape(rewards) != base.shape:
+                rewards = None  # the old rewards belong to another grid
+                update["drop_rewards"] = True
+        elif topic == "poi":
+            poi = update["poi"] = P.poi_from_payload(msg)
+        else:
+            rewards = update["rewards"] = P.rewards_from_payload(msg)
+        if base is not None:
+            try:
+                _derive_scene(base, map_fields, poi=poi, rewards=rewards, max_cells=self.config.planner.max_cells)
+            except SceneError as e:
+                raise P.ProtocolError("invalid", f"$.{e.field}", e.message) from None
+        return update
+
+    def _base_scene(self):
+        """The map in force as a Scene (its own start, no POI or rewards), built once per
+        map: the checks and conversions that need it share this one instead of parsing
+        the map again (a 1000 x 1000 map takes about 0.3 s to parse). Do not modify it."""
+        if self._base is None or self._base[0] != self.map_hash:
+            fields = self.map_fields
+            self._base = (self.map_hash, P.scene_from_payload(fields, start=_map_start(fields), max_cells=10**9))
+        return self._base[1]
+
+    def _accept_scene(self, map_fields=None, poi=None, rewards=None, *, base=None, drop_rewards=False) -> None:
+        """Make a checked update (:meth:`_check_scene_input`) the scene in force."""
+        new_rewards = rewards if rewards is not None else (None if drop_rewards else self.rewards)
         changed = []
         if map_fields is not None:
             digest = self.journal.put_blob("map", map_fields)
             if digest != self.map_hash:
                 changed.append("map")
             self.map_fields, self.map_hash = map_fields, digest
+            if base is not None:
+                self._base = (digest, base)
         if poi is not None:
             if poi != self.poi:
                 changed.append("poi")
@@ -478,8 +603,7 @@ class MissionService:
     def _set_home_from_map(self) -> None:
         from vehicle.frames import scene_home_enu
 
-        scene = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), max_cells=10**9)
-        self.home_enu = scene_home_enu(scene)
+        self.home_enu = scene_home_enu(self._base_scene())
         self._tasks.append(asyncio.create_task(self._connect_link(), name="link"))
 
     def _scene_changed(self, what: str) -> None:
@@ -513,7 +637,7 @@ class MissionService:
         cells = self._remaining_cells()
         if not cells:
             return ""
-        scene = P.scene_from_payload(self.map_fields, start=_map_start(self.map_fields), max_cells=10**9)
+        scene = self._base_scene()
         for c in cells:
             if scene.grid.is_blocked(c):
                 return f"cell {list(c)} on the path being flown is blocked"
@@ -588,10 +712,10 @@ class MissionService:
 
     # -- planning -------------------------------------------------------------------------------
     def _planning_scene(self):
-        start = _map_start(self.map_fields)
+        base = self._base_scene()
+        start = list(base.start)
         contacts = None
         pos = self._position()
-        base = P.scene_from_payload(self.map_fields, start=start, max_cells=10**9)
         # wherever the vehicle is, in the air or landed away from home (a `land` command):
         # a plan from the map's start would fly it there in a straight line first
         if pos is not None:
@@ -600,8 +724,8 @@ class MissionService:
                 start = list(cell)
             if base.tether is not None:
                 contacts = self._contacts(base, start)
-        return P.scene_from_payload(self.map_fields, start=start, poi=self.poi, rewards=self.rewards,
-                                    contacts=contacts, max_cells=self.config.planner.max_cells)
+        return _derive_scene(base, self.map_fields, start=start, poi=self.poi, rewards=self.rewards,
+                             contacts=contacts, max_cells=self.config.planner.max_cells)
 
     def _contacts(self, base, start) -> list | None:
         from planner.tether import TetherModel
@@ -646,9 +770,7 @@ class MissionService:
             self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
             t0 = time.perf_counter()
             try:
-                plan, greedy = await self._loop.run_in_executor(
-                    self._executor, plan_job, scene_to_dict(scene), self.config.planner.algorithm,
-                    self.config.planner.max_cells)
+                plan, greedy = await self._plan_within_budget(scene_to_dict(scene))
             except asyncio.CancelledError:
                 raise
             except Exception as e:
@@ -661,6 +783,52 @@ class MissionService:
                 continue
             self._on_plan(plan, revision, time.perf_counter() - t0, greedy)
             return
+
+    async def _plan_within_budget(self, scene_data: dict):
+        """:func:`plan_job` in the worker, bounded by the planning budget
+        (``planner.time_limit``, ``planner.max_labels``). A job still running at the limit
+        (plus a short grace) is stopped: a worker process is killed and replaced (warmed
+        up before the next job); a worker thread cannot be stopped, so it is abandoned to
+        finish in the background and a fresh thread takes the next job.
+
+        Raises
+        ------
+        PlanningBudgetExceeded
+            Over the time budget (or from the job: over the label budget).
+        """
+        from planner.errors import PlanningBudgetExceeded
+
+        cfg = self.config.planner
+        if self._warming is not None:  # a replaced worker: warm before the clock starts
+            warming, self._warming = self._warming, None
+            with contextlib.suppress(Exception):
+                await warming
+        job = functools.partial(plan_job, scene_data, cfg.algorithm, cfg.max_cells, time_limit=cfg.time_limit,
+                                max_labels=cfg.max_labels)
+        future = self._loop.run_in_executor(self._executor, job)
+        try:
+            return await asyncio.wait_for(future, cfg.time_limit + _BUDGET_GRACE_S)
+        except TimeoutError:
+            self._replace_worker()
+            raise PlanningBudgetExceeded(f"over the planning budget of {cfg.time_limit:g} s (planner.time_limit): "
+                                         "the planning job was stopped") from None
+
+    def _replace_worker(self) -> None:
+        """Stop the planning worker (a job ran over its budget) and start a new one."""
+        old = self._executor
+        if isinstance(old, concurrent.futures.ProcessPoolExecutor):
+            for process in list((getattr(old, "_processes", None) or {}).values()):
+                with contextlib.suppress(Exception):
+                    process.kill()
+            new = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        else:
+            new = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vantage-planner")
+        old.shutdown(wait=False, cancel_futures=True)
+        self._executor = new
+        self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
+        self._warming = self._loop.run_in_executor(new, _warm_up, self.config.planner.algorithm)
+        self._record("planner_restarted", {"reason": "a planning job ran over its budget",
+                                           "worker": self.config.planner.worker})
 
     def _airborne(self) -> bool:
         """The vehicle says it is in the air (the link's telemetry is settled)."""
@@ -1048,18 +1216,70 @@ def _above_home(t, home_enu) -> bool:
     return p is not None and home_enu is not None and p[2] - home_enu[2] > _AIRBORNE_HEIGHT
 
 
+#: Input topics that change the scene: checked off the loop, in the order they arrived.
+_SCENE_TOPICS = ("map", "poi", "rewards")
+#: Bytes of map, POI and rewards messages that may wait to be checked; more are refused
+#: (``busy``): a flood must not fill the memory while the checker works through it.
+_SCENE_BACKLOG_BYTES = 64_000_000
+
+
+def _derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, contacts=None, max_cells: int):
+    """The scene :func:`mission.protocol.scene_from_payload` builds from the map ``fields``
+    with this start, POI, rewards and tether contacts, made from the map's ``base`` scene
+    (:meth:`MissionService._base_scene`) without parsing the map again; checked the same way.
+
+    Raises
+    ------
+    SceneError
+        When they do not fit together (rewards of another shape, start blocked...).
+    """
+    start = tuple(int(c) for c in (base.start if start is None else start))
+    tether = base.tether
+    if tether is not None:
+        # a map without an anchor has the tether tied at the vehicle's start (scene format)
+        anchor = tether.anchor if (fields.get("tether") or {}).get("anchor") is not None else start
+        tether = dataclasses.replace(tether, anchor=tuple(anchor), contacts=tether.contacts if contacts is None
+                                     else tuple(tuple(int(v) for v in c) for c in contacts))
+    values = None if rewards is None else np.asarray(rewards, dtype=np.float64)
+    scene = dataclasses.replace(base, start=start, poi=poi, rewards=values, tether=tether)
+    return scene.validate(max_cells=max_cells)
+
+
 def _map_start(fields: dict) -> list[int]:
     return list(fields["start"]) if "start" in fields else P._first_free(fields)
 
 
-def _cells_between(a, b) -> list[tuple[int, ...]]:
-    """Cells on the straight line from cell ``a`` to cell ``b``, both included."""
+def _cells_between(a, b, shape=None, limit: int | None = None) -> list[tuple[int, ...]]:
+    """Cells on the straight line from cell ``a`` to cell ``b``, both included.
+
+    With ``shape``, only the cells inside a grid of that shape: the line is clipped to the
+    grid's box first, so the work is bounded by the grid (the dominant axis advances one
+    cell per step), not by how far ``b`` is. With ``limit``, at most that many cells.
+    """
     n = max(max(abs(int(q) - int(p)) for p, q in zip(a, b)), 1)
+    k0, k1 = 0, n
+    if shape is not None:
+        lo, hi = 0.0, 1.0  # the part of the line in the box [-0.5, size - 0.5] on every axis
+        for p, q, size in zip(a, b, shape):
+            d = float(int(q) - int(p))
+            if d == 0:
+                if not -0.5 <= p <= size - 0.5:
+                    return []
+                continue
+            t0, t1 = (-0.5 - p) / d, (size - 0.5 - p) / d
+            lo, hi = max(lo, min(t0, t1)), min(hi, max(t0, t1))
+        if lo > hi:
+            return []
+        k0, k1 = max(0, math.floor(lo * n) - 1), min(n, math.ceil(hi * n) + 1)
     out = []
-    for k in range(n + 1):
+    for k in range(k0, k1 + 1):
         c = tuple(int(round(p + (q - p) * k / n)) for p, q in zip(a, b))
+        if shape is not None and not all(0 <= v < size for v, size in zip(c, shape)):
+            continue
         if not out or out[-1] != c:
             out.append(c)
+            if limit is not None and len(out) >= limit:
+                break
     return out
 
 
