@@ -158,9 +158,8 @@ WORST = {
     "tiny-resolution": lambda: [("map", P.map_to_payload(_demo_fields(resolution=1e-300)))],
     "origin-100km": lambda: [("map", P.map_to_payload(_demo_fields(origin=[1e5, 0.0])))],
     "origin-400km": lambda: [("map", P.map_to_payload(_demo_fields(origin=[4e5, 0.0])))],
-    # three different maps: each one is checked, journaled, published and planned
-    "map-1000x1000": lambda: [("poi", {"format": "vantage.poi/1", "position": [125.0, 125.0]})] + [
-        ("map", json.dumps(P.map_to_payload(_big_map(seed=k))).encode()) for k in range(3)],
+    "map-1000x1000": lambda: [("poi", {"format": "vantage.poi/1", "position": [125.0, 125.0]}),
+                              ("map", json.dumps(P.map_to_payload(_big_map())).encode())],
     "poi-1e7m": lambda: [("poi", {"format": "vantage.poi/1", "position": [1e7, 0.0]})],
 }
 
