@@ -349,6 +349,26 @@ def test_every_malformed_command_gets_a_reply_a_journal_entry_and_a_count(served
     assert svc.call(lambda s: s.pending_plan_id) == first["id"]
 
 
+def test_a_far_new_map_drops_the_old_poi_instead_of_being_refused_for_it(tmp_path, demo):
+    """Moving to a map 400 km away: the POI in force (near the old map) must not wedge the
+    scene (the new map refused for the old POI, the new POI refused against the old map)."""
+    with _service(tmp_path, "far") as (svc, c):
+        _publish_demo(c, demo)
+        far_origin = [400_000.0 + v for v in demo.origin_array.tolist()]
+        mark = len(c.events)
+        c.publish("map", _map(demo, origin=far_origin))
+        dropped = c.wait_event("poi_dropped", timeout=15, since=mark)["data"]
+        assert "poi" in dropped["reason"] and dropped["poi"] == P.poi_to_payload(demo.poi)
+        scene = c.wait_event("scene", timeout=15, since=mark)["data"]
+        assert "map" in scene["changed"] and scene["poi"] is None
+        # a POI for the new map is accepted now and planned
+        mark, plans = len(c.events), len(c.plans)
+        c.publish("poi", {"format": "vantage.poi/1",
+                          "position": [far_origin[0] + 1.0, far_origin[1] + 1.0]})
+        assert c.wait_event("scene", timeout=15, since=mark)["data"]["poi"] is not None
+        c.wait_plan("proposed", timeout=60, since=plans)
+
+
 def test_a_non_finite_plan_is_planning_failed_never_published(tmp_path, demo):
     from planner.base import Plan
 
