@@ -35,8 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from mission import protocol as P
+from mission.client import MissionClient
 from mission.scenes import load_scene
-from mission.testing import MissionClient, ServiceThread, free_tcp_port, service_config
+from mission.stack import ServiceThread, free_tcp_port, service_config
 from planner.scene import scene_from_dict
 
 
