@@ -3,18 +3,13 @@ checks the suite, not the timings)."""
 
 from __future__ import annotations
 
-import argparse
 import json
 
-from mission import cli, cmd_bench
+from vantage import cli
 
 
 def _parse(argv):
-    if "mission.cmd_bench" in cli.COMMAND_MODULES:
-        return cli.build_parser().parse_args(argv)
-    parser = argparse.ArgumentParser(prog="vantage")
-    cmd_bench.register(parser.add_subparsers())
-    return parser.parse_args(argv)
+    return cli.build_parser().parse_args(argv)
 
 
 def test_bench_tiny_writes_json(tmp_path, capsys):

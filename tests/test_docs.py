@@ -28,7 +28,7 @@ def test_readme_quick_start_runs_the_demo_mission():
     # The first command ends in the main job; run that part with this interpreter.
     main_job = shlex.split(first.split("&&")[-1])
     assert main_job[0] == "vantage"
-    proc = subprocess.run([sys.executable, "-m", "mission.cli", *main_job[1:]], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "vantage", *main_job[1:]], capture_output=True, text=True,
                           timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "collisions: none" in proc.stdout and "utility" in proc.stdout
@@ -38,7 +38,7 @@ def test_readme_quick_start_runs_the_demo_mission():
 
 
 def test_readme_plan_example_is_what_plan_prints():
-    proc = subprocess.run([sys.executable, "-m", "mission.cli", "plan", "demo-2d"], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "vantage", "plan", "demo-2d"], capture_output=True, text=True,
                           timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     readme = (ROOT / "README.md").read_text()
@@ -50,7 +50,7 @@ def test_readme_plan_example_is_what_plan_prints():
 
 
 def test_plan_json_has_the_promised_fields():
-    proc = subprocess.run([sys.executable, "-m", "mission.cli", "plan", "demo-2d", "--json"], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "vantage", "plan", "demo-2d", "--json"], capture_output=True,
                           text=True, timeout=300, cwd=ROOT)
     out = json.loads(proc.stdout)
     for key in ("path", "reward", "risk", "utility", "risk_breakdown", "algorithm", "stats"):
@@ -63,7 +63,7 @@ def test_count_paths_last_line_is_a_bare_integer(tmp_path):
              "connectivity": 4}
     path = tmp_path / "s.json"
     path.write_text(json.dumps(scene))
-    proc = subprocess.run([sys.executable, "-m", "mission.cli", "count-paths", str(path)], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "vantage", "count-paths", str(path)], capture_output=True,
                           text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 0
     import networkx as nx

@@ -62,7 +62,7 @@ def test_progress_is_reported():
 
 
 def test_cli_exact_json_stats_and_limits():
-    proc = subprocess.run([sys.executable, "-m", "mission.cli", "plan", "demo-2d", "-a", "exact", "--node-limit", "200",
+    proc = subprocess.run([sys.executable, "-m", "vantage", "plan", "demo-2d", "-a", "exact", "--node-limit", "200",
                            "--json"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     stats = json.loads(proc.stdout)["stats"]
@@ -72,7 +72,7 @@ def test_cli_exact_json_stats_and_limits():
 
 
 def test_ctrl_c_stops_an_exact_run_with_the_incumbent():
-    proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "plan", "demo-2d", "-a", "exact", "--json"],
+    proc = subprocess.Popen([sys.executable, "-m", "vantage", "plan", "demo-2d", "-a", "exact", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         time.sleep(4.0)

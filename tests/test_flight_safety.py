@@ -76,7 +76,7 @@ def test_route_problem_checks_the_first_leg_from_the_measured_position(demo):
 def test_vantage_fly_refuses_a_first_leg_through_an_obstacle(capsys, tmp_path, untethered):
     """`vantage fly` plans from the scene's start; a vehicle that really stands across the
     obstacles from it (its own telemetry says so) is never armed."""
-    from mission.cli import main
+    from vantage.cli import main
     from vehicle.testing import SimProcess, sim_pair_urls
 
     vehicle_url, ground_url = sim_pair_urls()
@@ -99,7 +99,7 @@ class _Proc:
     """A subprocess whose output lines are collected by a thread; killed on stop."""
 
     def __init__(self, args, **kw):
-        self.proc = subprocess.Popen([sys.executable, "-m", "mission.cli", *args], cwd=ROOT, text=True,
+        self.proc = subprocess.Popen([sys.executable, "-m", "vantage", *args], cwd=ROOT, text=True,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      bufsize=1, **kw)
         self.output: list[str] = []

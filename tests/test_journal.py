@@ -110,7 +110,7 @@ def _damaged(pristine: Path, folder: Path, how: str) -> Path:
 
 
 def _cli(*args, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mission.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "vantage", *map(str, args)], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -214,7 +214,7 @@ def _serve(tmp_path: Path, journal: Path, vehicle_id: str = "jt"):
     """``vantage serve`` as a subprocess (killed on exit): (process, endpoint, prefix, out, err)."""
     port = free_tcp_port()
     out, err = tmp_path / "serve.out", tmp_path / "serve.err"
-    cmd = [sys.executable, "-m", "mission.cli", "serve", "--journal", str(journal),
+    cmd = [sys.executable, "-m", "vantage", "serve", "--journal", str(journal),
            "--listen", f"tcp/127.0.0.1:{port}", "--vehicle-url", f"udpin://127.0.0.1:{_free_udp_port()}",
            "--set", "planner.worker=thread", "--set", f"vehicle.id={vehicle_id}"]
     with out.open("w") as o, err.open("w") as e:

@@ -37,7 +37,7 @@ def _blocked_map(scene, cells):
 
 
 def test_demo_headless_auto_flies_to_the_end():
-    proc = subprocess.run([sys.executable, "-m", "mission.cli", "demo", "--headless", "--approve", "auto"],
+    proc = subprocess.run([sys.executable, "-m", "vantage", "demo", "--headless", "--approve", "auto"],
                           capture_output=True, text=True, timeout=110, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "collisions: none" in proc.stdout and "utility" in proc.stdout and "final state done" in proc.stdout
@@ -136,7 +136,7 @@ def test_kill_9_mid_flight_then_restart_resumes_from_the_journal(tmp_path, demo)
         config.write_text(
             f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n[vehicle]\nid = "k9"\nurl = "{ground}"\nspeed = 0.5\n'
             f'[planner]\nworker = "thread"\n[mission]\nhold_seconds = 0.5\n[journal]\npath = "{journal}"\n')
-        cmd = [sys.executable, "-m", "mission.cli", "serve", "--config", str(config)]
+        cmd = [sys.executable, "-m", "vantage", "serve", "--config", str(config)]
         procs = []
         try:
             procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))

@@ -101,7 +101,7 @@ def test_world_cell_conversions_are_inverse():
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "mission.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vantage", *args], capture_output=True, text=True,
                           timeout=120, cwd=cwd)
 
 

@@ -117,7 +117,7 @@ def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monk
     foreground over Zenoh; approve from the console, watch it fly, quit: the demo stops."""
     import threading
 
-    from mission.cli import main
+    from vantage.cli import main
 
     seen = {}
 

@@ -148,7 +148,7 @@ def test_fly_demo_plan_end_to_end_touching_nothing():
 
 
 def test_cli_fly_against_simulator_process(capsys):
-    from mission.cli import main
+    from vantage.cli import main
 
     scene = load_scene("demo-2d")
     vehicle_url, ground_url = sim_pair_urls()
@@ -318,7 +318,7 @@ def test_bad_url_raises_url_error(url):
 
 
 def test_cli_bad_url_exits_2_with_one_line(capsys):
-    from mission.cli import main
+    from vantage.cli import main
 
     assert main(["sim", "demo-2d", "--url", "udp://127.0.0.1:14540"]) == 2
     assert main(["fly", "demo-2d", "--url", "http://127.0.0.1:14540"]) == 2

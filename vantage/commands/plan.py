@@ -7,13 +7,12 @@ import signal
 import sys
 import threading
 
+from mission.render import format_plan, render_map
+from mission.scenes import bundled_scenes, load_scene
 from planner import Problem, get_planner
 from planner.base import PLANNERS, _load_builtin
 from planner.bruteforce import count_simple_paths
 from planner.errors import PlanningError
-
-from .render import format_plan, render_map
-from .scenes import bundled_scenes, load_scene
 
 __all__ = ["register"]
 

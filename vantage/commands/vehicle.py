@@ -7,9 +7,8 @@ import asyncio
 import math
 import sys
 
+from mission.scenes import load_scene
 from planner import plan_scene
-
-from .scenes import load_scene
 
 __all__ = ["register", "fly_scene"]
 

@@ -2,28 +2,27 @@
 
 This is the one place where errors become exit codes: a :class:`VantageError` ends the
 command with its ``exit_code`` (2 for bad input) and one line on stderr; argparse's own
-usage errors also exit 2. No traceback reaches the user for an expected failure.
+usage errors also exit 2. No traceback reaches the user for an expected failure; an
+unexpected one (a bug, such as a command module that fails to import) shows in full.
+
+Run as ``vantage`` (the console script) or ``python -m vantage``.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
 from planner.errors import VantageError
 
+from .commands import bench, console, mission, plan, vehicle
+
 __all__ = ["main", "build_parser"]
 
-#: Modules that add subcommands; each has ``register(subparsers)`` and sets
-#: ``func(args) -> int`` on its parsers.
-COMMAND_MODULES = (
-    "mission.cmd_plan",
-    "mission.cmd_vehicle",
-    "mission.cmd_mission",
-    "mission.cmd_console",
-    "mission.cmd_bench",
-)
+#: The modules that add subcommands, in the order of ``vantage --help``; each has
+#: ``register(subparsers)`` and sets ``func(args) -> int`` on its parsers. They are plain
+#: imports: one that fails to import is a bug, and shows as one.
+COMMAND_MODULES = (plan, vehicle, mission, console, bench)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -38,13 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name == name:  # a command module not written yet
-                continue
-            raise
+    for module in COMMAND_MODULES:
         module.register(sub)
     return parser
 
@@ -61,7 +54,3 @@ def main(argv=None) -> int:
         print(f"vantage {args.command}: interrupted", file=sys.stderr)
         return 130
     return int(code or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,10 +11,9 @@ import time
 import tomllib
 from pathlib import Path
 
+from mission import protocol as P
+from mission.config import ConfigError, ServiceConfig, apply_overrides, load_config, parse_policy
 from planner.errors import VantageError
-
-from . import protocol as P
-from .config import ConfigError, ServiceConfig, apply_overrides, load_config, parse_policy
 
 __all__ = ["register", "run_scenario", "ScenarioError", "demo_console"]
 
@@ -110,7 +109,7 @@ def build_config(args) -> ServiceConfig:
 
 
 def _serve(args) -> int:
-    from .service import MissionService
+    from mission.service import MissionService
 
     cfg = build_config(args)
 
@@ -150,8 +149,8 @@ def demo_console(stack, console_id: str = "demo", **app_options):
 
 
 def _demo(args) -> int:
-    from .scenes import load_scene
-    from .testing import MissionStack
+    from mission.scenes import load_scene
+    from mission.stack import MissionStack
 
     parse_policy(args.approve)
     scene = load_scene(args.scene)
@@ -208,7 +207,7 @@ def _demo(args) -> int:
 def _demo_console(args, scene) -> int:
     """The demo with the console in the foreground: the stack runs in its own threads, the
     console in this one; quitting the console stops the stack (in reverse order)."""
-    from .testing import MissionStack
+    from mission.stack import MissionStack
 
     with MissionStack(scene, approval=args.approve, speedup=args.speedup, hold_seconds=args.hold) as stack:
         stack.publish_scene()
@@ -241,7 +240,7 @@ def _event_line(e: dict) -> str:
 def _message_from_file(topic: str, ref: str) -> dict:
     path = Path(ref)
     if topic == "map" and not path.is_file():
-        from .scenes import load_scene
+        from mission.scenes import load_scene
 
         fields, _, _ = P.scene_to_payload(load_scene(ref))
         return P.map_to_payload(fields)
@@ -259,7 +258,7 @@ def _message_from_file(topic: str, ref: str) -> dict:
 
 
 def _client(args):
-    from .testing import MissionClient
+    from mission.client import MissionClient
 
     client = MissionClient(args.prefix, [args.connect])
     try:
@@ -291,7 +290,7 @@ def _command(args) -> int:
 
 def _open_journal(path):
     """A journal opened read-only and checked; missing, empty or damaged is a one-line error."""
-    from .journal import Journal
+    from mission.journal import Journal
 
     return Journal(path, readonly=True)
 
@@ -321,7 +320,7 @@ def _journal_show(args) -> int:
 def _journal_export(args) -> int:
     """JSON lines, strict (RFC 8259): NaN and infinities an older version journaled go out
     as null, said once on stderr."""
-    from .journal import BlobPruned, strict_json
+    from mission.journal import BlobPruned, strict_json
 
     replaced = 0
 
@@ -353,7 +352,7 @@ def _journal_export(args) -> int:
 
 
 def _journal_recover(args) -> int:
-    from .journal import recover
+    from mission.journal import recover
 
     report = recover(args.src, args.dst)
     print(report.summary(args.src, args.dst))
@@ -391,8 +390,8 @@ def run_scenario(spec: dict, base: Path = Path("."), out=None) -> list[tuple[str
     at the first expectation that fails."""
     import numpy as np
 
-    from .scenes import load_scene
-    from .testing import MissionStack
+    from mission.scenes import load_scene
+    from mission.stack import MissionStack
 
     scene = load_scene(str(base / spec["scene"]) if (base / spec.get("scene", "")).is_file() else spec["scene"])
     results = []
