@@ -8,6 +8,9 @@
 (2, 2)
 """
 
+# The built-in planners register themselves by name in PLANNERS when imported (each
+# subclasses base.Planner), so importing the package registers them all.
+from . import approx, bnb, bruteforce  # noqa: F401
 from .base import PLANNERS, Plan, Planner, Problem, get_planner, plan_scene
 from .errors import InfeasiblePath, PlanningError, SceneError, VantageError
 from .greedy import greedy_plan

@@ -1,5 +1,11 @@
 """The planner interface: a registry of planners by name, the Problem they share and
-the Plan they return."""
+the Plan they return.
+
+A planner registers itself by subclassing :class:`Planner` with a ``name``
+(``__init_subclass__`` puts it in :data:`PLANNERS`). The built-in planners are imported
+by the package (planner/__init__.py), so ``import planner`` registers every one of them;
+this module imports none of them.
+"""
 
 from __future__ import annotations
 
@@ -162,7 +168,6 @@ class Planner:
 
 def get_planner(name: str, **options) -> Planner:
     """A planner instance by registered name."""
-    _load_builtin()
     if name not in PLANNERS:
         raise PlanningError(f"unknown algorithm {name!r}; known: {', '.join(sorted(PLANNERS))}")
     return PLANNERS[name](**options)
@@ -172,7 +177,3 @@ def plan_scene(scene, algorithm: str = "approx", problem: Problem | None = None,
     """Plan the maximum-utility path of a scene with the named algorithm."""
     planner = get_planner(algorithm, **options)
     return planner.solve(problem or Problem(scene))
-
-
-def _load_builtin():
-    from . import approx, bnb, bruteforce  # noqa: F401  (registration side effect)

@@ -30,7 +30,6 @@ import math
 import time
 
 import numpy as np
-from scipy.signal import lfilter
 
 from .base import Planner, Problem
 
@@ -41,6 +40,11 @@ class _Bounder:
     """Precomputed arrays for the utility bound of one problem."""
 
     def __init__(self, problem: Problem):
+        # scipy.signal takes a third of a second to import; ``import planner`` (which
+        # registers this planner) should not pay it, so it is imported at first use.
+        from scipy.signal import lfilter
+
+        self._lfilter = lfilter
         model = problem.risk_model
         self.model = model
         self.gamma = problem.gamma
@@ -101,7 +105,7 @@ class _Bounder:
         np.maximum.at(by_level, np.minimum(steps[available], K), self.rewards[available])
         within = np.maximum.accumulate(by_level)  # M(d), d = 0..K
         # near_sum[k] = sum_{j<k} gamma^j M(k - j) = sum_{i=1..k} gamma^(k-i) M(i)
-        near_sum = np.concatenate(([0.0], lfilter([1.0], [1.0, -self.gamma], within[1:])))
+        near_sum = np.concatenate(([0.0], self._lfilter([1.0], [1.0, -self.gamma], within[1:])))
         reward_ub = gp * reward + np.minimum(best_sum, near_sum)
         inc = self.state_asc[available[self.order_state]]
         inc_sum = np.concatenate(([0.0], np.cumsum(inc)))

@@ -9,8 +9,7 @@ import threading
 
 from mission.render import format_plan, render_map
 from mission.scenes import bundled_scenes, load_scene
-from planner import Problem, get_planner
-from planner.base import PLANNERS, _load_builtin
+from planner import PLANNERS, Problem, get_planner
 from planner.bruteforce import count_simple_paths
 from planner.errors import PlanningError
 
@@ -18,7 +17,6 @@ __all__ = ["register"]
 
 
 def register(sub) -> None:
-    _load_builtin()
     p = sub.add_parser("plan", help="plan the maximum-utility path of a scene",
                        description="Plan the path whose discounted viewpoint reward per unit of "
                        "explicit risk is highest, from the scene's start, and explain its risk.")
