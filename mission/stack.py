@@ -19,8 +19,6 @@ import tempfile
 import threading
 from pathlib import Path
 
-from vehicle.loopback import running_sim
-
 from . import protocol as P
 from .client import MissionClient
 from .config import ServiceConfig, apply_overrides
@@ -162,6 +160,8 @@ class MissionStack:
         self.client: MissionClient | None = None
 
     def start(self) -> MissionStack:
+        from vehicle.loopback import running_sim  # at first use: it loads pymavlink and the simulator
+
         try:
             self.sim, ground = self._stack.enter_context(running_sim(self.scene, speedup=self.speedup))
             self.config = service_config(self.journal, ground, approval=self.approval,
