@@ -1,7 +1,7 @@
 """The error hierarchy every Vantage layer raises.
 
 Each error says what was wrong and where. The command line maps them to exit codes
-in one place (``mission.cli``); the service maps them to replies and events.
+in one place (``vantage.cli``); the service maps them to replies and events.
 """
 
 __all__ = ["VantageError", "SceneError", "PlanningError", "InfeasiblePath"]

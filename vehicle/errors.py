@@ -2,7 +2,7 @@
 
 Every error names the ``step`` that failed (``"arm"``, ``"takeoff"``, ``"fly"``, ...)
 and says why. The command line turns them into one stderr line and an exit code
-(``mission.cli``); the mission service turns them into replies and events.
+(``vantage.cli``); the mission service turns them into replies and events.
 """
 
 from __future__ import annotations
