@@ -882,6 +882,8 @@ class MissionService:
                     continue
                 if isinstance(e, SceneError):
                     why = f"cannot plan: {e}"
+                elif isinstance(e, VantageError):  # a named failure (over the budget...) says itself
+                    why = f"planning failed: {e}"
                 else:
                     log.exception("planning")
                     why = f"planning failed: {e!r}"

@@ -424,6 +424,7 @@ def test_a_journaled_map_outside_the_envelope_fails_planning_with_its_reason(tmp
 
         def old_map(s):
             s.map_fields = dict(s.map_fields, origin=[1.7e308, 0.0])
+            s.map_hash = "from-an-older-journal"  # the service parses a map once per hash
             s.request_plan("test: a map from an older journal")
 
         svc.call(old_map)
@@ -462,8 +463,8 @@ def test_1e308_rewards_leave_a_service_that_restarts_and_a_strict_journal(tmp_pa
     endpoint = f"tcp/127.0.0.1:{port}"
     vehicle_url, ground_url = sim_pair_urls(vehicle_listens=True)
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    sim_cmd = [sys.executable, "-m", "mission.cli", "sim", "demo-2d", "--url", vehicle_url, "--speedup", "4"]
-    serve_cmd = [sys.executable, "-m", "mission.cli", "serve", "--vehicle-url", ground_url, "--listen", endpoint,
+    sim_cmd = [sys.executable, "-m", "vantage", "sim", "demo-2d", "--url", vehicle_url, "--speedup", "4"]
+    serve_cmd = [sys.executable, "-m", "vantage", "serve", "--vehicle-url", ground_url, "--listen", endpoint,
                  "--journal", str(journal), "--set", "planner.worker=thread", "--set", "vehicle.id=envp"]
     procs = []
 
@@ -501,7 +502,7 @@ def test_1e308_rewards_leave_a_service_that_restarts_and_a_strict_journal(tmp_pa
             assert reply["command"] == "replan"
             c.wait("plan", lambda p: p["state"] == "proposed", 60, since=mark_plans)
         assert _stop(second) == 0
-        export = subprocess.run([sys.executable, "-m", "mission.cli", "journal", "export", str(journal), "--blobs"],
+        export = subprocess.run([sys.executable, "-m", "vantage", "journal", "export", str(journal), "--blobs"],
                                 cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         assert export.returncode == 0, export.stderr
         lines = export.stdout.splitlines()

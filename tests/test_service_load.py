@@ -71,12 +71,12 @@ def service_processes(tmp: Path, settings=(), rss_kill: float = 4e9):
     client = None
     try:
         procs.append(subprocess.Popen(
-            [sys.executable, "-m", "mission.cli", "sim", "demo-2d", "--url", f"udpin://127.0.0.1:{udp}",
+            [sys.executable, "-m", "vantage", "sim", "demo-2d", "--url", f"udpin://127.0.0.1:{udp}",
              "--speedup", "4"], cwd=ROOT, env=env, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL))
         with open(tmp / "serve.err", "w") as err:  # the child keeps its own copy
             serve = subprocess.Popen(
-                [sys.executable, "-m", "mission.cli", "serve", "--config", str(config),
+                [sys.executable, "-m", "vantage", "serve", "--config", str(config),
                  *(a for s in settings for a in ("--set", s))],
                 cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
         procs.append(serve)
@@ -195,17 +195,22 @@ def test_a_planning_job_over_its_time_budget_is_stopped_with_a_named_failure(tmp
     scene plans normally in the new worker."""
     with service_processes(tmp_path, ["planner.time_limit=2"]) as (client, serve):
         mark = len(client.events)
-        client.publish("poi", {"format": "vantage.poi/1", "position": [75.0, 75.0]})
+        # the map in force first: a POI is checked against it (docs/reliability.md), and
+        # messages on two topics may be handled in either order
         client.publish("map", P.map_to_payload(_big_map(600)))
+        client.wait_event("scene", timeout=60, since=mark, predicate=lambda e: "map" in e["data"]["changed"])
+        client.publish("poi", {"format": "vantage.poi/1", "position": [75.0, 75.0]})
         during = measure(client, serve, 4.0)
         failed = client.wait_event("planning_failed", timeout=30, since=mark)
         assert "over the planning budget of 2 s" in failed["data"]["reason"], failed
         client.wait_event("planner_restarted", timeout=5, since=mark)
         assert during["state_hz"] >= STATE_HZ_MIN and during["reply_p95_s"] < REPLY_S_MAX, during
         # the replaced worker plans the demo map again, within the budget
-        fields, _, _ = P.scene_to_payload(load_scene("demo-2d"))
-        mark = len(client.plans)
+        fields, poi, _ = P.scene_to_payload(load_scene("demo-2d"))
+        mark, events = len(client.plans), len(client.events)
         client.publish("map", P.map_to_payload(fields))
+        client.wait_event("scene", timeout=60, since=events, predicate=lambda e: "map" in e["data"]["changed"])
+        client.publish("poi", P.poi_to_payload(poi))
         plan = client.wait_plan("proposed", timeout=60, since=mark)
         assert plan["stats"]["budget_s"] == 2
 
