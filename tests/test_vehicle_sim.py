@@ -80,11 +80,33 @@ def test_px4_mode_encoding():
                          "return": 84148224, "land": 100925440, "offboard": 393216}
 
 
+def all_params(g: MavlinkGround, timeout: float = 10.0) -> dict:
+    """PARAM_VALUE by index until every one of ``param_count`` has arrived (or the
+    deadline): a condition, not a window that must happen to be long enough."""
+    deadline = time.monotonic() + timeout
+    got = {}
+    while (left := deadline - time.monotonic()) > 0:
+        p = g.recv("PARAM_VALUE", left)
+        if p is None:
+            break
+        got[p.param_index] = p
+        if len(got) == p.param_count:
+            break
+    return got
+
+
 def test_parameters_list_and_set():
     with Pair() as (sim, g):
+        # Forget old traffic BEFORE asking: the simulator thread can answer all its
+        # parameters before this thread runs again, and draining after the request
+        # threw those answers away (the old flake: 1 run in 10, no PARAM_VALUE at all).
+        g.drain()
         g.conn.mav.param_request_list_send(1, 1)
-        names = {p.param_id for p in g.collect("PARAM_VALUE", 0.5)}
-        assert {"MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX", "COM_OF_LOSS_T"} <= names
+        params = all_params(g)
+        assert sorted(params) == list(range(len(sim.params)))
+        assert all(p.param_count == len(sim.params) for p in params.values())
+        names = {p.param_id for p in params.values()}
+        assert {"MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX", "COM_OF_LOSS_T", "COM_DISARM_LAND"} <= names
         g.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 3.25, g.mav.MAV_PARAM_TYPE_REAL32)
         echo = g.recv("PARAM_VALUE", 2, lambda p: p.param_id == "MIS_TAKEOFF_ALT")
         assert echo.param_value == pytest.approx(3.25)
@@ -126,9 +148,10 @@ def test_position_loss_stops_position_messages_and_lands():
         m = g.mav
         airborne(g)
         sim.inject("position-loss")
-        time.sleep(0.2)
-        assert g.collect("LOCAL_POSITION_NED", 0.5) == []
-        assert g.recv("GPS_RAW_INT", 1).fix_type == m.GPS_FIX_TYPE_NO_FIX
+        # the fault is on once the vehicle says so; what it sent before is dropped
+        assert g.recv("GPS_RAW_INT", 5, lambda r: r.fix_type == m.GPS_FIX_TYPE_NO_FIX) is not None
+        assert g.collect("LOCAL_POSITION_NED", 0.5) == []  # absence: a window is the test
+        assert g.recv("GPS_RAW_INT", 3).fix_type == m.GPS_FIX_TYPE_NO_FIX
         assert g.recv("HEARTBEAT", 3, lambda h: h.custom_mode == PX4_MODES["land"]) is not None
         assert g.set_mode(PX4_MODES["hold"]).result == m.MAV_RESULT_DENIED
         sim.clear("position-loss")
@@ -150,23 +173,33 @@ def test_low_battery_warns_and_critical_battery_returns():
 def test_link_drop_silences_both_directions_then_recovers():
     with Pair() as (sim, g):
         m = g.mav
-        sim.inject("link-drop=1.0")
-        time.sleep(0.1)
-        assert g.collect("ATTITUDE", 0.5) == []
+        sim.inject("link-drop=3.0")
+        deadline = time.monotonic() + 5
+        while "link-drop" not in sim.state().faults and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert "link-drop" in sim.state().faults
+        assert g.collect("ATTITUDE", 0.5) == []  # absence: a window is the test
         assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout=0.3) is None
-        time.sleep(0.5)
-        assert g.recv("ATTITUDE", 2) is not None
+        assert "link-drop" in sim.state().faults  # so the command was sent during the drop
+        assert g.recv("ATTITUDE", 10) is not None  # the link comes back by itself
         assert not sim.state().armed  # the command sent during the drop never arrived
 
 
 def test_packet_loss_drops_about_the_given_share():
     with Pair(faults=["packet-loss=30"], seed=7) as (sim, g):
-        sent, lost = sim.packets_sent, sim.packets_lost
-        got = len(g.collect("ATTITUDE", 1.0))
-        sent, lost = sim.packets_sent - sent, sim.packets_lost - lost
-    assert sent + lost > 30  # about 70 a second when the machine is idle
+        g.drain()
+        sent0, lost0 = sim.packets_sent, sim.packets_lost
+        got = 0
+        # a sample of a fixed size (about 3 s of traffic when idle), however slow the machine
+        started = time.monotonic()
+        while sim.packets_sent + sim.packets_lost - sent0 - lost0 < 200 and time.monotonic() < started + 30:
+            got += g.recv("ATTITUDE", 0.1) is not None
+        elapsed = time.monotonic() - started
+        sent, lost = sim.packets_sent - sent0, sim.packets_lost - lost0
+    assert sent + lost >= 200  # about 70 a second when the machine is idle
     assert 0.15 < lost / (sent + lost) < 0.45
-    assert 2 <= got <= 10  # of about 10 ATTITUDE messages
+    # ATTITUDE goes out at most every 0.1 s: of at most 10 * elapsed + 1, about 70 % arrive
+    assert 2 <= got <= 0.9 * (10 * elapsed + 1)
 
 
 def test_fault_specs():
@@ -182,8 +215,9 @@ def test_tlog_records_both_directions_for_replay(tmp_path):
 
     path = tmp_path / "flight.tlog"
     with Pair(tlog=str(path)) as (sim, g):
-        g.command(g.mav.MAV_CMD_REQUEST_MESSAGE, g.mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
-        time.sleep(0.3)
+        # the ACK is logged before it is sent, the request when it arrived: both are in
+        ack = g.command(g.mav.MAV_CMD_REQUEST_MESSAGE, g.mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        assert ack is not None
     log = mavutil.mavlink_connection(str(path), dialect="common")
     kinds = set()
     while (msg := log.recv_match()) is not None:

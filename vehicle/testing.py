@@ -238,7 +238,11 @@ class MavlinkGround:
         self._backlog.clear()
 
     def collect(self, kind: str, seconds: float) -> list:
-        """Every message of type ``kind`` arriving during the next ``seconds``."""
+        """Every message of type ``kind`` arriving during the next ``seconds``.
+
+        It forgets everything received before it is called, so it is for checking that
+        nothing arrives in a window; to see the answer to a request, use :meth:`recv`
+        (with a condition) after sending it, never this after sending it."""
         self.drain()
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
