@@ -225,3 +225,114 @@ def test_tlog_records_both_directions_for_replay(tmp_path):
     log.close()
     assert ("HEARTBEAT", 1) in kinds and ("COMMAND_ACK", 1) in kinds
     assert ("COMMAND_LONG", 245) in kinds  # what the ground station sent
+
+
+# -- disarming after a landing, as PX4's land detector does -------------------------------
+
+ARMED = 128  # MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def until(g: MavlinkGround, kind: str, condition, timeout: float, setpoint=None):
+    """The first ``kind`` message meeting ``condition`` within ``timeout`` s, streaming
+    ``setpoint`` (north, east, down) at 20 Hz meanwhile when given; ``None`` if none."""
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        if setpoint is not None:
+            g.setpoint(*setpoint)
+        msg = g.recv(kind, min(left, 0.05), condition)
+        if msg is not None:
+            return msg
+    return None
+
+
+def offboard_to(g: MavlinkGround, north: float, east: float, down: float) -> None:
+    """Fly to a point in offboard mode (streaming setpoints until it is there)."""
+    for _ in range(6):
+        g.setpoint(north, east, down)
+        time.sleep(0.05)
+    assert g.set_mode(PX4_MODES["offboard"]).result == g.mav.MAV_RESULT_ACCEPTED
+    near = lambda p: abs(p.x - north) + abs(p.y - east) + abs(p.z - down) < 0.1  # noqa: E731
+    assert until(g, "LOCAL_POSITION_NED", near, 20, (north, east, down)) is not None
+
+
+def land_command(sim, g):
+    assert g.command(g.mav.MAV_CMD_NAV_LAND).result == g.mav.MAV_RESULT_ACCEPTED
+
+
+def return_command(sim, g):
+    offboard_to(g, 1.0, 0.5, -1.0)
+    assert g.command(g.mav.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == g.mav.MAV_RESULT_ACCEPTED
+
+
+def offboard_flight_ending_on_the_ground(sim, g):
+    offboard_to(g, 0.5, 0.5, -1.0)
+    return (0.5, 0.5, 0.0)  # the ground station keeps streaming this setpoint
+
+
+def hold_after_touchdown(sim, g):
+    land_command(sim, g)
+    on_ground = lambda s: s.landed_state == g.mav.MAV_LANDED_STATE_ON_GROUND  # noqa: E731
+    assert g.recv("EXTENDED_SYS_STATE", 20, on_ground) is not None
+    assert g.set_mode(PX4_MODES["hold"]).result == g.mav.MAV_RESULT_ACCEPTED
+
+
+def return_after_touchdown(sim, g):
+    offboard_to(g, 1.0, 0.5, -1.0)  # away from home, where a return would have to fly
+    hold_after_touchdown(sim, g)
+    assert g.command(g.mav.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == g.mav.MAV_RESULT_ACCEPTED
+
+
+def critical_battery_failsafe(sim, g):
+    sim.inject("low-battery=5")
+
+
+def position_loss_failsafe(sim, g):
+    sim.inject("position-loss")
+
+
+@pytest.mark.parametrize("sequence", [land_command, return_command, offboard_flight_ending_on_the_ground,
+                                      hold_after_touchdown, return_after_touchdown,
+                                      critical_battery_failsafe, position_loss_failsafe],
+                         ids=lambda f: f.__name__)
+def test_the_vehicle_disarms_after_every_landing(sequence):
+    with Pair(speedup=5.0) as (sim, g):
+        m = g.mav
+        airborne(g)
+        g.drain()  # forget the heartbeats from before arming
+        setpoint = sequence(sim, g)
+        on_ground = lambda s: s.landed_state == m.MAV_LANDED_STATE_ON_GROUND  # noqa: E731
+        assert until(g, "EXTENDED_SYS_STATE", on_ground, 30, setpoint) is not None
+        touchdown = time.monotonic()
+        # COM_DISARM_LAND is 2 s: 0.4 wall s at speed-up 5
+        hb = until(g, "HEARTBEAT", lambda h: not h.base_mode & ARMED, 5, setpoint)
+        assert hb is not None, f"still armed {time.monotonic() - touchdown:.1f} s after touchdown"
+        g.drain()
+        assert not g.recv("HEARTBEAT", 3).base_mode & ARMED
+        assert g.recv("EXTENDED_SYS_STATE", 3).landed_state == m.MAV_LANDED_STATE_ON_GROUND
+        s = sim.state()
+        assert not s.armed and not s.in_air and s.position_enu[2] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_return_on_the_ground_does_not_take_off_again():
+    with Pair(speedup=5.0) as (sim, g):
+        airborne(g)
+        g.drain()
+        offboard_to(g, 1.0, 0.5, -1.0)
+        hold_after_touchdown(sim, g)
+        assert g.command(g.mav.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == g.mav.MAV_RESULT_ACCEPTED
+        g.drain()  # the positions from before the touchdown
+        hb = until(g, "HEARTBEAT", lambda h: not h.base_mode & ARMED, 5)
+        heights = [-p.z for p in g._backlog if p.get_type() == "LOCAL_POSITION_NED"]
+        assert hb is not None and heights and max(heights) < 0.02
+
+
+def test_com_disarm_land_zero_keeps_the_vehicle_armed_after_landing():
+    with Pair(speedup=5.0, params={"COM_DISARM_LAND": 0.0}) as (sim, g):
+        airborne(g)
+        land_command(sim, g)
+        on_ground = lambda s: s.landed_state == g.mav.MAV_LANDED_STATE_ON_GROUND  # noqa: E731
+        assert g.recv("EXTENDED_SYS_STATE", 20, on_ground) is not None
+        g.drain()
+        # absence: 1 wall s is 5 simulated s, 2.5 times the default delay
+        assert all(h.base_mode & ARMED for h in g.collect("HEARTBEAT", 1.0))
+        assert sim.state().armed and not sim.state().in_air

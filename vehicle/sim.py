@@ -984,7 +984,8 @@ class SimVehicle:
         elif name == "land":
             self._target = self.pos.copy()
         elif name == "return":
-            self._return_phase = 0
+            # PX4's RTL does not take off again from the ground: it stays landed
+            self._return_phase = 2 if self.on_ground else 0
         elif name == "mission" and self._mission_current >= len(self._missions[0]):
             self._mission_current = 0
         if old != name:
@@ -1040,7 +1041,11 @@ class SimVehicle:
         else:
             self._control_step(dt, target, v_ff, yaw_target)
         new = self.pos + self.vel * dt
-        if new[2] >= 0.0:  # the ground at home altitude
+        # The ground is at home altitude. A position controller only approaches a target
+        # on the ground asymptotically; within 1 cm of it, as PX4's land detector would,
+        # the vehicle is down (a setpoint on the ground ends an offboard flight landed).
+        settling = self.armed and target[2] >= -0.02 and new[2] >= -0.01
+        if new[2] >= 0.0 or settling:
             new[2] = 0.0
             self.vel[2] = min(self.vel[2], 0.0)
             grounded = not self.armed or self.mode == "land" or target[2] >= -0.02
@@ -1060,8 +1065,17 @@ class SimVehicle:
             self._armed_since = None
         self._update_cell()
         if self.armed and self.on_ground:
+            # PX4's land detector and auto-disarm (Commander): after a take-off, landed
+            # for COM_DISARM_LAND in any mode disarms (<= 0 disables it), except on the
+            # ground in the middle of a mission; before one, COM_DISARM_PRFLT does.
             landed_for = self.sim_time - self._landed_since if self._landed_since is not None else None
-            if landed_for is not None and landed_for >= p["COM_DISARM_LAND"] and self.mode == "land":
+            amid_mission = self.mode == "mission" and self._mission_current < len(self._missions[0])
+            if (
+                landed_for is not None
+                and p["COM_DISARM_LAND"] > 0
+                and landed_for >= p["COM_DISARM_LAND"]
+                and not amid_mission
+            ):
                 self._disarm("landed")
             elif (
                 self._armed_since is not None
@@ -1103,6 +1117,8 @@ class SimVehicle:
                 self._return_phase = 1
         if self._return_phase == 1:
             self._set_mode("land")
+        elif self._return_phase == 2:
+            self._target = np.array([self.pos[0], self.pos[1], 0.0])
 
     def _guide_mission(self) -> None:
         items = self._missions[0]
