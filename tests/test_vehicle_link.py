@@ -361,6 +361,40 @@ def test_tether_limit_stops_the_vehicle_and_is_reported():
         run(body(sim, url))
 
 
+@pytest.mark.parametrize("ending", ["land", "return", "offboard to the ground"])
+def test_the_vehicle_disarms_by_itself_after_landing(ending):
+    # PX4 disarms COM_DISARM_LAND (2 s) after its land detector says landed, whatever
+    # ended the flight; the link sends no disarm here.
+    scene = open_scene()
+    path = np.array([[0.0, 0.0, 1.0], [1.0, 0.5, 1.0]])
+
+    async def body(sim, url):
+        async with VehicleLink(home_enu=scene_home_enu(scene)) as link:
+            await airborne(link, url, 1.0)
+            await link.fly(path, **FAST)
+            if ending == "land":
+                await link.land()  # returns once on the ground
+            elif ending == "return":
+                await link.return_to_launch()
+            else:  # the flight's last waypoint is on the ground
+                await link.fly(np.array([[1.0, 0.5, 0.0]]), **FAST)
+            deadline = time.monotonic() + 20
+            while link.telemetry.in_air and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert not link.telemetry.in_air
+            landed = time.monotonic()
+            while link.telemetry.armed and time.monotonic() < landed + 5:
+                await asyncio.sleep(0.05)
+            assert not link.telemetry.armed, "still armed 5 s after landing"
+            assert not link.telemetry.in_air
+
+    with running_sim(scene, speedup=SPEEDUP) as (sim, url):
+        run(body(sim, url))
+        s = sim.state()
+    assert not s.armed and not s.in_air and s.position_enu[2] == pytest.approx(0.0, abs=1e-6)
+    assert s.collisions == ()
+
+
 def test_flying_into_a_blocked_cell_is_a_collision_and_the_vehicle_lands():
     scene = open_scene()
     path = np.array([[0.0, 2.0, 1.5], [2.5, 2.0, 1.5]])  # through blocked cells (2, 4), (3, 4)
