@@ -340,7 +340,10 @@ def test_no_vehicle_raises_connect_error_after_the_timeout():
 
 
 def test_tether_limit_stops_the_vehicle_and_is_reported():
-    scene = open_scene(max_length=1.5)
+    # the tether is taut from the anchor on the floor to the vehicle 1.5 m up: 1.5 m
+    # out, it is hypot(1.5, 1.5) m long
+    limit = float(np.hypot(1.5, 1.5))
+    scene = open_scene(max_length=limit)
     path = np.array([[0.0, 0.0, 1.5], [0.0, 2.5, 1.5]])
 
     async def body(sim, url):
@@ -351,10 +354,11 @@ def test_tether_limit_stops_the_vehicle_and_is_reported():
             await asyncio.sleep(0.5)
             s = sim.state()
             assert s.tether_at_limit
-            assert s.tether_length == pytest.approx(1.5, abs=0.02)
+            assert s.tether_length == pytest.approx(limit, abs=0.02)
             assert s.position_enu[1] == pytest.approx(1.5, abs=0.05)
+            assert s.position_enu[2] == pytest.approx(1.5, abs=0.05)
             assert link.telemetry.tether_at_limit
-            assert link.telemetry.tether_length == pytest.approx(1.5, abs=0.05)
+            assert link.telemetry.tether_length == pytest.approx(limit, abs=0.05)
             await link.land()
 
     with running_sim(scene, speedup=SPEEDUP) as (sim, url):

@@ -23,19 +23,19 @@ def no_simulator_left_running():
     assert alive == []
 
 
-def scene():
+def scene(max_length: float = 10.0):
     return scene_from_dict({"format": "vantage.scene/1", "resolution": 0.5,
                             "occupancy": ["......", "......", "......"], "start": [0, 0],
-                            "tether": {"max_length": 10.0}})
+                            "tether": {"max_length": max_length}})
 
 
 class Pair:
     """A simulator thread and a ground station on a fresh port, both closed on exit."""
 
-    def __init__(self, **options):
+    def __init__(self, world=None, **options):
         vehicle_url, ground_url = sim_pair_urls()
         self.ground = MavlinkGround(ground_url)
-        self.sim = SimVehicle(scene(), vehicle_url, **options)
+        self.sim = SimVehicle(world or scene(), vehicle_url, **options)
 
     def __enter__(self):
         try:
@@ -336,3 +336,84 @@ def test_com_disarm_land_zero_keeps_the_vehicle_armed_after_landing():
         # absence: 1 wall s is 5 simulated s, 2.5 times the default delay
         assert all(h.base_mode & ARMED for h in g.collect("HEARTBEAT", 1.0))
         assert sim.state().armed and not sim.state().in_air
+
+
+# -- the tether is 3-D: its length includes the height ------------------------------------
+
+
+class Sampler:
+    """The simulator's true position and tether length, sampled in a thread (an oracle
+    apart from what it reports on the wire)."""
+
+    def __init__(self, sim):
+        self.sim, self.states, self._stop = sim, [], threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.states.append(self.sim.state())
+            time.sleep(0.005)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(2)
+
+
+def tether_reports(g: MavlinkGround, name: str) -> list[float]:
+    return [m.value for m in g._backlog if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == name]
+
+
+def test_a_takeoff_far_above_the_tether_stops_at_its_length():
+    # altitude 150 typed for 1.5 m, on a 6 m tether: the tether stops the climb at 6 m
+    with Pair(scene(max_length=6.0), speedup=5.0) as (sim, g), Sampler(sim) as track:
+        m = g.mav
+        assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
+        g.drain()
+        assert g.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"),
+                         488.0 + 150).result == m.MAV_RESULT_ACCEPTED
+        limit = g.recv("NAMED_VALUE_FLOAT", 30, lambda v: v.name == "TETH_LIM" and v.value == 1)
+        assert limit is not None
+        assert g.recv("STATUSTEXT", 5, lambda t: "Tether at maximum length" in t.text) is not None
+        # keep pushing up for 5 simulated s: the vehicle stays where the tether holds it
+        until(g, "LOCAL_POSITION_NED", lambda p: False, 1.0)
+        heights = [-p.z for p in g._backlog if p.get_type() == "LOCAL_POSITION_NED"]
+        lengths = tether_reports(g, "TETH_LEN")
+        s = sim.state()
+    assert s.tether_at_limit and s.mode == "takeoff"  # it never gets to 150 m
+    assert s.position_enu[2] == pytest.approx(6.0, abs=0.01)
+    assert max(heights) <= 6.0 + 1e-3 and max(heights) > 5.9
+    assert max(lengths) <= 6.0 + 1e-3 and lengths[-1] == pytest.approx(6.0, abs=0.01)
+    assert max(t.position_enu[2] for t in track.states) <= 6.0 + 1e-9
+    assert max(t.tether_length for t in track.states) <= 6.0 + 1e-9
+
+
+def test_the_tether_length_includes_the_height_and_limits_the_reach():
+    # 1.5 m up on a 2 m tether, the reach north is sqrt(2^2 - 1.5^2) = 1.32 m
+    reach = (2.0**2 - 1.5**2) ** 0.5
+    with Pair(scene(max_length=2.0), speedup=5.0) as (sim, g), Sampler(sim) as track:
+        airborne(g, 1.5)
+        g.drain()
+        here = sim.state()
+        assert here.tether_length == pytest.approx(abs(here.position_enu[2]), abs=0.01)  # straight up
+        for _ in range(6):
+            g.setpoint(2.5, 0.0, -1.5)  # 2.5 m north: beyond the reach at this height
+            time.sleep(0.05)
+        assert g.set_mode(PX4_MODES["offboard"]).result == g.mav.MAV_RESULT_ACCEPTED
+        limit = until(g, "NAMED_VALUE_FLOAT", lambda v: v.name == "TETH_LIM" and v.value == 1, 30,
+                      (2.5, 0.0, -1.5))
+        assert limit is not None
+        until(g, "LOCAL_POSITION_NED", lambda p: False, 1.0, (2.5, 0.0, -1.5))  # keep pulling
+        lengths = tether_reports(g, "TETH_LEN")
+        s = sim.state()
+    x, y, z = s.position_enu
+    assert s.tether_at_limit and s.collisions == ()
+    assert y == pytest.approx(reach, abs=0.05) and z == pytest.approx(1.5, abs=0.05)
+    assert s.tether_length == pytest.approx(2.0, abs=0.005)
+    # recomputed here from the anchor at home (0, 0, 0)
+    assert (x**2 + y**2 + z**2) ** 0.5 == pytest.approx(2.0, abs=0.005)
+    assert max(lengths) <= 2.0 + 1e-3
+    assert max(sum(v * v for v in t.position_enu) ** 0.5 for t in track.states) <= 2.0 + 1e-9

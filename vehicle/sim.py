@@ -1221,44 +1221,74 @@ class SimVehicle:
             self._stack = self._tether.step(self._stack, self._tether.index(previous), self._tether.index(cell))
 
     def _tether_points(self) -> np.ndarray:
+        """Anchor and contact points, map ENU metres (in the map's dimensions)."""
         return np.array([self.scene.cell_to_world(self._tether.cell(v)) for v in self._stack])
 
-    def _tether_length(self, p_ned) -> float:
+    def _tether_geometry(self, p_ned):
+        """The taut tether to a vehicle at ``p_ned``, unfolded into a plane.
+
+        Returns ``(fixed, rel, dz)``: ``fixed`` is the length from the anchor to the last
+        contact point, ``rel`` the vehicle's offset from that point (in the map's
+        dimensions) and ``dz`` the height that is not in ``rel``. In a 3-D scene the
+        points are 3-D and ``dz`` is 0. A 2-D scene's blocked cells are walls from the
+        floor up and the anchor stands on the floor (home's height), so the tether
+        bends around vertical edges: unfolded, it is a straight line whose length is
+        ``hypot(fixed + |rel|, dz)``, with ``dz`` the vehicle's height above the anchor.
+        """
         nd = self.scene.ndim
         pts = self._tether_points()
-        vehicle = self._enu(p_ned)[:nd]
+        enu = self._enu(p_ned)
         fixed = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
-        return fixed + float(np.linalg.norm(vehicle - pts[-1]))
+        rel = enu[:nd] - pts[-1]
+        dz = float(enu[2] - self.home_enu[2]) if nd == 2 else 0.0
+        return fixed, rel, dz
+
+    def _tether_length(self, p_ned) -> float:
+        """Taut tether length, metres: anchor -> contact points -> vehicle, in 3-D."""
+        fixed, rel, dz = self._tether_geometry(p_ned)
+        return math.hypot(fixed + float(np.linalg.norm(rel)), dz)
 
     def _tether_limit(self, new_ned: np.ndarray) -> np.ndarray:
-        """Clamp a proposed position to the tether's reach (metres, same model as the
-        planner: in a 2-D scene the tether is measured in the map plane)."""
+        """Clamp a proposed position to the tether's reach, as a real tether stops the
+        vehicle: where the taut length (height included) would exceed ``max_length``,
+        the vehicle stops at ``max_length``, keeping the height it is at while the
+        tether allows (PX4 holds altitude; the tether limits how far out it gets), else
+        straight above (or below) the last contact point. The velocity that would
+        lengthen the tether is removed."""
         max_len = self._tether.max_length
-        length = self._tether_length(new_ned)
+        fixed, rel, dz = self._tether_geometry(new_ned)
+        r = float(np.linalg.norm(rel))
+        length = math.hypot(fixed + r, dz)
         if length <= max_len:
             if self.tether_at_limit and length < max_len - 0.05:
                 self.tether_at_limit = False
             return new_ned
-        nd = self.scene.ndim
-        pts = self._tether_points()
-        fixed = length - float(np.linalg.norm(self._enu(new_ned)[:nd] - pts[-1]))
-        reach = max(max_len - fixed, 0.0)
-        enu = self._enu(new_ned)
-        rel = enu[:nd] - pts[-1]
-        n = float(np.linalg.norm(rel))
-        if n > 1e-9:
-            enu[:nd] = pts[-1] + rel * (reach / n)
-            u_enu = np.zeros(3)
-            u_enu[:nd] = rel / n
-            u_ned = np.array([u_enu[1], u_enu[0], -u_enu[2]])
-            outward = float(self.vel @ u_ned)
-            if outward > 0:
-                self.vel = self.vel - outward * u_ned
         if not self.tether_at_limit:
             self.tether_at_limit = True
             self._statustext(mav.MAV_SEVERITY_WARNING, f"Tether at maximum length {max_len:.2f} m: stopped")
-        home = np.asarray(self.home_enu)
-        d = enu - home
+        if fixed >= max_len:  # wrapped to its full length already: it holds the vehicle where it is
+            self.vel[:] = 0.0
+            return self.pos.copy()
+        nd = self.scene.ndim
+        unit = rel / r if r > 1e-9 else np.zeros(nd)  # outward, away from the contact point
+        up = 0.0  # +1 / -1 when the height is clamped too (up / down lengthens the tether)
+        if dz * dz < max_len**2 - fixed**2:  # out as far as the tether reaches at this height
+            s_new, dz_new = math.sqrt(max_len**2 - dz * dz), dz
+        else:  # not even straight above the contact point at this height: lower (or raise) it
+            s_new, dz_new = fixed, math.copysign(math.sqrt(max_len**2 - fixed**2), dz)
+            up = math.copysign(1.0, dz)
+        enu = self._enu(new_ned)
+        enu[:nd] = self._tether_points()[-1] + unit * (s_new - fixed)
+        if nd == 2:
+            enu[2] = self.home_enu[2] + dz_new
+        v_enu = np.array([self.vel[1], self.vel[0], -self.vel[2]])
+        h = float(v_enu[:nd] @ unit)
+        if h > 0:
+            v_enu[:nd] -= h * unit
+        if up and v_enu[2] * up > 0:
+            v_enu[2] = 0.0
+        self.vel = np.array([v_enu[1], v_enu[0], -v_enu[2]])
+        d = enu - np.asarray(self.home_enu)
         return np.array([d[1], d[0], -d[2]])
 
     # -- telemetry ----------------------------------------------------------------------
