@@ -147,9 +147,14 @@ class TetherTrack:
         """The contact points, anchor side first, as map ENU positions (metres)."""
         return [[float(v) for v in self.scene.cell_to_world(self.model.cell(u))] for u in self.stack[1:]]
 
-    def length(self) -> float:
-        """Taut length from the anchor through the contacts to the vehicle's cell, metres."""
-        return float(self.model.length(self.stack, self.model.index(self.cell)))
+    def length(self, height: float = 0.0) -> float:
+        """Taut length from the anchor through the contacts to the vehicle's cell, metres.
+
+        In a 2-D scene the anchor stands on the floor and the walls are vertical, so a
+        vehicle ``height`` metres up needs ``hypot(length in the plane, height)``, as the
+        simulator measures it; a 3-D scene's cells already carry the height."""
+        planar = float(self.model.length(self.stack, self.model.index(self.cell)))
+        return math.hypot(planar, height) if self.scene.ndim == 2 else planar
 
 
 class MissionService:
@@ -346,7 +351,7 @@ class MissionService:
             track = self._track_tether(t.position_enu)
             if track is not None:
                 vehicle["tether_contacts_modelled"] = track.contact_points()
-                vehicle["tether_length_modelled"] = track.length()
+                vehicle["tether_length_modelled"] = track.length(max(float(t.position_enu[2]), 0.0))
         return {
             "format": "vantage.state/1", "seq": self._state_seq, "time": time.time(),
             "state": self.machine.state, "reason": self.machine.reason, "plan_id": self.current_plan_id,
