@@ -399,6 +399,25 @@ def test_the_vehicle_disarms_by_itself_after_landing(ending):
     assert s.collisions == ()
 
 
+def test_low_battery_fault_reaches_the_link_as_its_percentage():
+    scene = open_scene()
+
+    async def body(sim, url):
+        async with VehicleLink(home_enu=scene_home_enu(scene)) as link:
+            await airborne(link, url, 1.0)
+            assert link.telemetry.battery > 0.9
+            sim.inject("low-battery=12")
+            deadline = time.monotonic() + 5
+            while link.telemetry.battery > 0.5 and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert link.telemetry.battery == pytest.approx(0.12, abs=0.005)
+            assert link.telemetry.in_air and link.telemetry.mode == "hold"  # 12 %: a warning only
+            await link.land()
+
+    with running_sim(scene, speedup=SPEEDUP) as (sim, url):
+        run(body(sim, url))
+
+
 def test_flying_into_a_blocked_cell_is_a_collision_and_the_vehicle_lands():
     scene = open_scene()
     path = np.array([[0.0, 2.0, 1.5], [2.5, 2.0, 1.5]])  # through blocked cells (2, 4), (3, 4)

@@ -170,6 +170,30 @@ def test_low_battery_warns_and_critical_battery_returns():
         assert g.recv("HEARTBEAT", 3, lambda h: h.custom_mode in (PX4_MODES["return"], PX4_MODES["land"]))
 
 
+@pytest.mark.parametrize("spec, percent", [("low-battery", 12), ("low-battery=18", 18), ("low-battery=3", 3)])
+def test_low_battery_fault_is_the_percentage_in_sys_status_and_battery_status(spec, percent):
+    # what the service reads: SYS_STATUS and BATTERY_STATUS battery_remaining, percent
+    with Pair() as (sim, g):
+        m = g.mav
+        full = g.recv("SYS_STATUS", 3)
+        assert full.battery_remaining == 100
+        sim.inject(spec)
+        status = g.recv("SYS_STATUS", 5, lambda s: s.battery_remaining != 100)
+        assert status.battery_remaining == percent
+        battery = g.recv("BATTERY_STATUS", 5, lambda b: b.battery_remaining == percent)
+        assert battery is not None
+        low, critical = sim.params["BAT_LOW_THR"] * 100, sim.params["BAT_CRIT_THR"] * 100
+        expected = (m.MAV_BATTERY_CHARGE_STATE_CRITICAL if percent < critical else
+                    m.MAV_BATTERY_CHARGE_STATE_LOW if percent < low else m.MAV_BATTERY_CHARGE_STATE_OK)
+        assert battery.charge_state == expected
+        assert status.voltage_battery < full.voltage_battery
+        assert sim.state().battery == pytest.approx(percent / 100)
+        if percent < critical:  # too low to take off
+            assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_DENIED
+        sim.clear("low-battery")
+        assert g.recv("SYS_STATUS", 5, lambda s: s.battery_remaining == 100) is not None
+
+
 def test_link_drop_silences_both_directions_then_recovers():
     with Pair() as (sim, g):
         m = g.mav
@@ -205,7 +229,7 @@ def test_packet_loss_drops_about_the_given_share():
 def test_fault_specs():
     assert parse_fault("link-drop=3@10").delay == 10
     assert parse_fault("low-battery").value is None
-    for bad in ("link-drop", "packet-loss=200", "warp-drive", "low-battery=x"):
+    for bad in ("link-drop", "packet-loss=200", "warp-drive", "low-battery=x", "low-battery=101"):
         with pytest.raises(ValueError):
             parse_fault(bad)
 

@@ -120,7 +120,7 @@ FAULTS = {
     "link-drop": "seconds (wall) during which nothing is sent or received",
     "packet-loss": "percent of packets lost in each direction",
     "refuse-arm": "pre-arm checks fail: SYS_STATUS unhealthy, arming DENIED",
-    "low-battery": "battery percent to report (default 12; below 7 in flight returns)",
+    "low-battery": "battery percent to report, 0-100 (default 12; below 15 warns, below 7 in flight returns)",
     "position-loss": "no position estimate: position messages stop; in flight, land",
 }
 
@@ -158,8 +158,8 @@ def parse_fault(text: str) -> Fault:
         raise ValueError(f"fault {name} needs a value: {name}=N ({FAULTS[name]})")
     if value is not None and (not math.isfinite(value) or value < 0):
         raise ValueError(f"fault {text!r}: value must be a finite number >= 0")
-    if name == "packet-loss" and value is not None and value > 100:
-        raise ValueError(f"fault {text!r}: packet loss is a percentage in [0, 100]")
+    if name in ("packet-loss", "low-battery") and value is not None and value > 100:
+        raise ValueError(f"fault {text!r}: {name} is a percentage in [0, 100]")
     if not math.isfinite(delay) or delay < 0:
         raise ValueError(f"fault {text!r}: delay must be >= 0 seconds")
     return Fault(name, value, delay)
