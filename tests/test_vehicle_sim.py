@@ -51,6 +51,28 @@ class Pair:
         self.ground.close()
 
 
+class Sampler:
+    """The simulator's true position and tether length, sampled in a thread (an oracle
+    apart from what it reports on the wire)."""
+
+    def __init__(self, sim):
+        self.sim, self.states, self._stop = sim, [], threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.states.append(self.sim.state())
+            time.sleep(0.005)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(2)
+
+
 def airborne(g: MavlinkGround, altitude: float = 1.0) -> None:
     m = g.mav
     assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
@@ -338,16 +360,18 @@ def test_the_vehicle_disarms_after_every_landing(sequence):
 
 
 def test_return_on_the_ground_does_not_take_off_again():
-    with Pair(speedup=5.0) as (sim, g):
+    # COM_DISARM_LAND 5 s (1 wall s here) leaves time to see a climb if there were one
+    with Pair(speedup=5.0, params={"COM_DISARM_LAND": 5.0}) as (sim, g), Sampler(sim) as track:
         airborne(g)
         g.drain()
-        offboard_to(g, 1.0, 0.5, -1.0)
+        offboard_to(g, 1.0, 0.5, -1.0)  # away from home, where a return would have to fly
         hold_after_touchdown(sim, g)
+        mark = len(track.states)
         assert g.command(g.mav.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == g.mav.MAV_RESULT_ACCEPTED
-        g.drain()  # the positions from before the touchdown
-        hb = until(g, "HEARTBEAT", lambda h: not h.base_mode & ARMED, 5)
-        heights = [-p.z for p in g._backlog if p.get_type() == "LOCAL_POSITION_NED"]
-        assert hb is not None and heights and max(heights) < 0.02
+        assert until(g, "HEARTBEAT", lambda h: not h.base_mode & ARMED, 10) is not None
+        after = track.states[mark:]
+    assert after and all(not s.in_air and s.position_enu[2] == 0.0 for s in after)
+    assert after[-1].position_enu[:2] == pytest.approx((0.5, 1.0), abs=0.1)  # where it landed
 
 
 def test_com_disarm_land_zero_keeps_the_vehicle_armed_after_landing():
@@ -363,28 +387,6 @@ def test_com_disarm_land_zero_keeps_the_vehicle_armed_after_landing():
 
 
 # -- the tether is 3-D: its length includes the height ------------------------------------
-
-
-class Sampler:
-    """The simulator's true position and tether length, sampled in a thread (an oracle
-    apart from what it reports on the wire)."""
-
-    def __init__(self, sim):
-        self.sim, self.states, self._stop = sim, [], threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set():
-            self.states.append(self.sim.state())
-            time.sleep(0.005)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join(2)
 
 
 def tether_reports(g: MavlinkGround, name: str) -> list[float]:
