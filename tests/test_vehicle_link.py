@@ -340,7 +340,10 @@ def test_no_vehicle_raises_connect_error_after_the_timeout():
 
 
 def test_tether_limit_stops_the_vehicle_and_is_reported():
-    scene = open_scene(max_length=1.5)
+    # the tether is taut from the anchor on the floor to the vehicle 1.5 m up: 1.5 m
+    # out, it is hypot(1.5, 1.5) m long
+    limit = float(np.hypot(1.5, 1.5))
+    scene = open_scene(max_length=limit)
     path = np.array([[0.0, 0.0, 1.5], [0.0, 2.5, 1.5]])
 
     async def body(sim, url):
@@ -351,10 +354,64 @@ def test_tether_limit_stops_the_vehicle_and_is_reported():
             await asyncio.sleep(0.5)
             s = sim.state()
             assert s.tether_at_limit
-            assert s.tether_length == pytest.approx(1.5, abs=0.02)
+            assert s.tether_length == pytest.approx(limit, abs=0.02)
             assert s.position_enu[1] == pytest.approx(1.5, abs=0.05)
+            assert s.position_enu[2] == pytest.approx(1.5, abs=0.05)
             assert link.telemetry.tether_at_limit
-            assert link.telemetry.tether_length == pytest.approx(1.5, abs=0.05)
+            assert link.telemetry.tether_length == pytest.approx(limit, abs=0.05)
+            await link.land()
+
+    with running_sim(scene, speedup=SPEEDUP) as (sim, url):
+        run(body(sim, url))
+
+
+@pytest.mark.parametrize("ending", ["land", "return", "offboard to the ground"])
+def test_the_vehicle_disarms_by_itself_after_landing(ending):
+    # PX4 disarms COM_DISARM_LAND (2 s) after its land detector says landed, whatever
+    # ended the flight; the link sends no disarm here.
+    scene = open_scene()
+    path = np.array([[0.0, 0.0, 1.0], [1.0, 0.5, 1.0]])
+
+    async def body(sim, url):
+        async with VehicleLink(home_enu=scene_home_enu(scene)) as link:
+            await airborne(link, url, 1.0)
+            await link.fly(path, **FAST)
+            if ending == "land":
+                await link.land()  # returns once on the ground
+            elif ending == "return":
+                await link.return_to_launch()
+            else:  # the flight's last waypoint is on the ground
+                await link.fly(np.array([[1.0, 0.5, 0.0]]), **FAST)
+            deadline = time.monotonic() + 20
+            while link.telemetry.in_air and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert not link.telemetry.in_air
+            landed = time.monotonic()
+            while link.telemetry.armed and time.monotonic() < landed + 5:
+                await asyncio.sleep(0.05)
+            assert not link.telemetry.armed, "still armed 5 s after landing"
+            assert not link.telemetry.in_air
+
+    with running_sim(scene, speedup=SPEEDUP) as (sim, url):
+        run(body(sim, url))
+        s = sim.state()
+    assert not s.armed and not s.in_air and s.position_enu[2] == pytest.approx(0.0, abs=1e-6)
+    assert s.collisions == ()
+
+
+def test_low_battery_fault_reaches_the_link_as_its_percentage():
+    scene = open_scene()
+
+    async def body(sim, url):
+        async with VehicleLink(home_enu=scene_home_enu(scene)) as link:
+            await airborne(link, url, 1.0)
+            assert link.telemetry.battery > 0.9
+            sim.inject("low-battery=12")
+            deadline = time.monotonic() + 5
+            while link.telemetry.battery > 0.5 and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert link.telemetry.battery == pytest.approx(0.12, abs=0.005)
+            assert link.telemetry.in_air and link.telemetry.mode == "hold"  # 12 %: a warning only
             await link.land()
 
     with running_sim(scene, speedup=SPEEDUP) as (sim, url):
