@@ -368,16 +368,12 @@ def test_a_random_command_storm_always_ends_sane(tmp_path, demo, seed):
         assert last["state"] in ("done", "idle", "awaiting_approval"), (sent, last["state"], last["reason"])
         if final["ok"]:
             assert last["state"] in ("done", "awaiting_approval"), (sent, last["state"], last["reason"])
-        # PX4 disarms after landing. Our simulator so far does so only when it landed in
-        # `land` mode (COM_DISARM_LAND); landing in another mode (a hold commanded during
-        # the descent) leaves it armed, which issue 9 fixes in the simulator separately.
-        # Until then the disarm is asserted where the simulator supports it.
+        # PX4 (and our simulator) disarms COM_DISARM_LAND seconds after any landing
         deadline = time.monotonic() + 20
         while st.sim.state().armed and time.monotonic() < deadline:
             time.sleep(0.2)
         s = st.sim.state()
-        if s.mode == "land":
-            assert not s.armed, ([w for w, _ in sent], s.mode, last["state"], last["reason"])
+        assert not s.armed, ([w for w, _ in sent], s.mode, last["state"], last["reason"])
         assert not st.sim.state().collisions
         assert not _errors(c.events), _errors(c.events)
         # every reply said ok or why; every state change followed the table

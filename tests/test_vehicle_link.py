@@ -413,6 +413,11 @@ def test_low_battery_fault_reaches_the_link_as_its_percentage():
             assert link.telemetry.battery == pytest.approx(0.12, abs=0.005)
             assert link.telemetry.in_air and link.telemetry.mode == "hold"  # 12 %: a warning only
             await link.land()
+            sim.inject("low-battery=1")  # 1 % must read 0.01, not full (it once read 1.0)
+            deadline = time.monotonic() + 5
+            while link.telemetry.battery > 0.05 and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert link.telemetry.battery == pytest.approx(0.01, abs=0.005)
 
     with running_sim(scene, speedup=SPEEDUP) as (sim, url):
         run(body(sim, url))

@@ -512,7 +512,7 @@ class VehicleLink:
     def _on_battery(self, b) -> None:
         r = b.remaining_percent
         if math.isfinite(r):
-            self._update(battery=r / 100.0 if r > 1.0 else r)
+            self._update(battery=r / 100.0)  # MAVSDK 4 reports 0..100 (1 % is 1.0, not full)
 
     def _on_health(self, h) -> None:
         self._health = Readiness(bool(h.is_armable), bool(h.is_local_position_ok), bool(h.is_home_position_ok))
