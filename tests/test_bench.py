@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from vantage import cli
 
 
@@ -12,6 +14,7 @@ def _parse(argv):
     return cli.build_parser().parse_args(argv)
 
 
+@pytest.mark.slow
 def test_bench_tiny_writes_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
     args = _parse(["bench", "--tiny", "--quiet", "--json", str(out)])

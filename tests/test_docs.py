@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from planner.config import RewardConfig, RiskConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,6 +23,7 @@ def test_every_tunable_is_documented():
             assert f"`{f.name}`" in text, f"{cls.__name__}.{f.name} is not in docs/risk-model.md"
 
 
+@pytest.mark.slow
 def test_readme_quick_start_runs_the_demo_mission():
     readme = (ROOT / "README.md").read_text()
     block = readme.split("## Quick start", 1)[1].split("```sh", 1)[1].split("```", 1)[0]

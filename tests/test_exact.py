@@ -19,6 +19,7 @@ from tests.helpers import random_scene
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000),
        case=st.sampled_from([((4, 4), 4, None), ((3, 4), 8, None), ((3, 3), 8, 1.8), ((2, 2, 2), 26, None),
@@ -39,6 +40,7 @@ def test_branch_and_bound_equals_bruteforce(seed, case, gamma, combination):
         assert exact.stats["nodes"] <= brute.stats["paths"] + 1
 
 
+@pytest.mark.slow
 def test_node_limit_returns_incumbent_with_an_honest_gap():
     scene = random_scene(0, (8, 8), 4, gamma=1.0, obstacles=0.1)
     problem = Problem(scene)
@@ -71,6 +73,7 @@ def test_cli_exact_json_stats_and_limits():
         assert key in stats
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_an_exact_run_with_the_incumbent():
     proc = subprocess.Popen([sys.executable, "-m", "vantage", "plan", "demo-2d", "-a", "exact", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)

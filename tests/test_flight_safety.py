@@ -29,7 +29,8 @@ from planner.scene import scene_from_dict, scene_to_dict
 from vehicle.testing import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.timeout(240)
+#: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 
 #: The adversary's pose: a free cell across the obstacles from the vehicle's path.
 FAKE_POSE = (1.0, 3.25, 1.5)

@@ -300,6 +300,7 @@ def served(tmp_path_factory, demo):
         yield svc, c, first
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("topic, make, field, text", [
     ("rewards", lambda d: P.rewards_to_payload(np.full(d.shape, 1e308)), "$.values", "1e+308"),
     ("map", lambda d: _map(d, origin=[1.7e308, 0.0]), "$.origin[0]", "1.7e+308"),
@@ -325,6 +326,7 @@ def test_service_refuses_and_keeps_the_scene_in_force(served, demo, topic, make,
     assert not [e for e in c.events[mark:] if e["kind"] in ("scene", "planning", "planning_failed")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("raw, reason", [
     (b'{"format":"vantage.command/1","plan_id":' + b"[" * 1000 + b"]" * 1000 + b"}", "too_deep"),
     (b'{"format":"vantage.command/1","plan_id":' + b"9" * 5000 + b"}", "huge_number"),
@@ -349,6 +351,7 @@ def test_every_malformed_command_gets_a_reply_a_journal_entry_and_a_count(served
     assert svc.call(lambda s: s.pending_plan_id) == first["id"]
 
 
+@pytest.mark.slow
 def test_a_far_new_map_drops_the_old_poi_instead_of_being_refused_for_it(tmp_path, demo):
     """Moving to a map 400 km away: the POI in force (near the old map) must not wedge the
     scene (the new map refused for the old POI, the new POI refused against the old map)."""
@@ -369,6 +372,7 @@ def test_a_far_new_map_drops_the_old_poi_instead_of_being_refused_for_it(tmp_pat
         c.wait_plan("proposed", timeout=60, since=plans)
 
 
+@pytest.mark.slow
 def test_a_non_finite_plan_is_planning_failed_never_published(tmp_path, demo):
     from planner.base import Plan
 
@@ -394,6 +398,7 @@ def test_a_non_finite_plan_is_planning_failed_never_published(tmp_path, demo):
         assert not reply["ok"] and "stale" in reply["reason"]
 
 
+@pytest.mark.slow
 def test_planning_that_raises_is_planning_failed_and_the_old_plan_goes_stale(tmp_path, demo):
     with _service(tmp_path) as (svc, c):
         first = _publish_demo(c, demo)
@@ -415,6 +420,7 @@ def test_planning_that_raises_is_planning_failed_and_the_old_plan_goes_stale(tmp
         c.wait("plan", lambda p: p["state"] == "proposed" and p["id"] != first["id"], 60, since=mark_plans)
 
 
+@pytest.mark.slow
 def test_a_journaled_map_outside_the_envelope_fails_planning_with_its_reason(tmp_path, demo):
     """A map an older version accepted (origin 1.7e308) in force: planning it fails with a
     named reason and the mission leaves `planning`; before, OverflowError killed the task."""
@@ -455,6 +461,7 @@ def _stop(proc, timeout=15):
     return proc.returncode
 
 
+@pytest.mark.slow
 def test_1e308_rewards_leave_a_service_that_restarts_and_a_strict_journal(tmp_path, demo):
     from vehicle.testing import sim_pair_urls
 

@@ -182,6 +182,7 @@ def _read_only_mount(folder: Path):
         view.rmdir()
 
 
+@pytest.mark.slow
 def test_readers_work_on_a_read_only_file_system_with_and_without_a_live_writer(tmp_path, pristine):
     folder = tmp_path / "journals"
     folder.mkdir()
@@ -231,6 +232,7 @@ def _serve(tmp_path: Path, journal: Path, vehicle_id: str = "jt"):
                 proc.wait()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", list(CORRUPTIONS))
 def test_serve_refuses_a_damaged_journal_with_one_line_and_touches_nothing(tmp_path, pristine, how):
     path = _damaged(pristine, tmp_path, how)
@@ -249,6 +251,7 @@ def test_serve_refuses_a_damaged_journal_with_one_line_and_touches_nothing(tmp_p
     assert after == before, "serve wrote to a damaged journal"
 
 
+@pytest.mark.slow
 def test_serve_on_an_empty_journal_says_so_and_journals_it_first(tmp_path):
     path = tmp_path / "journal.sqlite"
     path.write_bytes(b"")
@@ -263,6 +266,7 @@ def test_serve_on_an_empty_journal_says_so_and_journals_it_first(tmp_path):
         assert proc.poll() is None
 
 
+@pytest.mark.slow
 def test_serve_on_a_missing_journal_starts_a_new_one_and_says_so(tmp_path):
     path = tmp_path / "sub" / "journal.sqlite"
     with _serve(tmp_path, path) as (proc, endpoint, prefix, out, err), MissionClient(prefix, [endpoint]) as c:
@@ -323,6 +327,7 @@ def test_the_old_plan_fails_only_on_its_infinite_reward():
         P.plan_from_payload({k: v for k, v in _old_plan(math.inf).items() if k != "planning_s"})
 
 
+@pytest.mark.slow
 def test_serve_restarts_over_an_old_journal_holding_an_infinite_reward(tmp_path):
     path = tmp_path / "journal.sqlite"
     _old_journal(path)
@@ -501,6 +506,7 @@ def test_journal_size_stays_bounded_under_many_distinct_maps(tmp_path):
     assert sizes["pruned"] < 20 * one_map, sizes
 
 
+@pytest.mark.slow
 def test_the_service_prunes_old_maps_and_resumes_on_the_last_one(tmp_path):
     from mission.testing import ServiceThread, service_config
 
@@ -530,6 +536,7 @@ def test_the_service_prunes_old_maps_and_resumes_on_the_last_one(tmp_path):
         assert not [e for e in j.entries() if e["kind"] == "resume_warning"]
 
 
+@pytest.mark.slow
 def test_resume_skips_a_lost_map_and_unreadable_entries_and_holds_when_it_may_be_airborne(tmp_path):
     from mission.testing import ServiceThread, service_config
 

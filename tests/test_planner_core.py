@@ -243,6 +243,7 @@ def test_3d_demo_plans_a_legal_path():
     assert plan.utility > oracle_utility(scene, [tuple(scene.start)])
 
 
+@pytest.mark.slow
 def test_greedy_is_the_minimum_risk_path_to_the_best_cell():
     for seed in range(5):
         scene = random_scene(seed, (4, 4), 8, tether=3.0)

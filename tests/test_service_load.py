@@ -30,6 +30,9 @@ from mission.testing import MissionClient, free_tcp_port
 from planner.errors import SceneError
 from vehicle.testing import free_udp_port
 
+#: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parent.parent
 
 #: The issue's targets: state at >= 4.5 Hz (of 5 Hz), every command reply under 0.5 s.

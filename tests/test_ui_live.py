@@ -16,7 +16,8 @@ from ui.app import ConsoleApp
 from ui.client import ZenohSource
 from ui.model import ConsoleModel
 
-pytestmark = pytest.mark.timeout(90)
+#: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
+pytestmark = [pytest.mark.timeout(90), pytest.mark.slow]
 
 
 def sync(test):

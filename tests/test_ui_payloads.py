@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import functools
 
+import pytest
+
 from mission import protocol as P
 from mission.scenes import load_scene
 from mission.testing import scene_messages
@@ -92,6 +94,7 @@ def demo_app(size_hint=None, **kwargs):
     return ConsoleApp(model, tick=0, wall_clock=None, **kwargs)
 
 
+@pytest.mark.slow
 def test_payloads_are_what_the_service_sends():
     """The fixtures pass the service's own schemas, so the console tests speak the protocol."""
     for topic, msg in scene_payloads():

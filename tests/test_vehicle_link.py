@@ -29,6 +29,9 @@ from vehicle.frames import scene_home_enu, scene_path_enu, scene_poi_enu
 from vehicle.link import LinkDown, LinkUp, Progress, VehicleLink
 from vehicle.testing import SimProcess, free_udp_port, running_sim, sim_pair_urls
 
+#: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
+pytestmark = pytest.mark.slow
+
 SPEEDUP = 8.0
 FAST = {"speed": 3.0, "acceleration": 3.0}  # wall m/s: the sped-up vehicle manages 8 m/s
 

@@ -12,6 +12,9 @@ from planner.scene import scene_from_dict
 from vehicle.sim import PX4_MODES, SimVehicle, parse_fault
 from vehicle.testing import MavlinkGround, sim_pair_urls
 
+#: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
+pytestmark = pytest.mark.slow
+
 PREARM = 0x10000000
 
 
