@@ -27,6 +27,8 @@ import numpy as np
 from planner.errors import SceneError, VantageError
 from planner.scene import MAX_COORDINATE, MAX_REWARD, Poi, Scene, scene_from_dict, scene_to_dict
 
+from .machine import STATES
+
 __all__ = [
     "ProtocolError",
     "VERSION",
@@ -68,9 +70,8 @@ VERSION = 1
 INPUT_TOPICS = ("map", "poi", "pose", "rewards")
 COMMANDS = ("approve", "reject", "abort", "hold", "land", "return", "replan")
 PLAN_STATES = ("proposed", "approved", "rejected", "superseded", "flown", "aborted")
-MISSION_STATES = (
-    "idle", "planning", "awaiting_approval", "executing", "holding", "returning", "landing", "done", "failed",
-)
+#: The mission's states: the one list is :data:`mission.machine.STATES`.
+MISSION_STATES = STATES
 #: Grids larger than this (cells) go as base64 in the service's own ``scene`` messages.
 BINARY_CELLS = 10_000
 #: Largest accepted payload per input topic, bytes (a 1000 x 1000 grid as base64 fits).
