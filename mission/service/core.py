@@ -26,10 +26,10 @@ import numpy as np
 
 from planner.errors import SceneError, VantageError
 
-from . import protocol as P
-from .config import ServiceConfig, parse_policy, zenoh_config_json
-from .journal import Journal
-from .machine import AIRBORNE_STATES, STATES, MissionMachine
+from .. import protocol as P
+from ..config import ServiceConfig, parse_policy, zenoh_config_json
+from ..journal import Journal
+from ..machine import AIRBORNE_STATES, STATES, MissionMachine
 
 __all__ = ["MissionService", "TetherTrack", "plan_job"]
 
