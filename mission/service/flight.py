@@ -1,0 +1,249 @@
+"""The flight as the service sequences it: the checks before any setpoint, take-off, the
+path, the hold at the viewpoint, the return along the flown path and the landing; and
+the safe state whenever a flight ends unexpectedly.
+
+(``vantage fly`` sequences its own flight; the two are to share one choreography.)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+
+import numpy as np
+
+from planner.errors import VantageError
+
+from .link import _SETTLE_S
+
+log = logging.getLogger("mission.service")
+
+
+class FlightMixin:
+    """The service's flight task (part of :class:`~mission.service.MissionService`)."""
+
+    def _start_flight(self, coro) -> None:
+        """Run ``coro`` as the flight task, after the one it replaces has stopped; any
+        unexpected exception is journaled ``flight_error`` and ends in a safe state."""
+        previous = self._flight_task
+
+        async def run():
+            try:
+                if previous is not None and not previous.done():
+                    previous.cancel()
+                    with contextlib.suppress(BaseException):
+                        await previous
+            except BaseException:
+                coro.close()  # replaced before it started
+                raise
+            try:
+                await coro
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:  # a bug must never leave the mission wedged in silence
+                log.exception("flight task")
+                self._record("flight_error", {"error": repr(e), "state": self.machine.state,
+                                              "plan_id": self.current_plan_id})
+                self._abort_current(f"flight error: {e!r}")
+                self._to_safe_state(f"flight error: {e!r}")
+            finally:
+                if self._flight_task is asyncio.current_task():
+                    self._ending = None
+
+        self._flight_task = asyncio.create_task(run(), name="flight")
+
+    def _to_safe_state(self, reason: str) -> None:
+        """Move to a state that matches the vehicle: holding (and hold) when it may be in
+        the air, else idle; through ``failed`` when the table allows no direct move."""
+        try:
+            airborne = self._may_be_airborne()
+            target = "holding" if airborne else "idle"
+            m = self.machine
+            if m.state != target and not m.can(target) and m.can("failed"):
+                m.move("failed", reason)
+            if m.state == target or m.can(target):
+                m.move(target, reason)
+            if airborne:
+                self._tasks.append(asyncio.create_task(self._ensure_hold(), name="hold"))
+        except Exception:  # the last line of defence must not raise
+            log.exception("safe state")
+
+    def _flight_params(self):
+        res = float(self.scene.base.resolution)
+        radius = self.config.vehicle.acceptance or min(0.1, 0.3 * res)
+        return self.config.vehicle.speed, radius
+
+    def _refuse_route(self, plan_id: str | None, reason: str, route: str = "plan") -> None:
+        """A route failed the check before any setpoint: journal it, reject the plan, hold
+        (or stay on the ground) and ask the operator for the next plan."""
+        self._record("plan_refused", {"plan_id": plan_id, "route": route, "reason": reason})
+        if plan_id is not None and self.plans.get(plan_id, {}).get("state") in ("approved", "proposed"):
+            self._set_plan_state(plan_id, "rejected", reason)
+        self.require_operator = True  # a plan made from the same start could fail the same way
+        self._to_safe_state(f"{route} refused: {reason}")
+
+    async def _fly(self, plan_id: str) -> None:
+        """Fly the approved plan ``plan_id``: the checks before any setpoint, take-off when
+        on the ground, the path, the hold at the viewpoint and, after
+        ``mission.hold_seconds``, the return and the landing (:meth:`_finish`)."""
+        from vehicle.frames import scene_path_enu
+
+        plan = self.plan_objects[plan_id]
+        scene = self.scene.derive(poi=self.scene.poi, max_cells=10**9)
+        blocked = [list(c) for c in plan.cells if scene.grid.is_blocked(c)]
+        if blocked:
+            # Defence in depth: approving a superseded plan is refused and a map change under
+            # a flight holds at once, but whatever the path to here, no path through a
+            # blocked cell is ever sent to the vehicle.
+            reason = f"plan {plan_id} crosses blocked cell(s) {blocked[:3]} on the scene in force; not flown"
+            self._refuse_route(plan_id, reason)
+            self.request_plan(reason)
+            return
+        link = await self._link_for_flight(plan_id)
+        if link is None:
+            return
+        path = scene_path_enu(plan.points, scene)
+        if not self._route_may_be_flown(plan_id, link, scene, path):
+            return
+        self.machine.move("executing", f"flying plan {plan_id}")
+        if not await self._fly_path(plan_id, link, scene, path):
+            return
+        self._set_plan_state(plan_id, "flown")
+        self.machine.move("holding", "at the viewpoint")
+        hold = self.config.mission.hold_seconds
+        if hold > 0:
+            await asyncio.sleep(hold)
+            self._ending = "returning"
+            await self._finish(land_only=False, reason=f"held {hold:g} s at the viewpoint")
+
+    async def _link_for_flight(self, plan_id: str):
+        """The vehicle link, waiting for it when the plan was approved while the first
+        connection settles; None (and the plan refused) when none comes."""
+        deadline = time.monotonic() + self.config.vehicle.connect_timeout + _SETTLE_S
+        while self.link is None:  # approved while the first connection settles
+            if time.monotonic() > deadline:
+                self._refuse_route(plan_id, "no vehicle link")
+                return None
+            await asyncio.sleep(0.1)
+        return self.link
+
+    def _route_may_be_flown(self, plan_id: str, link, scene, path) -> bool:
+        """The check before the take-off: the link, the whole route from the vehicle's
+        measured position (the first leg included), the state. Refuses the plan if not."""
+        here = link.telemetry.position_enu
+        if not link.link_alive or here is None:
+            self._refuse_route(plan_id, "no vehicle link" if not link.link_alive else "the vehicle reports no position")
+            return False
+        problem = self._route_problem(scene, here, path)
+        if problem:  # the first leg, from where the vehicle really is, included
+            self._refuse_route(plan_id, f"route of plan {plan_id} from the vehicle's measured position: {problem}")
+            self.request_plan("the approved route was refused")
+            return False
+        if self.machine.state != "executing" and not self.machine.can("executing"):
+            self._refuse_route(plan_id, f"the mission is {self.machine.state}")
+            return False
+        return True
+
+    async def _fly_path(self, plan_id: str, link, scene, path) -> bool:
+        """Take off when on the ground (the route checked again at altitude), then fly the
+        path to the viewpoint. Returns whether it got there; a vehicle error is journaled
+        and moves the mission to ``failed`` (``holding`` when the link was lost)."""
+        from vehicle.errors import Collision, LinkLost
+        from vehicle.frames import scene_poi_enu
+
+        speed, radius = self._flight_params()
+        try:
+            if not self._airborne() and not await self._take_off(plan_id, link, scene, path):
+                return False
+            await link.fly(path, poi_enu=scene_poi_enu(scene), speed=speed, acceptance_radius=radius,
+                           acceleration=speed)
+            return True
+        except asyncio.CancelledError:
+            raise
+        except Collision as e:
+            self._record("vehicle_error", {"step": e.step, "error": str(e)})
+            self._abort_current(f"flight failed: {e}")
+            self.machine.move("failed", str(e))
+        except LinkLost as e:
+            self._record("vehicle_error", {"step": e.step, "error": str(e)})
+            self._abort_current(f"link lost: {e.reason}")
+            self.require_operator = True
+            self.machine.move("holding", f"link lost: {e.reason}")
+        except (VantageError, ValueError) as e:
+            self._record("vehicle_error", {"step": getattr(e, "step", "fly"), "error": str(e)})
+            self._abort_current(f"flight failed: {e}")
+            self.machine.move("failed", str(e))
+        return False
+
+    async def _take_off(self, plan_id: str, link, scene, path) -> bool:
+        """Arm and climb to the path's altitude, then check the route again from there
+        (the vehicle may have drifted). Returns whether the flight may go on."""
+        # self.flown is kept: empty after a return home, else (landed elsewhere) it
+        # is where the tether lies, for the tether checks and a later `return`
+        await link.wait_ready(self.config.vehicle.connect_timeout)
+        await link.arm()
+        altitude = float(path[0][2] - self.home_enu[2])
+        self._record("takeoff", {"altitude": altitude})
+        await link.takeoff(altitude)
+        here = link.telemetry.position_enu
+        problem = self._route_problem(scene, here, path) if here is not None else "no position"
+        if problem:  # drifted during the take-off
+            self._abort_current(problem)
+            self._refuse_route(plan_id, f"route of plan {plan_id} after the take-off: {problem}")
+            return False
+        return True
+
+    async def _finish(self, *, land_only: bool, reason: str) -> None:
+        """Return along the flown path (unless ``land_only``; the route checked first,
+        as any other), land, done."""
+        from vehicle.errors import LinkLost
+
+        link = self.link
+        speed, radius = self._flight_params()
+        try:
+            if link is None or not link.link_alive:
+                raise LinkLost("land" if land_only else "return", "no vehicle link")
+            if not land_only and self.flown:
+                ending = await self._return_along_flown_path(link, reason, speed, radius)
+                if ending is None:
+                    return
+                land_only, reason = ending
+            self._move("landing", reason if land_only else "returned")
+            self._ending = "landing"
+            await link.land()
+            self.flown.clear()
+            self.machine.move("done", "landed")
+        except asyncio.CancelledError:
+            raise
+        except VantageError as e:
+            self._record("vehicle_error", {"step": getattr(e, "step", "finish"), "error": str(e)})
+            if self.machine.can("failed"):
+                self.machine.move("failed", str(e))
+            else:
+                self._to_safe_state(str(e))
+
+    async def _return_along_flown_path(self, link, reason: str, speed: float, radius: float):
+        """Fly back along the flown path to above home, its route checked first. Returns
+        ``(land_only, reason)`` for the landing that follows (a refused return on a low
+        battery lands where the vehicle is), or None when the return was refused."""
+        back = list(reversed(self.flown))
+        here = link.telemetry.position_enu
+        if here is not None and len(back) > 1 and np.allclose(back[0], here, atol=radius):
+            back = back[1:]
+        home = self.home_enu
+        back.append((home[0], home[1], back[-1][2]))
+        scene = self.scene.base
+        problem = (self._route_problem(scene, here, np.array(back)) if here is not None
+                   else "the vehicle reports no position")
+        if problem and self._battery_low() is None:
+            self._refuse_route(None, f"return along the flown path: {problem}", route="return")
+            return None
+        if problem:  # no safe way back and little battery left: land where it is
+            self._record("plan_refused", {"plan_id": None, "route": "return", "reason": problem})
+            return True, f"{reason}; the return was refused ({problem})"
+        self._move("returning", reason)
+        await link.fly(np.array(back), speed=speed, acceptance_radius=radius, acceleration=speed,
+                       record=False, label="return along the flown path")
+        return False, reason

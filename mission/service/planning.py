@@ -1,0 +1,358 @@
+"""Planning: the job that runs in the worker, the worker and its budget, and the
+service's planning loop.
+
+:func:`plan_job` runs in the worker (a process by default) and keeps the POI's viewpoint
+quality between jobs. :class:`PlanningWorker` owns the worker and bounds every job by
+the planning budget, replacing a worker that ran over it. :class:`PlanningMixin` is the
+service's part: requests coalesce (the latest wins), each ends as a plan proposed (and
+maybe approved by policy) or as ``planning_failed`` with its reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import contextlib
+import dataclasses
+import functools
+import hashlib
+import logging
+import multiprocessing
+import time
+import uuid
+
+import numpy as np
+
+from planner.errors import SceneError
+
+from .. import protocol as P
+
+log = logging.getLogger("mission.service")
+
+#: The POI's viewpoint quality per cell for the last few (map, POI, reward tunables),
+#: kept in the worker between jobs. Its line-of-sight test is about 2/3 of planning a
+#: 100x100 map, and a replan on the same map and POI (the vehicle left its plan, a
+#: ``replan`` command, a restart, a tether change) needs the same values again. A new map
+#: or POI misses: nothing about the previous map is reused for it.
+_QUALITY_CACHE: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
+_QUALITY_CACHE_SIZE = 4
+#: Share of the planning budget kept back for what follows the search (the greedy
+#: comparison's check, returning the plan), so that a planner that stops by itself
+#: returns before the service stops the job.
+_BUDGET_MARGIN = 0.1
+#: Seconds the service waits past the planning budget before it stops the job.
+_BUDGET_GRACE_S = 2.0
+
+
+def _quality_key(scene) -> str | None:
+    """What the POI-derived viewpoint quality depends on, hashed; None when the scene
+    gives its rewards (or has no POI)."""
+    if scene.rewards is not None or scene.poi is None:
+        return None
+    h = hashlib.sha256(np.ascontiguousarray(scene.blocked, dtype=bool).tobytes())
+    h.update(repr((scene.blocked.shape, float(scene.resolution), tuple(scene.origin_array.tolist()),
+                   float(scene.altitude), scene.poi, scene.reward_config)).encode())
+    return h.hexdigest()
+
+
+def _with_cached_quality(scene):
+    """``scene`` with its viewpoint quality from the cache when it is there (and whether
+    it was), else as it is, its quality cached for the next job."""
+    key = _quality_key(scene)
+    quality = _QUALITY_CACHE.get(key) if key is not None else None
+    if quality is not None:
+        _QUALITY_CACHE.move_to_end(key)
+        return dataclasses.replace(scene, rewards=quality), True  # the same values, without the line of sight
+    if key is not None:
+        _QUALITY_CACHE[key] = scene.viewpoint_quality
+        while len(_QUALITY_CACHE) > _QUALITY_CACHE_SIZE:
+            _QUALITY_CACHE.popitem(last=False)
+    return scene, False
+
+
+def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool = True,
+             time_limit: float | None = None, max_labels: int | None = None):
+    """Plan a scene given as ``vantage.scene/1`` data (runs in the worker).
+
+    Parameters
+    ----------
+    time_limit : float, optional
+        The planning budget, seconds. ``exact`` gets what is left of it after the
+        viewpoint quality (less a margin) and returns its best plan so far when it runs
+        out (``stats.stopped``); the greedy comparison is skipped when the plan took more
+        than half of it. The service stops any job that is still running at the limit.
+    max_labels : int, optional
+        The label budget of ``approx`` (:func:`planner.approx.check_label_budget`).
+
+    Returns
+    -------
+    (Plan, Plan or None)
+        The plan, and with ``greedy`` the minimum-risk path to the single best viewpoint
+        on the same problem (:func:`planner.greedy_plan`, the operator's comparison);
+        None when there is none (no reward anywhere, unreachable, or not asked).
+
+    Raises
+    ------
+    PlanningBudgetExceeded
+        When the search is over the label budget.
+    """
+    from planner import Problem, plan_scene, scene_from_dict
+
+    t0 = time.perf_counter()
+    scene, cached = _with_cached_quality(scene_from_dict(scene_data, max_cells=max_cells))
+    problem = Problem(scene)
+    options = {}
+    if algorithm == "exact" and time_limit is not None:
+        _ = scene.viewpoint_quality  # part of the budget: the search gets what is left
+        left = time_limit * (1 - _BUDGET_MARGIN) - (time.perf_counter() - t0)
+        options["time_limit"] = max(0.0, left)
+    elif algorithm in ("approx", "approx-python") and max_labels is not None:
+        options["max_labels"] = max_labels
+    plan = plan_scene(scene, algorithm, problem=problem, **options)
+    plan.evaluation = None  # not needed across the border, and heavy to pickle
+    elapsed = plan.stats["service_planning_s"] = time.perf_counter() - t0
+    plan.stats["viewpoint_quality"] = "cached" if cached else "computed"
+    if time_limit is not None:
+        plan.stats["budget_s"] = time_limit
+        if plan.stats.get("stopped") == "time_limit":
+            plan.stats["cut"] = f"over the planning budget of {time_limit:g} s: the best plan so far"
+    if greedy and time_limit is not None and elapsed > time_limit / 2:
+        plan.stats["greedy"] = f"skipped: the plan took {elapsed:.1f} s of the {time_limit:g} s budget"
+        greedy = False
+    return plan, (_greedy_comparison(problem, plan) if greedy else None)
+
+
+def _greedy_comparison(problem, plan):
+    """The greedy comparison of :func:`plan_job` (None when there is none); its time goes
+    in ``plan.stats['greedy_s']``."""
+    from planner import PlanningError, greedy_plan
+    from planner.errors import PlanningBudgetExceeded
+
+    t1 = time.perf_counter()
+    try:
+        comparison = greedy_plan(problem)
+    except PlanningBudgetExceeded:
+        raise
+    except PlanningError:  # e.g. the best viewpoint is beyond the tether: no comparison
+        comparison = None
+    if comparison is not None:
+        comparison.evaluation = None
+    plan.stats["greedy_s"] = time.perf_counter() - t1
+    return comparison
+
+
+def _warm_up(algorithm: str) -> bool:
+    """Plan a tiny scene once, so that compiled planners are compiled before the first map."""
+    tiny = {"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", ".#.", "..."], "start": [0, 0],
+            "connectivity": 8, "rewards": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]}
+    plan_job(tiny, algorithm, 100)
+    # the line-of-sight kernel is compiled on the first POI otherwise (seconds, in a job's budget)
+    plan_job(dict(tiny, rewards=None, poi={"position": [2.0, 2.0]}), algorithm, 100, greedy=False)
+    return True
+
+
+def _new_executor(process: bool):
+    if process:
+        return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vantage-planner")
+
+
+class PlanningWorker:
+    """The planning worker (``planner.worker``: a process, or a thread) and the planning
+    budget every job runs under (``planner.time_limit``, ``planner.max_labels``).
+
+    Parameters
+    ----------
+    config : ServiceConfig
+        Read at each job (its ``planner`` section).
+    record : callable
+        ``record(kind, data)``: the service's journal (``planner_restarted``).
+    closers : list
+        The service's closers, to which each worker's shutdown is added.
+    """
+
+    def __init__(self, config, record, closers: list):
+        self.config = config
+        self._record = record
+        self._closers = closers
+        self._executor = None
+        self._warming = None  # a replaced worker's warm-up (see _replace)
+
+    async def start(self) -> None:
+        """Start the worker and warm it up (compiled planners compile here, not in a job)."""
+        cfg = self.config.planner
+        executor = _new_executor(cfg.worker == "process")
+        await asyncio.get_running_loop().run_in_executor(executor, _warm_up, cfg.algorithm)
+        self._executor = executor
+        self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
+
+    async def plan(self, scene_data: dict):
+        """:func:`plan_job` in the worker, bounded by the planning budget. A job still
+        running at the limit (plus a short grace) is stopped: a worker process is killed
+        and replaced (warmed up before the next job); a worker thread cannot be stopped,
+        so it is abandoned to finish in the background and a fresh thread takes the next job.
+
+        Raises
+        ------
+        PlanningBudgetExceeded
+            Over the time budget (or from the job: over the label budget).
+        """
+        from planner.errors import PlanningBudgetExceeded
+
+        cfg = self.config.planner
+        if self._warming is not None:  # a replaced worker: warm before the clock starts
+            warming, self._warming = self._warming, None
+            with contextlib.suppress(Exception):
+                await warming
+        job = functools.partial(plan_job, scene_data, cfg.algorithm, cfg.max_cells, time_limit=cfg.time_limit,
+                                max_labels=cfg.max_labels)
+        future = asyncio.get_running_loop().run_in_executor(self._executor, job)
+        try:
+            return await asyncio.wait_for(future, cfg.time_limit + _BUDGET_GRACE_S)
+        except TimeoutError:
+            self._replace()
+            raise PlanningBudgetExceeded(f"over the planning budget of {cfg.time_limit:g} s (planner.time_limit): "
+                                         "the planning job was stopped") from None
+
+    def _replace(self) -> None:
+        """Stop the planning worker (a job ran over its budget) and start a new one."""
+        old = self._executor
+        process = isinstance(old, concurrent.futures.ProcessPoolExecutor)
+        if process:
+            for worker in list((getattr(old, "_processes", None) or {}).values()):
+                with contextlib.suppress(Exception):
+                    worker.kill()
+        new = _new_executor(process)
+        old.shutdown(wait=False, cancel_futures=True)
+        self._executor = new
+        self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
+        self._warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, self.config.planner.algorithm)
+        self._record("planner_restarted", {"reason": "a planning job ran over its budget",
+                                           "worker": self.config.planner.worker})
+
+
+class PlanningMixin:
+    """The service's planning loop (part of :class:`~mission.service.MissionService`)."""
+
+    def request_plan(self, reason: str) -> None:
+        """Ask for a plan of the scene in force; requests coalesce, the latest wins."""
+        self._plan_seq += 1
+        self._plan_reason = reason
+        if self._resuming and self.machine.state == "holding":
+            return  # restarted in the air: plan from where the vehicle is, once the link says so
+        if self._planning_task is None or self._planning_task.done():
+            self._planning_task = asyncio.create_task(self._plan_loop(), name="planning")
+
+    def _planning_scene(self):
+        """The scene in force from where the vehicle is, its tether replayed to there."""
+        base = self.scene.base
+        start = list(base.start)
+        contacts = None
+        pos = self._position()
+        # wherever the vehicle is, in the air or landed away from home (a `land` command):
+        # a plan from the map's start would fly it there in a straight line first
+        if pos is not None:
+            cell = base.world_to_cell(pos[: base.ndim])
+            if all(0 <= c < n for c, n in zip(cell, base.shape)) and not base.grid.is_blocked(cell):
+                start = list(cell)
+            if base.tether is not None:
+                contacts = self._contacts(base, start)
+        return self.scene.derive(start=start, poi=self.scene.poi, rewards=self.scene.rewards, contacts=contacts,
+                                 max_cells=self.config.planner.max_cells)
+
+    async def _plan_loop(self) -> None:
+        from planner.scene import scene_to_dict
+
+        while True:
+            seq = self._plan_seq
+            reason = self._plan_reason
+            revision = None
+            # Whatever goes wrong in here (a scene that cannot be built, an overflow, a bug)
+            # ends as `planning_failed` with its reason and a consistent state, never as a
+            # planning task that died without a trace with the mission left in `planning`.
+            try:
+                scene = self._planning_scene()
+                revision = P.scene_revision(scene)
+                self.revision = revision
+                if self.machine.state in ("idle", "awaiting_approval", "holding", "done", "failed"):
+                    self.machine.move("planning", reason)
+                self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
+                t0 = time.perf_counter()
+                plan, greedy = await self.worker.plan(scene_to_dict(scene))
+                if seq != self._plan_seq:
+                    self._record("plan_discarded", {"scene_revision": revision, "reason": "a newer scene arrived"})
+                    continue
+                self._on_plan(plan, revision, time.perf_counter() - t0, greedy)
+                return
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:
+                if seq != self._plan_seq:  # a newer request came meanwhile: plan that one
+                    self._record("plan_discarded", {"scene_revision": revision,
+                                                    "reason": f"a newer scene arrived (this one failed: {e!r})"})
+                    continue
+                if isinstance(e, SceneError):
+                    why = f"cannot plan: {e}"
+                else:
+                    log.exception("planning")
+                    why = f"planning failed: {e!r}"
+                self._planning_failed(revision, why)
+                return
+
+    def _planning_failed(self, revision: str | None, reason: str) -> None:
+        """Journal a failed planning job and leave `planning` for a consistent state. A plan
+        still awaiting approval stays approvable only if it was planned on the very scene
+        (and start) that failed now; otherwise it is superseded: it belongs to an older map."""
+        try:
+            self._record("planning_failed", {"scene_revision": revision, "reason": reason})
+            log.warning("%s", reason)
+            pending = self.pending_plan_id
+            if pending is not None and (revision is None or self.plans[pending]["scene_revision"] != revision):
+                self.pending_plan_id = None
+                self._set_plan_state(pending, "superseded", f"the scene changed and could not be planned: {reason}")
+            if self.machine.state == "planning":
+                if self.pending_plan_id is not None:
+                    self.machine.move("awaiting_approval",
+                                      f"{reason}; plan {self.pending_plan_id} still awaits approval")
+                else:
+                    self.machine.move("holding" if self._airborne() else "idle", reason)
+            elif self.machine.state == "awaiting_approval" and self.pending_plan_id is None:
+                self.machine.move("holding" if self._airborne() else "idle", reason)
+            else:
+                self._publish_state()
+        except Exception:  # the last resort: never let a failure report kill the planning task
+            log.exception("reporting a planning failure")
+
+    def _on_plan(self, plan, revision: str, elapsed: float, greedy=None) -> None:
+        """A planning job's plan: checked finite, journaled, published, then approved by the
+        policy or awaiting the operator."""
+        plan_id = uuid.uuid4().hex[:10]
+        msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time(), greedy=greedy)
+        # Nothing non-finite is journaled or published: the journal could not be read back
+        # and the wire refuses it. The greedy comparison is only informative: drop it; a
+        # non-finite plan is a failed planning job.
+        bad = P.first_non_finite(msg)
+        if bad is not None and bad[0].startswith("$.greedy"):
+            msg.pop("greedy")
+            bad = P.first_non_finite(msg)
+        if bad is not None:
+            self._planning_failed(revision, f"planning failed: the plan's {bad[0][2:]} is {bad[1]!r}, not a finite "
+                                            "number; it is not proposed")
+            return
+        if self.pending_plan_id is not None:
+            old, self.pending_plan_id = self.pending_plan_id, None
+            self._set_plan_state(old, "superseded", f"replaced by {plan_id}")
+        self.plans[plan_id] = msg
+        self.plan_objects[plan_id] = plan
+        self._record("plan", {**msg, "planning_s": float(elapsed)})
+        self._publish_plan(plan_id)
+        self.pending_plan_id = plan_id
+        kind, threshold = self.policy
+        auto = kind == "auto" or (kind == "auto-below-risk" and plan.risk <= threshold)
+        if auto and not self.require_operator:
+            self._approve(plan_id, by="policy")
+        elif self.machine.state in ("planning", "holding"):
+            self.machine.move("awaiting_approval", f"plan {plan_id} needs approval")
+        else:
+            self._publish_state()
