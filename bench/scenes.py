@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from planner import scene_from_dict
+from planner.scene import encode_occupancy
 
 __all__ = ["grid_scene"]
 
@@ -43,12 +44,9 @@ def grid_scene(shape, connectivity, *, obstacles=0.1, seed=0, gamma=0.9, tether=
         cell = tuple(int(c) for c in start)
     blocked[cell] = False
     rewards = np.round(rng.random(shape) * (rng.random(shape) < 0.7), 3)
-    if len(shape) == 2:
-        occupancy = ["".join("#" if b else "." for b in row) for row in blocked]
-    else:
-        occupancy = blocked.astype(int).tolist()
     data = {
-        "format": "vantage.scene/1", "resolution": resolution, "occupancy": occupancy, "start": list(cell),
+        "format": "vantage.scene/1", "resolution": resolution, "occupancy": encode_occupancy(blocked),
+        "start": list(cell),
         "connectivity": connectivity, "gamma": gamma, "rewards": rewards.tolist(),
         "risk": {"combination": combination},
     }

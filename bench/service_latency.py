@@ -38,7 +38,7 @@ from mission import protocol as P
 from mission.client import MissionClient
 from mission.scenes import load_scene
 from mission.stack import ServiceThread, free_tcp_port, service_config
-from planner.scene import scene_from_dict
+from planner.scene import encode_occupancy, scene_from_dict
 
 
 def big_scene(n: int = 100):
@@ -46,7 +46,7 @@ def big_scene(n: int = 100):
     blocked = rng.random((n, n)) < 0.12
     blocked[:3, :3] = False
     return scene_from_dict({"format": "vantage.scene/1", "resolution": 0.25,
-                            "occupancy": ["".join("#" if b else "." for b in row) for row in blocked],
+                            "occupancy": encode_occupancy(blocked),
                             "start": [1, 1], "connectivity": 8, "poi": {"position": [12.0, 12.0]}})
 
 
@@ -88,7 +88,7 @@ def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0)
             for k in range(updates + 1):
                 cell = free[(k * step) % len(free)]
                 blocked[cell] = True
-                fields["occupancy"] = ["".join("#" if b else "." for b in row) for row in blocked]
+                fields["occupancy"] = encode_occupancy(blocked)
                 blocked[cell] = False
                 payload = P.map_to_payload(fields, binary=blocked.size > 2000)
                 mark, mark_events = len(c.plans), len(c.events)

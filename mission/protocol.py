@@ -25,7 +25,16 @@ import re
 import numpy as np
 
 from planner.errors import SceneError, VantageError
-from planner.scene import MAX_COORDINATE, MAX_REWARD, Poi, Scene, scene_from_dict, scene_to_dict
+from planner.scene import (
+    MAX_COORDINATE,
+    MAX_REWARD,
+    Poi,
+    Scene,
+    decode_occupancy,
+    encode_occupancy,
+    scene_from_dict,
+    scene_to_dict,
+)
 
 __all__ = [
     "ProtocolError",
@@ -553,8 +562,7 @@ def map_from_payload(msg: dict, *, max_cells: int = 1_000_000) -> dict:
     fields = {k: msg[k] for k in _MAP_SCENE_FIELDS if k in msg}
     if has_b64:
         blocked = _occupancy_from_b64(msg, max_cells)
-        fields["occupancy"] = (["".join("#" if b else "." for b in row) for row in blocked]
-                               if blocked.ndim == 2 else blocked.astype(int).tolist())
+        fields["occupancy"] = encode_occupancy(blocked)
     else:
         fields["occupancy"] = msg["occupancy"]
     probe = dict(fields, format="vantage.scene/1")
@@ -569,11 +577,7 @@ def map_from_payload(msg: dict, *, max_cells: int = 1_000_000) -> dict:
 
 def _first_free(fields: dict) -> list[int]:
     try:
-        occ = fields["occupancy"]
-        if occ and isinstance(occ[0], str):
-            blocked = np.array([[ch == "#" for ch in row] for row in occ])
-        else:
-            blocked = np.array(occ, dtype=bool)
+        blocked = decode_occupancy(fields["occupancy"])
         free = np.argwhere(~blocked)
         return [int(c) for c in free[0]] if len(free) else [0] * blocked.ndim
     except (ValueError, TypeError, IndexError):
@@ -587,8 +591,7 @@ def map_to_payload(fields: dict, *, binary: bool = False) -> dict:
     msg.update({k: fields[k] for k in _MAP_SCENE_FIELDS if k in fields})
     occ = fields["occupancy"]
     if binary:
-        blocked = (np.array([[ch == "#" for ch in row] for row in occ]) if isinstance(occ[0], str)
-                   else np.array(occ, dtype=bool))
+        blocked = decode_occupancy(occ)
         msg["shape"] = list(blocked.shape)
         msg["occupancy_b64"] = base64.b64encode(blocked.astype(np.uint8).tobytes()).decode()
     else:
@@ -746,7 +749,7 @@ def current_scene_to_payload(map_fields: dict | None, poi: Poi | None, rewards, 
     """
     m = None
     if map_fields is not None:
-        occ = np.asarray(_blocked_of(map_fields["occupancy"]))
+        occ = decode_occupancy(map_fields["occupancy"])
         m = map_to_payload(map_fields, binary=occ.size > BINARY_CELLS)
     r = None
     if rewards is not None:
@@ -797,12 +800,6 @@ def plans_from_payload(msg: dict) -> list[dict]:
     for k, plan in enumerate(msg["plans"]):
         validate(plan, SCHEMAS["plan"], f"$.plans[{k}]")
     return list(msg["plans"])
-
-
-def _blocked_of(occ):
-    if occ and isinstance(occ[0], str):
-        return [[ch == "#" for ch in row] for row in occ]
-    return occ
 
 
 # -- plans, commands, replies -------------------------------------------------------------------

@@ -34,6 +34,10 @@ __all__ = [
     "Scene",
     "scene_from_dict",
     "scene_to_dict",
+    "occupancy_to_rows",
+    "occupancy_from_rows",
+    "encode_occupancy",
+    "decode_occupancy",
 ]
 
 FORMAT = "vantage.scene/1"
@@ -337,16 +341,70 @@ def _cell(name, value):
     return tuple(_number(f"{name}[{k}]", v, integer=True) for k, v in enumerate(value))
 
 
+def occupancy_to_rows(blocked) -> list[str]:
+    """A 2-D occupancy grid as the scene format's text rows: ``'#'`` blocked, ``'.'`` free.
+
+    Row ``i`` holds the cells ``blocked[i, :]`` (one character per cell). The inverse of
+    :func:`occupancy_from_rows`.
+
+    >>> occupancy_to_rows(np.array([[True, False], [False, False]]))
+    ['#.', '..']
+    """
+    blocked = np.asarray(blocked, dtype=bool)
+    if blocked.ndim != 2:
+        raise ValueError(f"text rows hold a 2-D grid, got {blocked.ndim}-D")
+    # one byte per cell, then a string per row: the same text, ~50x faster on big maps
+    chars = np.where(blocked, ord("#"), ord(".")).astype(np.uint8)
+    return [row.tobytes().decode("ascii") for row in chars]
+
+
+def occupancy_from_rows(rows) -> np.ndarray:
+    """The boolean grid (True blocked) of the scene format's text rows.
+
+    Raises
+    ------
+    SceneError
+        ``occupancy`` when the rows differ in length, ``occupancy[i]`` naming a character
+        other than ``'#'`` or ``'.'``.
+
+    >>> occupancy_from_rows(["#.", ".."]).tolist()
+    [[True, False], [False, False]]
+    """
+    widths = {len(r) for r in rows}
+    if len(widths) != 1:
+        raise SceneError("occupancy", f"rows must have equal length, got lengths {sorted(widths)}")
+    for i, row in enumerate(rows):
+        bad = set(row) - {"#", "."}
+        if bad:
+            raise SceneError(f"occupancy[{i}]", f"unknown cell character {sorted(bad)[0]!r}; use '#' or '.'")
+    return np.array([[ch == "#" for ch in row] for row in rows], dtype=bool)
+
+
+def encode_occupancy(blocked) -> list:
+    """The scene format's ``occupancy`` value of a grid: text rows in 2-D
+    (:func:`occupancy_to_rows`), nested 0/1 lists in 3-D."""
+    blocked = np.asarray(blocked, dtype=bool)
+    return occupancy_to_rows(blocked) if blocked.ndim == 2 else blocked.astype(int).tolist()
+
+
+def decode_occupancy(value) -> np.ndarray:
+    """The boolean grid of an ``occupancy`` value in either form (text rows or nested
+    0/1 lists), without the scene's checks of the 0/1 form (:func:`scene_from_dict`
+    checks them); the inverse of :func:`encode_occupancy`.
+
+    Raises
+    ------
+    SceneError, ValueError, TypeError
+        When the value is not a grid.
+    """
+    if value and isinstance(value[0], str):
+        return occupancy_from_rows(value)
+    return np.array(value, dtype=bool)
+
+
 def _occupancy(value) -> np.ndarray:
     if isinstance(value, list) and value and all(isinstance(r, str) for r in value):
-        widths = {len(r) for r in value}
-        if len(widths) != 1:
-            raise SceneError("occupancy", f"rows must have equal length, got lengths {sorted(widths)}")
-        for i, row in enumerate(value):
-            bad = set(row) - {"#", "."}
-            if bad:
-                raise SceneError(f"occupancy[{i}]", f"unknown cell character {sorted(bad)[0]!r}; use '#' or '.'")
-        return np.array([[ch == "#" for ch in row] for row in value], dtype=bool)
+        return occupancy_from_rows(value)
     try:
         arr = np.array(value, dtype=object)
     except (ValueError, TypeError):
@@ -524,12 +582,7 @@ def _precheck_size(value, max_cells):
 def scene_to_dict(scene: Scene) -> dict:
     """Encode a scene as a ``vantage.scene/1`` object (the inverse of
     :func:`scene_from_dict`; 2-D occupancy is written as strings)."""
-    if scene.ndim == 2:
-        # one byte per cell, then a string per row: the same text, ~50x faster on big maps
-        rows = np.where(scene.blocked, ord("#"), ord(".")).astype(np.uint8)
-        occupancy = [row.tobytes().decode("ascii") for row in rows]
-    else:
-        occupancy = scene.blocked.astype(int).tolist()
+    occupancy = encode_occupancy(scene.blocked)
     out = {"format": FORMAT}
     if scene.name:
         out["name"] = scene.name

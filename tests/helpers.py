@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from planner import scene_from_dict
+from planner.scene import encode_occupancy
 
 
 def random_scene(seed: int, shape=(4, 4), connectivity=4, obstacles=0.15, gamma=0.9, tether=None,
@@ -20,12 +21,8 @@ def random_scene(seed: int, shape=(4, 4), connectivity=4, obstacles=0.15, gamma=
     start = tuple(int(rng.integers(0, n)) for n in shape)
     blocked[start] = False
     rewards = np.round(rng.random(shape) * (rng.random(shape) < 0.7), 3)
-    if len(shape) == 2:
-        occupancy = ["".join("#" if b else "." for b in row) for row in blocked]
-    else:
-        occupancy = blocked.astype(int).tolist()
     data = {
-        "format": "vantage.scene/1", "resolution": 0.5, "occupancy": occupancy, "start": list(start),
+        "format": "vantage.scene/1", "resolution": 0.5, "occupancy": encode_occupancy(blocked), "start": list(start),
         "connectivity": connectivity, "gamma": gamma, "rewards": rewards.tolist(),
         "risk": {"combination": combination},
     }

@@ -21,6 +21,7 @@ from planner import Problem, RiskModel, get_planner
 from planner.errors import PlanningError
 from planner.fast import fast_path_available
 from planner.risk import PathElement
+from planner.scene import encode_occupancy
 from planner.tether import TetherModel
 from tests.helpers import oracle_utility, random_scene
 
@@ -181,9 +182,7 @@ def _maze(seed, cells, connectivity):
         seen.add(nxt)
         stack.append(nxt)
     rewards = np.round(rng.random(shape), 3)
-    occupancy = (["".join("#" if b else "." for b in row) for row in blocked] if ndim == 2
-                 else blocked.astype(int).tolist())
-    return scene_from_dict({"format": "vantage.scene/1", "resolution": 0.5, "occupancy": occupancy,
+    return scene_from_dict({"format": "vantage.scene/1", "resolution": 0.5, "occupancy": encode_occupancy(blocked),
                             "start": [1] * ndim, "connectivity": connectivity, "rewards": rewards.tolist()})
 
 

@@ -17,6 +17,7 @@ import pytest
 from mission import protocol as P
 from mission.scenes import load_scene
 from mission.testing import MissionClient, MissionStack, free_tcp_port
+from planner.scene import encode_occupancy
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(120)
@@ -32,7 +33,7 @@ def _blocked_map(scene, cells):
     blocked = np.array(scene.blocked)
     for c in cells:
         blocked[tuple(c)] = True
-    fields["occupancy"] = ["".join("#" if b else "." for b in row) for row in blocked]
+    fields["occupancy"] = encode_occupancy(blocked)
     return P.map_to_payload(fields)
 
 

@@ -16,6 +16,7 @@ from mission.journal import Journal
 from mission.machine import TRANSITIONS, IllegalTransition, MissionMachine, mermaid
 from mission.scenes import load_scene
 from planner import plan_scene
+from planner.scene import occupancy_to_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -188,7 +189,7 @@ def test_current_scene_and_plans_round_trip(demo):
     # a large grid and rewards go as base64, and come back the same
     big = np.zeros((120, 100), dtype=bool)
     big[5, 7] = True
-    big_fields = dict(fields, occupancy=["".join("#" if b else "." for b in row) for row in big])
+    big_fields = dict(fields, occupancy=occupancy_to_rows(big))
     values = np.random.default_rng(1).random(big.shape).astype(np.float32).astype(float)
     msg = P.current_scene_to_payload(big_fields, None, values, seq=4)
     assert "occupancy_b64" in msg["map"] and "values_b64" in msg["rewards"]

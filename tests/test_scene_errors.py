@@ -11,6 +11,7 @@ import pytest
 
 from mission.scenes import load_scene
 from planner import SceneError, scene_from_dict, scene_to_dict
+from planner.scene import decode_occupancy, encode_occupancy, occupancy_from_rows, occupancy_to_rows
 
 GOOD = {
     "format": "vantage.scene/1", "resolution": 0.5, "occupancy": ["....", ".#..", "...."],
@@ -91,6 +92,27 @@ def test_round_trip_2d_keeps_everything():
     assert (again.blocked == scene.blocked).all()
     assert again.risk == scene.risk and again.tether == scene.tether and again.altitude == scene.altitude
     assert (again.viewpoint_quality == scene.viewpoint_quality).all()
+
+
+def test_occupancy_codec_round_trips_and_names_bad_rows():
+    import numpy as np
+
+    grid = np.random.default_rng(3).random((7, 5)) < 0.3
+    rows = occupancy_to_rows(grid)
+    assert len(rows) == 7 and {len(r) for r in rows} == {5}
+    assert all(ch == ("#" if grid[i, j] else ".") for i, r in enumerate(rows) for j, ch in enumerate(r))
+    assert (occupancy_from_rows(rows) == grid).all()
+    cube = np.random.default_rng(4).random((2, 3, 2)) < 0.5
+    assert encode_occupancy(grid) == rows and encode_occupancy(cube) == cube.astype(int).tolist()
+    assert (decode_occupancy(encode_occupancy(cube)) == cube).all() and (decode_occupancy(rows) == grid).all()
+    with pytest.raises(SceneError) as info:
+        occupancy_from_rows(["..", ".x"])
+    assert info.value.field == "occupancy[1]" and "'x'" in info.value.message
+    with pytest.raises(SceneError) as info:
+        occupancy_from_rows(["..", "..."])
+    assert info.value.field == "occupancy" and "[2, 3]" in info.value.message
+    with pytest.raises(ValueError):
+        occupancy_to_rows(cube)
 
 
 def test_world_cell_conversions_are_inverse():

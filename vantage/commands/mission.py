@@ -14,6 +14,7 @@ from pathlib import Path
 from mission import protocol as P
 from mission.config import ConfigError, ServiceConfig, apply_overrides, load_config, parse_policy
 from planner.errors import VantageError
+from planner.scene import encode_occupancy
 
 __all__ = ["register", "run_scenario", "ScenarioError", "demo_console"]
 
@@ -412,7 +413,7 @@ def run_scenario(spec: dict, base: Path = Path("."), out=None) -> list[tuple[str
                     for cell in step.get("free", []):
                         blocked[tuple(cell)] = False
                     fields, _, _ = P.scene_to_payload(scene)
-                    fields["occupancy"] = ["".join("#" if b else "." for b in row) for row in blocked]
+                    fields["occupancy"] = encode_occupancy(blocked)
                     client.publish("map", P.map_to_payload(fields))
                 elif what == "poi":
                     client.publish("poi", {"format": "vantage.poi/1", "position": step["position"],
