@@ -1,10 +1,14 @@
-"""Exact segment and triangle tests against grid cells.
+"""Grid geometry: which cells a segment or triangle touches, the cell line a vehicle
+steps along, and distances from a point to a segment or polyline.
 
 A cell ``c`` is the closed box ``[c - 0.5, c + 0.5]`` in cell units (its centre at the
 integer coordinates ``c``). A segment or triangle *touches* a cell when it meets that
 closed box, so grazing a corner counts. Endpoints are cell centres (integers), which
 makes every test exact: crossing parameters are rationals and are compared as
 integers, never as rounded floats.
+
+:func:`line_cells` is the other raster: one cell per step of the longest axis, in
+order, the cells the tether model steps through (not every cell the segment grazes).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import math
 
 import numpy as np
 
-__all__ = ["segment_cells", "triangle_cells"]
+__all__ = ["segment_cells", "triangle_cells", "line_cells", "point_segment_distance", "point_polyline_distance"]
 
 
 def segment_cells(a, b) -> np.ndarray:
@@ -124,3 +128,89 @@ def triangle_cells(a, b, c) -> np.ndarray:
         # Exact for integer inputs: every quantity is a small multiple of 0.5.
         keep &= _interval_overlap(c - r, c + r, t_lo, t_hi)
     return cand[keep]
+
+
+def line_cells(a, b, shape=None, limit: int | None = None) -> list[tuple[int, ...]]:
+    """Cells on the straight line from cell ``a`` to cell ``b`` in order, both included:
+    one cell per step of the longest axis, each the rounded point of the line.
+
+    Parameters
+    ----------
+    a, b : sequence of int
+        Cell indices (2-D or 3-D) of the two ends.
+    shape : sequence of int, optional
+        Only the cells inside a grid of this shape (cells per axis). The line is clipped
+        to the grid's box first, so the work is bounded by the grid (the dominant axis
+        advances one cell per step), not by how far ``b`` is.
+    limit : int, optional
+        At most this many cells (the first ones from ``a``).
+
+    Returns
+    -------
+    list of tuple of int
+        The cells from ``a`` towards ``b``, without consecutive repeats.
+
+    >>> line_cells((0, 0), (3, 1))
+    [(0, 0), (1, 0), (2, 1), (3, 1)]
+    >>> line_cells((-2, 0), (2, 0), shape=(2, 1))
+    [(0, 0), (1, 0)]
+    """
+    n = max(max(abs(int(q) - int(p)) for p, q in zip(a, b)), 1)
+    k0, k1 = 0, n
+    if shape is not None:
+        lo, hi = 0.0, 1.0  # the part of the line in the box [-0.5, size - 0.5] on every axis
+        for p, q, size in zip(a, b, shape):
+            d = float(int(q) - int(p))
+            if d == 0:
+                if not -0.5 <= p <= size - 0.5:
+                    return []
+                continue
+            t0, t1 = (-0.5 - p) / d, (size - 0.5 - p) / d
+            lo, hi = max(lo, min(t0, t1)), min(hi, max(t0, t1))
+        if lo > hi:
+            return []
+        k0, k1 = max(0, math.floor(lo * n) - 1), min(n, math.ceil(hi * n) + 1)
+    out: list[tuple[int, ...]] = []
+    for k in range(k0, k1 + 1):
+        c = tuple(int(round(p + (q - p) * k / n)) for p, q in zip(a, b))
+        if shape is not None and not all(0 <= v < size for v, size in zip(c, shape)):
+            continue
+        if not out or out[-1] != c:
+            out.append(c)
+            if limit is not None and len(out) >= limit:
+                break
+    return out
+
+
+def point_segment_distance(a, b, p) -> float:
+    """Euclidean distance from point ``p`` to the closed segment from ``a`` to ``b``.
+
+    All three are points of the same dimension in the same unit (metres for world
+    positions, cells for cell indices); the distance is in that unit. A segment shorter
+    than 1e-6 counts as the point ``a``.
+
+    >>> point_segment_distance((0.0, 0.0), (4.0, 0.0), (2.0, 3.0))
+    3.0
+    >>> point_segment_distance((0.0, 0.0), (4.0, 0.0), (7.0, 4.0))
+    5.0
+    """
+    a, b, p = (np.asarray(v, dtype=np.float64) for v in (a, b, p))
+    ab = b - a
+    denom = float(ab @ ab)
+    t = 0.0 if denom < 1e-12 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
+    return float(np.linalg.norm(a + t * ab - p))
+
+
+def point_polyline_distance(points, p) -> float:
+    """Euclidean distance from point ``p`` to the polyline through ``points`` (its
+    nearest segment; a single point is its own polyline), in the points' unit (metres
+    for world positions).
+
+    >>> point_polyline_distance([(0.0, 0.0), (4.0, 0.0), (4.0, 4.0)], (5.0, 2.0))
+    1.0
+    """
+    points = np.asarray(points, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    if len(points) == 1:
+        return float(np.linalg.norm(points[0] - p))
+    return min(point_segment_distance(a, b, p) for a, b in zip(points[:-1], points[1:]))

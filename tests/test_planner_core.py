@@ -14,6 +14,7 @@ from mission.scenes import load_scene
 from planner import Problem, RiskModel, get_planner, greedy_plan, plan_scene, scene_from_dict
 from planner.bruteforce import count_simple_paths
 from planner.errors import InfeasiblePath
+from planner.geometry import line_cells, point_polyline_distance, point_segment_distance
 from planner.risk import PathElement
 from tests.helpers import oracle_risk, oracle_utility, random_scene, random_walk
 
@@ -282,3 +283,34 @@ def test_compiled_line_of_sight_equals_the_vectorised_oracle(shape):
             expected = oracle_line_of_sight(blocked, target)
             assert (line_of_sight(blocked, target) == expected).all()
             assert expected.any()
+
+
+def test_line_cells_steps_one_cell_at_a_time_and_clips_to_the_grid():
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        ndim = int(rng.integers(2, 4))
+        a, b = (tuple(int(v) for v in rng.integers(-12, 12, ndim)) for _ in range(2))
+        line = line_cells(a, b)
+        assert line[0] == a and line[-1] == b
+        assert len(line) == max(abs(p - q) for p, q in zip(a, b)) + 1
+        assert all(max(abs(p - q) for p, q in zip(u, v)) == 1 for u, v in zip(line, line[1:]))
+        # every cell lies within half a cell of the straight line (per axis)
+        for c in line:
+            assert point_segment_distance(a, b, c) <= 0.5 * math.sqrt(ndim) + 1e-9
+        shape = tuple(int(v) for v in rng.integers(1, 8, ndim))
+        inside = [c for c in line if all(0 <= v < n for v, n in zip(c, shape))]
+        assert line_cells(a, b, shape) == inside
+        assert line_cells(a, b, shape, limit=2) == inside[:2]
+
+
+def test_point_distances_match_dense_sampling():
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        points = rng.uniform(-5, 5, (int(rng.integers(1, 5)), 2))
+        p = rng.uniform(-6, 6, 2)
+        samples = (np.concatenate([a + np.linspace(0, 1, 2001)[:, None] * (b - a)
+                                   for a, b in zip(points[:-1], points[1:])]) if len(points) > 1 else points)
+        dense = float(np.min(np.linalg.norm(samples - p, axis=1)))
+        got = point_polyline_distance(points, p)
+        assert got <= dense + 1e-12 and math.isclose(got, dense, abs_tol=0.01)
+    assert point_segment_distance((1.0, 1.0), (1.0, 1.0), (4.0, 5.0)) == 5.0  # a segment of no length

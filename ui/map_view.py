@@ -17,6 +17,8 @@ from rich.text import Text
 from textual.reactive import reactive
 from textual.widget import Widget
 
+from planner.geometry import line_cells
+
 __all__ = ["MapView", "map_cells", "LEGEND", "heading_arrow"]
 
 SHADES = " .:-=+%"
@@ -48,13 +50,6 @@ def heading_arrow(yaw: float | None) -> str:
     if yaw is None or not math.isfinite(yaw):
         return "@"
     return ARROWS[int(round(yaw / (math.pi / 4))) % 8]
-
-
-def _line(a, b):
-    """Cells on the straight segment from cell ``a`` to cell ``b`` (2-D, inclusive)."""
-    (x0, y0), (x1, y1) = a[:2], b[:2]
-    n = max(abs(x1 - x0), abs(y1 - y0), 1)
-    return [(int(round(x0 + (x1 - x0) * k / n)), int(round(y0 + (y1 - y0) * k / n))) for k in range(n + 1)]
 
 
 def _layers(model, layer):
@@ -89,7 +84,7 @@ def cell_marks(model, layer: int = 0):
 
     def path(cells, what):
         for a, b in zip(cells, cells[1:]):
-            for c in _line(a, b):
+            for c in line_cells(a[:2], b[:2]):
                 put(c, what)
         if len(cells) == 1:
             put(cells[0], what)
