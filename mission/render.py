@@ -1,10 +1,18 @@
-"""Text rendering of scenes and plans for the terminal (``vantage plan``)."""
+"""Text rendering of scenes and plans for the terminal (``vantage plan``).
+
+The console's map (ui/map_view.py) shares :data:`SHADES` and :func:`reward_shades` with
+this renderer but draws on its own: it fits any widget size (zoom, or several cells per
+character with the most important mark winning), styles every character, and shows the
+live marks (vehicle heading, tether line and contacts, greedy and flying paths) a printed
+plan does not have. This renderer prints one character per cell, framed, every layer the
+path visits, for a terminal or a file.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["render_map", "format_plan"]
+__all__ = ["render_map", "format_plan", "reward_shades", "SHADES"]
 
 #: Reward shades from none to best.
 SHADES = " .:-=+%"
@@ -12,22 +20,26 @@ LEGEND = ("# obstacle  S start  G goal  o path  A tether anchor  P point of inte
           f"reward: '{SHADES[1]}' low .. '{SHADES[-1]}' high")
 
 
+def reward_shades(quality: np.ndarray) -> np.ndarray:
+    """Per cell, the index into :data:`SHADES` of its viewpoint quality: 0 for none,
+    1 .. ``len(SHADES) - 1`` scaled to the best cell of ``quality`` (rounded half to even).
+
+    >>> reward_shades(np.array([[0.0, 0.1], [0.5, 1.0]])).tolist()
+    [[0, 1], [3, 6]]
+    """
+    quality = np.asarray(quality, dtype=np.float64)
+    qmax = float(quality.max()) if quality.size and quality.max() > 0 else 1.0
+    shade = np.where(quality > 0, 1 + np.rint((len(SHADES) - 2) * quality / qmax), 0).astype(int)
+    return np.clip(shade, 0, len(SHADES) - 1)
+
+
 def _layer(scene, plan, z=None):
     """Rows of characters, north up, east right, for one layer (2-D: the map)."""
     blocked = scene.blocked if z is None else scene.blocked[:, :, z]
     q = scene.viewpoint_quality if z is None else scene.viewpoint_quality[:, :, z]
-    qmax = float(q.max()) if q.size and q.max() > 0 else 1.0
     nx, ny = blocked.shape
-    chars = np.full((nx, ny), " ", dtype="<U1")
-    for i in range(nx):
-        for j in range(ny):
-            if blocked[i, j]:
-                chars[i, j] = "#"
-            elif q[i, j] > 0:
-                k = 1 + int(round((len(SHADES) - 2) * q[i, j] / qmax))
-                chars[i, j] = SHADES[min(k, len(SHADES) - 1)]
-            else:
-                chars[i, j] = SHADES[0]
+    chars = np.array(list(SHADES), dtype="<U1")[reward_shades(q)]
+    chars[blocked] = "#"
 
     def put(cell, ch):
         if z is None or cell[2] == z:

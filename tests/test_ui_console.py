@@ -288,3 +288,24 @@ async def test_tether_is_drawn_through_the_modelled_contact_points():
         assert at(between) in ("tt", "oo", "~~"), at(between)
         # the measured count (0) and the model's (1) disagree: the flight panel says so
         assert "0 cp (model 1)" in screen_text(app)
+
+
+def test_console_shades_rewards_as_the_text_renderer_does():
+    from mission.render import SHADES, render_map
+    from ui.map_view import cell_marks
+
+    app = demo_app()
+    scene = app.model.scene
+    shade, _ = cell_marks(app.model)
+    text = render_map(scene).splitlines()[1:1 + scene.shape[1]]  # inside the frame, north row first
+    nx, ny = scene.shape
+    compared = 0
+    for i in range(nx):
+        for j in range(ny):
+            ch = text[ny - 1 - j][1 + i]
+            if scene.blocked[i, j]:
+                assert ch == "#" and shade[i, j] == -1, (i, j)
+            elif ch in SHADES:
+                assert ch == SHADES[shade[i, j]], (i, j)
+                compared += 1
+    assert compared > nx * ny // 2

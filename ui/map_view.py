@@ -6,6 +6,12 @@ size, so tests can assert on characters; :class:`MapView` is the widget that sho
 and redraws on resize. Each grid cell takes ``sx`` columns and ``sy`` rows (a cell is
 about square on screen with ``sx = 2 sy``); a grid larger than the widget is shown with
 several cells per character, the most important thing in the block winning.
+
+It shares the reward shades (:data:`mission.render.SHADES`,
+:func:`mission.render.reward_shades`) with the ``vantage plan`` text renderer but not
+its drawing: that one prints one framed character per cell without styles, while the
+console fits the widget, colours the rewards and draws the live marks (vehicle heading,
+tether and contacts, greedy and flying paths) by priority.
 """
 
 from __future__ import annotations
@@ -17,11 +23,11 @@ from rich.text import Text
 from textual.reactive import reactive
 from textual.widget import Widget
 
+from mission.render import SHADES, reward_shades
 from planner.geometry import line_cells
 
 __all__ = ["MapView", "map_cells", "LEGEND", "heading_arrow"]
 
-SHADES = " .:-=+%"
 #: Reward colour scale, low to high (background of free cells).
 REWARD_COLOURS = ("#202830", "#1d3b4f", "#1f5560", "#27705c", "#4f8a3c", "#8f9a2a", "#c09020")
 ARROWS = "→↗↑↖←↙↓↘"
@@ -68,9 +74,7 @@ def cell_marks(model, layer: int = 0):
     scene = model.scene
     blocked, quality, z = _layers(model, layer)
     nx, ny = blocked.shape
-    qmax = float(quality.max()) if quality.size and quality.max() > 0 else 1.0
-    shade = np.where(quality > 0, 1 + np.rint((len(SHADES) - 2) * quality / qmax), 0).astype(int)
-    shade = np.where(blocked, -1, np.clip(shade, 0, len(SHADES) - 1))
+    shade = np.where(blocked, -1, reward_shades(quality))
     marks: dict[tuple[int, int], str] = {}
 
     def put(cell, what):
