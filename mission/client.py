@@ -18,17 +18,14 @@ import time
 from collections.abc import Callable
 
 from . import protocol as P
-from .config import ZenohConfig, zenoh_config_json
+from .config import open_zenoh_session
 
 __all__ = ["zenoh_session", "MissionClient"]
 
 
 def zenoh_session(listen=(), connect=()):
     """A Zenoh peer on loopback with scouting off (close it when done)."""
-    import zenoh
-
-    text = zenoh_config_json(ZenohConfig(), listen=list(listen), connect=list(connect))
-    return zenoh.open(zenoh.Config.from_json5(text))
+    return open_zenoh_session(listen=list(listen), connect=list(connect))
 
 
 class MissionClient:

@@ -17,7 +17,8 @@ from pathlib import Path
 from planner.errors import VantageError
 
 __all__ = ["ConfigError", "ZenohConfig", "VehicleConfig", "PlannerConfig", "MissionConfig", "JournalConfig",
-           "ServiceConfig", "load_config", "apply_overrides", "parse_policy", "zenoh_config_json"]
+           "ServiceConfig", "load_config", "apply_overrides", "parse_policy", "zenoh_config_json",
+           "open_zenoh_session"]
 
 
 class ConfigError(VantageError):
@@ -228,7 +229,19 @@ def apply_overrides(cfg: ServiceConfig, overrides) -> ServiceConfig:
 
 
 def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None) -> str:
-    """The JSON5 text of a Zenoh session config with every default we distrust set."""
+    """The JSON5 text of a Zenoh session config with every default we distrust set: the
+    one builder of every Vantage session (service, client, console).
+
+    ``listen`` and ``connect`` (lists of endpoints) replace ``z.listen`` and ``z.connect``
+    when given.
+
+    Raises
+    ------
+    ConfigError
+        ``zenoh.mode`` other than ``peer`` or ``client``.
+    """
+    if z.mode not in ("peer", "client"):
+        raise ConfigError(f"zenoh.mode: must be 'peer' or 'client', got {z.mode!r}")
     return json.dumps({
         "mode": z.mode,
         "listen": {"endpoints": list(z.listen if listen is None else listen)},
@@ -237,6 +250,15 @@ def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None) -> str:
                      "gossip": {"enabled": bool(z.gossip_scouting)}},
         "transport": {"link": {"tx": {"lease": int(z.lease_ms)}}},
     })
+
+
+def open_zenoh_session(z: ZenohConfig | None = None, *, listen=None, connect=None):
+    """A Zenoh session opened with :func:`zenoh_config_json` of ``z`` (default: a
+    loopback peer, scouting off); the caller closes it."""
+    import zenoh
+
+    text = zenoh_config_json(ZenohConfig() if z is None else z, listen=listen, connect=connect)
+    return zenoh.open(zenoh.Config.from_json5(text))
 
 
 def documented_fields() -> list[tuple[str, object, str]]:

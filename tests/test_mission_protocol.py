@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -136,6 +137,35 @@ def test_config_fields_documented_and_overrides(tmp_path):
         config_from_dict({"mission": {"approval": "sometimes"}})
     with pytest.raises(ConfigError, match="vehicle.bogus"):
         config_from_dict({"vehicle": {"bogus": 1}})
+
+
+def test_one_zenoh_config_builder_keeps_scouting_off_and_opens_talking_sessions():
+    import threading
+
+    from mission.config import ZenohConfig, open_zenoh_session, zenoh_config_json
+    from mission.stack import free_tcp_port
+
+    cfg = json.loads(zenoh_config_json(ZenohConfig(mode="client", lease_ms=1500), listen=[], connect=["tcp/x:1"]))
+    assert cfg == {"mode": "client", "listen": {"endpoints": []}, "connect": {"endpoints": ["tcp/x:1"]},
+                   "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                   "transport": {"link": {"tx": {"lease": 1500}}}}
+    with pytest.raises(ConfigError, match="zenoh.mode"):
+        zenoh_config_json(ZenohConfig(mode="router"))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    a = open_zenoh_session(listen=[endpoint], connect=[])
+    b = open_zenoh_session(ZenohConfig(lease_ms=1500), listen=[], connect=[endpoint])
+    try:
+        got = threading.Event()
+        sub = a.declare_subscriber("vantage/test/ping", lambda sample: got.set())
+        deadline = time.monotonic() + 20
+        while not got.is_set() and time.monotonic() < deadline:
+            b.put("vantage/test/ping", b"1")
+            got.wait(0.2)
+        assert got.is_set(), "the two sessions never talked"
+        sub.undeclare()
+    finally:
+        b.close()
+        a.close()
 
 
 def test_worker_reuses_viewpoint_quality_only_for_the_same_map_and_poi():

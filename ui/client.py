@@ -13,29 +13,15 @@ Example
 from __future__ import annotations
 
 import contextlib
-import json
 import threading
 
 from mission import protocol as P
+from mission.config import ZenohConfig, open_zenoh_session
 
 from .app import Liveliness, Received
 from .model import SNAPSHOTS, TOPICS
 
-__all__ = ["ZenohSource", "zenoh_config"]
-
-
-def zenoh_config(connect, mode: str = "peer", lease_ms: int = 3000) -> str:
-    """JSON5 text of the console's session: explicit endpoints only, nothing listened
-    on, no scouting, the service's lease (so a gone service is noticed in seconds)."""
-    if mode not in ("peer", "client"):
-        raise ValueError(f"zenoh mode must be peer or client, got {mode!r}")
-    return json.dumps({
-        "mode": mode,
-        "connect": {"endpoints": list(connect)},
-        "listen": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": int(lease_ms)}}},
-    })
+__all__ = ["ZenohSource"]
 
 
 class ZenohSource:
@@ -57,12 +43,12 @@ class ZenohSource:
 
     def __init__(self, prefix: str, connect, *, mode: str = "peer", console_id: str = "console",
                  lease_ms: int = 3000, timeout: float = 10.0):
-        import zenoh
-
         self.prefix = prefix if prefix.endswith("/") else prefix + "/"
         self.console_id = console_id
         self.timeout = timeout
-        self.session = zenoh.open(zenoh.Config.from_json5(zenoh_config(connect, mode, lease_ms)))
+        # explicit endpoints only, nothing listened on, no scouting, the service's lease
+        # (so a gone service is noticed in seconds)
+        self.session = open_zenoh_session(ZenohConfig(mode=mode, lease_ms=lease_ms), listen=[], connect=list(connect))
         self._handles: list = []
         self._app = None
 
