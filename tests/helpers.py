@@ -10,25 +10,15 @@ import math
 
 import numpy as np
 
-from planner import scene_from_dict
-from planner.scene import encode_occupancy
+from bench.scenes import grid_scene
 
 
 def random_scene(seed: int, shape=(4, 4), connectivity=4, obstacles=0.15, gamma=0.9, tether=None,
                  combination="weighted"):
-    rng = np.random.default_rng(seed)
-    blocked = rng.random(shape) < obstacles
-    start = tuple(int(rng.integers(0, n)) for n in shape)
-    blocked[start] = False
-    rewards = np.round(rng.random(shape) * (rng.random(shape) < 0.7), 3)
-    data = {
-        "format": "vantage.scene/1", "resolution": 0.5, "occupancy": encode_occupancy(blocked), "start": list(start),
-        "connectivity": connectivity, "gamma": gamma, "rewards": rewards.tolist(),
-        "risk": {"combination": combination},
-    }
-    if tether is not None:
-        data["tether"] = {"max_length": tether}
-    return scene_from_dict(data)
+    """The benchmark's seeded random scene (:func:`bench.scenes.grid_scene`) with the
+    tests' defaults: a random start, 0.5 m cells."""
+    return grid_scene(shape, connectivity, obstacles=obstacles, seed=seed, gamma=gamma, tether=tether,
+                      start="random", resolution=0.5, combination=combination)
 
 
 def oracle_risk(scene, path):
