@@ -6,16 +6,14 @@ import sys
 
 import numpy as np
 
+from planner.scene import encode_occupancy, occupancy_from_rows, occupancy_to_rows
+
 # top-down sketch, y from 15 (top) down to 0; x left to right
 sketch = ["................", "................", "................", "................", ".#######........", ".#######........", ".######.........", "................", "......##....###.", ".#######....###.", ".#######....###.", ".#######........", "................", "................", "................", "................"]
 assert len(sketch) == 16 and all(len(r) == 16 for r in sketch)
 ny = len(sketch); nx = len(sketch[0])
-blocked = np.zeros((nx, ny), bool)
-for r, row in enumerate(sketch):
-    y = ny - 1 - r
-    for x, ch in enumerate(row):
-        blocked[x, y] = ch == '#'
-rows = ["".join('#' if blocked[i, j] else '.' for j in range(ny)) for i in range(nx)]
+blocked = occupancy_from_rows(sketch[::-1]).T  # sketch row r is y = ny - 1 - r, its characters x
+rows = occupancy_to_rows(blocked)
 scene2 = {
   "format": "vantage.scene/1",
   "name": "demo-2d",
@@ -30,7 +28,7 @@ json.dump(scene2, open(sys.argv[1], "w"), indent=1)
 nz = 8
 b3 = np.zeros((nx, ny, nz), bool)
 b3[:, :, :6] = blocked[:, :, None]
-occ3 = b3.astype(int).tolist()
+occ3 = encode_occupancy(b3)
 scene3 = {
   "format": "vantage.scene/1",
   "name": "demo-3d",
