@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from mission.journal import Journal
 from mission.machine import TRANSITIONS, IllegalTransition, MissionMachine, mermaid
 from mission.scenes import load_scene
 from planner import plan_scene
+from planner.scene import occupancy_to_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -137,6 +139,35 @@ def test_config_fields_documented_and_overrides(tmp_path):
         config_from_dict({"vehicle": {"bogus": 1}})
 
 
+def test_one_zenoh_config_builder_keeps_scouting_off_and_opens_talking_sessions():
+    import threading
+
+    from mission.config import ZenohConfig, open_zenoh_session, zenoh_config_json
+    from mission.stack import free_tcp_port
+
+    cfg = json.loads(zenoh_config_json(ZenohConfig(mode="client", lease_ms=1500), listen=[], connect=["tcp/x:1"]))
+    assert cfg == {"mode": "client", "listen": {"endpoints": []}, "connect": {"endpoints": ["tcp/x:1"]},
+                   "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                   "transport": {"link": {"tx": {"lease": 1500}}}}
+    with pytest.raises(ConfigError, match="zenoh.mode"):
+        zenoh_config_json(ZenohConfig(mode="router"))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    a = open_zenoh_session(listen=[endpoint], connect=[])
+    b = open_zenoh_session(ZenohConfig(lease_ms=1500), listen=[], connect=[endpoint])
+    try:
+        got = threading.Event()
+        sub = a.declare_subscriber("vantage/test/ping", lambda sample: got.set())
+        deadline = time.monotonic() + 20
+        while not got.is_set() and time.monotonic() < deadline:
+            b.put("vantage/test/ping", b"1")
+            got.wait(0.2)
+        assert got.is_set(), "the two sessions never talked"
+        sub.undeclare()
+    finally:
+        b.close()
+        a.close()
+
+
 def test_worker_reuses_viewpoint_quality_only_for_the_same_map_and_poi():
     from mission import service as S
     from planner.scene import scene_to_dict
@@ -188,7 +219,7 @@ def test_current_scene_and_plans_round_trip(demo):
     # a large grid and rewards go as base64, and come back the same
     big = np.zeros((120, 100), dtype=bool)
     big[5, 7] = True
-    big_fields = dict(fields, occupancy=["".join("#" if b else "." for b in row) for row in big])
+    big_fields = dict(fields, occupancy=occupancy_to_rows(big))
     values = np.random.default_rng(1).random(big.shape).astype(np.float32).astype(float)
     msg = P.current_scene_to_payload(big_fields, None, values, seq=4)
     assert "occupancy_b64" in msg["map"] and "values_b64" in msg["rewards"]
