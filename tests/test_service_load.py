@@ -314,7 +314,8 @@ def test_the_budget_config_is_range_checked():
 
 
 def test_the_tether_track_walks_only_the_grid_and_a_bounded_step_per_call():
-    from mission.service import TetherTrack, _cells_between
+    from mission.service import TetherTrack
+    from planner.geometry import line_cells as _cells_between
 
     demo = load_scene("demo-2d")
     for a, b in (((3, 2), (15, 9)), ((3, 2), (-40, 30)), ((0, 0), (70, -3)), ((5, 5), (5, 90))):

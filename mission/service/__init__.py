@@ -30,7 +30,6 @@ from .core import MissionService
 from .planning import _QUALITY_CACHE as _QUALITY_CACHE  # the tests empty it
 from .planning import plan_job
 from .safety import TetherTrack
-from .safety import _cells_between as _cells_between  # the tests check it
 from .scene import derive_scene
 
 _derive_scene = derive_scene  # its name before the split; the tests check it

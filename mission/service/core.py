@@ -18,7 +18,7 @@ import logging
 import time
 
 from .. import protocol as P
-from ..config import ServiceConfig, parse_policy, zenoh_config_json
+from ..config import ServiceConfig, open_zenoh_session, parse_policy
 from ..journal import Journal
 from ..machine import AIRBORNE_STATES, STATES, MissionMachine
 from .commands import CommandsMixin
@@ -137,7 +137,7 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         """The Zenoh session, its publishers, subscribers, queryables and liveliness token."""
         import zenoh
 
-        self.session = zenoh.open(zenoh.Config.from_json5(zenoh_config_json(self.config.zenoh)))
+        self.session = open_zenoh_session(self.config.zenoh)
         self._closers.append(self.session.close)
         # Plans, events and the scene must not be lost: block when the queue is full (put's
         # default is to drop). The 5 Hz state may drop a message; the next one replaces it.
