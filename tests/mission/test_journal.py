@@ -24,7 +24,7 @@ from mission import protocol as P
 from mission.journal import BlobPruned, Journal, JournalError, JournalValueError, recover
 from mission.testing import MissionClient, free_tcp_port
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECOVER_HINT = "vantage journal recover"
 
 

@@ -4,7 +4,7 @@ of 7): the worst inputs an adversary found, each published to real ``vantage sim
 latency of a command reply are measured. Also: the POI line-of-sight sampler in bounded
 memory, and the planning budget.
 
-``python tests/test_service_load.py [NAME...]`` prints the figures for each worst input
+``python tests/mission/test_service_load.py [NAME...]`` prints the figures for each worst input
 (docs/reliability.md, "The event loop and planning budget").
 """
 
@@ -33,7 +33,7 @@ from vehicle.testing import free_udp_port
 #: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 #: The issue's targets: state at >= 4.5 Hz (of 5 Hz), every command reply under 0.5 s.
 STATE_HZ_MIN = 4.5

@@ -27,7 +27,7 @@ from mission.testing import MissionClient, ServiceThread, free_tcp_port, service
 from planner import SceneError, scene_from_dict, scene_to_dict
 from planner import scene as S
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.timeout(180)
 
 

@@ -19,7 +19,7 @@ from mission.scenes import load_scene
 from planner import plan_scene
 from planner.scene import occupancy_to_rows
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

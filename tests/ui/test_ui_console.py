@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mission import protocol as P
-from tests.test_ui_payloads import demo, demo_app, plan_payload, state_payload
+from tests.ui.test_ui_payloads import demo, demo_app, plan_payload, state_payload
 from ui.app import ConfirmScreen, HelpScreen, Liveliness
 from ui.map_view import MapView, heading_arrow
 
@@ -219,7 +219,7 @@ async def test_large_map_shrinks_into_the_widget():
 
 
 def test_model_takes_the_connect_answers_without_undoing_newer_publications():
-    from tests.test_ui_payloads import scene_payloads
+    from tests.ui.test_ui_payloads import scene_payloads
     from ui.model import ConsoleModel
 
     scene, _ = demo()
@@ -248,7 +248,7 @@ def test_model_takes_the_connect_answers_without_undoing_newer_publications():
 
 @sync
 async def test_greedy_comparison_from_the_plan_is_on_the_card_and_the_map():
-    from tests.test_ui_payloads import demo_greedy
+    from tests.ui.test_ui_payloads import demo_greedy
 
     scene, plan = demo()
     greedy = demo_greedy()

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from planner import Problem, get_planner
 from tests.helpers import random_scene
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.slow

@@ -28,7 +28,7 @@ from planner.route import route_problem
 from planner.scene import scene_from_dict, scene_to_dict
 from vehicle.testing import free_udp_port
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 

@@ -19,7 +19,7 @@ from mission.scenes import load_scene
 from mission.testing import MissionClient, free_tcp_port
 from planner.scene import encode_occupancy
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 
