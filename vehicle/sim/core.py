@@ -44,8 +44,8 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from planner.scene import Scene  # noqa: E402
 from planner.tether import TetherModel  # noqa: E402
 
-from .errors import UrlError  # noqa: E402
-from .frames import (  # noqa: E402
+from ..errors import UrlError  # noqa: E402
+from ..frames import (  # noqa: E402
     GeoOrigin,
     geodetic_to_ned,
     ned_to_enu,

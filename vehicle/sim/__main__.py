@@ -1,0 +1,7 @@
+"""``python -m vehicle.sim SCENE.json --url URL ...``."""
+
+import sys
+
+from .core import main
+
+sys.exit(main())
