@@ -44,10 +44,10 @@ from .errors import (
     LinkLost,
     NotReady,
     TetherLimit,
-    UrlError,
     VehicleError,
 )
 from .frames import GeoOrigin, LocalFrame, geodetic_to_ned, ned_to_geodetic
+from .urls import check_url
 
 __all__ = [
     "Telemetry",
@@ -64,9 +64,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
-
 
 # -- what the link reports --------------------------------------------------------------------
 
@@ -189,32 +186,6 @@ class FlightResult:
     total: int
     path_enu: tuple[tuple[float, float, float], ...]
     duration: float
-
-
-def check_url(url: str) -> str:
-    """Check a MAVSDK connection URL before handing it to MAVSDK.
-
-    Raises
-    ------
-    UrlError
-        For an empty URL, an unknown scheme, the deprecated ``udp://`` or a missing
-        port.
-    """
-    scheme, sep, rest = url.partition("://")
-    if not sep or scheme not in _SCHEMES:
-        hint = " (udp:// is deprecated: use udpin:// to listen or udpout:// to send)" if scheme == "udp" else ""
-        raise UrlError(
-            "connect",
-            f"{url!r} is not a MAVLink URL{hint}; expected udpin://HOST:PORT, "
-            "udpout://HOST:PORT, tcpin://HOST:PORT, tcpout://HOST:PORT or serial://DEVICE:BAUD",
-        )
-    if scheme != "serial":
-        host, _, port = rest.rpartition(":")
-        if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise UrlError("connect", f"{url!r} needs HOST:PORT with a port in 1..65535")
-        if scheme == "udpout" and host == "0.0.0.0":
-            raise UrlError("connect", f"{url!r}: udpout needs the vehicle's address, not 0.0.0.0")
-    return url
 
 
 def _mode_name(mode) -> str:

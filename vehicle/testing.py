@@ -148,13 +148,12 @@ class MavlinkGround:
     MAVSDK-style ``udpin://`` URL. Close it with :meth:`close` or ``with``."""
 
     def __init__(self, url: str):
-        from .sim import mav, mavutil, pymavlink_url
+        from ._mavlink import mav, mavlink_connection
+        from .urls import pymavlink_url
 
         self.mav = mav  # the dialect module, for constants
         self._backlog: list = []
-        self.conn = mavutil.mavlink_connection(
-            pymavlink_url(url), source_system=245, source_component=190, dialect="common"
-        )
+        self.conn = mavlink_connection(pymavlink_url(url), source_system=245, source_component=190)
 
     def __enter__(self) -> MavlinkGround:
         return self
