@@ -46,6 +46,7 @@ from .errors import (
     TetherLimit,
     VehicleError,
 )
+from .follow import Follower, yaw_towards
 from .frames import GeoOrigin, LocalFrame, geodetic_to_ned, ned_to_geodetic
 from .urls import check_url
 
@@ -193,11 +194,26 @@ def _mode_name(mode) -> str:
     return name.lower()
 
 
-def _seg_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
-    ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom < 1e-12 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
-    return float(np.linalg.norm(a + t * ab - p))
+def _flight_path(path_enu, speed: float, acceptance_radius: float, acceleration: float) -> np.ndarray:
+    path = np.asarray(path_enu, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1] != 3 or len(path) == 0 or not np.all(np.isfinite(path)):
+        raise ValueError(f"path must be a non-empty (n, 3) array of finite map ENU points, got {path.shape}")
+    if speed <= 0 or acceptance_radius <= 0 or acceleration <= 0:
+        raise ValueError("speed, acceptance_radius and acceleration must be > 0")
+    return path
+
+
+class _Aim:
+    """Where the vehicle points during a flight: at ``poi`` (NED) when there is one,
+    else the last yaw sent (degrees)."""
+
+    def __init__(self, poi, yaw: float):
+        self.poi = poi
+        self.last = yaw
+
+    def yaw_at(self, p: np.ndarray) -> float:
+        self.last = yaw_towards(self.poi, p, self.last)
+        return self.last
 
 
 class VehicleLink:
@@ -749,143 +765,124 @@ class VehicleLink:
         CommandDenied, CommandTimeout
             Offboard could not start, or no progress for ``stall_timeout`` s.
         """
-        from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
+        from mavsdk.plugins.offboard import PositionNedYaw
 
-        path = np.asarray(path_enu, dtype=np.float64)
-        if path.ndim != 2 or path.shape[1] != 3 or len(path) == 0 or not np.all(np.isfinite(path)):
-            raise ValueError(f"path must be a non-empty (n, 3) array of finite map ENU points, got {path.shape}")
-        if speed <= 0 or acceptance_radius <= 0 or acceleration <= 0:
-            raise ValueError("speed, acceptance_radius and acceleration must be > 0")
-        n = len(path)
+        path = _flight_path(path_enu, speed, acceptance_radius, acceleration)
         step = label
+        self._require_airborne(step)
+        t = self._t
+        here = self.frame.to_ned(t.position_enu)
+        route = np.vstack([here, self.frame.to_ned(path)])  # route[k + 1] is waypoint k
+        follower = Follower(route, speed=speed, acceleration=acceleration, acceptance_radius=acceptance_radius)
+        aim = _Aim(None if poi_enu is None else self.frame.to_ned(np.asarray(poi_enu, dtype=np.float64)),
+                   self._yaw_ned_deg)  # fmt: skip
+        collisions_before = len(self._collisions)
+        tether_free = not t.tether_at_limit  # a limit counts once the tether was free
+        start = time.monotonic()
+        finished = False
+        try:
+            started = await self._start_offboard(step, aim, follower.carrot)
+            await self._follow(
+                step, follower, aim, path,
+                start=start, started=started, stall_timeout=stall_timeout, record=record,
+                collisions_before=collisions_before, tether_free=tether_free,
+            )  # fmt: skip
+            await self._setpoint(step, aim, route[-1], np.zeros(3))
+            finished = True
+            reached = follower.reached
+            return FlightResult(
+                reached, len(path), tuple(tuple(float(c) for c in p) for p in path[:reached]), time.monotonic() - start
+            )
+        except BaseException as e:
+            if not finished:
+                await self._freeze(step, PositionNedYaw, aim.last, e)
+            raise
+
+    def _require_airborne(self, step: str) -> None:
         self._require_link(step)
         t = self._t
         if not (t.armed and t.in_air):
             raise NotReady(step, "the vehicle must be armed and in the air (take off first)")
         if t.position_enu is None or not self._health.local_position_ok:
             raise NotReady(step, "no valid local position")
-        waypoints = self.frame.to_ned(path)
-        here = self.frame.to_ned(t.position_enu)
-        poi = None if poi_enu is None else self.frame.to_ned(np.asarray(poi_enu, dtype=np.float64))
-        route = np.vstack([here, waypoints])  # route[k + 1] is waypoint k
-        stops = self._stop_vertices(route)
 
-        def yaw_at(p: np.ndarray) -> float:
-            if poi is not None:
-                d = poi - p
-                if math.hypot(d[0], d[1]) > 0.05:
-                    return math.degrees(math.atan2(d[1], d[0]))
-            return last_yaw[0]
+    async def _setpoint(self, step: str, aim: _Aim, p: np.ndarray, v: np.ndarray) -> None:
+        """Send one offboard setpoint: position ``p`` and velocity ``v`` (NED), yaw aimed."""
+        from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
 
-        last_yaw = [self._yaw_ned_deg]
-        carrot = here.copy()
-        v_c = 0.0
-        seg = 0  # carrot on route[seg] -> route[seg + 1]
-        reached = 0
-        start = time.monotonic()
-        last_progress = start
-        prev_vehicle = here.copy()
-        collisions_before = len(self._collisions)
-        tether_free = [not t.tether_at_limit]  # a limit counts once the tether was free
+        yaw = aim.yaw_at(p)
+        await self._call(
+            step,
+            lambda: self._offboard.set_position_velocity_ned(
+                PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw),
+                VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw),
+            ),
+        )
 
-        async def send(p: np.ndarray, v: np.ndarray) -> None:
-            yaw = yaw_at(p)
-            last_yaw[0] = yaw
-            await self._call(
-                step,
-                lambda: self._offboard.set_position_velocity_ned(
-                    PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw),
-                    VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw),
-                ),
-            )
-
-        finished = False
-        try:
-            # PX4 switches to offboard only while setpoints are streaming, and a lossy link
-            # can eat a lone one ("no offboard setpoints"): stream a few first, and on a
-            # denial stream again and retry twice before giving up.
-            for attempt in range(3):
-                for _ in range(5):
-                    await send(carrot, np.zeros(3))
-                    await asyncio.sleep(0.05)
-                try:
-                    await self._call(f"{step}: start offboard", self._offboard.start)
-                    break
-                except CommandDenied:
-                    if attempt == 2:
-                        raise
-            started = time.monotonic()
-            last_tick = started
-            while True:
+    async def _start_offboard(self, step: str, aim: _Aim, hold_at: np.ndarray) -> float:
+        """Switch to offboard holding at ``hold_at``; return the wall time it started."""
+        # PX4 switches to offboard only while setpoints are streaming, and a lossy link
+        # can eat a lone one ("no offboard setpoints"): stream a few first, and on a
+        # denial stream again and retry twice before giving up.
+        for attempt in range(3):
+            for _ in range(5):
+                await self._setpoint(step, aim, hold_at, np.zeros(3))
                 await asyncio.sleep(0.05)
-                now = time.monotonic()
-                dt = min(now - last_tick, 0.2)
-                last_tick = now
-                self._check_flight(step, reached, n, started, collisions_before)
-                if not self._t.tether_at_limit:
-                    tether_free[0] = True
-                elif tether_free[0]:
-                    length = self._t.tether_length or math.nan
-                    raise TetherLimit(
-                        step,
-                        f"the tether is at its maximum length ({length:.2f} m) at waypoint "
-                        f"{reached} of {n}; the vehicle stopped",
-                    )
-                vehicle = self.frame.to_ned(self._t.position_enu)
-                # waypoints reached: the vehicle passed within the radius of one the
-                # carrot has passed, since the last tick (waypoint j is route[j]); one
-                # reached counts every earlier one too, which the vehicle followed past
-                passed = min(seg + (1 if np.allclose(carrot, route[seg + 1]) else 0), n)
-                for j in range(passed, reached, -1):
-                    if _seg_point_distance(prev_vehicle, vehicle, route[j]) <= acceptance_radius:
-                        for k in range(reached + 1, j + 1):
-                            enu = tuple(float(c) for c in path[k - 1])
-                            if record:
-                                self._flown.append(enu)
-                            self._emit(
-                                Progress(now, f"waypoint {k} of {n} reached", index=k, total=n, position_enu=enu)
-                            )
-                        reached = j
-                        last_progress = now
-                        break
-                prev_vehicle = vehicle
-                if reached == n:
-                    speed_now = float(np.linalg.norm(self._t.velocity_enu or (0, 0, 0)))
-                    if speed_now < 0.1:
-                        break
-                if now - last_progress > stall_timeout:
-                    raise CommandTimeout(
-                        step,
-                        f"no waypoint reached for {stall_timeout:g} s (at waypoint {reached} of {n})",
-                    )
-                carrot, v_c, seg = self._advance(
-                    route,
-                    stops,
-                    carrot,
-                    v_c,
-                    seg,
-                    dt,
-                    speed,
-                    acceleration,
-                    acceptance_radius,
-                    vehicle,
+            try:
+                await self._call(f"{step}: start offboard", self._offboard.start)
+                break
+            except CommandDenied:
+                if attempt == 2:
+                    raise
+        return time.monotonic()
+
+    async def _follow(
+        self, step: str, follower: Follower, aim: _Aim, path, *,
+        start, started, stall_timeout, record, collisions_before, tether_free,
+    ) -> None:  # fmt: skip
+        """Stream the follower's setpoints at 20 Hz until every waypoint is reached and
+        the vehicle has stopped; emit a :class:`Progress` per waypoint. ``start`` is
+        when the flight began (the stall timeout counts from it), ``started`` when
+        offboard did; ``collisions_before`` the collisions reported before it."""
+        n = follower.total
+        last_tick, last_progress = started, start
+        while True:
+            await asyncio.sleep(0.05)
+            now = time.monotonic()
+            dt = min(now - last_tick, 0.2)
+            last_tick = now
+            self._check_flight(step, follower.reached, n, started, collisions_before)
+            tether_free = self._check_tether(step, follower.reached, n, tether_free)
+            vehicle = self.frame.to_ned(self._t.position_enu)
+            for k in follower.reached_since(vehicle):
+                enu = tuple(float(c) for c in path[k - 1])
+                if record:
+                    self._flown.append(enu)
+                self._emit(Progress(now, f"waypoint {k} of {n} reached", index=k, total=n, position_enu=enu))
+                last_progress = now
+            if follower.reached == n and float(np.linalg.norm(self._t.velocity_enu or (0, 0, 0))) < 0.1:
+                return
+            if now - last_progress > stall_timeout:
+                raise CommandTimeout(
+                    step, f"no waypoint reached for {stall_timeout:g} s (at waypoint {follower.reached} of {n})"
                 )
-                direction = route[min(seg + 1, len(route) - 1)] - route[seg]
-                norm = float(np.linalg.norm(direction))
-                v = direction / norm * v_c if norm > 1e-9 else np.zeros(3)
-                await send(carrot, v)
-            await send(route[-1], np.zeros(3))
-            finished = True
-            return FlightResult(
-                reached,
-                n,
-                tuple(tuple(float(c) for c in p) for p in path[:reached]),
-                time.monotonic() - start,
+            p, v = follower.advance(dt, vehicle)
+            await self._setpoint(step, aim, p, v)
+
+    def _check_tether(self, step: str, reached: int, n: int, tether_free: bool) -> bool:
+        """Raise :class:`TetherLimit` when the tether came to its limit after it was
+        free (a limit counts once the tether was free); return whether it is free now
+        or was."""
+        if not self._t.tether_at_limit:
+            return True
+        if tether_free:
+            length = self._t.tether_length or math.nan
+            raise TetherLimit(
+                step,
+                f"the tether is at its maximum length ({length:.2f} m) at waypoint {reached} of {n}; "
+                "the vehicle stopped",
             )
-        except BaseException as e:
-            if not finished:
-                await self._freeze(step, PositionNedYaw, last_yaw[0], e)
-            raise
+        return False
 
     def _check_flight(self, step: str, reached: int, n: int, started: float, collisions_before: int) -> None:
         where = f" at waypoint {reached} of {n}"
@@ -912,57 +909,6 @@ class VehicleLink:
         # position silent while the rest of the telemetry arrives: the estimate is lost
         if now - self._last_position_rx > 1.5 * self.link_timeout:
             raise FlightAborted(step, f"the vehicle stopped reporting its position{where}" + self._recent_status(3))
-
-    @staticmethod
-    def _stop_vertices(route: np.ndarray) -> set[int]:
-        """Route vertices where the carrot must stop: turns of more than ~2 degrees and
-        the end."""
-        stops = {len(route) - 1}
-        for k in range(1, len(route) - 1):
-            a = route[k] - route[k - 1]
-            b = route[k + 1] - route[k]
-            na, nb = np.linalg.norm(a), np.linalg.norm(b)
-            if na < 1e-9 or nb < 1e-9 or float(a @ b) / (na * nb) < math.cos(math.radians(2)):
-                stops.add(k)
-        return stops
-
-    @staticmethod
-    def _advance(route, stops, carrot, v_c, seg, dt, speed, accel, radius, vehicle):
-        """Move the carrot along the route for ``dt`` seconds.
-
-        The carrot lies on segment ``route[seg] -> route[seg + 1]``. It slows down to
-        stop exactly on each stop vertex and leaves it only once the vehicle is within
-        ``radius``. Returns ``(carrot, speed, seg)``.
-        """
-        last = len(route) - 1
-        if seg >= last:
-            return route[last].copy(), 0.0, seg
-        nxt = min(k for k in stops if k > seg)
-        remaining = float(np.linalg.norm(route[seg + 1] - carrot)) + sum(
-            float(np.linalg.norm(route[k + 1] - route[k])) for k in range(seg + 1, nxt)
-        )
-        if remaining < 1e-6:  # waiting on stop vertex seg + 1
-            if nxt == last or float(np.linalg.norm(vehicle - carrot)) > radius:
-                return route[seg + 1].copy(), 0.0, seg
-            return VehicleLink._advance(
-                route, stops, route[seg + 1].copy(), 0.0, seg + 1, dt, speed, accel, radius, vehicle
-            )
-        target = min(speed, math.sqrt(2 * accel * remaining))
-        if float(np.linalg.norm(vehicle - carrot)) > max(4 * radius, 0.3):
-            target = 0.0  # the vehicle fell behind: let it catch up
-        v_c = min(target, v_c + accel * dt)
-        travel = min(v_c * dt, remaining)
-        if remaining < 1e-3:
-            travel = remaining
-        while True:
-            to_end = float(np.linalg.norm(route[seg + 1] - carrot))
-            if travel < to_end or seg + 1 == nxt:
-                if travel >= to_end:
-                    return route[seg + 1].copy(), v_c, seg
-                return carrot + (route[seg + 1] - carrot) / to_end * travel, v_c, seg
-            travel -= to_end
-            carrot = route[seg + 1].copy()
-            seg += 1
 
     async def _freeze(self, step: str, PositionNedYaw, yaw: float, error: BaseException) -> None:
         """After an interrupted flight: stop at the vehicle's position, then hold
