@@ -93,7 +93,7 @@ def _sim(args) -> int:
 
 
 def _fly(args) -> int:
-    from vehicle.link import check_url
+    from vehicle.urls import check_url
 
     check_url(args.url)  # before planning: a typo should not cost a plan
     scene = load_scene(args.scene)
