@@ -17,19 +17,9 @@ import math
 
 import numpy as np
 
-__all__ = ["segment_point_distance", "stop_vertices", "advance_carrot", "yaw_towards", "Follower"]
+from planner.geometry import point_segment_distance
 
-
-def segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
-    """Distance from point ``p`` to the segment ``a -> b`` (metres).
-
-    >>> segment_point_distance(np.zeros(3), np.array([2.0, 0, 0]), np.array([1.0, 1, 0]))
-    1.0
-    """
-    ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom < 1e-12 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
-    return float(np.linalg.norm(a + t * ab - p))
+__all__ = ["stop_vertices", "advance_carrot", "yaw_towards", "Follower"]
 
 
 def stop_vertices(route: np.ndarray) -> set[int]:
@@ -139,7 +129,7 @@ class Follower:
         passed = min(seg + (1 if np.allclose(self.carrot, route[seg + 1]) else 0), self.total)
         new = range(0)
         for j in range(passed, self.reached, -1):
-            if segment_point_distance(self._previous, vehicle, route[j]) <= self.radius:
+            if point_segment_distance(self._previous, vehicle, route[j]) <= self.radius:
                 new = range(self.reached + 1, j + 1)
                 self.reached = j
                 break

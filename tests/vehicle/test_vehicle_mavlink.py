@@ -17,6 +17,9 @@ from vehicle.errors import UrlError
 from vehicle.sim import SimVehicle
 from vehicle.urls import check_url, parse_url, pymavlink_url
 
+#: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
+pytestmark = pytest.mark.slow
+
 
 def test_importing_the_simulator_leaves_the_environment_alone():
     code = "import os, vehicle.sim, vehicle.testing; print('MAVLINK20' in os.environ)"

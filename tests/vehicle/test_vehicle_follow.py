@@ -10,8 +10,9 @@ import doctest
 import numpy as np
 import pytest
 
+from planner.geometry import point_segment_distance as segment_point_distance
 from vehicle import follow
-from vehicle.follow import Follower, advance_carrot, segment_point_distance, stop_vertices, yaw_towards
+from vehicle.follow import Follower, advance_carrot, stop_vertices, yaw_towards
 
 
 def test_doctests():
