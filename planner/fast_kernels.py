@@ -314,27 +314,6 @@ def _dist(coords, u, v, resolution):
 
 
 @njit(cache=True)
-def _risk(acc, turns, length_cells, tmax, cmax, weighted, elem_code, elem_w, wsum, w_state, w_path,
-          risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref):
-    """RiskModel._combine of RiskModel.path_levels, the same operations in order."""
-    if weighted:
-        r_path = 0.0
-        if wsum > 0:
-            for k in range(elem_code.shape[0]):
-                r_path = r_path + elem_w[k] * _level(elem_code[k], turns, length_cells, tmax, cmax,
-                                                     turns_ref, resolution, length_ref, max_length, contacts_ref)
-            r_path = r_path / wsum
-        return w_state * acc + w_path * r_path + risk_floor
-    survival = (1.0 - risk_floor) * math.exp(acc)
-    for k in range(elem_code.shape[0]):
-        share = elem_w[k] / wsum if wsum > 0 else 0.0
-        r = _level(elem_code[k], turns, length_cells, tmax, cmax, turns_ref, resolution, length_ref,
-                   max_length, contacts_ref)
-        survival *= 1.0 - path_hazard * share * r
-    return 1.0 - survival
-
-
-@njit(cache=True)
 def _level(code, turns, length_cells, tmax, cmax, turns_ref, resolution, length_ref, max_length, contacts_ref):
     if code == TURNS:
         return min(1.0, turns / turns_ref)
@@ -343,6 +322,36 @@ def _level(code, turns, length_cells, tmax, cmax, turns_ref, resolution, length_
     if code == TETHER_LENGTH:
         return min(1.0, tmax / max_length)
     return min(1.0, cmax / contacts_ref)
+
+
+@njit(cache=True)
+def _r_path(turns, length_cells, tmax, cmax, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
+            max_length, contacts_ref):
+    """The weighted combination's path term r_path (the first half of RiskModel._combine)."""
+    r_path = 0.0
+    if wsum > 0:
+        for k in range(elem_code.shape[0]):
+            r_path = r_path + elem_w[k] * _level(elem_code[k], turns, length_cells, tmax, cmax, turns_ref, resolution,
+                                                 length_ref, max_length, contacts_ref)
+        r_path = r_path / wsum
+    return r_path
+
+
+@njit(cache=True)
+def _risk(acc, turns, length_cells, tmax, cmax, weighted, elem_code, elem_w, wsum, w_state, w_path,
+          risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref):
+    """RiskModel._combine of RiskModel.path_levels, the same operations in order."""
+    if weighted:
+        r_path = _r_path(turns, length_cells, tmax, cmax, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
+                         max_length, contacts_ref)
+        return w_state * acc + w_path * r_path + risk_floor
+    survival = (1.0 - risk_floor) * math.exp(acc)
+    for k in range(elem_code.shape[0]):
+        share = elem_w[k] / wsum if wsum > 0 else 0.0
+        r = _level(elem_code[k], turns, length_cells, tmax, cmax, turns_ref, resolution, length_ref,
+                   max_length, contacts_ref)
+        survival *= 1.0 - path_hazard * share * r
+    return 1.0 - survival
 
 
 def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
@@ -375,11 +384,76 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
 
 
 @njit(cache=True)
+def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
+                 w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, all_labels):
+    """The search without a tether: :func:`_search` with the tether switched off."""
+    return _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state,
+                   w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, 1.0, False, 1.0,
+                   np.zeros(1, np.uint8), np.ones(1, np.int64), np.zeros((1, 1), np.int64), np.zeros(1, np.int64),
+                   all_labels)
+
+
+@njit(cache=True)
 def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
                      w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
                      contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels):
     """The search with a tether: each label carries its contact-point stack."""
-    has_tether = True
+    return _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state,
+                   w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, True,
+                   max_length, blocked, shape, coords, init_stack, all_labels)
+
+
+@njit(cache=True)
+def _segment_free(keys, vals, count, blocked, shape, strides, coords, n, p, q):
+    """Whether the segment between vertices ``p`` and ``q`` is free, through the cache
+    ``keys``/``vals`` (1 free, 2 blocked) of unordered vertex pairs; returns the answer
+    and the cache (grown when full)."""
+    key = p * n + q if p <= q else q * n + p
+    slot = _slot(keys, key)
+    if keys[slot] == key:
+        return vals[slot] == 1, keys, vals, count
+    free = not _segment_blocked(blocked, shape, strides, coords[min(p, q)], coords[max(p, q)])
+    keys, vals, count = _cache_insert(keys, vals, count, key, 1 if free else 2)
+    return free, keys, vals, count
+
+
+@njit(cache=True)
+def _triangle_free(keys, vals, count, blocked, shape, strides, coords, n, p, q, r):
+    """Whether the triangle of vertices ``p``, ``q``, ``r`` is free, through a cache of
+    sorted vertex triples (as :func:`_segment_free`)."""
+    x0, x1, x2 = p, q, r
+    if x0 > x1:
+        x0, x1 = x1, x0
+    if x1 > x2:
+        x1, x2 = x2, x1
+    if x0 > x1:
+        x0, x1 = x1, x0
+    key = (x0 * n + x1) * n + x2
+    slot = _slot(keys, key)
+    if keys[slot] == key:
+        return vals[slot] == 1, keys, vals, count
+    free = not _triangle_blocked(blocked, shape, strides, coords[x0], coords[x1], coords[x2])
+    keys, vals, count = _cache_insert(keys, vals, count, key, 1 if free else 2)
+    return free, keys, vals, count
+
+
+@njit(cache=True)
+def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state, w_path,
+            risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
+            blocked, shape, coords, init_stack, all_labels):
+    """The one search of both entry points; with ``has_tether`` each label carries its
+    contact-point stack (TetherModel.step and .length on a persistent linked list of
+    nodes), and a move whose tether would be longer than ``max_length`` is not made.
+
+    With the weighted combination, a label's path term r_path never decreases along a
+    path (turns, length, tether length and contacts only grow, the weights are >= 0) and
+    every operation of the risk is monotone, so ``w_state * acc + w_path * r_path of the
+    parent + risk_floor`` is a lower bound of the child's risk, bitwise: when it cannot
+    improve the label, neither can the risk, and the move is dropped before the tether
+    step and the risk are computed (the same decision, cheaper)."""
+    if not has_tether:
+        max_length = 1.0
+        contacts_ref = 1.0
     n, D = nb.shape
     L = D + 1
     N = n * L
@@ -391,22 +465,25 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
     turns = np.zeros(N, np.int64)
     length = np.zeros(N)
     reward = np.zeros(N)
+    path_term = np.zeros(N if weighted else 1)
     order = np.empty(N, np.int64)
-    # tether: contact-point stacks as a persistent linked list of nodes
-    lab_top = np.zeros(N if has_tether else 1, np.int64)
-    lab_tmax = np.zeros(N if has_tether else 1)
-    lab_cmax = np.zeros(N if has_tether else 1, np.int64)
-    cap = 1024
+    # tether: each label's top node, tether length and contacts so far
+    NT = N if has_tether else 1
+    lab_top = np.zeros(NT, np.int64)
+    lab_tmax = np.zeros(NT)
+    lab_cmax = np.zeros(NT, np.int64)
+    cap = 1024 if has_tether else 1
     node_point = np.empty(cap, np.int64)
     node_below = np.empty(cap, np.int64)
     node_cum = np.empty(cap)
     node_depth = np.empty(cap, np.int64)
     n_nodes = 0
-    seg_keys = np.full(1 << 12, -1, np.int64)
-    seg_vals = np.zeros(1 << 12, np.int8)
+    cap = 1 << 12 if has_tether else 1
+    seg_keys = np.full(cap, -1, np.int64)
+    seg_vals = np.zeros(cap, np.int8)
     seg_count = 0
-    tri_keys = np.full(1 << 12, -1, np.int64)
-    tri_vals = np.zeros(1 << 12, np.int8)
+    tri_keys = np.full(cap, -1, np.int64)
+    tri_vals = np.zeros(cap, np.int8)
     tri_count = 0
     ndim = coords.shape[1]
     strides = np.empty(ndim, np.int64)
@@ -419,6 +496,7 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
     acc[s_id] = state_cost[start]
     reward[s_id] = rewards[start]
     tmax0 = 0.0
+    cmax0 = 0
     if has_tether:
         for k in range(init_stack.shape[0]):
             node_point[k] = init_stack[k]
@@ -428,13 +506,16 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
                                                                      resolution)
         n_nodes = init_stack.shape[0]
         top0 = n_nodes - 1
-        lab_top[s_id] = top0
         tmax0 = node_cum[top0] + _dist(coords, node_point[top0], start, resolution)
+        cmax0 = node_depth[top0]
+        lab_top[s_id] = top0
         lab_tmax[s_id] = tmax0
-        lab_cmax[s_id] = node_depth[top0]
-    risk[s_id] = _risk(acc[s_id], 0, 0.0, lab_tmax[s_id] if has_tether else 0.0,
-                       lab_cmax[s_id] if has_tether else 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
+        lab_cmax[s_id] = cmax0
+    risk[s_id] = _risk(acc[s_id], 0, 0.0, tmax0, cmax0, weighted, elem_code, elem_w, wsum, w_state, w_path,
                        risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+    if weighted:
+        path_term[s_id] = _r_path(0, 0.0, tmax0, cmax0, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
+                                  max_length, contacts_ref)
     hk = np.empty(1024, np.float64)
     hs = np.empty(1024, np.int64)
     hl = np.empty(1024, np.int64)
@@ -456,7 +537,8 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
         closed_at_vertex[u] = True
         acc_l = acc[lid]
         turns_l = turns[lid]
-        length_l = length[lid]
+        len_l = length[lid]
+        rp_l = path_term[lid] if weighted else 0.0
         for d in range(D):
             v = nb[u, d]
             if v < 0:
@@ -466,57 +548,39 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
                 continue
             relaxations += 1
             step = step_len[d]
-            new_top = 0
+            if weighted:
+                nacc = acc_l + state_cost[v] * step
+                # the lower bound of the docstring
+                if not w_state * nacc + w_path * rp_l + risk_floor < risk[tid]:
+                    continue
+            else:
+                nacc = acc_l + step * state_cost[v]
+            nturns = turns_l + (1 if last >= 0 and d != last else 0)
+            nlength = len_l + step
+            ntmax = 0.0
+            ncmax = 0
             push = False
-            tlen = 0.0
-            cnew = 0
+            new_top = 0
             if has_tether:
                 # unwind, then wrap (TetherModel.step), then the length (TetherModel.length)
                 top = lab_top[lid]
                 while node_depth[top] >= 1:
                     below = node_below[top]
                     pb = node_point[below]
-                    key = pb * n + v if pb <= v else v * n + pb
-                    slot = _slot(seg_keys, key)
-                    if seg_keys[slot] == key:
-                        seg_free = seg_vals[slot] == 1
-                    else:
-                        seg_free = not _segment_blocked(blocked, shape, strides, coords[min(pb, v)],
-                                                        coords[max(pb, v)])
-                        seg_keys, seg_vals, seg_count = _cache_insert(seg_keys, seg_vals, seg_count, key,
-                                                                      1 if seg_free else 2)
-                    if not seg_free:
+                    free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked,
+                                                                        shape, strides, coords, n, pb, v)
+                    if not free:
                         break
-                    pt = node_point[top]
-                    x0, x1, x2 = pb, pt, v
-                    if x0 > x1:
-                        x0, x1 = x1, x0
-                    if x1 > x2:
-                        x1, x2 = x2, x1
-                    if x0 > x1:
-                        x0, x1 = x1, x0
-                    tkey = (x0 * n + x1) * n + x2
-                    slot = _slot(tri_keys, tkey)
-                    if tri_keys[slot] == tkey:
-                        tri_free = tri_vals[slot] == 1
-                    else:
-                        tri_free = not _triangle_blocked(blocked, shape, strides, coords[x0], coords[x1],
-                                                         coords[x2])
-                        tri_keys, tri_vals, tri_count = _cache_insert(tri_keys, tri_vals, tri_count, tkey,
-                                                                      1 if tri_free else 2)
-                    if not tri_free:
+                    free, tri_keys, tri_vals, tri_count = _triangle_free(tri_keys, tri_vals, tri_count, blocked,
+                                                                         shape, strides, coords, n, pb,
+                                                                         node_point[top], v)
+                    if not free:
                         break
                     top = below
                 pt = node_point[top]
-                key = pt * n + v if pt <= v else v * n + pt
-                slot = _slot(seg_keys, key)
-                if seg_keys[slot] == key:
-                    seg_free = seg_vals[slot] == 1
-                else:
-                    seg_free = not _segment_blocked(blocked, shape, strides, coords[min(pt, v)], coords[max(pt, v)])
-                    seg_keys, seg_vals, seg_count = _cache_insert(seg_keys, seg_vals, seg_count, key,
-                                                                  1 if seg_free else 2)
-                push = not seg_free
+                free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked, shape,
+                                                                    strides, coords, n, pt, v)
+                push = not free
                 new_top = top
                 if push:
                     tlen = (node_cum[top] + _dist(coords, pt, u, resolution)) + _dist(coords, u, v, resolution)
@@ -526,19 +590,16 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
                     cnew = node_depth[top]
                 if tlen > max_length + 1e-9:
                     continue
-            if weighted:
-                nacc = acc_l + state_cost[v] * step
-            else:
-                nacc = acc_l + step * state_cost[v]
-            nturns = turns_l + (1 if last >= 0 and d != last else 0)
-            nlength = length_l + step
-            ntmax = 0.0
-            ncmax = 0
-            if has_tether:
                 ntmax = max(lab_tmax[lid], tlen)
                 ncmax = max(lab_cmax[lid], cnew)
-            nr = _risk(nacc, nturns, nlength, ntmax, ncmax, weighted, elem_code, elem_w, wsum, w_state, w_path,
-                       risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+            rp = 0.0
+            if weighted:
+                rp = _r_path(nturns, nlength, ntmax, ncmax, elem_code, elem_w, wsum, turns_ref, resolution,
+                             length_ref, max_length, contacts_ref)
+                nr = w_state * nacc + w_path * rp + risk_floor
+            else:
+                nr = _risk(nacc, nturns, nlength, ntmax, ncmax, weighted, elem_code, elem_w, wsum, w_state, w_path,
+                           risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
             if not nr < risk[tid]:
                 continue
             if closed_at_vertex[v]:
@@ -556,6 +617,8 @@ def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, 
             acc[tid] = nacc
             turns[tid] = nturns
             length[tid] = nlength
+            if weighted:
+                path_term[tid] = rp
             reward[tid] = gamma * reward[lid] + rewards[v]
             if has_tether:
                 if push:
@@ -608,123 +671,6 @@ def _lower_stage(order, n_closed, reward, risk, s_id, start, n, L, all_labels):
             best_u = ut
             best = lid
     return best
-
-
-@njit(cache=True)
-def _r_path(turns, length_cells, elem_code, elem_w, wsum, turns_ref, resolution, length_ref):
-    """The weighted combination's r_path without tether (the operations of _risk)."""
-    r_path = 0.0
-    if wsum > 0:
-        for k in range(elem_code.shape[0]):
-            r_path = r_path + elem_w[k] * _level(elem_code[k], turns, length_cells, 0.0, 0, turns_ref, resolution,
-                                                 length_ref, 1.0, 1.0)
-        r_path = r_path / wsum
-    return r_path
-
-
-@njit(cache=True)
-def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
-                 w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, all_labels):
-    """The search without a tether (the same as :func:`_search_tethered` less the stack)."""
-    max_length = 1.0
-    contacts_ref = 1.0
-    n, D = nb.shape
-    L = D + 1
-    N = n * L
-    risk = np.full(N, np.inf)
-    parent = np.full(N, -1, np.int64)
-    closed = np.zeros(N, np.bool_)
-    closed_at_vertex = np.zeros(n, np.bool_)
-    acc = np.zeros(N)
-    turns = np.zeros(N, np.int64)
-    length = np.zeros(N)
-    reward = np.zeros(N)
-    # weighted: each label's r_path, for a lower bound of its children's risk
-    path_term = np.zeros(N if weighted else 1)
-    order = np.empty(N, np.int64)
-    s_id = start * L + D
-    acc[s_id] = state_cost[start]
-    reward[s_id] = rewards[start]
-    risk[s_id] = _risk(acc[s_id], 0, 0.0, 0.0, 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
-                       risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
-    if weighted:
-        path_term[s_id] = _r_path(0, 0.0, elem_code, elem_w, wsum, turns_ref, resolution, length_ref)
-    hk = np.empty(1024, np.float64)
-    hs = np.empty(1024, np.int64)
-    hl = np.empty(1024, np.int64)
-    hsize = _heap_push(hk, hs, hl, 0, risk[s_id], 0, s_id)
-    seq = 1
-    n_closed = 0
-    relaxations = 0
-    while hsize > 0:
-        lid, hsize = _heap_pop(hk, hs, hl, hsize)
-        if closed[lid]:
-            continue
-        closed[lid] = True
-        order[n_closed] = lid
-        n_closed += 1
-        u = lid // L
-        last = lid - u * L
-        if last == D:
-            last = -1
-        closed_at_vertex[u] = True
-        acc_l = acc[lid]
-        turns_l = turns[lid]
-        len_l = length[lid]
-        rp_l = path_term[lid] if weighted else 0.0
-        for d in range(D):
-            v = nb[u, d]
-            if v < 0:
-                continue
-            tid = v * L + d
-            if closed[tid]:
-                continue
-            relaxations += 1
-            step = step_len[d]
-            if weighted:
-                nacc = acc_l + state_cost[v] * step
-            else:
-                nacc = acc_l + step * state_cost[v]
-            nturns = turns_l + (1 if last >= 0 and d != last else 0)
-            nlength = len_l + step
-            rp = 0.0
-            if weighted:
-                # r_path never decreases along a path and every operation below is monotone,
-                # so this is a lower bound of the child's risk, bitwise: when it cannot
-                # improve the label, neither can the risk (the same decision, cheaper)
-                if not w_state * nacc + w_path * rp_l + risk_floor < risk[tid]:
-                    continue
-                rp = _r_path(nturns, nlength, elem_code, elem_w, wsum, turns_ref, resolution, length_ref)
-                nr = w_state * nacc + w_path * rp + risk_floor
-            else:
-                nr = _risk(nacc, nturns, nlength, 0.0, 0, weighted, elem_code, elem_w, wsum, w_state, w_path,
-                           risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
-            if not nr < risk[tid]:
-                continue
-            if closed_at_vertex[v]:
-                on_path = False
-                x = lid
-                while x >= 0:
-                    if x // L == v:
-                        on_path = True
-                        break
-                    x = parent[x]
-                if on_path:
-                    continue
-            risk[tid] = nr
-            parent[tid] = lid
-            acc[tid] = nacc
-            turns[tid] = nturns
-            length[tid] = nlength
-            if weighted:
-                path_term[tid] = rp
-            reward[tid] = gamma * reward[lid] + rewards[v]
-            if hsize == hk.shape[0]:
-                hk, hs, hl = _heap_grow(hk, hs, hl)
-            hsize = _heap_push(hk, hs, hl, hsize, nr, seq, tid)
-            seq += 1
-    best = _lower_stage(order, n_closed, reward, risk, s_id, start, n, L, all_labels)
-    return best, parent, risk, n_closed, relaxations
 
 
 # -- lower stage on an expanded-graph shortest-path tree ----------------------------------
