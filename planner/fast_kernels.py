@@ -33,6 +33,13 @@ def _less(k1, s1, k2, s2):
     return k1 < k2 or (k1 == k2 and s1 < s2)
 
 
+@njit(cache=True, inline="always")
+def _heap_set(hk, hs, hl, i, key, seq, lid):
+    hk[i] = key
+    hs[i] = seq
+    hl[i] = lid
+
+
 @njit(cache=True)
 def _heap_grow(hk, hs, hl):
     cap = 2 * hk.shape[0]
@@ -51,16 +58,11 @@ def _heap_push(hk, hs, hl, size, key, seq, lid):
     i = size
     while i > 0:
         p = (i - 1) >> 1
-        if _less(key, seq, hk[p], hs[p]):
-            hk[i] = hk[p]
-            hs[i] = hs[p]
-            hl[i] = hl[p]
-            i = p
-        else:
+        if not _less(key, seq, hk[p], hs[p]):
             break
-    hk[i] = key
-    hs[i] = seq
-    hl[i] = lid
+        _heap_set(hk, hs, hl, i, hk[p], hs[p], hl[p])
+        i = p
+    _heap_set(hk, hs, hl, i, key, seq, lid)
     return size + 1
 
 
@@ -77,17 +79,12 @@ def _heap_pop(hk, hs, hl, size):
             break
         if c + 1 < size and _less(hk[c + 1], hs[c + 1], hk[c], hs[c]):
             c += 1
-        if _less(hk[c], hs[c], lk, ls):
-            hk[i] = hk[c]
-            hs[i] = hs[c]
-            hl[i] = hl[c]
-            i = c
-        else:
+        if not _less(hk[c], hs[c], lk, ls):
             break
+        _heap_set(hk, hs, hl, i, hk[c], hs[c], hl[c])
+        i = c
     if size > 0:
-        hk[i] = lk
-        hs[i] = ls
-        hl[i] = ll
+        _heap_set(hk, hs, hl, i, lk, ls, ll)
     return lid, size
 
 
@@ -437,13 +434,17 @@ def _triangle_free(keys, vals, count, blocked, shape, strides, coords, n, p, q, 
     return free, keys, vals, count
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state, w_path,
             risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
             blocked, shape, coords, init_stack, all_labels):
     """The one search of both entry points; with ``has_tether`` each label carries its
     contact-point stack (TetherModel.step and .length on a persistent linked list of
     nodes), and a move whose tether would be longer than ``max_length`` is not made.
+
+    Inlined (``inline="always"``) into :func:`_search_free` and :func:`_search_tethered`,
+    so each is compiled with ``has_tether`` a constant: the branches of the other case
+    are gone from its machine code (a run-time flag costs the untethered search ~25 %).
 
     With the weighted combination, a label's path term r_path never decreases along a
     path (turns, length, tether length and contacts only grow, the weights are >= 0) and
@@ -454,6 +455,8 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     if not has_tether:
         max_length = 1.0
         contacts_ref = 1.0
+    # int64 from the start: a literal 0 passed to a helper would compile it a second time
+    zero = np.int64(0)
     n, D = nb.shape
     L = D + 1
     N = n * L
@@ -481,10 +484,10 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     cap = 1 << 12 if has_tether else 1
     seg_keys = np.full(cap, -1, np.int64)
     seg_vals = np.zeros(cap, np.int8)
-    seg_count = 0
+    seg_count = np.int64(0)
     tri_keys = np.full(cap, -1, np.int64)
     tri_vals = np.zeros(cap, np.int8)
-    tri_count = 0
+    tri_count = np.int64(0)
     ndim = coords.shape[1]
     strides = np.empty(ndim, np.int64)
     s = 1
@@ -496,7 +499,7 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     acc[s_id] = state_cost[start]
     reward[s_id] = rewards[start]
     tmax0 = 0.0
-    cmax0 = 0
+    cmax0 = np.int64(0)
     if has_tether:
         for k in range(init_stack.shape[0]):
             node_point[k] = init_stack[k]
@@ -511,16 +514,16 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
         lab_top[s_id] = top0
         lab_tmax[s_id] = tmax0
         lab_cmax[s_id] = cmax0
-    risk[s_id] = _risk(acc[s_id], 0, 0.0, tmax0, cmax0, weighted, elem_code, elem_w, wsum, w_state, w_path,
+    risk[s_id] = _risk(acc[s_id], zero, 0.0, tmax0, cmax0, weighted, elem_code, elem_w, wsum, w_state, w_path,
                        risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
     if weighted:
-        path_term[s_id] = _r_path(0, 0.0, tmax0, cmax0, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
+        path_term[s_id] = _r_path(zero, 0.0, tmax0, cmax0, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
                                   max_length, contacts_ref)
     hk = np.empty(1024, np.float64)
     hs = np.empty(1024, np.int64)
     hl = np.empty(1024, np.int64)
-    hsize = _heap_push(hk, hs, hl, 0, risk[s_id], 0, s_id)
-    seq = 1
+    hsize = _heap_push(hk, hs, hl, zero, risk[s_id], zero, s_id)
+    seq = zero + 1
     n_closed = 0
     relaxations = 0
     while hsize > 0:
@@ -558,7 +561,7 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
             nturns = turns_l + (1 if last >= 0 and d != last else 0)
             nlength = len_l + step
             ntmax = 0.0
-            ncmax = 0
+            ncmax = zero
             push = False
             new_top = 0
             if has_tether:
