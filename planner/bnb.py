@@ -198,6 +198,11 @@ class BranchAndBound(Planner):
                "progress_every": 0.5, "stop": None}
 
     def solve(self, problem: Problem):
+        """The depth-first branch and bound (docs/planners.md, "exact").
+
+        One loop on purpose: the search state (the stack of labels, the incumbent, the
+        counters) lives in locals of this frame, which is what keeps a Python search at
+        about a millisecond a node; the bound itself is :class:`_Bounder`."""
         from .base import get_planner
 
         t0 = time.perf_counter()

@@ -210,7 +210,11 @@ def _segment_blocked(blocked, shape, strides, a, b):
 @njit(cache=True)
 def _triangle_blocked(blocked, shape, strides, a, b, c):
     """Whether a blocked cell's closed box meets the closed triangle of three cell
-    centres (triangle_cells' separating-axis test, then any blocked)."""
+    centres (triangle_cells' separating-axis test, then any blocked).
+
+    One function on purpose: it is a compiled inner test of the tether step, and its
+    fixed-size arrays stay in registers only while the axes, the projections and the
+    cell scan live in one frame."""
     ndim = a.shape[0]
     tri = np.empty((3, ndim), np.float64)
     for k in range(ndim):
@@ -441,6 +445,9 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     """The one search of both entry points; with ``has_tether`` each label carries its
     contact-point stack (TetherModel.step and .length on a persistent linked list of
     nodes), and a move whose tether would be longer than ``max_length`` is not made.
+
+    Long on purpose: it is the hot loop of the compiled planner, and splitting it into
+    numba functions that are not inlined costs a call per relaxation.
 
     Inlined (``inline="always"``) into :func:`_search_free` and :func:`_search_tethered`,
     so each is compiled with ``has_tether`` a constant: the branches of the other case
