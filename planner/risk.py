@@ -335,8 +335,7 @@ class RiskModel:
         self.tether = scene.tether
         self.tether_model = None
         if scene.tether is not None:
-            self.tether_model = TetherModel(scene.blocked, self.resolution, tuple(scene.tether.anchor),
-                                            float(scene.tether.max_length))
+            self.tether_model = TetherModel.for_scene(scene)
         # state risk per cell
         self.state_elements = [STATE_ELEMENTS[n]() for n in state_elements]
         self.state_levels = {e.name: e.compute(scene, self.params) for e in self.state_elements}
@@ -506,13 +505,8 @@ class RiskModel:
             tm = self.tether_model
             start_id = grid.index(self.scene.start)
             given = [tm.index(c) for c in self.tether.contacts] if ids[0] == start_id else []
-            stack = tm.initial(ids[0], given)
-            lengths.append(tm.length(stack, ids[0]))
-            contacts.append(len(stack) - 1)
-            for a, b in zip(ids[:-1], ids[1:]):
-                stack = tm.step(stack, a, b)
-                lengths.append(tm.length(stack, b))
-                contacts.append(len(stack) - 1)
+            replay = tm.replay(ids, given, flat=True)
+            lengths, contacts = list(replay.lengths), list(replay.counts)
             over = [k for k, x in enumerate(lengths) if x > self.tether.max_length + 1e-9]
             if over:
                 k = over[0]

@@ -119,25 +119,24 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
     if scene.tether is None:
         return ""
     t = scene.tether
-    tm = TetherModel(blocked, scene.resolution, tuple(t.anchor), float(t.max_length))
     if contacts is None:
         contacts = t.contacts if tuple(cells[0]) == tuple(scene.start) else ()
+    # every cell the legs pass, in order, and the leg each one ends
+    route, legs = [tuple(cells[0])], [0]
+    for k in range(1, len(cells)):
+        line = line_cells(cells[k - 1], cells[k])  # inside the cells checked free above
+        route.extend(line[1:])
+        legs.extend([k] * (len(line) - 1))
     try:
-        stack = tm.initial(tm.index(cells[0]), [tm.index(c) for c in contacts])
+        replay = TetherModel.for_scene(scene, blocked).replay(route, contacts)
     except (ValueError, IndexError) as e:
         return f"the tether's shape at the vehicle's measured position is unknown: {e}"
     # A vehicle already beyond the limit (a shorter tether in a new map) may still fly
     # routes that never make it longer: the way back, above all.
-    initial = tm.length(stack, tm.index(cells[0]))
+    initial = replay.lengths[0]
     limit = max(float(t.max_length), initial)
-    longest, where = initial, 0
-    for k in range(1, len(cells)):
-        line = line_cells(cells[k - 1], cells[k])  # inside the cells checked free above
-        for a, b in zip(line[:-1], line[1:]):
-            stack = tm.step(stack, tm.index(a), tm.index(b))
-            length = tm.length(stack, tm.index(b))
-            if length > longest:
-                longest, where = length, k
+    longest = replay.longest
+    where = legs[replay.lengths.index(longest)]
     if longest > limit + 1e-9:
         over = f"its maximum length of {t.max_length:g} m"
         if limit > t.max_length:

@@ -255,12 +255,10 @@ class Scene:
                 _check_cell(f"tether.contacts[{k}]", c, b)
             from .tether import TetherModel
 
-            model = TetherModel(b, self.resolution, tuple(t.anchor), float(t.max_length))
             try:
-                stack = model.initial(model.index(self.start), [model.index(c) for c in t.contacts])
+                length = TetherModel.for_scene(self, b).replay([self.start], t.contacts).longest
             except ValueError as e:
                 raise SceneError("tether", f"{e}; the tether's shape at the start is unknown") from None
-            length = model.length(stack, model.index(self.start))
             if length > t.max_length + 1e-9:
                 raise SceneError(
                     "tether.max_length",

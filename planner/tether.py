@@ -27,7 +27,39 @@ import numpy as np
 
 from .geometry import segment_cells, triangle_cells
 
-__all__ = ["TetherModel"]
+__all__ = ["TetherModel", "TetherReplay"]
+
+
+@dataclass(frozen=True)
+class TetherReplay:
+    """The tether stepped along a route (:meth:`TetherModel.replay`).
+
+    Attributes
+    ----------
+    model : TetherModel
+        The model it was replayed on.
+    stack : tuple of int
+        The contact stack at the route's last cell (flat ids, ``stack[0]`` the anchor).
+    lengths : tuple of float
+        Taut length at every cell of the route, metres (``lengths[0]`` at the first).
+    counts : tuple of int
+        Number of contact points at every cell of the route.
+    """
+
+    model: TetherModel
+    stack: tuple[int, ...]
+    lengths: tuple[float, ...]
+    counts: tuple[int, ...]
+
+    @property
+    def longest(self) -> float:
+        """The longest taut length on the way, metres."""
+        return max(self.lengths)
+
+    @property
+    def contact_cells(self) -> list[tuple[int, ...]]:
+        """The contact points at the route's end, anchor side first, as cells."""
+        return [self.model.cell(v) for v in self.stack[1:]]
 
 
 @dataclass(eq=False)
@@ -61,6 +93,14 @@ class TetherModel:
         self.anchor_id = self.index(self.anchor)
         strides = np.array([int(np.prod(self.shape[k + 1 :])) for k in range(len(self.shape))])
         self._strides = strides
+
+    @classmethod
+    def for_scene(cls, scene, blocked=None) -> TetherModel:
+        """The model of ``scene``'s tether (its anchor and maximum length) on ``blocked``
+        (default: the scene's own occupancy). ``scene.tether`` must not be None."""
+        t = scene.tether
+        return cls(scene.blocked if blocked is None else blocked, float(scene.resolution), tuple(t.anchor),
+                   float(t.max_length))
 
     # -- cells -------------------------------------------------------------------
     def index(self, cell) -> int:
@@ -139,3 +179,29 @@ class TetherModel:
     def contacts(self, stack: tuple[int, ...]) -> int:
         """Number of contact points (the anchor is not one)."""
         return len(stack) - 1
+
+    def replay(self, route, contacts=(), *, flat: bool = False) -> TetherReplay:
+        """The tether stepped along ``route`` (cells, in the order the vehicle passes
+        them) from the stack :meth:`initial` gives at its first cell with ``contacts``.
+
+        With ``flat``, ``route`` and ``contacts`` are flat cell ids, else cells.
+
+        Raises
+        ------
+        ValueError
+            When the first configuration touches a blocked cell (:meth:`initial`), or the
+            route is empty.
+        ValueError, IndexError
+            When a cell is not one of the model's (outside the grid, wrong dimension).
+        """
+        ids = [int(v) for v in route] if flat else [self.index(c) for c in route]
+        if not ids:
+            raise ValueError("a tether replay needs at least one cell")
+        given = [int(v) for v in contacts] if flat else [self.index(c) for c in contacts]
+        stack = self.initial(ids[0], given)
+        lengths, counts = [self.length(stack, ids[0])], [len(stack) - 1]
+        for a, b in zip(ids[:-1], ids[1:]):
+            stack = self.step(stack, a, b)
+            lengths.append(self.length(stack, b))
+            counts.append(len(stack) - 1)
+        return TetherReplay(self, stack, tuple(lengths), tuple(counts))

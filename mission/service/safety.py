@@ -1,7 +1,8 @@
 """Safety: what may no longer be flown, and the watch over the vehicle in flight.
 
-The pure checks: the modelled tether (:class:`TetherTrack`, :func:`replay_tether`), the
-path being flown on a changed scene (:func:`path_problem`), a route from where the
+The pure checks: the modelled tether (:class:`TetherTrack`, and
+:meth:`planner.tether.TetherModel.replay` along the flown path), the path being flown on
+a changed scene (:func:`path_problem`), a route from where the
 vehicle is (:func:`planner.route.route_problem`, through :meth:`SafetyMixin._route_problem`)
 and an external pose's plausibility (:func:`pose_problem`). :class:`SafetyMixin` is the
 service's part that acts on them: the safety hold, the watch loop (battery, deviation)
@@ -19,6 +20,7 @@ import time
 import numpy as np
 
 from planner.errors import SceneError, VantageError
+from planner.tether import TetherModel
 
 log = logging.getLogger("mission.service")
 
@@ -52,14 +54,11 @@ class TetherTrack:
     """
 
     def __init__(self, scene, route):
-        from planner.tether import TetherModel
-
-        t = scene.tether
         self.scene = scene
-        self.model = TetherModel(scene.blocked, scene.resolution, tuple(t.anchor), float(t.max_length))
+        self.model = TetherModel.for_scene(scene)
         self.cell = tuple(int(c) for c in route[0])
-        given = [self.model.index(c) for c in t.contacts] if self.cell == tuple(scene.start) else []
-        self.stack = self.model.initial(self.model.index(self.cell), given)
+        given = scene.tether.contacts if self.cell == tuple(scene.start) else ()
+        self.stack = self.model.replay([self.cell], given).stack
         for cell in route[1:]:
             self.move(cell)
 
@@ -94,33 +93,6 @@ class TetherTrack:
         return math.hypot(planar, height) if self.scene.ndim == 2 else planar
 
 
-def replay_tether(scene, route):
-    """The taut tether of ``scene`` replayed along ``route`` (cells, from the first one,
-    without given contacts).
-
-    Returns
-    -------
-    (TetherModel, stack, float)
-        The model, its contact stack at the route's last cell, and the longest taut
-        length on the way (metres).
-
-    Raises
-    ------
-    ValueError, IndexError
-        When a cell of the route is not one of the model's (the tether's shape is unknown).
-    """
-    from planner.tether import TetherModel
-
-    t = scene.tether
-    tm = TetherModel(scene.blocked, scene.resolution, tuple(t.anchor), float(t.max_length))
-    stack = tm.initial(tm.index(route[0]))
-    longest = tm.length(stack, tm.index(route[0]))
-    for a, b in zip(route[:-1], route[1:]):
-        stack = tm.step(stack, tm.index(a), tm.index(b))
-        longest = max(longest, tm.length(stack, tm.index(b)))
-    return tm, stack, longest
-
-
 def path_problem(scene, flown_cells: list, cells: list) -> str:
     """Why the rest of a path (``cells``, after ``flown_cells``) is not safe on ``scene``
     ('' if it is): a blocked cell, or the tether replayed along it over its limit."""
@@ -129,7 +101,7 @@ def path_problem(scene, flown_cells: list, cells: list) -> str:
             return f"cell {list(c)} on the path being flown is blocked"
     if scene.tether is not None:
         try:
-            _, _, longest = replay_tether(scene, _dedupe(flown_cells + cells))
+            longest = TetherModel.for_scene(scene).replay(_dedupe(flown_cells + cells)).longest
         except (ValueError, IndexError):
             return "the tether's shape along the path is unknown on the new map"
         if longest > scene.tether.max_length + 1e-9:
@@ -211,10 +183,10 @@ class SafetyMixin:
         """The tether's contact cells with the vehicle at ``start``, replayed along the
         flown path on ``scene`` (None when its shape is unknown there)."""
         try:
-            tm, stack, _ = replay_tether(scene, _dedupe(self._flown_cells(scene) + [tuple(start)]))
+            replay = TetherModel.for_scene(scene).replay(_dedupe(self._flown_cells(scene) + [tuple(start)]))
         except (ValueError, IndexError):
             return None
-        return [tm.cell(v) for v in stack[1:]]
+        return replay.contact_cells
 
     def _route_problem(self, scene, here, path_enu) -> str:
         """Why flying from ``here`` (the vehicle's measured map ENU position) through
