@@ -1,8 +1,7 @@
-"""The flight as the service sequences it: the checks before any setpoint, take-off, the
-path, the hold at the viewpoint, the return along the flown path and the landing; and
-the safe state whenever a flight ends unexpectedly.
-
-(``vantage fly`` sequences its own flight; the two are to share one choreography.)
+"""The flight as the service runs it: the checks before any setpoint, the state machine,
+the journal and the safe state whenever a flight ends unexpectedly, around the one
+choreography (:class:`vehicle.flight.Flight`: take-off, the path, the hold at the
+viewpoint, the return along the flown path, the landing) that ``vantage fly`` flies too.
 """
 
 from __future__ import annotations
@@ -12,9 +11,8 @@ import contextlib
 import logging
 import time
 
-import numpy as np
-
 from planner.errors import VantageError
+from vehicle.flight import Flight, FlightHooks
 
 from .link import _SETTLE_S
 
@@ -74,6 +72,11 @@ class FlightMixin:
         res = float(self.scene.base.resolution)
         radius = self.config.vehicle.acceptance or min(0.1, 0.3 * res)
         return self.config.vehicle.speed, radius
+
+    def _flight(self, link, hooks: FlightHooks) -> Flight:
+        """The choreography on ``link`` at the configured speed and acceptance radius."""
+        speed, radius = self._flight_params()
+        return Flight(link, speed=speed, acceptance_radius=radius, home_enu=self.home_enu, hooks=hooks)
 
     def _refuse_route(self, plan_id: str | None, reason: str, route: str = "plan") -> None:
         """A route failed the check before any setpoint: journal it, reject the plan, hold
@@ -153,13 +156,12 @@ class FlightMixin:
         from vehicle.errors import Collision, LinkLost
         from vehicle.frames import scene_poi_enu
 
-        speed, radius = self._flight_params()
+        flight = self._flight(link, _Outbound(self, link, plan_id, scene, path))
         try:
-            if not self._airborne() and not await self._take_off(plan_id, link, scene, path):
-                return False
-            await link.fly(path, poi_enu=scene_poi_enu(scene), speed=speed, acceptance_radius=radius,
-                           acceleration=speed)
-            return True
+            # self.flown is kept: empty after a return home, else (landed elsewhere) it
+            # is where the tether lies, for the tether checks and a later `return`
+            return await flight.out(path, poi_enu=scene_poi_enu(scene), airborne=self._airborne(),
+                                    ready_timeout=self.config.vehicle.connect_timeout)
         except asyncio.CancelledError:
             raise
         except Collision as e:
@@ -177,42 +179,18 @@ class FlightMixin:
             self.machine.move("failed", str(e))
         return False
 
-    async def _take_off(self, plan_id: str, link, scene, path) -> bool:
-        """Arm and climb to the path's altitude, then check the route again from there
-        (the vehicle may have drifted). Returns whether the flight may go on."""
-        # self.flown is kept: empty after a return home, else (landed elsewhere) it
-        # is where the tether lies, for the tether checks and a later `return`
-        await link.wait_ready(self.config.vehicle.connect_timeout)
-        await link.arm()
-        altitude = float(path[0][2] - self.home_enu[2])
-        self._record("takeoff", {"altitude": altitude})
-        await link.takeoff(altitude)
-        here = link.telemetry.position_enu
-        problem = self._route_problem(scene, here, path) if here is not None else "no position"
-        if problem:  # drifted during the take-off
-            self._abort_current(problem)
-            self._refuse_route(plan_id, f"route of plan {plan_id} after the take-off: {problem}")
-            return False
-        return True
-
     async def _finish(self, *, land_only: bool, reason: str) -> None:
         """Return along the flown path (unless ``land_only``; the route checked first,
         as any other), land, done."""
         from vehicle.errors import LinkLost
 
         link = self.link
-        speed, radius = self._flight_params()
         try:
             if link is None or not link.link_alive:
                 raise LinkLost("land" if land_only else "return", "no vehicle link")
-            if not land_only and self.flown:
-                ending = await self._return_along_flown_path(link, reason, speed, radius)
-                if ending is None:
-                    return
-                land_only, reason = ending
-            self._move("landing", reason if land_only else "returned")
-            self._ending = "landing"
-            await link.land()
+            ending = _Ending(self, link, land_only, reason)
+            if not await self._flight(link, ending).back(self.flown, self.home_enu, land_only=land_only):
+                return  # the return was refused: holding, asking for the next plan
             self.flown.clear()
             self.machine.move("done", "landed")
         except asyncio.CancelledError:
@@ -224,26 +202,55 @@ class FlightMixin:
             else:
                 self._to_safe_state(str(e))
 
-    async def _return_along_flown_path(self, link, reason: str, speed: float, radius: float):
-        """Fly back along the flown path to above home, its route checked first. Returns
-        ``(land_only, reason)`` for the landing that follows (a refused return on a low
-        battery lands where the vehicle is), or None when the return was refused."""
-        back = list(reversed(self.flown))
-        here = link.telemetry.position_enu
-        if here is not None and len(back) > 1 and np.allclose(back[0], here, atol=radius):
-            back = back[1:]
-        home = self.home_enu
-        back.append((home[0], home[1], back[-1][2]))
-        scene = self.scene.base
-        problem = (self._route_problem(scene, here, np.array(back)) if here is not None
-                   else "the vehicle reports no position")
-        if problem and self._battery_low() is None:
-            self._refuse_route(None, f"return along the flown path: {problem}", route="return")
-            return None
-        if problem:  # no safe way back and little battery left: land where it is
-            self._record("plan_refused", {"plan_id": None, "route": "return", "reason": problem})
-            return True, f"{reason}; the return was refused ({problem})"
-        self._move("returning", reason)
-        await link.fly(np.array(back), speed=speed, acceptance_radius=radius, acceleration=speed,
-                       record=False, label="return along the flown path")
-        return False, reason
+
+class _Outbound(FlightHooks):
+    """The service's part of the way out: the take-off journaled, the route checked
+    again at altitude (the vehicle may have drifted while climbing)."""
+
+    def __init__(self, service, link, plan_id: str, scene, path):
+        self.service, self.link, self.plan_id, self.scene, self.path = service, link, plan_id, scene, path
+
+    def taking_off(self, altitude: float) -> None:
+        self.service._record("takeoff", {"altitude": altitude})
+
+    def took_off(self, altitude: float) -> bool:
+        s = self.service
+        here = self.link.telemetry.position_enu
+        problem = s._route_problem(self.scene, here, self.path) if here is not None else "no position"
+        if problem:  # drifted during the take-off
+            s._abort_current(problem)
+            s._refuse_route(self.plan_id, f"route of plan {self.plan_id} after the take-off: {problem}")
+            return False
+        return True
+
+
+class _Ending(FlightHooks):
+    """The service's part of the way back: the return's route checked (refused, or on a
+    low battery a landing where the vehicle is), the states ``returning``, ``landing``."""
+
+    def __init__(self, service, link, land_only: bool, reason: str):
+        self.service, self.link, self.land_only, self.reason = service, link, land_only, reason
+
+    def check_return(self, route) -> str:
+        s = self.service
+        here = self.link.telemetry.position_enu
+        if here is None:
+            return "the vehicle reports no position"
+        return s._route_problem(s.scene.base, here, route)
+
+    def return_refused(self, problem: str) -> bool:
+        s = self.service
+        if s._battery_low() is None:
+            s._refuse_route(None, f"return along the flown path: {problem}", route="return")
+            return False
+        # no safe way back and little battery left: land where it is
+        s._record("plan_refused", {"plan_id": None, "route": "return", "reason": problem})
+        self.land_only, self.reason = True, f"{self.reason}; the return was refused ({problem})"
+        return True
+
+    def returning(self) -> None:
+        self.service._move("returning", self.reason)
+
+    def landing(self, returned: bool) -> None:
+        self.service._move("landing", self.reason if self.land_only else "returned")
+        self.service._ending = "landing"

@@ -9,6 +9,7 @@ import sys
 
 from mission.scenes import load_scene
 from planner import plan_scene
+from vehicle.flight import FlightHooks
 
 __all__ = ["register", "fly_scene"]
 
@@ -114,6 +115,7 @@ async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 
     collision included)."""
     from planner.route import route_problem
     from vehicle.errors import Collision, VehicleError
+    from vehicle.flight import Flight
     from vehicle.frames import scene_home_enu, scene_path_enu, scene_poi_enu
     from vehicle.link import LinkDown, LinkUp, Progress, StatusMessage, VehicleLink
 
@@ -139,19 +141,9 @@ async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 
         problem = route_problem(scene, [here, *path], altitude=float(path[0][2]) if scene.ndim == 2 else None)
         if problem:
             raise VehicleError("route check", f"{problem}; not flown")
-        await link.arm()
-        altitude = float(path[0][2] - home[2])
-        await link.takeoff(altitude)
-        out(f"took off to {altitude:.2f} m", flush=True)
+        flight = Flight(link, speed=speed, acceptance_radius=radius, home_enu=home, hooks=_Printed(out))
         try:
-            await link.fly(path, poi_enu=scene_poi_enu(scene), speed=speed, acceptance_radius=radius,
-                           acceleration=speed)
-            out(f"path flown; holding {hold:g} s", flush=True)
-            await link.hold(hold)
-            how = await link.return_along_path(speed=speed, acceptance_radius=radius, acceleration=speed)
-            out("returned along the flown path" if how == "path" else "returned with the autopilot's RTL",
-                flush=True)
-            await link.land()
+            await flight.out_and_back(path, poi_enu=scene_poi_enu(scene), hold_seconds=hold)
         except Exception:
             t = link.telemetry
             if link.link_alive and t.in_air and t.mode not in ("land", "return_to_launch"):
@@ -166,3 +158,24 @@ async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 
             raise Collision("fly", f"the vehicle reported: {'; '.join(link.collisions_reported)}")
         out("landed and disarmed; no collision", flush=True)
     return 0
+
+
+class _Printed(FlightHooks):
+    """The flight's steps as ``vantage fly`` prints them."""
+
+    def __init__(self, out):
+        self.out = out
+
+    def took_off(self, altitude: float) -> bool:
+        self.out(f"took off to {altitude:.2f} m", flush=True)
+        return True
+
+    def at_viewpoint(self, hold_seconds: float) -> None:
+        self.out(f"path flown; holding {hold_seconds:g} s", flush=True)
+
+    def note(self, text: str) -> None:
+        self.out(f"vehicle: {text}", flush=True)
+
+    def returned(self, how: str) -> None:
+        self.out("returned along the flown path" if how == "path" else "returned with the autopilot's RTL",
+                 flush=True)
