@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-__all__ = ["segment_cells", "triangle_cells", "line_cells"]
+__all__ = ["segment_cells", "triangle_cells"]
 
 
 def segment_cells(a, b) -> np.ndarray:
@@ -124,39 +124,3 @@ def triangle_cells(a, b, c) -> np.ndarray:
         # Exact for integer inputs: every quantity is a small multiple of 0.5.
         keep &= _interval_overlap(c - r, c + r, t_lo, t_hi)
     return cand[keep]
-
-
-def line_cells(a, b, shape=None, limit: int | None = None) -> list[tuple[int, ...]]:
-    """Cells on the straight line from cell ``a`` to cell ``b`` in order, both included:
-    one cell per step of the longest axis, rounded (the order the tether model steps
-    through; :func:`segment_cells` is every cell the segment touches).
-
-    With ``shape``, only the cells inside a grid of that shape: the line is clipped to the
-    grid's box first, so the work is bounded by the grid (the dominant axis advances one
-    cell per step), not by how far ``b`` is. With ``limit``, at most that many cells.
-    """
-    n = max(max(abs(int(q) - int(p)) for p, q in zip(a, b)), 1)
-    k0, k1 = 0, n
-    if shape is not None:
-        lo, hi = 0.0, 1.0  # the part of the line in the box [-0.5, size - 0.5] on every axis
-        for p, q, size in zip(a, b, shape):
-            d = float(int(q) - int(p))
-            if d == 0:
-                if not -0.5 <= p <= size - 0.5:
-                    return []
-                continue
-            t0, t1 = (-0.5 - p) / d, (size - 0.5 - p) / d
-            lo, hi = max(lo, min(t0, t1)), min(hi, max(t0, t1))
-        if lo > hi:
-            return []
-        k0, k1 = max(0, math.floor(lo * n) - 1), min(n, math.ceil(hi * n) + 1)
-    out = []
-    for k in range(k0, k1 + 1):
-        c = tuple(int(round(p + (q - p) * k / n)) for p, q in zip(a, b))
-        if shape is not None and not all(0 <= v < size for v, size in zip(c, shape)):
-            continue
-        if not out or out[-1] != c:
-            out.append(c)
-            if limit is not None and len(out) >= limit:
-                break
-    return out

@@ -17,13 +17,25 @@ import math
 
 import numpy as np
 
-from .geometry import line_cells, segment_cells
+from .geometry import segment_cells
 from .tether import TetherModel
 
 __all__ = ["route_problem", "line_cells"]
 
 #: Samples per cell along a leg that starts off a cell centre (the measured position).
 _SAMPLES_PER_CELL = 8
+
+
+def line_cells(a, b) -> list[tuple[int, ...]]:
+    """Cells on the straight line from cell ``a`` to cell ``b`` in order, both included
+    (one cell per step of the longest axis; the order the tether model steps through)."""
+    n = max(max(abs(int(q) - int(p)) for p, q in zip(a, b)), 1)
+    out: list[tuple[int, ...]] = []
+    for k in range(n + 1):
+        c = tuple(int(round(p + (q - p) * k / n)) for p, q in zip(a, b))
+        if not out or out[-1] != c:
+            out.append(c)
+    return out
 
 
 def _inside(cell, shape) -> bool:

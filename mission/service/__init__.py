@@ -26,15 +26,13 @@ mission as a whole (commands, flight, safety, planning loop, link) are mixins of
 :class:`MissionService`, as they share its state machine, plans and vehicle link.
 """
 
-from planner.geometry import line_cells
-
 from .core import MissionService
 from .planning import _QUALITY_CACHE as _QUALITY_CACHE  # the tests empty it
 from .planning import plan_job
 from .safety import TetherTrack
+from .safety import _cells_between as _cells_between  # the tests check it
 from .scene import derive_scene
 
 _derive_scene = derive_scene  # its name before the split; the tests check it
-_cells_between = line_cells  # the service's name for planner.geometry.line_cells; the tests check it
 
 __all__ = ["MissionService", "TetherTrack", "plan_job"]

@@ -20,7 +20,6 @@ import time
 import numpy as np
 
 from planner.errors import SceneError, VantageError
-from planner.geometry import line_cells
 from planner.tether import TetherModel
 
 log = logging.getLogger("mission.service")
@@ -72,7 +71,7 @@ class TetherTrack:
         with ``limit``, at most that many cells per call. Returns whether the walk got to
         the end (False: the rest is walked by the next calls)."""
         cell = tuple(int(c) for c in cell)
-        line = line_cells(self.cell, cell, self.scene.shape, limit)
+        line = _cells_between(self.cell, cell, self.scene.shape, limit)
         for nxt in line:
             if nxt == self.cell or self.scene.grid.is_blocked(nxt):
                 continue
@@ -317,6 +316,40 @@ def _distance(a, b) -> float:
 
 def _fmt_point(p) -> str:
     return "(" + ", ".join(f"{float(v):.2f}" for v in p) + ")"
+
+
+def _cells_between(a, b, shape=None, limit: int | None = None) -> list[tuple[int, ...]]:
+    """Cells on the straight line from cell ``a`` to cell ``b``, both included.
+
+    With ``shape``, only the cells inside a grid of that shape: the line is clipped to the
+    grid's box first, so the work is bounded by the grid (the dominant axis advances one
+    cell per step), not by how far ``b`` is. With ``limit``, at most that many cells.
+    """
+    n = max(max(abs(int(q) - int(p)) for p, q in zip(a, b)), 1)
+    k0, k1 = 0, n
+    if shape is not None:
+        lo, hi = 0.0, 1.0  # the part of the line in the box [-0.5, size - 0.5] on every axis
+        for p, q, size in zip(a, b, shape):
+            d = float(int(q) - int(p))
+            if d == 0:
+                if not -0.5 <= p <= size - 0.5:
+                    return []
+                continue
+            t0, t1 = (-0.5 - p) / d, (size - 0.5 - p) / d
+            lo, hi = max(lo, min(t0, t1)), min(hi, max(t0, t1))
+        if lo > hi:
+            return []
+        k0, k1 = max(0, math.floor(lo * n) - 1), min(n, math.ceil(hi * n) + 1)
+    out = []
+    for k in range(k0, k1 + 1):
+        c = tuple(int(round(p + (q - p) * k / n)) for p, q in zip(a, b))
+        if shape is not None and not all(0 <= v < size for v, size in zip(c, shape)):
+            continue
+        if not out or out[-1] != c:
+            out.append(c)
+            if limit is not None and len(out) >= limit:
+                break
+    return out
 
 
 def _dedupe(cells):
