@@ -20,7 +20,6 @@ import time
 import numpy as np
 
 from planner.errors import SceneError, VantageError
-from planner.tether import TetherModel
 
 log = logging.getLogger("mission.service")
 
@@ -54,6 +53,8 @@ class TetherTrack:
     """
 
     def __init__(self, scene, route):
+        from planner.tether import TetherModel
+
         self.scene = scene
         self.model = TetherModel.for_scene(scene)
         self.cell = tuple(int(c) for c in route[0])
@@ -100,6 +101,8 @@ def path_problem(scene, flown_cells: list, cells: list) -> str:
         if scene.grid.is_blocked(c):
             return f"cell {list(c)} on the path being flown is blocked"
     if scene.tether is not None:
+        from planner.tether import TetherModel
+
         try:
             longest = TetherModel.for_scene(scene).replay(_dedupe(flown_cells + cells)).longest
         except (ValueError, IndexError):
@@ -182,6 +185,8 @@ class SafetyMixin:
     def _contacts(self, scene, start) -> list | None:
         """The tether's contact cells with the vehicle at ``start``, replayed along the
         flown path on ``scene`` (None when its shape is unknown there)."""
+        from planner.tether import TetherModel
+
         try:
             replay = TetherModel.for_scene(scene).replay(_dedupe(self._flown_cells(scene) + [tuple(start)]))
         except (ValueError, IndexError):
