@@ -244,33 +244,38 @@ class Scene:
         if not self.altitude > 0:
             raise SceneError("altitude", f"must be > 0 m above the map origin, got {self.altitude!r}")
         if self.tether is not None:
-            t = self.tether
-            _check_cell("tether.anchor", t.anchor, b)
-            if not (isinstance(t.max_length, (int, float)) and math.isfinite(t.max_length)) or t.max_length <= 0:
-                raise SceneError("tether.max_length", f"must be a number of metres > 0, got {t.max_length!r}")
-            if t.max_length > MAX_EXTENT:
-                raise SceneError("tether.max_length", f"must be <= {MAX_EXTENT:g} m, got {t.max_length!r}")
-            if b.ndim == 2 and self.altitude > t.max_length:
-                # the anchor is on the ground: a tether shorter than the flight altitude
-                # cannot reach it (an altitude typed in centimetres, say)
-                raise SceneError("altitude", f"{self.altitude!r} m is above the tether's max_length of "
-                                 f"{t.max_length!r} m; the vehicle could not reach it")
-            for k, c in enumerate(t.contacts):
-                _check_cell(f"tether.contacts[{k}]", c, b)
-            from .tether import TetherModel
-
-            try:
-                length = TetherModel.for_scene(self, b).replay([self.start], t.contacts).longest
-            except ValueError as e:
-                raise SceneError("tether", f"{e}; the tether's shape at the start is unknown") from None
-            if length > t.max_length + 1e-9:
-                raise SceneError(
-                    "tether.max_length",
-                    f"the tether at the start is already {length:.3f} m, beyond {t.max_length} m",
-                )
+            self._check_tether(b)
         if self.altitude > MAX_ALTITUDE:
             raise SceneError("altitude", f"must be <= {MAX_ALTITUDE:g} m above the map origin, got {self.altitude!r}")
         return self
+
+    def _check_tether(self, b: np.ndarray) -> None:
+        """The tether's anchor, length and contacts, and its shape at the start (part of
+        :meth:`validate`)."""
+        t = self.tether
+        _check_cell("tether.anchor", t.anchor, b)
+        if not (isinstance(t.max_length, (int, float)) and math.isfinite(t.max_length)) or t.max_length <= 0:
+            raise SceneError("tether.max_length", f"must be a number of metres > 0, got {t.max_length!r}")
+        if t.max_length > MAX_EXTENT:
+            raise SceneError("tether.max_length", f"must be <= {MAX_EXTENT:g} m, got {t.max_length!r}")
+        if b.ndim == 2 and self.altitude > t.max_length:
+            # the anchor is on the ground: a tether shorter than the flight altitude
+            # cannot reach it (an altitude typed in centimetres, say)
+            raise SceneError("altitude", f"{self.altitude!r} m is above the tether's max_length of "
+                             f"{t.max_length!r} m; the vehicle could not reach it")
+        for k, c in enumerate(t.contacts):
+            _check_cell(f"tether.contacts[{k}]", c, b)
+        from .tether import TetherModel
+
+        try:
+            length = TetherModel.for_scene(self, b).replay([self.start], t.contacts).longest
+        except ValueError as e:
+            raise SceneError("tether", f"{e}; the tether's shape at the start is unknown") from None
+        if length > t.max_length + 1e-9:
+            raise SceneError(
+                "tether.max_length",
+                f"the tether at the start is already {length:.3f} m, beyond {t.max_length} m",
+            )
 
     def _check_poi_distance(self) -> None:
         """The POI lies within :data:`MAX_COORDINATE` and at most one map diagonal (at

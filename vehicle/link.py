@@ -956,15 +956,12 @@ class VehicleLink:
         str
             ``"path"`` or ``"autopilot"``: which return was flown.
         """
-        back = list(reversed(self._flown))
+        from .flight import return_route  # the one way back (vehicle.flight imports nothing of this)
+
         try:
-            if not back:
-                raise FlightAborted("return", "no flown path to return along")
-            here = self._t.position_enu
-            if here is not None and np.allclose(back[0], here, atol=acceptance_radius) and len(back) > 1:
-                back = back[1:]
+            back = return_route(self._flown, self._t.position_enu, acceptance_radius=acceptance_radius)
             await self.fly(
-                np.array(back),
+                back,
                 speed=speed,
                 acceptance_radius=acceptance_radius,
                 acceleration=acceleration,

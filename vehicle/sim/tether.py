@@ -28,8 +28,8 @@ class SimTether:
         t = scene.tether
         self.scene = scene
         self.home_enu = tuple(home_enu)
-        self.model = TetherModel(scene.blocked, scene.resolution, tuple(t.anchor), float(t.max_length))
-        self.stack = self.model.initial(self.model.index(cell), [self.model.index(c) for c in t.contacts])
+        self.model = TetherModel.for_scene(scene)
+        self.stack = self.model.replay([tuple(cell)], t.contacts).stack
         #: Whether the tether is at its maximum length and holding the vehicle.
         self.at_limit = False
 
