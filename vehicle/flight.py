@@ -106,9 +106,10 @@ class Flight:
     """
 
     def __init__(self, link, *, speed: float, acceptance_radius: float, home_enu=None,
-                 hooks: FlightHooks | None = None):
+                 hooks: FlightHooks | None = None, acceleration: float | None = None):
         self.link = link
         self.speed = float(speed)
+        self.acceleration = self.speed if acceleration is None else float(acceleration)
         self.acceptance_radius = float(acceptance_radius)
         self.home_enu = None if home_enu is None else tuple(float(v) for v in home_enu)
         self.hooks = hooks or FlightHooks()
@@ -164,7 +165,7 @@ class Flight:
     async def fly_back(self, route) -> None:
         """Fly the way back ``route`` (no progress recorded: it is not the plan)."""
         await self.link.fly(np.asarray(route, dtype=np.float64), speed=self.speed,
-                            acceptance_radius=self.acceptance_radius, acceleration=self.speed,
+                            acceptance_radius=self.acceptance_radius, acceleration=self.acceleration,
                             record=False, label=RETURN_LABEL)
 
     async def return_along(self, flown, home_enu=None, *, fallback: bool = False) -> str | None:

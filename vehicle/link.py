@@ -956,28 +956,20 @@ class VehicleLink:
         str
             ``"path"`` or ``"autopilot"``: which return was flown.
         """
-        from .flight import return_route  # the one way back (vehicle.flight imports nothing of this)
+        from .flight import Flight, FlightHooks  # the one way back (vehicle.flight imports nothing of this)
 
-        try:
-            back = return_route(self._flown, self._t.position_enu, acceptance_radius=acceptance_radius)
-            await self.fly(
-                back,
-                speed=speed,
-                acceptance_radius=acceptance_radius,
-                acceleration=acceleration,
-                record=False,
-                label="return along the flown path",
-            )
+        link = self
+
+        class _Warn(FlightHooks):
+            def note(self, text: str) -> None:
+                link._emit(StatusMessage(time.monotonic(), text, "WARNING"))
+
+        flight = Flight(self, speed=speed, acceptance_radius=acceptance_radius, acceleration=acceleration,
+                        hooks=_Warn())
+        how = await flight.return_along(list(self._flown), fallback=fallback)
+        if how == "path":
             self._flown.clear()
-            return "path"
-        except (Collision, LinkLost):
-            raise
-        except (FlightAborted, CommandDenied, CommandTimeout, NotReady) as e:
-            if not fallback:
-                raise
-            self._emit(StatusMessage(time.monotonic(), f"return along path failed ({e}); autopilot return", "WARNING"))
-            await self.return_to_launch()
-            return "autopilot"
+        return how
 
     # -- missions -------------------------------------------------------------------------
     async def _geo(self, step: str) -> GeoOrigin:
