@@ -144,6 +144,8 @@ def _exact_instances(shape, n, gamma, seed0=0):
 
 
 def _exact_cases(sizes, log):
+    import scipy.signal  # noqa: F401  exact imports it on its first solve (kept out of `import planner`): not timed
+
     out = []
     planner = _exact_planner(sizes["exact_time_limit"])
     for shape in sizes["exact"]:
