@@ -69,8 +69,11 @@ class FlightMixin:
             log.exception("safe state")
 
     def _flight_params(self):
-        res = float(self.scene.base.resolution)
-        radius = self.config.vehicle.acceptance or min(0.1, 0.3 * res)
+        """Speed (m/s) and waypoint acceptance radius (m). Also with no map in force (a
+        restart that could not read the journaled scene back): a landing needs no map."""
+        radius = self.config.vehicle.acceptance
+        if not radius:
+            radius = 0.1 if self.scene.map_fields is None else min(0.1, 0.3 * float(self.scene.base.resolution))
         return self.config.vehicle.speed, radius
 
     def _flight(self, link, hooks: FlightHooks) -> Flight:
@@ -236,6 +239,8 @@ class _Ending(FlightHooks):
         here = self.link.telemetry.position_enu
         if here is None:
             return "the vehicle reports no position"
+        if s.scene.map_fields is None:
+            return "no map in force to check the way back against (land where the vehicle is)"
         return s._route_problem(s.scene.base, here, route)
 
     def return_refused(self, problem: str) -> bool:

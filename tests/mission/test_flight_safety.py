@@ -265,6 +265,33 @@ def test_land_then_return_ends_landed_and_done(tmp_path, demo):
         c.wait_state("awaiting_approval", timeout=30, since=mark)
 
 
+def test_with_no_map_in_force_land_still_lands_and_return_is_refused_with_its_reason(tmp_path, demo):
+    """A restart that could not read the journaled scene back leaves an airborne vehicle
+    with no map: `land` must still land it; `return` cannot check its way back, so it is
+    refused with the reason and the vehicle holds."""
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speed=0.5) as st:
+        c = st.client
+        _fly_to_viewpoint(st)
+        c.wait("state", lambda s: s["state"] == "holding" and s["reason"] == "at the viewpoint", 60)
+
+        def forget_the_map(s):
+            s.map_fields = None
+
+        st.service.call(forget_the_map)
+        mark = len(c.events)
+        assert c.command("return")["ok"]
+        refused = c.wait_event("plan_refused", timeout=20, since=mark)["data"]
+        assert "no map in force" in refused["reason"], refused
+        c.wait_state("holding", timeout=20, since=len(c.states) - 1)
+        assert st.sim.state().in_air
+        states = len(c.states)
+        assert c.command("land")["ok"]
+        c.wait_state("done", timeout=40, since=states)
+        s = st.sim.state()
+        assert not s.in_air and not s.collisions
+        assert not [e for e in c.events[mark:] if e["kind"] == "flight_error"]
+
+
 def test_commands_are_refused_while_the_link_is_down_and_the_next_plan_waits(tmp_path, demo):
     with MissionStack(demo, approval="auto", journal=str(tmp_path / "j.sqlite")) as st:
         c = st.client
