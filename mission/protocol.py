@@ -408,10 +408,6 @@ def decode_input(kind: str, raw: bytes, max_bytes: int | None = None) -> dict:
     return msg
 
 
-class _DuplicateKey(Exception):
-    pass
-
-
 def _loads(text: str):
     """Strict JSON: ``json.loads`` refusing duplicate keys, nesting deeper than
     :data:`MAX_DEPTH` and integers longer than :data:`MAX_INTEGER_DIGITS`, each as a
