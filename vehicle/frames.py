@@ -27,6 +27,7 @@ __all__ = [
     "ned_vector_to_enu",
     "yaw_enu_to_ned",
     "yaw_ned_to_enu",
+    "wrap_angle",
     "bearing_ned",
     "GeoOrigin",
     "ned_to_geodetic",
@@ -73,19 +74,20 @@ def ned_to_enu(p_ned, home_enu=(0.0, 0.0, 0.0)) -> np.ndarray:
     return ned_vector_to_enu(p_ned) + _xyz(home_enu)
 
 
-def _wrap(angle: float) -> float:
+def wrap_angle(angle: float) -> float:
+    """``angle`` (radians) wrapped into [-pi, pi)."""
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 def yaw_enu_to_ned(yaw_enu: float) -> float:
     """Heading in radians, counter-clockwise from East -> clockwise from North,
     wrapped to [-pi, pi)."""
-    return _wrap(math.pi / 2 - yaw_enu)
+    return wrap_angle(math.pi / 2 - yaw_enu)
 
 
 def yaw_ned_to_enu(yaw_ned: float) -> float:
     """Inverse of :func:`yaw_enu_to_ned` (the map is its own inverse)."""
-    return _wrap(math.pi / 2 - yaw_ned)
+    return wrap_angle(math.pi / 2 - yaw_ned)
 
 
 def bearing_ned(from_ned, to_ned) -> float | None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._mavlink import mav
-from ..frames import geodetic_to_ned, ned_to_enu
+from ..frames import geodetic_to_ned, ned_to_enu, wrap_angle
 
 __all__ = ["Collision", "velocity_step", "Flight"]
 
@@ -30,10 +30,6 @@ class Collision:
     time: float
     cell: tuple[int, ...]
     position_enu: tuple[float, float, float]
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def _sqrt_speed(distance: float, gain: float, accel: float) -> float:
@@ -83,9 +79,9 @@ def velocity_step(params: dict, speed_limit: float, landing: bool, pos, vel, yaw
     rate = math.radians(p["MPC_YAWRAUTO_MAX"])
     if yaw_target is None:
         return vel, yaw, 0.0
-    e = _wrap(yaw_target - yaw)
+    e = wrap_angle(yaw_target - yaw)
     step = max(-rate * dt, min(rate * dt, e))
-    return vel, _wrap(yaw + step), step / dt
+    return vel, wrap_angle(yaw + step), step / dt
 
 
 class Flight:
