@@ -26,7 +26,7 @@ from planner.scene import Scene, scene_to_dict
 
 from .loopback import free_udp_port, running_sim, sim_pair_urls
 
-__all__ = ["free_udp_port", "sim_pair_urls", "running_sim", "SimProcess", "MavlinkGround"]
+__all__ = ["free_udp_port", "sim_pair_urls", "running_sim", "SimProcess", "MavlinkGround", "StateSampler"]
 
 
 class SimProcess:
@@ -240,3 +240,27 @@ class MavlinkGround:
         self.conn.mav.set_position_target_local_ned_send(
             0, 1, 1, self.mav.MAV_FRAME_LOCAL_NED, 2552, north, east, down, 0, 0, 0, 0, 0, 0, yaw, 0
         )
+
+
+class StateSampler:
+    """The in-process simulator's true state (``sim.state()``), sampled in a thread every
+    ``period`` seconds while the ``with`` block runs: an oracle apart from what the
+    vehicle reports on the wire and from its own collision check."""
+
+    def __init__(self, sim, period: float = 0.005):
+        self.sim, self.period, self.states = sim, period, []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.states.append(self.sim.state())
+            time.sleep(self.period)
+
+    def __enter__(self) -> StateSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(2)

@@ -27,7 +27,7 @@ from vehicle.errors import (
 )
 from vehicle.frames import scene_home_enu, scene_path_enu, scene_poi_enu
 from vehicle.link import LinkDown, LinkUp, Progress, VehicleLink
-from vehicle.testing import SimProcess, free_udp_port, running_sim, sim_pair_urls
+from vehicle.testing import SimProcess, StateSampler, free_udp_port, running_sim, sim_pair_urls
 
 #: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
 pytestmark = pytest.mark.slow
@@ -62,28 +62,16 @@ def open_scene(max_length: float = 20.0, rows=None):
                             "start": [0, 0], "connectivity": 8, "tether": {"max_length": max_length}})
 
 
-class Track:
+class Track(StateSampler):
     """Samples the simulator's true position in a thread: an oracle independent of the
     link and of the simulator's own collision check."""
 
     def __init__(self, sim):
-        self.sim = sim
-        self.positions: list[tuple[float, float, float]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        super().__init__(sim, period=0.01)
 
-    def _run(self):
-        while not self._stop.is_set():
-            self.positions.append(self.sim.state().position_enu)
-            time.sleep(0.01)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join(2)
+    @property
+    def positions(self) -> list[tuple[float, float, float]]:
+        return [s.position_enu for s in self.states]
 
     def blocked_cells_touched(self, scene) -> set:
         touched = set()

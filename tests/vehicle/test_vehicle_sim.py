@@ -10,7 +10,7 @@ import pytest
 
 from planner.scene import scene_from_dict
 from vehicle.sim import PX4_MODES, SimVehicle, parse_fault
-from vehicle.testing import MavlinkGround, sim_pair_urls
+from vehicle.testing import MavlinkGround, StateSampler, sim_pair_urls
 
 #: Real MAVLink, Zenoh or processes: `pytest -m "not slow"` leaves these out.
 pytestmark = pytest.mark.slow
@@ -54,26 +54,8 @@ class Pair:
         self.ground.close()
 
 
-class Sampler:
-    """The simulator's true position and tether length, sampled in a thread (an oracle
-    apart from what it reports on the wire)."""
-
-    def __init__(self, sim):
-        self.sim, self.states, self._stop = sim, [], threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set():
-            self.states.append(self.sim.state())
-            time.sleep(0.005)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join(2)
+#: The simulator's true position and tether length, sampled in a thread.
+Sampler = StateSampler
 
 
 def airborne(g: MavlinkGround, altitude: float = 1.0) -> None:
