@@ -1,7 +1,7 @@
 """Mission service latency: map published -> plan published, and the state rate while planning.
 
     python -m bench.service_latency [--updates 50] [--worker process|thread] [--algorithm approx]
-                                    [--idle 3] [--stages]
+                                    [--idle 3] [--stages] [--tls off|on|both]
 
 For the bundled demo-2d scene and a 100x100 2-D scene: the service runs in this process
 (its own thread and loop) behind real Zenoh sessions on 127.0.0.1. Each update blocks a
@@ -17,6 +17,11 @@ so the service is planning most of the time; the share of periodic messages that
 ``planning`` is printed). For each: messages per second over the window, and the gaps
 between consecutive periodic messages (median, p99, max, ms). The rate holds when it is
 within 10% of ``mission.state_rate`` while planning (issue 5's target).
+
+``--tls on`` runs the service secured as ``vantage security init`` makes it (mutual TLS,
+access rules; docs/security.md) with the client a feeder and operator; ``--tls both``
+measures each scene with TLS off and on, alternating rounds of the updates so that both
+see the same machine load, and prints the ratio of the medians.
 
 ``--stages`` also splits the latency by the journal's timestamps: publish -> scene entry
 (decode, validation, map blob), scene -> planning entry (the planning scene, its revision),
@@ -67,12 +72,25 @@ def state_rate(states: list[dict]) -> dict:
             "planning_share": sum(bool(s.get("planning")) for s in periodic) / max(1, len(periodic))}
 
 
-def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0) -> dict:
+def _secured(cfg, tmp: str):
+    """``cfg`` secured as ``vantage security init`` would, and the client's credentials."""
+    from mission.config import load_config
+    from mission.pki import init_security
+
+    site = Path(tmp) / "site"
+    init_security(site, {"bench": ["feeder", "operator"]})
+    cfg.security = load_config(site / "service" / "service.toml").security
+    cfg.zenoh.listen = [f"tls/127.0.0.1:{free_tcp_port()}"]
+    return load_config(site / "bench" / "vantage.toml").security
+
+
+def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0, tls: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = service_config(str(Path(tmp) / "j.sqlite"), f"udpin://127.0.0.1:{free_tcp_port()}", worker=worker)
         cfg.planner.algorithm = algorithm
         cfg.vehicle.connect_timeout = 1.0
-        with ServiceThread(cfg), MissionClient(cfg.prefix, cfg.zenoh.listen) as c:
+        client_security = _secured(cfg, tmp) if tls else None
+        with ServiceThread(cfg), MissionClient(cfg.prefix, cfg.zenoh.listen, security=client_security) as c:
             c.wait_service()
             fields, poi, _ = P.scene_to_payload(scene)
             c.publish("poi", P.poi_to_payload(poi))
@@ -118,6 +136,7 @@ def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0)
                 plan = c.wait("plan", lambda p: p["state"] == "proposed", 60, since=mark)
                 replans.append((plan["_received"] - t0) * 1000)
     return {"median_ms": statistics.median(latencies), "p99_ms": _pct(latencies, 0.99), "updates": len(latencies),
+            "latencies": latencies, "replan_list": replans,
             "replan_median_ms": statistics.median(replans), "replan_p99_ms": _pct(replans, 0.99),
             "replans": len(replans),
             "idle": idle_rate, "planning": planning_rate, "state_rate_set": cfg.mission.state_rate,
@@ -138,9 +157,13 @@ def main(argv=None) -> int:
     ap.add_argument("--algorithm", default="approx")
     ap.add_argument("--idle", type=float, default=3.0, help="seconds of idle state messages to compare with")
     ap.add_argument("--stages", action="store_true", help="also print where the latency goes")
+    ap.add_argument("--tls", choices=("off", "on", "both"), default="off",
+                    help="the service secured with mutual TLS and access rules; both: off and on, compared")
     args = ap.parse_args(argv)
+    if args.tls == "both":
+        return _compare_tls(args)
     for name, scene in (("demo-2d", load_scene("demo-2d")), ("100x100", big_scene())):
-        r = measure(scene, args.updates, args.worker, args.algorithm, args.idle)
+        r = measure(scene, args.updates, args.worker, args.algorithm, args.idle, tls=args.tls == "on")
         target = r["state_rate_set"]
         holds = abs(r["planning"]["rate"] / target - 1) <= 0.10
         print(f"{name:8s} map->plan median {r['median_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  "
@@ -152,6 +175,26 @@ def main(argv=None) -> int:
               + f"  -> {'holds' if holds else 'DOES NOT hold'} within 10% of {target:g}/s", flush=True)
         if args.stages:
             print("  stages (median ms): " + ", ".join(f"{k} {v:.1f}" for k, v in r["stages_ms"].items()))
+    return 0
+
+
+def _compare_tls(args, rounds: int = 3) -> int:
+    """TLS off and on, in alternating rounds of ``updates / rounds`` each, so that both
+    see the same load; the medians of every latency measured."""
+    for name, scene in (("demo-2d", load_scene("demo-2d")), ("100x100", big_scene())):
+        per = max(5, args.updates // rounds)
+        got = {False: ([], []), True: ([], [])}
+        for _ in range(rounds):
+            for tls in (False, True):
+                r = measure(scene, per, args.worker, args.algorithm, idle=0.5, tls=tls)
+                got[tls][0].extend(r["latencies"])
+                got[tls][1].extend(r["replan_list"])
+        off, on = (statistics.median(got[t][0]) for t in (False, True))
+        roff, ron = (statistics.median(got[t][1]) for t in (False, True))
+        print(f"{name:8s} map->plan median: TLS off {off:7.1f} ms, on {on:7.1f} ms, ratio {on / off:5.2f}  "
+              f"[{len(got[False][0])}+{len(got[True][0])} updates, {args.worker} worker]", flush=True)
+        print(f"  replan (same map) median: TLS off {roff:7.1f} ms, on {ron:7.1f} ms, ratio {ron / roff:5.2f}  "
+              f"[{len(got[False][1])}+{len(got[True][1])} replans]", flush=True)
     return 0
 
 

@@ -18,14 +18,30 @@ import time
 from collections.abc import Callable
 
 from . import protocol as P
-from .config import open_zenoh_session
+from .config import SecurityConfig, ZenohConfig, open_zenoh_session
 
-__all__ = ["zenoh_session", "MissionClient"]
+__all__ = ["zenoh_session", "client_session", "MissionClient"]
 
 
 def zenoh_session(listen=(), connect=()):
     """A Zenoh peer on loopback with scouting off (close it when done)."""
     return open_zenoh_session(listen=list(listen), connect=list(connect))
+
+
+def client_session(connect, security: SecurityConfig | None = None, *, listen=(), lease_ms: int = 3000,
+                   mode: str = "peer"):
+    """The Zenoh session of a Vantage client (console, ``publish``, ``command``, ``ros``).
+
+    Without security: a peer (``mode``) on the given endpoints, scouting off. With security
+    on: always a Zenoh *client* of the service over TLS with this client's certificate
+    (and password), listening on nothing, so that everything it sends and hears passes
+    the service's access rules (docs/security.md); it fails at once (ConnectError) when
+    the service refuses it or is not there.
+    """
+    if security is not None and security.enabled:
+        return open_zenoh_session(ZenohConfig(mode="client", lease_ms=lease_ms), listen=[], connect=list(connect),
+                                  security=security)
+    return open_zenoh_session(ZenohConfig(mode=mode, lease_ms=lease_ms), listen=list(listen), connect=list(connect))
 
 
 class MissionClient:
@@ -38,11 +54,21 @@ class MissionClient:
         The service's key prefix (``vantage/<vehicle_id>/``).
     connect : list of str
         Endpoints to connect to (the service's ``zenoh.listen``).
+    security : SecurityConfig, optional
+        This client's credentials (``[security]`` of its config file); with them on,
+        commands go on ``<p>cmd/<name>/<identity>``, the only keys the service lets this
+        identity query.
+    name : str
+        What this client calls itself in commands when security is off.
     """
 
-    def __init__(self, prefix: str, connect, listen=()):
+    def __init__(self, prefix: str, connect, listen=(), security: SecurityConfig | None = None,
+                 name: str = "client"):
         self.prefix = prefix
-        self.session = zenoh_session(listen=listen, connect=connect)
+        self.security = security if security is not None and security.enabled else None
+        self.identity = self.security.resolve_identity() if self.security else name
+        self.authenticated = self.security is not None
+        self.session = client_session(connect, self.security, listen=listen)
         self.plans: list[dict] = []
         self.states: list[dict] = []
         self.events: list[dict] = []
@@ -100,8 +126,9 @@ class MissionClient:
 
     def command(self, name: str, plan_id: str | None = None, timeout: float = 10.0) -> dict:
         """Send a command query; return the service's reply (raises TimeoutError)."""
-        payload = P.encode(P.command_to_payload(plan_id, console="client"))
-        for reply in self.session.get(self.prefix + "cmd/" + name, payload=payload, timeout=timeout):
+        payload = P.encode(P.command_to_payload(plan_id, console=self.identity))
+        key = self.prefix + "cmd/" + name + (f"/{self.identity}" if self.authenticated else "")
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
         raise TimeoutError(f"no reply to {name} within {timeout} s")

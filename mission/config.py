@@ -17,8 +17,8 @@ from pathlib import Path
 from planner.errors import VantageError
 
 __all__ = ["ConfigError", "ZenohConfig", "VehicleConfig", "PlannerConfig", "MissionConfig", "JournalConfig",
-           "ServiceConfig", "load_config", "apply_overrides", "parse_policy", "zenoh_config_json",
-           "open_zenoh_session"]
+           "SecurityConfig", "ServiceConfig", "load_config", "apply_overrides", "parse_policy", "zenoh_config_json",
+           "open_zenoh_session", "ConnectError"]
 
 
 class ConfigError(VantageError):
@@ -90,12 +90,77 @@ class JournalConfig:
 
 
 @dataclass
+class SecurityConfig:
+    ca: str = _f("", "the deployment CA's certificate (PEM); set: security is on (TLS, identities, access rules; "
+                 "docs/security.md), empty: off (loopback only)")
+    certificate: str = _f("", "this program's certificate (PEM) signed by the CA: the service's, or a client's "
+                          "(its common name is the client's identity)")
+    key: str = _f("", "the private key (PEM) of `certificate`; keep it readable by its owner only")
+    mtls: bool = _f(True, "mutual TLS: every client must present a certificate from the CA (service side)")
+    users: str = _f("", "service side: a Zenoh user/password file (`name:password` lines); set: every client "
+                    "must also log in, as the identity its certificate names when mtls is on")
+    user: str = _f("", "client side: the user name to log in as (with `password_file`)")
+    password_file: str = _f("", "client side: a file holding this client's password (one line)")
+    identity: str = _f("", "client side: the identity this client commands as; empty: the certificate's common "
+                       "name, else `user`")
+    identities: dict = _f({}, "service side: every identity and its roles, e.g. {alice = [\"operator\"], "
+                          "lidar = [\"feeder\"]}; roles: feeder, observer, operator")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.ca)
+
+    def password(self) -> str:
+        try:
+            with open(self.password_file) as f:
+                return f.readline().strip()
+        except OSError as e:
+            raise ConfigError(f"security.password_file: cannot read {self.password_file!r}: {e.strerror}") from None
+
+    def resolve_identity(self) -> str:
+        """The identity a client commands as: ``identity``, else the certificate's common
+        name, else ``user``."""
+        if self.identity:
+            return self.identity
+        if self.certificate:
+            from .pki import certificate_common_name
+
+            return certificate_common_name(self.certificate)
+        return self.user
+
+    def validate(self) -> None:
+        if not self.enabled:
+            for name in ("certificate", "key", "users", "user", "password_file"):
+                if getattr(self, name):
+                    raise ConfigError(f"security.{name}: set to {getattr(self, name)!r} but security.ca is "
+                                      "empty: security is on only with the CA's certificate")
+            return
+        for name in ("ca", "certificate", "key", "users", "password_file"):
+            path = getattr(self, name)
+            if path and not Path(path).is_file():
+                raise ConfigError(f"security.{name}: no such file {path!r}")
+        if bool(self.certificate) != bool(self.key):
+            raise ConfigError(f"security.certificate and security.key: give both or neither, got "
+                              f"{self.certificate!r} and {self.key!r}")
+        if bool(self.user) != bool(self.password_file):
+            raise ConfigError(f"security.user and security.password_file: give both or neither, got "
+                              f"{self.user!r} and {self.password_file!r}")
+        from .security import SecurityError, roles_of
+
+        try:
+            roles_of(self.identities)
+        except SecurityError as e:
+            raise ConfigError(str(e)) from None
+
+
+@dataclass
 class ServiceConfig:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     mission: MissionConfig = field(default_factory=MissionConfig)
     journal: JournalConfig = field(default_factory=JournalConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
     @property
     def prefix(self) -> str:
@@ -128,6 +193,7 @@ class ServiceConfig:
             raise ConfigError(f"vehicle.pose_tolerance: must be >= 0 m, got {self.vehicle.pose_tolerance!r}")
         if not 0 <= self.mission.low_battery < 1:
             raise ConfigError(f"mission.low_battery: must be a fraction in [0, 1), got {self.mission.low_battery!r}")
+        self.security.validate()
         return self
 
 
@@ -149,7 +215,7 @@ _SECTIONS = {f.name: f.type for f in dataclasses.fields(ServiceConfig)}
 
 def _section_class(name: str):
     return {"zenoh": ZenohConfig, "vehicle": VehicleConfig, "planner": PlannerConfig, "mission": MissionConfig,
-            "journal": JournalConfig}[name]
+            "journal": JournalConfig, "security": SecurityConfig}[name]
 
 
 def _coerce(where: str, current, value):
@@ -206,10 +272,21 @@ def load_config(path) -> ServiceConfig:
         raise ConfigError(f"cannot read {path}: {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path} is not valid TOML: {e}") from None
+    # relative paths are the file's folder's: a config and its keys travel together
+    for section, name in _PATH_FIELDS:
+        values = data.get(section)
+        value = values.get(name) if isinstance(values, dict) else None
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            values[name] = str(p.parent / value)
     cfg = config_from_dict(data)
     if not Path(cfg.journal.path).is_absolute():
         cfg.journal.path = str(p.parent / cfg.journal.path)
     return cfg
+
+
+#: Fields holding file paths: a relative one in a config file is taken from the file's folder.
+_PATH_FIELDS = (("security", "ca"), ("security", "certificate"), ("security", "key"), ("security", "users"),
+                ("security", "password_file"))
 
 
 def apply_overrides(cfg: ServiceConfig, overrides) -> ServiceConfig:
@@ -228,12 +305,15 @@ def apply_overrides(cfg: ServiceConfig, overrides) -> ServiceConfig:
     return cfg.validate()
 
 
-def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None) -> str:
+def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None, security: SecurityConfig | None = None,
+                      access: dict | None = None) -> str:
     """The JSON5 text of a Zenoh session config with every default we distrust set: the
     one builder of every Vantage session (service, client, console).
 
     ``listen`` and ``connect`` (lists of endpoints) replace ``z.listen`` and ``z.connect``
-    when given.
+    when given. ``security`` (enabled) adds TLS and the password login
+    (:func:`mission.security.link_settings`); ``access`` is an ``access_control`` block
+    (the service's, :func:`mission.security.access_control`).
 
     Raises
     ------
@@ -242,23 +322,60 @@ def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None) -> str:
     """
     if z.mode not in ("peer", "client"):
         raise ConfigError(f"zenoh.mode: must be 'peer' or 'client', got {z.mode!r}")
-    return json.dumps({
+    listen = list(z.listen if listen is None else listen)
+    transport = {"link": {"tx": {"lease": int(z.lease_ms)}}}
+    if security is not None and security.enabled:
+        from .security import link_settings
+
+        extra = link_settings(security, listening=bool(listen))
+        transport["link"].update(extra["link"])
+        if "auth" in extra:
+            transport["auth"] = extra["auth"]
+    out = {
         "mode": z.mode,
-        "listen": {"endpoints": list(z.listen if listen is None else listen)},
+        "listen": {"endpoints": listen},
         "connect": {"endpoints": list(z.connect if connect is None else connect)},
         "scouting": {"multicast": {"enabled": bool(z.multicast_scouting)},
                      "gossip": {"enabled": bool(z.gossip_scouting)}},
-        "transport": {"link": {"tx": {"lease": int(z.lease_ms)}}},
-    })
+        "transport": transport,
+    }
+    if access is not None:
+        out["access_control"] = access
+    return json.dumps(out)
 
 
-def open_zenoh_session(z: ZenohConfig | None = None, *, listen=None, connect=None):
+class ConnectError(VantageError):
+    """A Zenoh session could not be opened (nothing listening, or refused: a wrong
+    certificate, CA or password); exit code 3, as for a service that is not there."""
+
+    exit_code = 3
+
+
+def open_zenoh_session(z: ZenohConfig | None = None, *, listen=None, connect=None,
+                       security: SecurityConfig | None = None, access: dict | None = None):
     """A Zenoh session opened with :func:`zenoh_config_json` of ``z`` (default: a
-    loopback peer, scouting off); the caller closes it."""
+    loopback peer, scouting off); the caller closes it.
+
+    Raises
+    ------
+    ConnectError
+        A client-mode session (every secured client is one) that could reach no endpoint,
+        or was refused by it.
+    """
     import zenoh
 
-    text = zenoh_config_json(ZenohConfig() if z is None else z, listen=listen, connect=connect)
-    return zenoh.open(zenoh.Config.from_json5(text))
+    z = ZenohConfig() if z is None else z
+    text = zenoh_config_json(z, listen=listen, connect=connect, security=security, access=access)
+    try:
+        return zenoh.open(zenoh.Config.from_json5(text))
+    except zenoh.ZError as e:
+        targets = ", ".join(z.connect if connect is None else connect) or ", ".join(z.listen if listen is None
+                                                                                   else listen)
+        why = str(e).split("  at ", 1)[0].strip()
+        hint = (" (nothing listening there, or refused: is the certificate from the same CA, the password "
+                "right, the identity known to the service?)" if security is not None and security.enabled
+                else "")
+        raise ConnectError(f"cannot open a Zenoh session to {targets}: {why}{hint}") from None
 
 
 def documented_fields() -> list[tuple[str, object, str]]:

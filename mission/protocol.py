@@ -78,6 +78,9 @@ __all__ = [
 VERSION = 1
 INPUT_TOPICS = ("map", "poi", "pose", "rewards")
 COMMANDS = ("approve", "reject", "abort", "hold", "land", "return", "replan")
+#: How the service is protected (docs/security.md): ``off`` on loopback only, ``insecure``
+#: open to the network by the operator's --insecure, else the identities' credentials.
+SECURITY_MODES = ("off", "insecure", "mtls", "mtls+password", "password")
 PLAN_STATES = ("proposed", "approved", "rejected", "superseded", "flown", "aborted")
 #: The mission's states: the one list is :data:`mission.machine.STATES`.
 MISSION_STATES = STATES
@@ -270,6 +273,7 @@ SCHEMAS: dict[str, dict] = {
             "progress": {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2},
             "vehicle": {"type": ["object", "null"]},
             "rejected": {"type": "object"},
+            "security": {"type": "string", "enum": list(SECURITY_MODES)},
         },
     },
     "current_scene": {

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from . import protocol as P
 from .client import MissionClient
-from .config import ServiceConfig, apply_overrides
+from .config import ServiceConfig, apply_overrides, load_config
 
 __all__ = ["free_tcp_port", "ServiceThread", "service_config", "scene_messages", "MissionStack"]
 
@@ -136,11 +136,18 @@ class MissionStack:
     settings : list of str, optional
         Further config fields as ``SECTION.FIELD=VALUE`` (what ``vantage serve --set``
         takes), e.g. ``["vehicle.deviation_limit=0.3"]``.
+    security : str, optional
+        A folder written by ``vantage security init`` (:func:`mission.pki.init_security`):
+        the service takes its ``service/service.toml`` security and listens on a fresh
+        ``tls/127.0.0.1`` port; :meth:`client_as` opens a client as one of its identities.
+    identity : str, optional
+        With ``security``: the identity of the stack's own client (``client``), which
+        publishes the scene and waits for plans (so a feeder and an observer at least).
     """
 
     def __init__(self, scene, *, approval: str = "operator", speedup: float = 4.0, journal: str | None = None,
                  hold_seconds: float = 0.0, speed: float = 1.5, worker: str = "thread", max_bytes=None,
-                 settings=()):
+                 settings=(), security: str | None = None, identity: str | None = None):
         self.scene = scene
         self.approval = approval
         self.speedup = speedup
@@ -154,6 +161,8 @@ class MissionStack:
         self.worker = worker
         self.max_bytes = dict(max_bytes or {})
         self.settings = list(settings)
+        self.security = security
+        self.identity = identity
         self._stack = contextlib.ExitStack()
         self.sim = None
         self.service: ServiceThread | None = None
@@ -167,14 +176,26 @@ class MissionStack:
             self.config = service_config(self.journal, ground, approval=self.approval,
                                          hold_seconds=self.hold_seconds, speed=self.speed, worker=self.worker)
             self.config.mission.max_bytes = self.max_bytes
+            if self.security is not None:
+                self.config.security = load_config(Path(self.security) / "service" / "service.toml").security
+                self.config.zenoh.listen = [f"tls/127.0.0.1:{free_tcp_port()}"]
             apply_overrides(self.config, self.settings)
             self.service = self._stack.enter_context(ServiceThread(self.config))
-            self.client = self._stack.enter_context(MissionClient(self.config.prefix, self.config.zenoh.listen))
+            if self.security is not None:
+                self.client = self._stack.enter_context(self.client_as(self.identity))
+            else:
+                self.client = self._stack.enter_context(MissionClient(self.config.prefix, self.config.zenoh.listen))
             self.client.wait_service()
         except BaseException:
             self.stop()
             raise
         return self
+
+    def client_as(self, identity: str) -> MissionClient:
+        """A new client of this (secured) stack's service as ``identity`` (the caller
+        closes it): its credentials from ``<security>/<identity>/vantage.toml``."""
+        sec = load_config(Path(self.security) / identity / "vantage.toml").security
+        return MissionClient(self.config.prefix, self.config.zenoh.listen, security=sec)
 
     def publish_scene(self, scene=None) -> None:
         m, poi, rewards = scene_messages(scene or self.scene)

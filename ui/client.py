@@ -16,7 +16,7 @@ import contextlib
 import threading
 
 from mission import protocol as P
-from mission.config import ZenohConfig, open_zenoh_session
+from mission.client import client_session
 
 from .app import Liveliness, Received
 from .model import SNAPSHOTS, TOPICS
@@ -39,16 +39,26 @@ class ZenohSource:
         Names this console in commands and in its liveliness token.
     timeout : float
         Seconds to wait for a command's reply.
+    security : mission.config.SecurityConfig, optional
+        This console's credentials. With them on, the console is a Zenoh client of the
+        service over mutual TLS: it hears only what the service's access rules let through
+        (no other peer can put ``state`` or declare ``alive/service`` there), its identity
+        is its certificate's, and that identity replaces ``console_id``.
     """
 
     def __init__(self, prefix: str, connect, *, mode: str = "peer", console_id: str = "console",
-                 lease_ms: int = 3000, timeout: float = 10.0):
+                 lease_ms: int = 3000, timeout: float = 10.0, security=None):
         self.prefix = prefix if prefix.endswith("/") else prefix + "/"
-        self.console_id = console_id
         self.timeout = timeout
+        self.authenticated = security is not None and security.enabled
+        self.console_id = security.resolve_identity() if self.authenticated else console_id
+        #: What the console shows as "connected as".
+        self.connected_as = (f"{self.console_id} (authenticated)" if self.authenticated
+                             else f"{self.console_id} (not authenticated)")
         # explicit endpoints only, nothing listened on, no scouting, the service's lease
         # (so a gone service is noticed in seconds)
-        self.session = open_zenoh_session(ZenohConfig(mode=mode, lease_ms=lease_ms), listen=[], connect=list(connect))
+        self.session = client_session(connect, security if self.authenticated else None, lease_ms=lease_ms,
+                                      mode=mode)
         self._handles: list = []
         self._app = None
 
@@ -111,7 +121,8 @@ class ZenohSource:
             Nobody answered within ``timeout`` (the service is gone).
         """
         payload = P.encode(P.command_to_payload(plan_id, console=self.console_id))
-        for reply in self.session.get(self.prefix + "cmd/" + name, payload=payload, timeout=self.timeout):
+        key = self.prefix + "cmd/" + name + (f"/{self.console_id}" if self.authenticated else "")
+        for reply in self.session.get(key, payload=payload, timeout=self.timeout):
             if reply.ok is not None:
                 return P.decode_input("reply", reply.ok.payload.to_bytes())
         raise TimeoutError(f"no reply to {name} within {self.timeout:g} s")

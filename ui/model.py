@@ -77,6 +77,7 @@ class ConsoleModel:
 
     clock: Callable[[], float]
     console_id: str = "console"
+    connected_as: str | None = None  # "alice (authenticated)": shown in the health bar
     map_fields: dict | None = None
     poi: object = None
     rewards: np.ndarray | None = None

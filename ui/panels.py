@@ -133,6 +133,12 @@ class HealthBar(Static):
         t.append("service ", style="bold")
         t.append({True: "up", False: "GONE", None: "?"}[alive],
                  style={True: "green", False: "bold red", None: "yellow"}[alive])
+        security = (model.state or {}).get("security")
+        if security == "insecure":
+            t.append("  INSECURE", style="bold white on dark_red")
+        if model.connected_as:
+            t.append(f"  as {model.connected_as}", style="bold" if "not authenticated" not in model.connected_as
+                     else "yellow")
         for topic in self.TOPICS:
             age = model.age(topic)
             style = "dim" if age is None else ("red" if topic == "state" and age > 2 else "")

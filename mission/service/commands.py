@@ -13,6 +13,7 @@ import logging
 
 from .. import protocol as P
 from ..machine import AIRBORNE_STATES
+from ..security import COMMAND_ROLE, role_allows
 
 log = logging.getLogger("mission.service")
 
@@ -24,11 +25,16 @@ class CommandsMixin:
     """The service's commands (part of :class:`~mission.service.MissionService`)."""
 
     def _query_handler(self, name: str):
+        base = f"{self.prefix}cmd/{name}/"
+
         def handler(query) -> None:
             # Every query gets a reply, whatever it holds and whatever happens on the loop.
             try:
                 raw = query.payload.to_bytes() if query.payload is not None else b""
-                fut = asyncio.run_coroutine_threadsafe(self.command(name, raw, str(query.parameters)), self._loop)
+                key = str(query.key_expr)
+                identity = key[len(base):] if key.startswith(base) else None
+                fut = asyncio.run_coroutine_threadsafe(
+                    self.command(name, raw, str(query.parameters), identity=identity), self._loop)
                 reply = fut.result(_COMMAND_REPLY_S)
             except concurrent.futures.TimeoutError:
                 reply = P.reply_to_payload(name, False, self.machine.state,
@@ -44,10 +50,16 @@ class CommandsMixin:
 
         return handler
 
-    async def command(self, name: str, raw: bytes = b"", parameters: str = "") -> dict:
+    async def command(self, name: str, raw: bytes = b"", parameters: str = "", identity: str | None = None) -> dict:
         """Run one command and return its reply payload (journaled both ways). Never
         raises: a malformed command is refused (journaled as ``rejected`` with a preview of
-        the payload, counted, and answered)."""
+        the payload, counted, and answered).
+
+        ``identity`` is the last chunk of the key the query came on
+        (``<p>cmd/<name>/<identity>``). With security on it is authenticated (the access
+        rules let each identity query only its own keys) and its roles decide; off, it is
+        only what the sender says, as is the payload's ``console``.
+        """
         try:
             cmd = P.command_from_payload(name, raw, parameters)
         except P.ProtocolError as e:
@@ -55,7 +67,15 @@ class CommandsMixin:
         except Exception as e:  # a bug must not leave a query unanswered; journal it
             log.exception("command %s", name)
             return self._refuse_command(name, P.ProtocolError("invalid", "$", f"internal error: {e!r}"), raw)
+        sec = self.config.security
+        cmd["identity"] = identity if identity is not None else cmd.get("console")
+        cmd["authenticated"] = bool(sec.enabled and identity is not None)
         self._record("command", cmd)
+        forbidden = self._forbidden(name, identity) if sec.enabled else ""
+        if forbidden:
+            reply = P.reply_to_payload(name, False, self.machine.state, forbidden, cmd.get("plan_id"))
+            self._record("reply", reply)
+            return reply
         try:
             ok, reason = self._do_command(cmd)
         except Exception as e:
@@ -64,6 +84,16 @@ class CommandsMixin:
         reply = P.reply_to_payload(name, ok, self.machine.state, reason, cmd.get("plan_id"))
         self._record("reply", reply)
         return reply
+
+    def _forbidden(self, name: str, identity: str | None) -> str:
+        """Why ``identity`` may not give command ``name`` ('' if it may)."""
+        roles = self.config.security.identities.get(identity) if identity else None
+        if not roles:
+            return f"forbidden: {identity!r} is not an identity of this service"
+        roles = [roles] if isinstance(roles, str) else list(roles)
+        if role_allows(roles, name):
+            return ""
+        return (f"forbidden: {identity} is {' and '.join(roles)}; {name} needs the {COMMAND_ROLE[name]} role")
 
     def _refuse_command(self, name: str, error: P.ProtocolError, raw: bytes) -> dict:
         self._reject("command", error, len(raw), raw, command=name)
@@ -93,7 +123,8 @@ class CommandsMixin:
         if state in ("returning", "landing"):
             return False, f"the mission is {state}"
         if cmd["command"] == "approve":
-            problem = self._approve(cmd["plan_id"], by=cmd.get("console") or "operator")
+            by = cmd.get("identity") or "an operator"
+            problem = self._approve(cmd["plan_id"], by=by if cmd["authenticated"] else f"{by} (not authenticated)")
             return not problem, problem
         self.pending_plan_id = None
         self._set_plan_state(cmd["plan_id"], "rejected", "rejected by the operator")
@@ -184,12 +215,12 @@ class CommandsMixin:
         if plan_id is not None and self.plans.get(plan_id, {}).get("state") == "approved":
             self._set_plan_state(plan_id, "aborted", reason)
 
-    def _approve(self, plan_id: str, by: str) -> str:
+    def _approve(self, plan_id: str, by: str, policy: bool = False) -> str:
         """Approve and fly ``plan_id``; returns '' or why it cannot be flown now (then the
         plan stays pending and, approved by policy, waits for the operator)."""
         problem = self._flight_blocker()
         if problem:
-            if by == "policy":
+            if policy:
                 self.require_operator = True
                 self._record("approval_withheld", {"plan_id": plan_id, "reason": problem})
                 if self.machine.state in ("planning", "holding"):

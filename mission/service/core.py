@@ -21,6 +21,7 @@ from .. import protocol as P
 from ..config import ServiceConfig, open_zenoh_session, parse_policy
 from ..journal import Journal
 from ..machine import AIRBORNE_STATES, STATES, MissionMachine
+from ..security import access_control, check_exposure
 from .commands import CommandsMixin
 from .flight import FlightMixin
 from .link import LinkMixin
@@ -46,8 +47,10 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         :class:`vehicle.link.VehicleLink`.
     """
 
-    def __init__(self, config: ServiceConfig, *, link_factory=None):
+    def __init__(self, config: ServiceConfig, *, link_factory=None, insecure: bool = False):
         self.config = config
+        self.insecure = insecure  # --insecure: listening beyond loopback with no security accepted
+        self.security_mode = "off"
         self.prefix = config.prefix
         self._link_factory = link_factory
         self.policy = parse_policy(config.mission.approval)
@@ -110,7 +113,9 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
 
     async def _start(self) -> None:
         cfg = self.config
-        # first, before anything else is opened: a damaged journal is a JournalError (one line)
+        # first: a service open to the network with nobody authenticated is refused (one line)
+        self.security_mode = check_exposure(cfg, insecure=self.insecure)
+        # then, before anything else is opened: a damaged journal is a JournalError (one line)
         self.journal = Journal(cfg.journal.path, keep_scenes=cfg.journal.keep_scenes,
                                prune_every=cfg.journal.prune_every)
         self._closers.append(self.journal.close)
@@ -123,7 +128,9 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         await self.worker.start()
         self._open_zenoh()
         self._record("service_started", {"prefix": self.prefix, "approval": cfg.mission.approval,
-                                         "algorithm": cfg.planner.algorithm, "journal": cfg.journal.path})
+                                         "algorithm": cfg.planner.algorithm, "journal": cfg.journal.path,
+                                         "security": self.security_mode,
+                                         "identities": {k: list(v) for k, v in cfg.security.identities.items()}})
         if previous is not None:
             self._resume(previous["data"].get("to", "idle") if isinstance(previous["data"], dict) else None)
             self._publish_scene()
@@ -137,7 +144,11 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         """The Zenoh session, its publishers, subscribers, queryables and liveliness token."""
         import zenoh
 
-        self.session = open_zenoh_session(self.config.zenoh)
+        sec = self.config.security
+        access = None
+        if sec.enabled:
+            access = access_control(self.prefix, sec.identities, mtls=sec.mtls, passwords=bool(sec.users))
+        self.session = open_zenoh_session(self.config.zenoh, security=sec, access=access)
         self._closers.append(self.session.close)
         # Plans, events and the scene must not be lost: block when the queue is full (put's
         # default is to drop). The 5 Hz state may drop a message; the next one replaces it.
@@ -152,8 +163,13 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
             sub = self.session.declare_subscriber(self.prefix + topic, self._sample_handler(topic))
             self._closers.append(sub.undeclare)
         for name in P.COMMANDS:
-            q = self.session.declare_queryable(self.prefix + "cmd/" + name, self._query_handler(name))
-            self._closers.append(q.undeclare)
+            # <p>cmd/<name>/<identity>: with security on, the access rules let each identity
+            # query only its own keys, so the last chunk is who asked. Off, it is what the
+            # sender says, and so is the plain <p>cmd/<name> (docs/security.md).
+            keys = [f"cmd/{name}/*"] if sec.enabled else [f"cmd/{name}", f"cmd/{name}/*"]
+            for key in keys:
+                q = self.session.declare_queryable(self.prefix + key, self._query_handler(name))
+                self._closers.append(q.undeclare)
         for name in ("scene", "plans"):
             q = self.session.declare_queryable(self.prefix + name, self._snapshot_handler(name))
             self._closers.append(q.undeclare)
@@ -251,6 +267,7 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
             "pending_plan_id": self.pending_plan_id, "scene_revision": self.revision,
             "planning": self._planning_task is not None and not self._planning_task.done(), "periodic": periodic,
             "progress": list(self.progress), "vehicle": vehicle, "rejected": self.rejected,
+            "security": self.security_mode,
         }
 
     def _publish_state(self, periodic: bool = False) -> None:

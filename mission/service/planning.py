@@ -353,7 +353,7 @@ class PlanningMixin:
         kind, threshold = self.policy
         auto = kind == "auto" or (kind == "auto-below-risk" and plan.risk <= threshold)
         if auto and not self.require_operator:
-            self._approve(plan_id, by="policy")
+            self._approve(plan_id, by="policy", policy=True)
         elif self.machine.state in ("planning", "holding"):
             self.machine.move("awaiting_approval", f"plan {plan_id} needs approval")
         else:

@@ -62,7 +62,7 @@ async def test_approve_fly_hold_then_service_gone(tmp_path):
             await pilot.press("a", "y")
             await until(pilot, lambda: (app.model.state or {}).get("plan_id") == plan_id, 10, "the approval")
             assert st.client.wait_event("plan_state", predicate=lambda e: e["data"]["state"] == "approved")[
-                "data"]["reason"] == "approved by ui-test"
+                "data"]["reason"] == "approved by ui-test (not authenticated)"
             # flown: the vehicle reaches the last waypoint and the map shows it on the approved path
             await until(pilot, lambda: (app.model.state or {}).get("progress", [0, 1])[0]
                         == len(app.model.approved_plan["path"]), 40, "the last waypoint")
@@ -111,6 +111,49 @@ async def test_reject_and_stale_approval_refused(tmp_path):
             await until(pilot, lambda: any("REFUSED" in line.text for line in app.model.log), 10, "the refusal")
             line = next(line for line in app.model.log if "REFUSED" in line.text)
             assert line.level == "warn" and "stale plan" in line.text and first in line.text
+
+
+@sync
+async def test_a_secured_console_shows_who_it_is_and_hears_only_the_service(tmp_path):
+    """As an observer over mutual TLS: the health bar names the authenticated identity, an
+    approval is refused by the service (observers may not), and a feeder's fake `state` and
+    `alive/service` never reach the console."""
+    from mission.config import load_config
+    from mission.pki import init_security
+
+    site = tmp_path / "site"
+    init_security(site, {"tablet": ["observer"], "feed": ["feeder", "observer"]})
+    with MissionStack(load_scene("demo-2d"), journal=str(tmp_path / "j.sqlite"), security=str(site),
+                      identity="feed") as st:
+        sec = load_config(site / "tablet" / "vantage.toml").security
+        source = ZenohSource(st.config.prefix, st.config.zenoh.listen, console_id="ignored", security=sec)
+        assert source.console_id == "tablet" and source.connected_as == "tablet (authenticated)"
+        model = ConsoleModel(clock=time.monotonic, console_id=source.console_id, connected_as=source.connected_as)
+        app = ConsoleApp(model, sender=source.command, source=source, tick=0.2)
+        async with app.run_test(size=(120, 30)) as pilot:
+            await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
+            await until(pilot, lambda: "as tablet (authenticated)" in str(app.query_one("#health").render()), 5,
+                        "the identity in the health bar")
+            st.publish_scene()
+            await until(pilot, lambda: app.model.plan is not None and app.model.plan["state"] == "proposed",
+                        30, "a proposed plan")
+            await pilot.press("a", "y")
+            await until(pilot, lambda: any("REFUSED" in line.text for line in app.model.log), 10, "the refusal")
+            line = next(line for line in app.model.log if "REFUSED" in line.text)
+            assert "tablet is observer; approve needs the operator role" in line.text
+            fake = {"format": "vantage.state/1", "seq": 10**6, "time": 0.0, "state": "done", "plan_id": None,
+                    "pending_plan_id": None, "scene_revision": "x", "vehicle": None, "rejected": {}}
+            st.client.publish("state", fake)
+            token = st.client.session.liveliness().declare_token(st.config.prefix + "alive/service")
+            list(st.client.session.get(st.config.prefix + "scene", timeout=5))  # routed by now
+            seq = app.model.state["seq"]
+            await until(pilot, lambda: app.model.state["seq"] >= seq + 2, 10, "two more real states")
+            assert app.model.state["state"] == "awaiting_approval" and app.model.state["security"] == "mtls"
+            assert not any("10000" in str(line.text) for line in app.model.log)
+            st.service.stop()  # the real token goes: the fake one must not keep the service "up"
+            await until(pilot, lambda: app.model.service_alive is False, st.config.zenoh.lease_ms / 1000 + 2,
+                        "the service gone")
+            token.undeclare()
 
 
 def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monkeypatch, capsys):

@@ -16,6 +16,8 @@ from mission.config import ConfigError, ServiceConfig, apply_overrides, load_con
 from planner.errors import VantageError
 from planner.scene import encode_occupancy
 
+from .common import add_client_args, client_settings
+
 __all__ = ["register", "run_scenario", "ScenarioError", "demo_console"]
 
 
@@ -34,6 +36,9 @@ def register(sub) -> None:
     s.add_argument("--journal", metavar="PATH", help="shorthand for --set journal.path=PATH")
     s.add_argument("--vehicle-url", metavar="URL", help="shorthand for --set vehicle.url=URL")
     s.add_argument("--listen", metavar="ENDPOINT", help="shorthand for --set zenoh.listen=ENDPOINT")
+    s.add_argument("--insecure", action="store_true",
+                   help="listen beyond loopback with no [security] (anyone who reaches the endpoint can "
+                   "command the vehicle); said on stderr and in every state message")
     s.set_defaults(func=_serve)
 
     d = sub.add_parser("demo", help="the whole system in one process, on the bundled demo scene",
@@ -53,7 +58,8 @@ def register(sub) -> None:
 
     p = sub.add_parser("publish", help="publish a map, poi, pose or rewards file to a running service")
     p.add_argument("topic", choices=P.INPUT_TOPICS)
-    p.add_argument("file", metavar="FILE", help="a message JSON file; for map also a scene file or bundled name")
+    p.add_argument("file", metavar="FILE", help="a message JSON file; for map, poi and rewards also a scene file "
+                   "or a bundled scene's name (its map, POI or rewards)")
     _client_args(p)
     p.set_defaults(func=_publish)
 
@@ -89,10 +95,7 @@ def register(sub) -> None:
 
 
 def _client_args(p) -> None:
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
-                   help="the service's Zenoh endpoint (default tcp/127.0.0.1:7447)")
-    p.add_argument("--prefix", default="vantage/vehicle1/", help="key prefix (default vantage/vehicle1/)")
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the service")
+    add_client_args(p)
 
 
 # -- serve --------------------------------------------------------------------------------------
@@ -119,13 +122,17 @@ def _serve(args) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        service = MissionService(cfg)
+        service = MissionService(cfg, insecure=args.insecure)
         runner = asyncio.create_task(service.run(stop))
         await asyncio.wait({runner, asyncio.create_task(service.started.wait())},
                            return_when=asyncio.FIRST_COMPLETED)
         if service.started.is_set():
             print(f"vantage serve: listening on {', '.join(cfg.zenoh.listen)}, prefix {cfg.prefix}, "
-                  f"journal {cfg.journal.path}{' (new)' if service.journal.created else ''}", flush=True)
+                  f"journal {cfg.journal.path}{' (new)' if service.journal.created else ''}, "
+                  f"security {service.security_mode}", flush=True)
+            if service.security_mode == "insecure":
+                print(f"vantage serve: warning: --insecure: anyone who can reach {', '.join(cfg.zenoh.listen)} can "
+                      "feed the scene and command the vehicle", file=sys.stderr, flush=True)
         await runner
 
     asyncio.run(main())
@@ -239,34 +246,55 @@ def _event_line(e: dict) -> str:
 
 
 def _message_from_file(topic: str, ref: str) -> dict:
+    """The message for ``topic`` from a message file, or from a scene (a scene file or a
+    bundled scene's name: its map, its POI or its rewards)."""
     path = Path(ref)
-    if topic == "map" and not path.is_file():
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"cannot read {ref}: {e}") from None
+        scene = None
+        if isinstance(data, dict) and data.get("format") == "vantage.scene/1":
+            from planner.scene import scene_from_dict
+
+            scene = scene_from_dict(data)
+    elif topic in ("map", "poi", "rewards"):
         from mission.scenes import load_scene
 
-        fields, _, _ = P.scene_to_payload(load_scene(ref))
-        return P.map_to_payload(fields)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"cannot read {ref}: {e}") from None
-    if topic == "map" and data.get("format") == "vantage.scene/1":
-        from planner.scene import scene_from_dict
-
-        fields, _, _ = P.scene_to_payload(scene_from_dict(data))
-        return P.map_to_payload(fields)
+        scene = load_scene(ref)
+    else:
+        raise ConfigError(f"cannot read {ref}: no such file")
+    if scene is not None:
+        fields, poi, rewards = P.scene_to_payload(scene)
+        if topic == "map":
+            return P.map_to_payload(fields)
+        if topic == "poi" and poi is not None:
+            return P.poi_to_payload(poi)
+        if topic == "rewards" and rewards is not None:
+            return P.rewards_to_payload(rewards)
+        raise ConfigError(f"{ref}: the scene has no {topic} to publish")
     P.decode_input(topic, P.encode(data))  # refuse locally what the service would refuse
     return data
+
+
+class NoServiceError(VantageError):
+    """Nothing bad in the input: the service is not there (or not answering)."""
+
+    exit_code = 3
 
 
 def _client(args):
     from mission.client import MissionClient
 
-    client = MissionClient(args.prefix, [args.connect])
+    connect, prefix, security = client_settings(args)
+    args.prefix = prefix
+    client = MissionClient(prefix, connect, security=security, name="cli")
     try:
         client.wait_service(args.timeout)
     except TimeoutError as e:
         client.close()
-        raise ConfigError(str(e)) from None
+        raise NoServiceError(str(e)) from None
     return client
 
 
