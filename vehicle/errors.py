@@ -21,6 +21,7 @@ __all__ = [
     "FlightAborted",
     "Collision",
     "TetherLimit",
+    "KeyFileError",
 ]
 
 
@@ -84,3 +85,9 @@ class Collision(FlightAborted):
 
 class TetherLimit(FlightAborted):
     """The vehicle reported its tether at maximum length: it cannot go further."""
+
+
+class KeyFileError(VehicleError):
+    """A MAVLink signing key file is missing, unreadable or not 64 hex digits (bad input)."""
+
+    exit_code = 2
