@@ -144,16 +144,17 @@ class SimProcess:
 
 
 class MavlinkGround:
-    """A minimal pymavlink ground station (system 245, component 190) listening on a
-    MAVSDK-style ``udpin://`` URL. Close it with :meth:`close` or ``with``."""
+    """A minimal pymavlink ground station (by default system 245, component 190, as
+    MAVSDK) on a MAVSDK-style URL (``udpin://`` listens). Close it with :meth:`close`
+    or ``with``."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, system_id: int = 245):
         from ._mavlink import mav, mavlink_connection
         from .urls import pymavlink_url
 
         self.mav = mav  # the dialect module, for constants
         self._backlog: list = []
-        self.conn = mavlink_connection(pymavlink_url(url), source_system=245, source_component=190)
+        self.conn = mavlink_connection(pymavlink_url(url), source_system=system_id, source_component=190)
 
     def __enter__(self) -> MavlinkGround:
         return self

@@ -19,7 +19,27 @@ from .core import SimVehicle
 from .faults import FAULTS, Fault, parse_fault
 from .px4 import DEFAULT_PARAMS
 
-__all__ = ["add_sim_arguments", "sim_from_args", "run_cli", "main"]
+__all__ = ["DEFAULT_SIM_URLS", "add_sim_arguments", "sim_urls", "sim_from_args", "run_cli", "main"]
+
+#: Where ``vantage sim`` talks without ``--url``: PX4 SITL's two links, loopback only
+#: (the offboard API, where MAVSDK and ``vantage fly`` listen; a ground station such
+#: as QGroundControl).
+DEFAULT_SIM_URLS = ("udpout://127.0.0.1:14540", "udpout://127.0.0.1:14550")
+
+
+def _sysid(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a system id 1..255, got {text!r}") from None
+    if not 1 <= v <= 255:
+        raise argparse.ArgumentTypeError(f"expected a system id 1..255, got {text!r}")
+    return v
+
+
+def key_set(args: argparse.Namespace) -> bool:
+    return bool(getattr(args, "signing_key", None))
+
 
 def _floats(text: str) -> tuple[float, ...]:
     try:
@@ -53,12 +73,30 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     fault_help = "; ".join(f"{k}: {v}" for k, v in FAULTS.items())
     parser.add_argument(
         "--url",
-        required=True,
-        help="MAVLink URL of the vehicle side: udpout://HOST:PORT sends to a ground station "
-        "listening there (MAVSDK udpin://HOST:PORT, like PX4 SITL); udpin://HOST:PORT "
-        "listens (the ground station uses udpout://); tcpin:// and tcpout:// also work",
+        action="append",
+        metavar="URL",
+        help="MAVLink URL of the vehicle side, repeatable (one link each: telemetry to all, "
+        "answers on the link the request came in on): udpout://HOST:PORT sends to a ground "
+        "station listening there (MAVSDK udpin://HOST:PORT, like PX4 SITL); udpin://HOST:PORT "
+        "listens (the ground station uses udpout://); tcpin:// and tcpout:// also work. "
+        f"Default, as PX4 SITL: {' and '.join(DEFAULT_SIM_URLS)} (the offboard API, a ground station)",
     )
     parser.add_argument("--sysid", type=int, default=1, metavar="N", help="MAVLink system id (default 1)")
+    parser.add_argument(
+        "--gcs-sysid",
+        type=_sysid,
+        metavar="N",
+        help="accept commands, setpoints, mission uploads and parameter changes only from MAVLink "
+        "system N (MAVSDK and `vantage fly` are 245); others may still read telemetry, parameters "
+        "and missions, and their commands are DENIED. A guard against a second ground station, "
+        "not authentication. Default: everyone",
+    )
+    parser.add_argument(
+        "--signing-key",
+        metavar="PATH",
+        help="MAVLink 2 signing: PATH holds the 32-byte key as 64 hex digits "
+        "(`vantage vehicle keygen PATH`); every packet is signed and unsigned ones are dropped",
+    )
     parser.add_argument(
         "--start",
         type=_floats,
@@ -100,12 +138,22 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def sim_urls(args: argparse.Namespace) -> list[str]:
+    """The ``--url`` values given, else :data:`DEFAULT_SIM_URLS`."""
+    return list(args.url or DEFAULT_SIM_URLS)
+
+
 def sim_from_args(scene: Scene, args: argparse.Namespace, echo=None) -> SimVehicle:
     """Build a :class:`SimVehicle` from parsed :func:`add_sim_arguments` options."""
+    key = None
+    if getattr(args, "signing_key", None):
+        from ..signing import load_key
+
+        key = load_key(args.signing_key)
     try:
         return SimVehicle(
             scene,
-            args.url,
+            sim_urls(args),
             system_id=args.sysid,
             start=args.start,
             speedup=args.speedup,
@@ -114,6 +162,8 @@ def sim_from_args(scene: Scene, args: argparse.Namespace, echo=None) -> SimVehic
             faults=args.fault,
             params=dict(args.param),
             echo=echo,
+            gcs_sysid=args.gcs_sysid,
+            signing_key=key,
         )
     except ValueError as e:
         raise UrlError("sim", str(e)) from None
@@ -196,8 +246,10 @@ def run_cli(scene: Scene, args: argparse.Namespace) -> int:
     sim = sim_from_args(scene, args, echo=lambda t: out(f"[{time.strftime('%H:%M:%S')}] {t}"))
     home = ", ".join(f"{v:.2f}" for v in sim.home_enu)
     out(
-        f"simulated vehicle {sim.system_id} on {args.url}: home (map ENU) {home}, "
+        f"simulated vehicle {sim.system_id} on {', '.join(sim.urls)}: home (map ENU) {home}, "
         f"cell {list(sim.cell)}, speed-up {sim.speedup:g}"
+        + (f", commands only from system {sim.gcs_sysid}" if sim.gcs_sysid is not None else "")
+        + (", MAVLink signing on" if key_set(args) else "")
     )
     previous = (
         signal.signal(signal.SIGTERM, lambda *_: sim.stop())
@@ -210,7 +262,7 @@ def run_cli(scene: Scene, args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         sim.stop()
     except OSError as e:
-        raise UrlError("sim", f"cannot open {args.url}: {e}") from None
+        raise UrlError("sim", f"cannot open {', '.join(sim.urls)}: {e}") from None
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

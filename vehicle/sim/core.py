@@ -72,9 +72,10 @@ class SimVehicle(Handlers, Flight, Telemetry):
     ----------
     scene : Scene
         The world (occupancy, resolution, tether).
-    url : str
+    url : str or list of str
         Where to talk: ``udpout://HOST:PORT`` sends to a ground station listening there
-        (as PX4 SITL does); ``udpin://HOST:PORT`` listens for one.
+        (as PX4 SITL does); ``udpin://HOST:PORT`` listens for one. Several URLs are
+        several links: telemetry goes to all, an answer to the link its request came on.
     system_id : int
         MAVLink system id (component is 1, the autopilot).
     start : tuple of float, optional
@@ -95,6 +96,16 @@ class SimVehicle(Handlers, Flight, Telemetry):
         Geodetic position of home.
     echo : callable, optional
         Called with a line of text for each event (the command line prints them).
+    gcs_sysid : int, optional
+        The one ground-station system id allowed to change the vehicle (MAVSDK is 245).
+        From any other system only reading is answered (heartbeats, telemetry,
+        parameter and mission reads, message requests); a command is DENIED with a
+        STATUSTEXT naming the sender, everything else that changes the vehicle is
+        dropped. A guard against a second ground station taking over by mistake, not
+        authentication: a system id is whatever the sender writes in its packets.
+    signing_key : bytes, optional
+        32-byte MAVLink 2 signing key: the vehicle signs every packet and drops every
+        packet without a valid signature (see :mod:`vehicle.signing`).
     """
 
     def __init__(
@@ -111,13 +122,19 @@ class SimVehicle(Handlers, Flight, Telemetry):
         params: dict | None = None,
         geo_origin: GeoOrigin | None = None,
         echo=None,
+        gcs_sysid: int | None = None,
+        signing_key: bytes | None = None,
     ):
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be > 0, got {speedup!r}")
         if not 1 <= int(system_id) <= 254:
             raise ValueError(f"system id must be in 1..254, got {system_id!r}")
+        if gcs_sysid is not None and not 1 <= int(gcs_sysid) <= 255:
+            raise ValueError(f"gcs sysid must be in 1..255, got {gcs_sysid!r}")
         self.scene = scene
-        self.url = url
+        self.urls = [url] if isinstance(url, str) else list(url)
+        self.url = self.urls[0]
+        self.gcs_sysid = None if gcs_sysid is None else int(gcs_sysid)
         self.system_id = int(system_id)
         self.speedup = float(speedup)
         self.seed = seed
@@ -132,7 +149,7 @@ class SimVehicle(Handlers, Flight, Telemetry):
         self.home_enu = _home(scene, start)
         self._faults = FaultState(seed)
         self._initial_faults = [parse_fault(f) if isinstance(f, str) else f for f in faults]
-        self._port = MavlinkPort(url, self.system_id, self._faults, tlog)
+        self._port = MavlinkPort(self.urls, self.system_id, self._faults, tlog, signing_key)
         self._lock = threading.RLock()
         self._control: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -153,6 +170,10 @@ class SimVehicle(Handlers, Flight, Telemetry):
         self._boot_wall = 0.0
         self._heartbeat_now = False
         self._peers: set[tuple[int, int]] = set()
+        self._rx_link: int | None = None  # the link of the message being handled
+        self._refused_said: dict[int, float] = {}  # sender sysid -> wall time of its last STATUSTEXT
+        #: Messages refused by the ``gcs_sysid`` guard.
+        self.refused = 0
 
     def _init_flight(self) -> None:
         """The vehicle at rest on the ground at home (local NED, simulated units)."""
@@ -206,7 +227,7 @@ class SimVehicle(Handlers, Flight, Telemetry):
         self._thread.start()
         if not self._ready.wait(timeout) or self._error is not None:
             self.stop()
-            raise RuntimeError(f"simulated vehicle did not start on {self.url}") from self._error
+            raise RuntimeError(f"simulated vehicle did not start on {', '.join(self.urls)}") from self._error
         return self
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -321,7 +342,7 @@ class SimVehicle(Handlers, Flight, Telemetry):
                     self._faults.clear(arg)
 
     def _receive_all(self) -> None:
-        for msg in self._port.receive():
+        for link, msg in self._port.receive():
             if msg.get_type() == "HEARTBEAT":
                 peer = (msg.get_srcSystem(), msg.get_srcComponent())
                 if peer not in self._peers:
@@ -332,10 +353,53 @@ class SimVehicle(Handlers, Flight, Telemetry):
             if target not in (0, self.system_id):
                 continue
             with self._lock:
-                self._handle(msg)
+                self._rx_link = link
+                try:
+                    if self._allowed(msg):
+                        self._handle(msg)
+                finally:
+                    self._rx_link = None
+
+    #: What any system may send when ``gcs_sysid`` is set: nothing that changes the vehicle.
+    _READ_ONLY = frozenset({
+        "HEARTBEAT", "PING", "TIMESYNC", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
+        "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK",
+    })  # fmt: skip
+    _READ_ONLY_COMMANDS = frozenset({mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
+
+    def _allowed(self, msg) -> bool:
+        """The ``gcs_sysid`` guard: whether ``msg`` may be handled; a refused command is
+        answered DENIED, and the refusal said in a STATUSTEXT (at most every 2 s per
+        sender)."""
+        sender = msg.get_srcSystem()
+        if self.gcs_sysid is None or sender == self.gcs_sysid:
+            return True
+        kind = msg.get_type()
+        command = getattr(msg, "command", None) if kind in ("COMMAND_LONG", "COMMAND_INT") else None
+        if kind in self._READ_ONLY or command in self._READ_ONLY_COMMANDS:
+            return True
+        self.refused += 1
+        what = f"command {command}" if command is not None else kind
+        log_text = f"{what} from system {sender} refused: only system {self.gcs_sysid} may command"
+        now = time.monotonic()
+        if now - self._refused_said.get(sender, -math.inf) >= 2.0:  # a setpoint stream must not flood
+            self._refused_said[sender] = now
+            self._event(log_text)
+            self._statustext(mav.MAV_SEVERITY_WARNING, f"Sysid {sender} refused: only GCS sysid {self.gcs_sysid}")
+        if command is not None:
+            self._ack(msg, mav.MAV_RESULT_DENIED)
+        elif kind == "MISSION_COUNT" or kind == "MISSION_CLEAR_ALL":
+            self._mission_ack((sender, msg.get_srcComponent()), mav.MAV_MISSION_DENIED,
+                              getattr(msg, "mission_type", 0))
+        return False
 
     def _send(self, msg) -> None:
+        """Send on every link."""
         self._port.send(msg)
+
+    def _reply(self, msg) -> None:
+        """Send on the link of the message being handled (every link outside a handler)."""
+        self._port.send(msg, self._rx_link)
 
     # -- faults and events -------------------------------------------------------------
     def _apply_fault(self, f: Fault, now: float) -> None:

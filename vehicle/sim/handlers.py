@@ -43,6 +43,7 @@ class Transfer:
     mission_type: int
     count: int
     peer: tuple[int, int]
+    link: int | None = None
     items: list = field(default_factory=list)
     last_request: float = 0.0
     retries: int = 0
@@ -66,7 +67,7 @@ class Handlers:
         if reason:
             severity = mav.MAV_SEVERITY_WARNING if result != _A else mav.MAV_SEVERITY_INFO
             self._statustext(severity, reason)
-        self._send(self._port.mav.command_ack_encode(msg.command, result, 0, 0, *src))
+        self._reply(self._port.mav.command_ack_encode(msg.command, result, 0, 0, *src))
 
     # -- commands ------------------------------------------------------------------------
     def _on_command_long(self, msg) -> None:
@@ -161,7 +162,7 @@ class Handlers:
             self._ack(msg, _D)
             return
         self._ack(msg, _A)
-        self._send(builder())
+        self._reply(builder())
 
     def _cmd_message_interval(self, msg, p) -> None:
         msg_id = int(p[0]) if math.isfinite(p[0]) else -1
@@ -231,24 +232,24 @@ class Handlers:
 
     def _on_ping(self, msg) -> None:
         if msg.target_system == 0:
-            self._send(self._port.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
+            self._reply(self._port.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
 
     def _on_timesync(self, msg) -> None:
         if msg.tc1 == 0:
-            self._send(self._port.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+            self._reply(self._port.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
 
     # -- parameters ----------------------------------------------------------------------
     def _on_param_request_list(self, msg) -> None:
         for k, name in enumerate(self.params):
-            self._send_param(name, k)
+            self._send_param(name, k, reply=True)
 
     def _on_param_request_read(self, msg) -> None:
         names = list(self.params)
         pid = _param_id(msg)
         if msg.param_index >= 0 and msg.param_index < len(names):
-            self._send_param(names[msg.param_index], msg.param_index)
+            self._send_param(names[msg.param_index], msg.param_index, reply=True)
         elif pid in self.params:
-            self._send_param(pid, names.index(pid))
+            self._send_param(pid, names.index(pid), reply=True)
 
     def _on_param_set(self, msg) -> None:
         pid = _param_id(msg)
@@ -259,14 +260,13 @@ class Handlers:
             self.params[pid] = value
             if pid == "MPC_XY_VEL_MAX":
                 self._speed_limit = value
-        self._send_param(pid, list(self.params).index(pid))
+        self._send_param(pid, list(self.params).index(pid))  # a change goes to every link, as in PX4
 
-    def _send_param(self, name: str, index: int) -> None:
-        self._send(
-            self._port.mav.param_value_encode(
-                name.encode(), self.params[name], mav.MAV_PARAM_TYPE_REAL32, len(self.params), index
-            )
+    def _send_param(self, name: str, index: int, reply: bool = False) -> None:
+        msg = self._port.mav.param_value_encode(
+            name.encode(), self.params[name], mav.MAV_PARAM_TYPE_REAL32, len(self.params), index
         )
+        (self._reply if reply else self._send)(msg)
 
     # -- missions (vehicle side) ---------------------------------------------------------
     def _on_mission_count(self, msg) -> None:
@@ -279,13 +279,15 @@ class Handlers:
             self._missions[mt] = []
             self._mission_ack(peer, mav.MAV_MISSION_ACCEPTED, mt)
             return
-        self._upload = Transfer(mt, msg.count, peer)
+        self._upload = Transfer(mt, msg.count, peer, self._rx_link)
         self._request_item()
 
     def _request_item(self) -> None:
         up = self._upload
         up.last_request = time.monotonic()
-        self._send(self._port.mav.mission_request_int_encode(up.peer[0], up.peer[1], len(up.items), up.mission_type))
+        self._port.send(
+            self._port.mav.mission_request_int_encode(up.peer[0], up.peer[1], len(up.items), up.mission_type), up.link
+        )
 
     def _on_mission_item_int(self, msg) -> None:
         up = self._upload
@@ -312,7 +314,10 @@ class Handlers:
             return
         up.retries += 1
         if up.retries > 10:
-            self._mission_ack(up.peer, mav.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
+            cancelled = self._port.mav.mission_ack_encode(
+                *up.peer, mav.MAV_MISSION_OPERATION_CANCELLED, up.mission_type
+            )
+            self._port.send(cancelled, up.link)
             self._upload = None
         else:
             self._request_item()
@@ -320,7 +325,7 @@ class Handlers:
     def _on_mission_request_list(self, msg) -> None:
         mt = getattr(msg, "mission_type", 0)
         items = self._missions.get(mt, [])
-        self._send(self._port.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), len(items), mt))
+        self._reply(self._port.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), len(items), mt))
 
     def _on_mission_request_int(self, msg) -> None:
         mt = getattr(msg, "mission_type", 0)
@@ -331,7 +336,7 @@ class Handlers:
             return
         it = items[msg.seq]
         current = int(it.seq == self._mission_current)
-        self._send(
+        self._reply(
             self._port.mav.mission_item_int_encode(
                 *peer, it.seq, it.frame, it.command, current, it.autocontinue,
                 it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, mt,
@@ -352,7 +357,7 @@ class Handlers:
         self._send_mission_current()
 
     def _mission_ack(self, peer, result: int, mission_type: int) -> None:
-        self._send(self._port.mav.mission_ack_encode(peer[0], peer[1], result, mission_type))
+        self._reply(self._port.mav.mission_ack_encode(peer[0], peer[1], result, mission_type))
 
     def _send_mission_current(self) -> None:
         self._send(self._mission_current_msg())

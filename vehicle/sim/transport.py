@@ -1,5 +1,11 @@
-"""The simulated vehicle's wire: one pymavlink port (UDP or TCP, MAVSDK-style URL),
-the faults that lose packets on it, and the telemetry log of both directions."""
+"""The simulated vehicle's wire: one pymavlink connection per URL (UDP or TCP,
+MAVSDK-style), the faults that lose packets on them, optional MAVLink 2 signing, and
+the telemetry log of both directions.
+
+Several URLs are several links, as PX4 has (SITL: the offboard API on 14540, a ground
+station on 14550): telemetry goes out on every link, an answer only on the link its
+request came in on.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,7 @@ import select
 import struct
 import time
 
-from .._mavlink import mav, mavlink_connection
+from .._mavlink import mav, mavlink_connection, setup_signing
 from ..urls import pymavlink_url
 from .faults import FaultState
 
@@ -16,13 +22,13 @@ __all__ = ["MavlinkPort"]
 
 
 class MavlinkPort:
-    """The vehicle's MAVLink port.
+    """The vehicle's MAVLink links.
 
     Parameters
     ----------
-    url : str
-        MAVSDK-style URL of the vehicle side (``udpout://HOST:PORT``, ``udpin://``...),
-        checked here.
+    urls : str or list of str
+        MAVSDK-style URLs of the vehicle side (``udpout://HOST:PORT``, ``udpin://``...),
+        checked here; one link each.
     system_id : int
         The vehicle's system id (component 1, the autopilot).
     faults : FaultState
@@ -30,79 +36,115 @@ class MavlinkPort:
     tlog : str, optional
         Path of a telemetry log (pymavlink .tlog format: big-endian microseconds since
         the epoch then the raw packet, both directions).
+    signing_key : bytes, optional
+        32-byte MAVLink 2 signing key: every packet sent is signed, and a packet received
+        without a valid signature is dropped (counted in ``packets_unsigned``).
     """
 
-    def __init__(self, url: str, system_id: int, faults: FaultState, tlog: str | None = None):
-        self.url = url
-        self.device = pymavlink_url(url)
+    def __init__(self, urls, system_id: int, faults: FaultState, tlog: str | None = None,
+                 signing_key: bytes | None = None):
+        self.urls = [urls] if isinstance(urls, str) else list(urls)
+        if not self.urls:
+            raise ValueError("at least one MAVLink URL is needed")
+        self.devices = [pymavlink_url(u) for u in self.urls]
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"a MAVLink signing key is 32 bytes, got {len(signing_key)}")
         self.system_id = system_id
         self._faults = faults
         self._tlog_path = tlog
         self._tlog = None
-        self._conn = None
+        self._key = signing_key
+        self._conns: list = []
         #: Packets sent, and not sent because of a link drop or packet loss.
         self.packets_sent = 0
         self.packets_lost = 0
         self.packets_received = 0
+        #: Packets dropped for a missing or wrong signature (signing on).
+        self.packets_unsigned = 0
+
+    @property
+    def url(self) -> str:
+        """The first link's URL."""
+        return self.urls[0]
 
     @property
     def mav(self):
-        """The connection's MAVLink 2 encoder (``*_encode`` methods)."""
-        return self._conn.mav
+        """The first link's MAVLink 2 encoder (``*_encode`` methods; any link sends
+        what it makes)."""
+        return self._conns[0].mav
 
     def open(self) -> None:
-        self._conn = mavlink_connection(
-            self.device,
-            source_system=self.system_id,
-            source_component=mav.MAV_COMP_ID_AUTOPILOT1,
-            autoreconnect=True,
-        )
-        self._conn.mav.robust_parsing = True
+        try:
+            for k, device in enumerate(self.devices):
+                conn = mavlink_connection(
+                    device,
+                    source_system=self.system_id,
+                    source_component=mav.MAV_COMP_ID_AUTOPILOT1,
+                    autoreconnect=True,
+                )
+                conn.mav.robust_parsing = True
+                if self._key is not None:
+                    setup_signing(conn.mav, self._key, link_id=k)
+                self._conns.append(conn)
+        except BaseException:
+            self.close()
+            raise
         if self._tlog_path:
             self._tlog = open(self._tlog_path, "wb")  # noqa: SIM115 - closed in close()
 
     def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._conn.close()
+        for conn in self._conns:
+            with contextlib.suppress(Exception):
+                conn.close()
+        self._conns = []
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None
 
     def wait(self, timeout: float) -> None:
-        """Wait up to ``timeout`` wall seconds for something to read."""
-        fd = getattr(self._conn, "fd", None)
-        if fd is None:
+        """Wait up to ``timeout`` wall seconds for something to read on any link."""
+        fds = [fd for fd in (getattr(c, "fd", None) for c in self._conns) if fd is not None]
+        if not fds:
             time.sleep(timeout)
             return
         with contextlib.suppress(OSError, ValueError):
-            select.select([fd], [], [], timeout)
+            select.select(fds, [], [], timeout)
 
-    def send(self, msg) -> None:
-        """Send one message, unless a link drop or packet loss takes it."""
-        if self._faults.drops_packet():
-            self.packets_lost += 1
-            return
-        try:
-            self._conn.mav.send(msg)
-        except OSError:
-            return  # nobody listening yet (udpin before a peer, refused TCP)
-        self.packets_sent += 1
-        self._log(msg)
+    def send(self, msg, link: int | None = None) -> None:
+        """Send one message on ``link`` (an index into ``urls``), or on every link when
+        ``None``; a link drop or packet loss may take each copy."""
+        conns = self._conns if link is None else self._conns[link : link + 1]
+        for conn in conns:
+            if self._faults.drops_packet():
+                self.packets_lost += 1
+                continue
+            try:
+                conn.mav.send(msg)
+            except OSError:
+                continue  # nobody listening yet (udpin before a peer, refused TCP)
+            self.packets_sent += 1
+            self._log(msg)
 
     def receive(self, most: int = 200):
-        """The messages waiting (at most ``most``) that the faults let through, logged."""
-        for _ in range(most):
-            try:
-                msg = self._conn.recv_msg()
-            except (OSError, mav.MAVError):
-                return
-            if msg is None:
-                return
-            if msg.get_type() == "BAD_DATA" or self._faults.drops_packet():
-                continue
-            self.packets_received += 1
-            self._log(msg)
-            yield msg
+        """``(link, message)`` for the messages waiting (at most ``most`` per link) that
+        the faults (and the signature check) let through, logged."""
+        for link, conn in enumerate(self._conns):
+            for _ in range(most):
+                try:
+                    msg = conn.recv_msg()
+                except (OSError, mav.MAVError):
+                    break
+                if msg is None:
+                    break
+                if msg.get_type() == "BAD_DATA":
+                    if "signature" in str(getattr(msg, "reason", "")):
+                        self.packets_unsigned += 1
+                    continue
+                if self._faults.drops_packet():
+                    continue
+                self.packets_received += 1
+                self._log(msg)
+                yield link, msg
 
     def _log(self, msg) -> None:
         if self._tlog is not None:
