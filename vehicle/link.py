@@ -234,6 +234,9 @@ class VehicleLink:
     mavsdk_log : bool
         Let MAVSDK print its own log lines (off: they go to the ``vehicle.link`` logger
         at debug level).
+    signing_key : bytes, optional
+        32-byte MAVLink 2 signing key: everything MAVSDK sends is signed on the way out,
+        and only packets signed with this key reach it (:class:`vehicle.signing.SigningRelay`).
     """
 
     def __init__(
@@ -244,6 +247,7 @@ class VehicleLink:
         command_timeout: float = 15.0,
         on_event: Callable[[VehicleEvent], None] | None = None,
         mavsdk_log: bool = False,
+        signing_key: bytes | None = None,
     ):
         if not 0 < link_timeout < 2:
             raise ValueError(f"link_timeout must be in (0, 2) s, got {link_timeout!r}")
@@ -252,6 +256,9 @@ class VehicleLink:
         self.command_timeout = float(command_timeout)
         self._on_event = on_event
         self._mavsdk_log = mavsdk_log
+        self._signing_key = signing_key
+        self._relay = None
+        self._heard: set[str] = set()  # the Telemetry fields reported at least once
         self._sdk = None
         self._system = None
         self._tasks: list[asyncio.Task] = []
@@ -306,10 +313,13 @@ class VehicleLink:
             raise
 
     async def _connect(self, url: str, timeout: float, connection_error) -> None:
-        try:
-            await self._sdk.add_any_connection(url)
-        except connection_error as e:
-            raise ConnectError("connect", f"MAVSDK cannot open {url}: {e}") from None
+        if self._signing_key is not None:
+            await self._connect_signed(url, connection_error)
+        else:
+            try:
+                await self._sdk.add_any_connection(url)
+            except connection_error as e:
+                raise ConnectError("connect", f"MAVSDK cannot open {url}: {e}") from None
         system = await self._sdk.first_autopilot(timeout_s=timeout)
         if system is None:
             raise ConnectError("connect", f"no vehicle answered on {url} within {timeout:g} s")
@@ -326,6 +336,58 @@ class VehicleLink:
         deadline = time.monotonic() + min(timeout, 5.0)
         while self._t.position_enu is None and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
+
+    async def _connect_signed(self, url: str, connection_error) -> None:
+        """MAVSDK on a ``raw://`` connection, its bytes signed and checked by a relay on
+        the real one (MAVSDK itself cannot sign)."""
+        from .signing import SigningRelay
+
+        try:
+            await self._sdk.add_any_connection("raw://")
+        except connection_error as e:
+            raise ConnectError("connect", f"MAVSDK cannot open its raw connection: {e}") from None
+        relay = SigningRelay(self._sdk._mavsdk, url, self._signing_key)
+        try:
+            self._relay = relay.start()
+        except OSError as e:
+            relay.close()
+            raise ConnectError("connect", f"cannot open {url}: {e}") from None
+
+    @property
+    def connected(self) -> bool:
+        """Whether :meth:`connect` found a vehicle (and :meth:`close` was not called)."""
+        return self._system is not None
+
+    async def wait_state(self, timeout: float = 5.0) -> Telemetry:
+        """Wait until the vehicle has reported whether it is armed, in the air and its mode
+        (``connect`` waits for a position only; a default ``in_air`` of False is not
+        "on the ground"); return the snapshot.
+
+        Raises
+        ------
+        NotReady
+            Not all three reported within ``timeout`` s.
+        """
+        needed = {"armed", "in_air", "mode"}
+        deadline = time.monotonic() + timeout
+        while not needed <= self._heard:
+            if time.monotonic() > deadline:
+                missing = ", ".join(sorted(needed - self._heard))
+                raise NotReady("vehicle state", f"not reported within {timeout:g} s: {missing}")
+            await asyncio.sleep(0.05)
+        return self._t
+
+    async def wait_until(self, step: str, condition: Callable[[], bool], timeout: float, what: str) -> None:
+        """Wait up to ``timeout`` s for ``condition()``.
+
+        Raises
+        ------
+        CommandTimeout
+            Not ``what`` in time (the vehicle's mode, arming and recent messages quoted).
+        LinkLost
+            The link went down while waiting.
+        """
+        await self._wait_for(step, condition, timeout, what)
 
     def _make_plugins(self, system) -> None:
         from mavsdk.asyncio.plugins.action import ActionAsync
@@ -359,6 +421,9 @@ class VehicleLink:
                 if plugin is not None:
                     with contextlib.suppress(Exception):
                         plugin._plugin.destroy()
+            if self._relay is not None:
+                self._relay.close()
+                self._relay = None
             with contextlib.suppress(Exception):
                 self._sdk.destroy()
             self._sdk = None
@@ -416,6 +481,7 @@ class VehicleLink:
                 log.exception("event callback failed")
 
     def _update(self, **changes) -> None:
+        self._heard.update(changes)
         self._t = replace(self._t, time=time.monotonic(), **changes)
         for q in self._telemetry_waiters:
             if q.full():
