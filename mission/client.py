@@ -60,10 +60,14 @@ class MissionClient:
         identity query.
     name : str
         What this client calls itself in commands when security is off.
+    collect : bool
+        ``False``: collect nothing (the lists stay empty). A long-running client, such as
+        the ROS 2 bridge, subscribes on :attr:`session` to what it needs instead of
+        keeping every message for ever.
     """
 
     def __init__(self, prefix: str, connect, listen=(), security: SecurityConfig | None = None,
-                 name: str = "client"):
+                 name: str = "client", *, collect: bool = True):
         self.prefix = prefix
         self.security = security if security is not None and security.enabled else None
         self.identity = self.security.resolve_identity() if self.security else name
@@ -76,7 +80,7 @@ class MissionClient:
         self._subs = [
             self.session.declare_subscriber(prefix + name, self._collector(target))
             for name, target in (("plan", self.plans), ("state", self.states), ("events", self.events))
-        ]
+        ] if collect else []
 
     def _collector(self, target: list):
         def handler(sample) -> None:

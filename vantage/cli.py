@@ -15,14 +15,14 @@ import sys
 
 from planner.errors import VantageError
 
-from .commands import bench, console, mission, plan, security, vehicle
+from .commands import bench, console, mission, plan, ros, security, vehicle
 
 __all__ = ["main", "build_parser"]
 
 #: The modules that add subcommands, in the order of ``vantage --help``; each has
 #: ``register(subparsers)`` and sets ``func(args) -> int`` on its parsers. They are plain
 #: imports: one that fails to import is a bug, and shows as one.
-COMMAND_MODULES = (plan, vehicle, mission, console, security, bench)
+COMMAND_MODULES = (plan, vehicle, mission, console, ros, security, bench)
 
 
 class _Parser(argparse.ArgumentParser):
