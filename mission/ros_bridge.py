@@ -355,7 +355,8 @@ def plan_points_from_path(poses, ndim: int = 2) -> list[list[float]]:
 def diagnostic_values(state: dict, plan: dict | None) -> tuple[int, str, list[tuple[str, str]]]:
     """``(level, message, [(key, value)])`` of a ``diagnostic_msgs/DiagnosticStatus`` for
     a ``vantage.state/1`` message and the current plan: the state, the plan ids, utility,
-    reward, risk and each risk element's contribution (``risk.<name>``), the vehicle's
+    reward, risk and each risk element's contribution (``risk.<element>``; its raw measure
+    as ``risk.<element>.measure``), the vehicle's
     link and battery. Level 0 OK, 1 WARN (holding, or no vehicle link), 2 ERROR (failed)."""
     name = state["state"]
     vehicle = state.get("vehicle") or {}
@@ -370,7 +371,10 @@ def diagnostic_values(state: dict, plan: dict | None) -> tuple[int, str, list[tu
         values += [("plan", plan["id"]), ("plan_state", plan["state"]), ("utility", f"{plan['utility']:.6g}"),
                    ("reward", f"{plan['reward']:.6g}"), ("risk", f"{plan['risk']:.6g}")]
         for row in plan.get("risk_breakdown", []):
-            values.append((f"risk.{row.get('name')}", f"{float(row.get('contribution', 0.0)):.6g}"))
+            element = row.get("element", row.get("name"))
+            values.append((f"risk.{element}", f"{float(row.get('contribution', 0.0)):.6g}"))
+            if "value" in row:
+                values.append((f"risk.{element}.measure", f"{float(row['value']):.6g} {row.get('unit', '')}".strip()))
     if vehicle:
         values += [("link_alive", str(bool(vehicle.get("link_alive")))), ("armed", str(bool(vehicle.get("armed")))),
                    ("in_air", str(bool(vehicle.get("in_air")))), ("mode", str(vehicle.get("mode", "")))]
@@ -801,6 +805,8 @@ class RosBridge:
             self.pub_plan.publish(path_to_msg(frame, [], stamp))
         for old in [k for k in self._plans if k not in (self._current, self._proposed)]:
             del self._plans[old]
+        if self._state is not None:  # the state may have named this plan before it arrived
+            self._publish_diagnostics(self._state, stamp)
 
     def _on_state_message(self, state: dict) -> None:
         changed = self._state is None or any(state.get(k) != self._state.get(k)

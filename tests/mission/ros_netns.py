@@ -147,7 +147,7 @@ class Peer:
     def __init__(self):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PointStamped
+        from geometry_msgs.msg import PointStamped, PoseStamped
         from nav_msgs.msg import OccupancyGrid, Path
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -163,6 +163,10 @@ class Peer:
         self.plans: list = []
         self.flown: list = []
         self.diagnostics: list = []
+        self.viewpoints: list = []
+        self.vehicle_poses: list = []
+        self.node.create_subscription(PoseStamped, "/vantage/viewpoint", self._keep(self.viewpoints), latched)
+        self.node.create_subscription(PoseStamped, "/vantage/vehicle_pose", self._keep(self.vehicle_poses), 10)
         self.node.create_subscription(Path, "/vantage/plan", self._keep(self.plans), latched)
         self.node.create_subscription(Path, "/vantage/flown", self._keep(self.flown), latched)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._keep(self.diagnostics), 50)
@@ -284,10 +288,21 @@ def full_flow(folder: Path) -> None:
                     assert math.isclose(y, OY + (cy + 0.5) * RES, abs_tol=1e-9), y
                     assert math.isclose(z, 1.5), z
                 assert math.isclose(poses[0][0], HOME[0]) and math.isclose(poses[0][1], HOME[1]), poses[0]
-                # each pose faces the next one
+                # each pose faces the next one, the last one the POI
                 for a, b in zip(poses, poses[1:]):
                     assert math.isclose(2 * math.atan2(a[3], a[4]), math.atan2(b[1] - a[1], b[0] - a[0]),
                                         abs_tol=1e-6)
+                end = poses[-1]
+                assert math.isclose(2 * math.atan2(end[3], end[4]), math.atan2(2.75 - end[1], -1.75 - end[0]),
+                                    abs_tol=1e-6)
+                view = wait_for("the viewpoint", lambda: peer.viewpoints, 10)[-1].pose.position
+                assert (view.x, view.y, view.z) == end[:3]
+                mission = wait_for("the plan in the diagnostics", lambda: (peer.mission() or {}).get("utility")
+                                   and peer.mission(), 10)
+                assert mission["pending_plan_id"] == first == mission["plan"] and "risk.state" in mission, mission
+                assert float(mission["utility"]) > 0 and mission["state"] == "awaiting_approval"
+                vehicle = wait_for("the vehicle's pose", lambda: peer.vehicle_poses, 10)[-1].pose.position
+                assert math.hypot(vehicle.x - HOME[0], vehicle.y - HOME[1]) < 0.2, vehicle
 
                 # a second POI makes a new plan: the first one's id is stale now
                 peer.publish_poi(-1.25, 1.75)  # cell (1, 0): now north
@@ -346,11 +361,13 @@ def restart(folder: Path) -> None:
         peer = Peer()
         try:
             peer.publish_grid(grid_data())
-            procs.start("ros", "ros", "--connect", endpoint, "--vehicle-id", "ros")
+            procs.start("ros", "ros", "--connect", endpoint, "--vehicle-id", "ros", "--ros-args", "-p",
+                        "altitude:=2.5")
             with MissionClient("vantage/ros/", [endpoint]) as watcher:
                 watcher.wait_service(60)
                 first = wait_for("the map at the service", lambda: scene_map(watcher), 60)
                 assert blocked_cells(first) == {BLOCKED}
+                assert first["altitude"] == 2.5  # the ROS parameter given after --ros-args
                 # refused by the bridge: rotated, in another frame, all unknown
                 for kwargs, words in (({"yaw": 0.3}, "rotated"), ({"frame": "odom"}, "odom")):
                     peer.publish_grid(grid_data(blocked=[(0, 3)]), **kwargs)

@@ -9,16 +9,12 @@ from planner.errors import VantageError
 
 from .common import add_client_args, client_settings
 
-__all__ = ["register", "RosNotInstalled", "RosArgumentError"]
+__all__ = ["register", "RosNotInstalled"]
 
 INSTALL_HINT = "ROS 2 is not installed: pip install -e '.[ros]'"
 
 
 class RosNotInstalled(VantageError):
-    exit_code = 2
-
-
-class RosArgumentError(VantageError):
     exit_code = 2
 
 
@@ -69,8 +65,8 @@ def register(sub) -> None:
     r.add_argument("--tether-length", type=float, default=0.0, metavar="M",
                    help="the tether's maximum length, metres, anchored at the start (default: no tether)")
     r.add_argument("--reward-scale", type=float, default=1.0, help="reward of a reward-grid value of 100 (default 1)")
-    r.add_argument("ros_args", nargs=argparse.REMAINDER, metavar="--ros-args ...",
-                   help="rclpy's own arguments (remappings, -p name:=value)")
+    r.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[], metavar="ARG",
+                   help="last: rclpy's own arguments (-p NAME:=VALUE sets a parameter, -r FROM:=TO remaps)")
     r.set_defaults(func=_ros)
 
 
@@ -91,9 +87,7 @@ def _ros(args) -> int:
         occupied_threshold=args.occupied_threshold, free_threshold=args.free_threshold,
         unknown_blocked=not args.unknown_free, altitude=args.altitude, connectivity=args.connectivity,
         start=list(args.start or []), tether_length=args.tether_length, reward_scale=args.reward_scale)
-    ros_args = list(args.ros_args)
-    if ros_args and ros_args[0] != "--ros-args":
-        raise RosArgumentError(f"unexpected arguments {' '.join(ros_args)!r}: rclpy's go after --ros-args")
+    ros_args = ["--ros-args", *args.ros_args] if args.ros_args else []
     from mission.client import MissionClient
 
     with MissionClient(prefix, connect, security=security, name="ros", collect=False) as client:
