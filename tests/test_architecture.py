@@ -3,8 +3,8 @@
 planner <- vehicle <- mission <- ui <- bench <- vantage (the CLI): each package may import
 itself, the packages below it, and third-party or standard-library modules, never one
 above it, and that holds for imports inside functions too. Only vehicle/ speaks MAVLink
-(mavsdk, pymavlink), and only a ROS bridge module (one named ``ros_bridge``; none exists
-yet) may import rclpy.
+(mavsdk, pymavlink), and only a ROS bridge module (one named ``ros_bridge``:
+mission/ros_bridge.py) may import rclpy or a ROS 2 message package.
 
 The graph is read from the source with :mod:`ast`, without importing anything: every
 ``import``/``from ... import`` at any depth (relative ones resolved) and every
@@ -27,7 +27,8 @@ LAYERS = ("planner", "vehicle", "mission", "ui", "bench", "vantage")
 NEVER = ("tests",)
 #: Third-party modules only one room may import: module -> predicate on the importer.
 MAVLINK = ("mavsdk", "pymavlink")
-ROS = ("rclpy",)
+ROS = ("rclpy", "rcl_interfaces", "builtin_interfaces", "std_msgs", "std_srvs", "geometry_msgs", "nav_msgs",
+       "diagnostic_msgs")
 
 
 def module_name(path: Path, root: Path = ROOT) -> tuple[str, bool]:
@@ -85,7 +86,8 @@ def violations(root: Path = ROOT) -> list[str]:
                 elif top in MAVLINK and layer != "vehicle":
                     out.append(f"{where}:{line} imports {target} (only vehicle/ may import {', '.join(MAVLINK)})")
                 elif top in ROS and not _is_ros_bridge(module):
-                    out.append(f"{where}:{line} imports {target} (only a ros_bridge module may import rclpy)")
+                    out.append(f"{where}:{line} imports {target} "
+                               "(only a ros_bridge module may import rclpy and the ROS 2 messages)")
     return out
 
 
@@ -146,14 +148,15 @@ def test_the_check_sees_back_imports_at_any_depth(house):
                 return importlib.import_module("vantage.cli")
         """)
     _write(house, "vehicle/v.py", "import mavsdk\nfrom planner.scene import Scene\n")
-    _write(house, "ui/u.py", "import rclpy\nfrom mission import protocol\n")
+    _write(house, "ui/u.py", "import rclpy\nfrom mission import protocol\nfrom nav_msgs.msg import Path\n")
     _write(house, "mission/ros_bridge.py", "import rclpy\n")
     assert violations(house) == [
         "planner/a.py:6 imports ui.app (planner may import only planner and third-party/stdlib modules)",
         "mission/m.py:8 imports pymavlink (only vehicle/ may import mavsdk, pymavlink)",
         "mission/m.py:9 imports vantage.cli (mission may import only planner, vehicle, mission and "
         "third-party/stdlib modules)",
-        "ui/u.py:1 imports rclpy (only a ros_bridge module may import rclpy)",
+        "ui/u.py:1 imports rclpy (only a ros_bridge module may import rclpy and the ROS 2 messages)",
+        "ui/u.py:3 imports nav_msgs.msg (only a ros_bridge module may import rclpy and the ROS 2 messages)",
     ]
     assert imports(house / "planner/sub/x.py", house) == [(1, "planner"), (2, "planner.b"), (3, "planner.sub")]
     assert imports(house / "planner/sub/__init__.py", house) == [(1, "planner.sub.x")]
