@@ -306,8 +306,9 @@ def full_flow(folder: Path) -> None:
 
                 # a second POI makes a new plan: the first one's id is stale now
                 peer.publish_poi(-1.25, 1.75)  # cell (1, 0): now north
-                second = wait_for("a second proposed plan", lambda: (peer.mission() or {}).get(
-                    "pending_plan_id") not in (None, "", first) and peer.mission()["pending_plan_id"], 60)
+                # the bridge has published it once the diagnostics carry its numbers
+                second = wait_for("a second proposed plan", lambda: (peer.mission() or {}).get("plan") not in (
+                    None, "", first) and peer.mission()["plan_state"] == "proposed" and peer.mission()["plan"], 60)
                 params = peer.node.create_client(SetParameters, "/vantage/set_parameters")
                 stale = peer.call(params, SetParameters.Request(parameters=[Parameter(
                     name="approve_plan_id", value=ParameterValue(type=ParameterType.PARAMETER_STRING,
