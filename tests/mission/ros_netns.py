@@ -159,6 +159,8 @@ class Peer:
                              reliability=ReliabilityPolicy.RELIABLE)
         self.map_pub = self.node.create_publisher(OccupancyGrid, "/map", latched)
         self.poi_pub = self.node.create_publisher(PointStamped, "/vantage/poi", 10)
+        self.poi_pose_pub = self.node.create_publisher(PoseStamped, "/vantage/poi_pose", 10)
+        self.rewards_pub = self.node.create_publisher(OccupancyGrid, "/vantage/rewards", latched)
         self.lock = threading.Lock()
         self.plans: list = []
         self.flown: list = []
@@ -187,7 +189,7 @@ class Peer:
 
         return cb
 
-    def publish_grid(self, data, yaw: float = 0.0, frame: str = "map"):
+    def publish_grid(self, data, yaw: float = 0.0, frame: str = "map", publisher=None):
         from nav_msgs.msg import OccupancyGrid
 
         msg = OccupancyGrid()
@@ -196,7 +198,7 @@ class Peer:
         msg.info.origin.position.x, msg.info.origin.position.y = OX, OY
         msg.info.origin.orientation.z, msg.info.origin.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
         msg.data = list(data)
-        self.map_pub.publish(msg)
+        (publisher or self.map_pub).publish(msg)
 
     def publish_poi(self, x: float, y: float):
         from geometry_msgs.msg import PointStamped
@@ -228,10 +230,15 @@ class Peer:
         self.rclpy.shutdown()
 
 
-def scene_map(client):
-    """The map in force at the service (its ``scene`` queryable), None while it has none."""
+def scene_in_force(client) -> dict:
+    """The service's ``scene`` queryable's answer (``{}`` when none came)."""
     replies = [r for r in client.session.get(client.prefix + "scene", timeout=2) if r.ok is not None]
-    return json.loads(replies[0].ok.payload.to_bytes())["map"] if replies else None
+    return json.loads(replies[0].ok.payload.to_bytes()) if replies else {}
+
+
+def scene_map(client):
+    """The map in force at the service, None while it has none."""
+    return scene_in_force(client).get("map")
 
 
 def _poses(path_msg):
@@ -341,8 +348,11 @@ def full_flow(folder: Path) -> None:
 
 
 def restart(folder: Path) -> None:
-    """A grid the bridge refuses changes nothing at the service; the service killed and
-    started again on a new journal gets the latched map again from the bridge."""
+    """A grid the bridge refuses changes nothing at the service; a POI with a facing and a
+    reward grid reach it; the service killed and started again on a new journal gets the
+    map, the POI and the rewards again from the bridge."""
+    from geometry_msgs.msg import PoseStamped
+
     from mission import protocol as P
     from mission.client import MissionClient
 
@@ -378,12 +388,35 @@ def restart(folder: Path) -> None:
                 wait_for("the refusal (unknown)", lambda: "unknown" in (peer.mission("vantage: ros inputs") or {})
                          .get("message", ""), 30)
                 assert blocked_cells(scene_map(watcher)) == {BLOCKED}, "the scene in force changed"
+                # a POI with a facing (PoseStamped) and a reward grid
+                wait_for("the POI pose subscription", lambda: peer.poi_pose_pub.get_subscription_count() > 0, 30)
+                poi = PoseStamped()
+                poi.header.frame_id = "map"
+                poi.pose.position.x, poi.pose.position.y = -0.75, 2.25
+                poi.pose.orientation.z, poi.pose.orientation.w = math.sin(math.pi / 4), math.cos(math.pi / 4)
+                peer.poi_pose_pub.publish(poi)
+                rewards = [0] * (W * H)
+                rewards[2 * W + 5] = 100  # cell (5, 2)
+                peer.publish_grid(rewards, publisher=peer.rewards_pub)
+
+                def full_scene():
+                    scene = scene_in_force(watcher)
+                    return scene if scene.get("poi") and scene.get("rewards") else None
+
+                def check(scene):
+                    assert scene["poi"]["position"] == [-0.75, 2.25]
+                    assert all(math.isclose(a, b, abs_tol=1e-9) for a, b in zip(scene["poi"]["facing"], [0.0, 1.0]))
+                    values = P.rewards_from_payload(scene["rewards"])
+                    assert values.shape == (W, H) and values[5, 2] == 1.0 and values.sum() == 1.0
+                    assert blocked_cells(scene["map"]) == {BLOCKED}
+
+                check(wait_for("the POI and rewards at the service", full_scene, 30))
                 # the service goes and comes back with an empty journal
                 os.kill(procs.procs["serve1"].pid, signal.SIGKILL)
                 procs.stop("serve1")
                 procs.start("serve2", *serve, "--journal", str(folder / "two.sqlite"))
-                again = wait_for("the map at the new service", lambda: scene_map(watcher), 60, interval=0.2)
-                assert blocked_cells(again) == {BLOCKED}
+                # the bridge sends the map, then the POI and the rewards again
+                check(wait_for("the scene at the new service", full_scene, 60, interval=0.2))
             assert "the mission service is up: sending the scene again" in procs.log("ros")
             assert procs.stop("ros") == 0, procs.log("ros")
         finally:
