@@ -57,6 +57,8 @@ class VehicleConfig:
                           "allows (plus 0.5 m) since the last accepted one is refused as implausible")
     pose_tolerance: float = _f(0.0, "metres an external pose may differ from the vehicle's own telemetry before it "
                                "is refused as implausible; 0: max(2 cells, 1 m)")
+    signing_key: str = _f("", "MAVLink 2 signing key file (64 hex digits, `vantage vehicle keygen`); set: every "
+                          "packet to and from the vehicle is signed and checked (docs/vehicle.md), empty: unsigned")
 
 
 @dataclass
@@ -193,6 +195,13 @@ class ServiceConfig:
             raise ConfigError(f"vehicle.pose_tolerance: must be >= 0 m, got {self.vehicle.pose_tolerance!r}")
         if not 0 <= self.mission.low_battery < 1:
             raise ConfigError(f"mission.low_battery: must be a fraction in [0, 1), got {self.mission.low_battery!r}")
+        if self.vehicle.signing_key:
+            from vehicle.signing import load_key
+
+            try:
+                load_key(self.vehicle.signing_key)
+            except VantageError as e:
+                raise ConfigError(f"vehicle.signing_key: {e}") from None
         self.security.validate()
         return self
 
@@ -285,7 +294,8 @@ def load_config(path) -> ServiceConfig:
 
 
 #: Fields holding file paths: a relative one in a config file is taken from the file's folder.
-_PATH_FIELDS = (("security", "ca"), ("security", "certificate"), ("security", "key"), ("security", "users"),
+_PATH_FIELDS = (("vehicle", "signing_key"), ("security", "ca"), ("security", "certificate"), ("security", "key"),
+                ("security", "users"),
                 ("security", "password_file"))
 
 

@@ -143,11 +143,14 @@ class MissionStack:
     identity : str, optional
         With ``security``: the identity of the stack's own client (``client``), which
         publishes the scene and waits for plans (so a feeder and an observer at least).
+    sim_options : dict, optional
+        Further options of the simulated vehicle (:class:`vehicle.sim.SimVehicle`), e.g.
+        ``{"signing_key": key}``.
     """
 
     def __init__(self, scene, *, approval: str = "operator", speedup: float = 4.0, journal: str | None = None,
                  hold_seconds: float = 0.0, speed: float = 1.5, worker: str = "thread", max_bytes=None,
-                 settings=(), security: str | None = None, identity: str | None = None):
+                 settings=(), security: str | None = None, identity: str | None = None, sim_options=None):
         self.scene = scene
         self.approval = approval
         self.speedup = speedup
@@ -163,6 +166,7 @@ class MissionStack:
         self.settings = list(settings)
         self.security = security
         self.identity = identity
+        self.sim_options = dict(sim_options or {})
         self._stack = contextlib.ExitStack()
         self.sim = None
         self.service: ServiceThread | None = None
@@ -172,7 +176,8 @@ class MissionStack:
         from vehicle.loopback import running_sim  # at first use: it loads pymavlink and the simulator
 
         try:
-            self.sim, ground = self._stack.enter_context(running_sim(self.scene, speedup=self.speedup))
+            self.sim, ground = self._stack.enter_context(running_sim(self.scene, speedup=self.speedup,
+                                                                          **self.sim_options))
             self.config = service_config(self.journal, ground, approval=self.approval,
                                          hold_seconds=self.hold_seconds, speed=self.speed, worker=self.worker)
             self.config.mission.max_bytes = self.max_bytes

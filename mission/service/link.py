@@ -80,8 +80,10 @@ class LinkMixin:
                 link = self._link_factory(self.home_enu)
             else:
                 from vehicle.link import VehicleLink
+                from vehicle.signing import load_key
 
-                link = VehicleLink(home_enu=self.home_enu, on_event=self._on_vehicle_event)
+                key = load_key(self.config.vehicle.signing_key) if self.config.vehicle.signing_key else None
+                link = VehicleLink(home_enu=self.home_enu, on_event=self._on_vehicle_event, signing_key=key)
             try:
                 await link.connect(self.config.vehicle.url, timeout=self.config.vehicle.connect_timeout)
                 return link

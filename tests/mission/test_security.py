@@ -413,3 +413,24 @@ def test_the_readme_security_commands_work_as_written(tmp_path):
     done = dict(json.loads(r.stdout.strip().splitlines()[-1]))
     reply = json.loads(done["command"])
     assert reply["ok"] and reply["command"] == "approve", reply
+
+
+@pytest.mark.slow
+def test_the_service_flies_over_a_signed_mavlink_link(tmp_path, mission_stack_factory):
+    """vehicle.signing_key: the service's link signs every packet (the vehicle drops any
+    unsigned one) and flies the mission to the end."""
+    from vehicle.signing import write_key
+
+    path = tmp_path / "vehicle.key"
+    key = write_key(str(path))
+    stack = mission_stack_factory(approval="auto", hold_seconds=0.5, sim_options={"signing_key": key},
+                                  settings=[f"vehicle.signing_key={path}"])
+    stack.publish_scene()
+    stack.client.wait_state("done", timeout=120)
+    assert stack.sim._port.packets_unsigned == 0 and stack.sim._port.packets_received > 50
+    bad = tmp_path / "bad.key"
+    bad.write_text("not hex\n")
+    cfg = ServiceConfig()
+    cfg.vehicle.signing_key = str(bad)
+    with pytest.raises(ConfigError, match=r"vehicle.signing_key: .*bad.key"):
+        cfg.validate()
