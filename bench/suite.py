@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from planner import PLANNERS, Problem, get_planner
+from planner import Problem, get_planner
 
 from .counting import count_simple_paths_fast
 from .scenes import grid_scene
@@ -131,7 +131,7 @@ def _exact_planner(time_limit):
     """The registered "exact" planner, bounded: by time where it supports it, else by
     the number of paths it may evaluate."""
     get_planner("approx")  # load the built-in planners
-    opts = PLANNERS["exact"].options
+    opts = type(get_planner("exact")).options
     if "time_limit" in opts:
         return get_planner("exact", time_limit=time_limit)
     if "max_paths" in opts:

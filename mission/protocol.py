@@ -37,6 +37,7 @@ from planner.scene import (
 )
 
 from .machine import STATES
+from .names import COMMANDS, INPUT_TOPICS
 
 __all__ = [
     "ProtocolError",
@@ -76,8 +77,6 @@ __all__ = [
 ]
 
 VERSION = 1
-INPUT_TOPICS = ("map", "poi", "pose", "rewards")
-COMMANDS = ("approve", "reject", "abort", "hold", "land", "return", "replan")
 #: How the service is protected (docs/security.md): ``off`` on loopback only, ``insecure``
 #: open to the network by the operator's --insecure, else the identities' credentials.
 SECURITY_MODES = ("off", "insecure", "mtls", "mtls+password", "password")

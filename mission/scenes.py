@@ -5,9 +5,14 @@ from __future__ import annotations
 import json
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from planner.errors import SceneError
-from planner.scene import DEFAULT_MAX_CELLS, Scene, scene_from_dict
+
+if TYPE_CHECKING:
+    from planner.scene import Scene
+
+# planner.scene (numpy) is loaded by the functions that parse a scene, not by a listing
 
 __all__ = ["bundled_scenes", "load_scene", "read_scene_text"]
 
@@ -23,17 +28,19 @@ def bundled_scenes() -> dict[str, str]:
     return out
 
 
-def read_scene_text(text: str, *, source: str, max_cells: int = DEFAULT_MAX_CELLS) -> Scene:
+def read_scene_text(text: str, *, source: str, max_cells: int | None = None) -> Scene:
     """Parse scene JSON text; errors name ``source``."""
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
         raise SceneError("scene", f"{source} is not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
     name = Path(source).stem if source else ""
-    return scene_from_dict(data, max_cells=max_cells, name=name)
+    from planner.scene import DEFAULT_MAX_CELLS, scene_from_dict
+
+    return scene_from_dict(data, max_cells=DEFAULT_MAX_CELLS if max_cells is None else max_cells, name=name)
 
 
-def load_scene(ref: str, *, max_cells: int = DEFAULT_MAX_CELLS) -> Scene:
+def load_scene(ref: str, *, max_cells: int | None = None) -> Scene:
     """A scene from a file path or a bundled scene's name (see ``vantage scenes``)."""
     path = Path(ref)
     if path.is_file():

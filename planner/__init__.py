@@ -8,17 +8,29 @@
 (2, 2)
 """
 
-# The built-in planners register themselves by name in PLANNERS when imported (each
-# subclasses base.Planner), so importing the package registers them all.
-from . import approx, bnb, bruteforce  # noqa: F401
-from .base import PLANNERS, Plan, Planner, Problem, get_planner, plan_scene
-from .errors import InfeasiblePath, PlanningError, SceneError, VantageError
-from .greedy import greedy_plan
-from .risk import Evaluation, RiskModel
-from .scene import Poi, Scene, TetherSpec, scene_from_dict, scene_to_dict
+# Nothing heavy is imported until it is used (a command line's --help must not load numba
+# or scipy): each public name is loaded from its module at first access (PEP 562), and the
+# built-in planners register themselves when get_planner or planner_names first needs them.
+_EXPORTS = {
+    "PLANNERS": "base", "BUILTIN": "names", "Plan": "base", "Planner": "base", "Problem": "base",
+    "get_planner": "base", "planner_names": "base", "plan_scene": "base", "greedy_plan": "greedy",
+    "InfeasiblePath": "errors", "PlanningError": "errors", "SceneError": "errors", "VantageError": "errors",
+    "Evaluation": "risk", "RiskModel": "risk", "Poi": "scene", "Scene": "scene", "TetherSpec": "scene",
+    "scene_from_dict": "scene", "scene_to_dict": "scene",
+}
+__all__ = sorted(_EXPORTS)
 
-__all__ = [
-    "PLANNERS", "Plan", "Planner", "Problem", "get_planner", "plan_scene", "greedy_plan",
-    "InfeasiblePath", "PlanningError", "SceneError", "VantageError",
-    "Evaluation", "RiskModel", "Poi", "Scene", "TetherSpec", "scene_from_dict", "scene_to_dict",
-]
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

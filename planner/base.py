@@ -2,26 +2,36 @@
 the Plan they return.
 
 A planner registers itself by subclassing :class:`Planner` with a ``name``
-(``__init_subclass__`` puts it in :data:`PLANNERS`). The built-in planners are imported
-by the package (planner/__init__.py), so ``import planner`` registers every one of them;
-this module imports none of them.
+(``__init_subclass__`` puts it in :data:`PLANNERS`). The built-in planners live in modules
+that load numba or scipy, so they are imported at first use: :func:`get_planner` and
+:func:`planner_names` import them (:data:`BUILTIN` names them without importing, for a
+command line's choices); ``PLANNERS`` holds every planner imported so far.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
 from .errors import PlanningError
-from .reward import discounted_reward
-from .risk import RiskModel
+from .names import BUILTIN
 
-__all__ = ["Problem", "Plan", "Planner", "PLANNERS", "get_planner", "plan_scene"]
+if TYPE_CHECKING:
+    from .risk import RiskModel
+
+__all__ = ["Problem", "Plan", "Planner", "PLANNERS", "BUILTIN", "get_planner", "planner_names", "plan_scene"]
 
 PLANNERS: dict[str, type[Planner]] = {}
+
+
+def _load_builtins() -> None:
+    import importlib
+
+    for module in sorted(set(BUILTIN.values())):
+        importlib.import_module(f"{__package__}.{module}")
 
 
 class Problem:
@@ -36,6 +46,8 @@ class Problem:
 
     @cached_property
     def risk_model(self) -> RiskModel:
+        from .risk import RiskModel
+
         return self._risk_model or RiskModel(self.scene)
 
     @cached_property
@@ -63,6 +75,8 @@ class Problem:
         """Evaluate a vertex path from scratch and wrap it as a :class:`Plan`."""
         cells = [self.grid.cell(v) for v in vertices]
         evaluation = self.risk_model.evaluate(cells)
+        from .reward import discounted_reward
+
         reward = discounted_reward(self.rewards[list(vertices)], self.gamma)
         points = np.array([self.scene.cell_to_world(c) for c in cells])
         return Plan(
@@ -166,8 +180,16 @@ class Planner:
         raise NotImplementedError
 
 
+def planner_names() -> list[str]:
+    """Every registered planner's name (the built-ins imported first)."""
+    _load_builtins()
+    return sorted(PLANNERS)
+
+
 def get_planner(name: str, **options) -> Planner:
     """A planner instance by registered name."""
+    if name not in PLANNERS:
+        _load_builtins()
     if name not in PLANNERS:
         raise PlanningError(f"unknown algorithm {name!r}; known: {', '.join(sorted(PLANNERS))}")
     return PLANNERS[name](**options)

@@ -16,7 +16,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from .jit import njit
 
 __all__ = ["directional_search", "expanded_lower_stage"]
 
@@ -42,13 +43,15 @@ def _heap_set(hk, hs, hl, i, key, seq, lid):
 
 @njit(cache=True)
 def _heap_grow(hk, hs, hl):
+    # plain loops, not slice assignment: the same machine code, a fraction of the compile time
     cap = 2 * hk.shape[0]
     nk = np.empty(cap, np.float64)
     ns = np.empty(cap, np.int64)
     nl = np.empty(cap, np.int64)
-    nk[: hk.shape[0]] = hk
-    ns[: hk.shape[0]] = hs
-    nl[: hk.shape[0]] = hl
+    for i in range(hk.shape[0]):
+        nk[i] = hk[i]
+        ns[i] = hs[i]
+        nl[i] = hl[i]
     return nk, ns, nl
 
 
@@ -136,10 +139,12 @@ def _segment_blocked(blocked, shape, strides, a, b):
     """Whether the segment between cell centres ``a`` and ``b`` touches a blocked cell
     (segment_cells, then any blocked)."""
     ndim = a.shape[0]
-    d = b - a
-    steps = np.abs(d)
+    d = np.empty(ndim, np.int64)
+    steps = np.empty(ndim, np.int64)
     total = 0
     for k in range(ndim):
+        d[k] = b[k] - a[k]
+        steps[k] = abs(d[k])
         total += steps[k]
     if total == 0:
         return _cell_blocked(blocked, shape, strides, a)
@@ -151,22 +156,29 @@ def _segment_blocked(blocked, shape, strides, a, b):
             while y:
                 x, y = y, x % y
             L = L * s2 // x
+    # the crossing times of every axis, in time order; equal times in axis order (what a
+    # stable sort of the axis-major list gives): a merge of the axes' increasing sequences,
+    # which compiles in a fraction of np.argsort's time
     times = np.empty(total, np.int64)
     axes = np.empty(total, np.int64)
-    j = 0
-    for k in range(ndim):
-        s = steps[k]
-        for h in range(s):
-            times[j] = (2 * h + 1) * L // (2 * s)
-            axes[j] = k
-            j += 1
-    order = np.argsort(times, kind="mergesort")
+    nxt = np.zeros(ndim, np.int64)
+    for j in range(total):
+        best = -1
+        best_t = 0
+        for k in range(ndim):
+            if nxt[k] < steps[k]:
+                t = (2 * nxt[k] + 1) * L // (2 * steps[k])
+                if best < 0 or t < best_t:
+                    best, best_t = k, t
+        times[j] = best_t
+        axes[j] = best
+        nxt[best] += 1
     cell = np.empty(ndim, np.int64)
     # the cells between consecutive distinct crossing times
     prev = 0
     j = 0
     while j <= total:
-        t1 = L if j == total else times[order[j]]
+        t1 = L if j == total else times[j]
         if j == total or t1 != prev:
             mid = (prev + t1) / (2 * L)
             for k in range(ndim):
@@ -179,12 +191,12 @@ def _segment_blocked(blocked, shape, strides, a, b):
     crossing = np.zeros(ndim, np.bool_)
     j = 0
     while j < total:
-        t = times[order[j]]
+        t = times[j]
         e = j
         for k in range(ndim):
             crossing[k] = False
-        while e < total and times[order[e]] == t:
-            crossing[axes[order[e]]] = True
+        while e < total and times[e] == t:
+            crossing[axes[e]] = True
             e += 1
         if e - j >= 2:
             lo = np.empty(ndim, np.int64)
@@ -223,28 +235,31 @@ def _triangle_blocked(blocked, shape, strides, a, b, c):
         tri[2, k] = c[k]
     n_axes = 3 if ndim == 2 else 10
     normals = np.zeros((n_axes, ndim), np.float64)
-    for e in range(3):
-        ex = tri[(e + 1) % 3] - tri[e]
+    for e in range(3):  # scalars, not array arithmetic: the same values, less to compile
+        f = (e + 1) % 3
+        ex0 = tri[f, 0] - tri[e, 0]
+        ex1 = tri[f, 1] - tri[e, 1]
         if ndim == 2:
-            normals[e, 0] = -ex[1]
-            normals[e, 1] = ex[0]
+            normals[e, 0] = -ex1
+            normals[e, 1] = ex0
         else:
+            ex2 = tri[f, 2] - tri[e, 2]
             # cross(e, unit_k) for k = 0, 1, 2
             normals[1 + 3 * e + 0, 0] = 0.0
-            normals[1 + 3 * e + 0, 1] = ex[2]
-            normals[1 + 3 * e + 0, 2] = -ex[1]
-            normals[1 + 3 * e + 1, 0] = -ex[2]
+            normals[1 + 3 * e + 0, 1] = ex2
+            normals[1 + 3 * e + 0, 2] = -ex1
+            normals[1 + 3 * e + 1, 0] = -ex2
             normals[1 + 3 * e + 1, 1] = 0.0
-            normals[1 + 3 * e + 1, 2] = ex[0]
-            normals[1 + 3 * e + 2, 0] = ex[1]
-            normals[1 + 3 * e + 2, 1] = -ex[0]
+            normals[1 + 3 * e + 1, 2] = ex0
+            normals[1 + 3 * e + 2, 0] = ex1
+            normals[1 + 3 * e + 2, 1] = -ex0
             normals[1 + 3 * e + 2, 2] = 0.0
     if ndim == 3:
-        e0 = tri[1] - tri[0]
-        e1 = tri[2] - tri[1]
-        normals[0, 0] = e0[1] * e1[2] - e0[2] * e1[1]
-        normals[0, 1] = e0[2] * e1[0] - e0[0] * e1[2]
-        normals[0, 2] = e0[0] * e1[1] - e0[1] * e1[0]
+        e00, e01, e02 = tri[1, 0] - tri[0, 0], tri[1, 1] - tri[0, 1], tri[1, 2] - tri[0, 2]
+        e10, e11, e12 = tri[2, 0] - tri[1, 0], tri[2, 1] - tri[1, 1], tri[2, 2] - tri[1, 2]
+        normals[0, 0] = e01 * e12 - e02 * e11
+        normals[0, 1] = e02 * e10 - e00 * e12
+        normals[0, 2] = e00 * e11 - e01 * e10
     t_lo = np.empty(n_axes)
     t_hi = np.empty(n_axes)
     rad = np.empty(n_axes)
@@ -275,7 +290,9 @@ def _triangle_blocked(blocked, shape, strides, a, b, c):
     for k in range(ndim):
         lo_c[k] = min(a[k], b[k], c[k])
         hi_c[k] = max(a[k], b[k], c[k])
-    cell = lo_c.copy()
+    cell = np.empty(ndim, np.int64)
+    for k in range(ndim):
+        cell[k] = lo_c[k]
     while True:
         if _cell_blocked(blocked, shape, strides, cell):
             keep = True

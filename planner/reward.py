@@ -14,8 +14,9 @@ Quality of a free cell as a viewpoint on the POI (all lengths in metres):
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from .jit import njit
 
 __all__ = ["poi_rewards", "line_of_sight", "discounted_reward"]
 
@@ -57,7 +58,7 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
 _MAX_SAMPLES = float(2**60)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _los_kernel(blocked_flat, shape, strides, cells, target, target_cell, n, out):  # pragma: no cover (compiled)
     ndim = len(shape)
     step = 1.0 / (n - 1)  # sample k is at k * step, the last at 1: numpy.linspace(0, 1, n) exactly

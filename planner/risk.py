@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
-from scipy import ndimage
 
 from .errors import InfeasiblePath
 from .tether import TetherModel
@@ -73,6 +72,8 @@ def obstacle_distance(blocked: np.ndarray, resolution: float) -> np.ndarray:
     """Euclidean distance (metres) from each cell centre to the nearest blocked cell's
     centre, the space outside the grid counting as blocked."""
     padded = np.pad(~blocked, 1, constant_values=False)
+    from scipy import ndimage  # at first use: 0.15 s to import
+
     dist = ndimage.distance_transform_edt(padded)
     core = tuple(slice(1, n + 1) for n in blocked.shape)
     return dist[core] * resolution

@@ -3,7 +3,6 @@ the mission service's command line (docs/deployment.md)."""
 
 from __future__ import annotations
 
-import asyncio
 import json
 import signal
 import sys
@@ -11,10 +10,9 @@ import time
 import tomllib
 from pathlib import Path
 
-from mission import protocol as P
+from mission import names
 from mission.config import ConfigError, ServiceConfig, apply_overrides, load_config, parse_policy
 from planner.errors import VantageError
-from planner.scene import encode_occupancy
 
 from .common import add_client_args, client_settings
 
@@ -57,14 +55,14 @@ def register(sub) -> None:
     d.set_defaults(func=_demo)
 
     p = sub.add_parser("publish", help="publish a map, poi, pose or rewards file to a running service")
-    p.add_argument("topic", choices=P.INPUT_TOPICS)
+    p.add_argument("topic", choices=names.INPUT_TOPICS)
     p.add_argument("file", metavar="FILE", help="a message JSON file; for map, poi and rewards also a scene file "
                    "or a bundled scene's name (its map, POI or rewards)")
     _client_args(p)
     p.set_defaults(func=_publish)
 
     c = sub.add_parser("command", help="send a command to a running service and print its reply")
-    c.add_argument("name", choices=P.COMMANDS)
+    c.add_argument("name", choices=names.COMMANDS)
     c.add_argument("plan_id", nargs="?", help="the plan (approve, reject)")
     _client_args(c)
     c.set_defaults(func=_command)
@@ -113,6 +111,8 @@ def build_config(args) -> ServiceConfig:
 
 
 def _serve(args) -> int:
+    import asyncio
+
     from mission.service import MissionService
 
     cfg = build_config(args)
@@ -248,6 +248,8 @@ def _event_line(e: dict) -> str:
 def _message_from_file(topic: str, ref: str) -> dict:
     """The message for ``topic`` from a message file, or from a scene (a scene file or a
     bundled scene's name: its map, its POI or its rewards)."""
+    from mission import protocol as P
+
     path = Path(ref)
     if path.is_file():
         try:
@@ -419,8 +421,10 @@ def run_scenario(spec: dict, base: Path = Path("."), out=None) -> list[tuple[str
     at the first expectation that fails."""
     import numpy as np
 
+    from mission import protocol as P
     from mission.scenes import load_scene
     from mission.stack import MissionStack
+    from planner.scene import encode_occupancy
 
     scene = load_scene(str(base / spec["scene"]) if (base / spec.get("scene", "")).is_file() else spec["scene"])
     results = []

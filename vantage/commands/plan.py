@@ -7,11 +7,11 @@ import signal
 import sys
 import threading
 
-from mission.render import format_plan, render_map
-from mission.scenes import bundled_scenes, load_scene
-from planner import PLANNERS, Problem, get_planner
-from planner.bruteforce import count_simple_paths
+# Only light modules at the top (a fast --help): the planners, numpy and scipy are loaded
+# by the command that runs.
+from mission.scenes import bundled_scenes
 from planner.errors import PlanningError
+from planner.names import BUILTIN
 
 __all__ = ["register"]
 
@@ -21,7 +21,7 @@ def register(sub) -> None:
                        description="Plan the path whose discounted viewpoint reward per unit of "
                        "explicit risk is highest, from the scene's start, and explain its risk.")
     p.add_argument("scene", metavar="SCENE", help="scene file, or a bundled scene name (see `vantage scenes`)")
-    p.add_argument("--algorithm", "-a", default="approx", choices=sorted(PLANNERS),
+    p.add_argument("--algorithm", "-a", default="approx", choices=sorted(BUILTIN),
                    help="planner (default: approx)")
     p.add_argument("--all-labels", action="store_true",
                    help="approx: score every directional label, not only each vertex's minimum-risk one")
@@ -34,6 +34,12 @@ def register(sub) -> None:
 
     s = sub.add_parser("scenes", help="list the bundled scenes")
     s.set_defaults(func=_scenes)
+
+    w = sub.add_parser("warmup", help="compile the planner's kernels now (for install scripts and ExecStartPre)",
+                       description="Compile (or load from the cache) every compiled kernel the planners use, "
+                       "so that the first plan of a service or a shell is fast. Prints where the cache is "
+                       "and how long it took.")
+    w.set_defaults(func=_warmup)
 
     c = sub.add_parser("count-paths", help="count the simple paths from a scene's start",
                        description="Count the simple paths with at least one edge from the start "
@@ -64,8 +70,29 @@ def _show_progress(p: dict) -> None:
           end="", file=sys.stderr, flush=True)
 
 
+def _announce_compile(command: str) -> float | None:
+    """Say on stderr that the kernels are about to be compiled (a cold cache); the start
+    time, or None when they are cached."""
+    import time
+
+    from planner import jit
+
+    if jit.kernels_cached():
+        return None
+    print(f"vantage {command}: compiling the planner's kernels for this machine, once (about 10-20 s); "
+          f"cache: {jit.cache_state()}. `vantage warmup` does this ahead of time.", file=sys.stderr, flush=True)
+    return time.monotonic()
+
+
 def _plan(args) -> int:
+    import time
+
+    from mission.render import format_plan, render_map
+    from mission.scenes import load_scene
+    from planner import Problem, get_planner
+
     scene = load_scene(args.scene)
+    cold = _announce_compile("plan") if args.algorithm in ("approx", "exact") else None
     stop = threading.Event()
     planner = get_planner(args.algorithm, **_plan_options(args, stop))
     # Ctrl-C stops an exact search cleanly: it returns the incumbent with its gap.
@@ -76,6 +103,8 @@ def _plan(args) -> int:
         signal.signal(signal.SIGINT, previous)
         if "progress" in planner.config and planner.config["progress"] is not None:
             print(file=sys.stderr)
+    if cold is not None:
+        print(f"vantage plan: compiled and planned in {time.monotonic() - cold:.1f} s", file=sys.stderr)
     if args.json:
         out = plan.to_dict()
         out["scene"] = scene.name
@@ -86,6 +115,33 @@ def _plan(args) -> int:
     return 0
 
 
+def warm_up() -> dict:
+    """Compile (or load) every kernel: the free and the tethered directional search, the
+    expanded lower stage and the POI line of sight, on a small scene. Returns seconds per
+    part and the cache's location."""
+    import time
+
+    from planner import Problem, get_planner, jit, scene_from_dict
+
+    base = {"format": "vantage.scene/1", "resolution": 0.5, "occupancy": ["......", "..#...", "......", "......"],
+            "start": [0, 0], "connectivity": 8, "poi": {"position": [2.5, 1.5]}}
+    out = {}
+    for name, extra in (("free", {}), ("tethered", {"tether": {"anchor": [0, 0], "max_length": 10.0}})):
+        t0 = time.monotonic()
+        get_planner("approx").solve(Problem(scene_from_dict({**base, **extra})))
+        out[name] = time.monotonic() - t0
+    out["cache"] = jit.cache_state()
+    return out
+
+
+def _warmup(args) -> int:
+    cold = _announce_compile("warmup")
+    times = warm_up()
+    print(f"kernels ready: {times['free']:.1f} s (free), {times['tethered']:.1f} s (tethered); "
+          f"{'compiled' if cold is not None else 'loaded from the cache'}; cache: {times['cache']}")
+    return 0
+
+
 def _scenes(args) -> int:
     for name, description in bundled_scenes().items():
         print(f"{name:<12} {description}")
@@ -93,6 +149,10 @@ def _scenes(args) -> int:
 
 
 def _count(args) -> int:
+    from mission.scenes import load_scene
+    from planner import Problem
+    from planner.bruteforce import count_simple_paths
+
     scene = load_scene(args.scene)
     n = count_simple_paths(Problem(scene))
     if args.json:
