@@ -10,8 +10,6 @@ import math
 import sys
 
 from mission.scenes import load_scene
-from planner import plan_scene
-from vehicle.flight import FlightHooks
 
 __all__ = ["register", "fly_scene", "finish_flight", "DEFAULT_FLY_URL"]
 
@@ -217,6 +215,8 @@ def _fly(args) -> int:
 
     check_url(args.url)  # before planning: a typo should not cost a plan
     key = _key(args)
+    from planner import plan_scene
+
     scene = load_scene(args.scene)
     plan = plan_scene(scene, algorithm=args.algorithm)
     print(f"plan: {len(plan.cells)} cells, utility {plan.utility:.4g} (reward {plan.reward:.4g}, "
@@ -291,7 +291,7 @@ async def _fly_connected(link, scene, path, url, *, home, hold, speed, radius, t
     problem = route_problem(scene, [here, *path], altitude=float(path[0][2]) if scene.ndim == 2 else None)
     if problem:
         raise VehicleError("route check", f"{problem}; not flown")
-    flight = Flight(link, speed=speed, acceptance_radius=radius, home_enu=home, hooks=_Printed(out))
+    flight = Flight(link, speed=speed, acceptance_radius=radius, home_enu=home, hooks=_printed(out))
     try:
         await flight.out_and_back(path, poi_enu=scene_poi_enu(scene), hold_seconds=hold)
     except Exception:
@@ -310,22 +310,27 @@ async def _fly_connected(link, scene, path, url, *, home, hold, speed, radius, t
     return 0
 
 
-class _Printed(FlightHooks):
-    """The flight's steps as ``vantage fly`` prints them."""
+def _printed(out):
+    """The flight's steps as ``vantage fly`` prints them (a :class:`~vehicle.flight.FlightHooks`;
+    defined here so that importing this module loads no numpy)."""
+    from vehicle.flight import FlightHooks
 
-    def __init__(self, out):
-        self.out = out
+    class Printed(FlightHooks):
+        def __init__(self, out):
+            self.out = out
 
-    def took_off(self, altitude: float) -> bool:
-        self.out(f"took off to {altitude:.2f} m", flush=True)
-        return True
+        def took_off(self, altitude: float) -> bool:
+            self.out(f"took off to {altitude:.2f} m", flush=True)
+            return True
 
-    def at_viewpoint(self, hold_seconds: float) -> None:
-        self.out(f"path flown; holding {hold_seconds:g} s", flush=True)
+        def at_viewpoint(self, hold_seconds: float) -> None:
+            self.out(f"path flown; holding {hold_seconds:g} s", flush=True)
 
-    def note(self, text: str) -> None:
-        self.out(f"vehicle: {text}", flush=True)
+        def note(self, text: str) -> None:
+            self.out(f"vehicle: {text}", flush=True)
 
-    def returned(self, how: str) -> None:
-        self.out("returned along the flown path" if how == "path" else "returned with the autopilot's RTL",
-                 flush=True)
+        def returned(self, how: str) -> None:
+            self.out("returned along the flown path" if how == "path" else "returned with the autopilot's RTL",
+                     flush=True)
+
+    return Printed(out)

@@ -24,12 +24,25 @@ dynamics), :mod:`.tether`, :mod:`.telemetry` (the outgoing stream), :mod:`.px4` 
 and parameters) and :mod:`.cli` (the command line and its stdin loop).
 """
 
-from ..urls import pymavlink_url
-from .cli import add_sim_arguments, main, run_cli, sim_from_args
-from .core import SimState, SimVehicle
-from .faults import FAULTS, Fault, parse_fault
-from .physics import Collision
-from .px4 import DEFAULT_PARAMS, PX4_MODES
+# Each name is loaded from its module at first use (PEP 562): the command line's options
+# (cli.add_sim_arguments) must not load pymavlink and numpy for `--help`.
+_EXPORTS = {
+    "pymavlink_url": "..urls", "add_sim_arguments": ".cli", "main": ".cli", "run_cli": ".cli",
+    "sim_from_args": ".cli", "SimState": ".core", "SimVehicle": ".core", "FAULTS": ".faults", "Fault": ".faults",
+    "parse_fault": ".faults", "Collision": ".physics", "DEFAULT_PARAMS": ".params", "PX4_MODES": ".params",
+}
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "PX4_MODES",

@@ -11,13 +11,16 @@ import select
 import sys
 import threading
 import time
-
-from planner.scene import Scene
+from typing import TYPE_CHECKING
 
 from ..errors import UrlError
-from .core import SimVehicle
 from .faults import FAULTS, Fault, parse_fault
-from .px4 import DEFAULT_PARAMS
+from .params import DEFAULT_PARAMS
+
+if TYPE_CHECKING:  # loaded by the functions that build a vehicle: `--help` needs neither
+    from planner.scene import Scene
+
+    from .core import SimVehicle
 
 __all__ = ["DEFAULT_SIM_URLS", "add_sim_arguments", "sim_urls", "sim_from_args", "run_cli", "main"]
 
@@ -145,6 +148,8 @@ def sim_urls(args: argparse.Namespace) -> list[str]:
 
 def sim_from_args(scene: Scene, args: argparse.Namespace, echo=None) -> SimVehicle:
     """Build a :class:`SimVehicle` from parsed :func:`add_sim_arguments` options."""
+    from .core import SimVehicle
+
     key = None
     if getattr(args, "signing_key", None):
         from ..signing import load_key

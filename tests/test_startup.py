@@ -1,0 +1,117 @@
+"""Start-up and installation (issue 13): the command line loads nothing heavy for
+commands that do not need it, and Vantage runs from a read-only install with no writable
+home or cache (what a systemd unit with ``User=vantage`` and a venv under /opt gives)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("numpy", "numba", "scipy", "pymavlink", "mavsdk", "textual", "zenoh", "networkx", "cryptography", "rclpy")
+
+
+def _loaded_after(code: str) -> list[str]:
+    probe = (f"import sys\n{code}\n"
+             f"print(' '.join(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))))")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.split()
+
+
+def test_help_and_scenes_load_no_heavy_library():
+    """`vantage --help` and `vantage scenes` build the whole parser (every subcommand) and
+    import none of numpy, numba, scipy, pymavlink, mavsdk, textual, zenoh..."""
+    code = ("from vantage.cli import build_parser\n"
+            "import contextlib, io\n"
+            "p = build_parser()\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    for argv in (['--help'], ['sim', '--help'], ['serve', '--help'], ['console', '--help']):\n"
+            "        try:\n"
+            "            p.parse_args(argv)\n"
+            "        except SystemExit:\n"
+            "            pass\n"
+            "    from vantage.cli import main\n"
+            "    main(['scenes'])")
+    assert _loaded_after(code) == []
+    # and the probe can see a heavy import when there is one
+    assert _loaded_after("import planner; planner.get_planner('approx')") != []
+
+
+def test_every_builtin_planner_is_named_without_importing_it():
+    from planner import BUILTIN, planner_names
+
+    assert sorted(BUILTIN) == planner_names()
+
+
+def _read_only_tree(tmp_path: Path) -> Path:
+    """A copy of the installed packages (as site-packages would hold them)."""
+    site = tmp_path / "site"
+    for package in ("planner", "vehicle", "mission", "ui", "bench", "vantage"):
+        shutil.copytree(ROOT / package, site / package,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.nbi", "*.nbc"))
+    return site
+
+
+@pytest.mark.slow
+def test_vantage_runs_from_a_read_only_install_with_no_writable_home_or_cache(tmp_path):
+    """Installed read-only (a read-only bind mount: root ignores file modes), HOME and the
+    temporary folder read-only too: --help, plan demo-2d (the kernels compiled in the
+    process, with a message saying so) and serve work."""
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("needs root and unshare(1) for private mount and network namespaces")
+    site = _read_only_tree(tmp_path)
+    home, tmp = tmp_path / "home", tmp_path / "tmp"
+    home.mkdir()
+    tmp.mkdir()
+    journal = tmp_path / "var" / "journal.sqlite"
+    journal.parent.mkdir()
+    script = tmp_path / "run.sh"
+    script.write_text(f"""set -e
+ip link set lo up
+for d in {site} {home} {tmp}; do mount --bind "$d" "$d"; mount -o remount,ro,bind "$d"; done
+touch {site}/probe 2>/dev/null && {{ echo "site is writable"; exit 9; }}
+cd {site}
+export HOME={home} TMPDIR={tmp} PYTHONPATH={site} PYTHONDONTWRITEBYTECODE=
+unset XDG_CACHE_HOME NUMBA_CACHE_DIR VANTAGE_CACHE_DIR
+"{sys.executable}" -c "import planner, sys; assert planner.__file__.startswith('{site}'), planner.__file__"
+"{sys.executable}" -m vantage --help > help.out 2>&1 || {{ cat help.out >&2; exit 3; }}
+echo HELP-OK
+"{sys.executable}" -m vantage plan demo-2d
+"{sys.executable}" -m vantage serve --journal {journal} > serve.out 2>&1 &
+pid=$!
+for i in $(seq 1 300); do grep -q "listening on" serve.out 2>/dev/null && break; sleep 0.2; done
+cat serve.out
+kill $pid
+wait $pid || true
+""".replace("> help.out", f"> {tmp_path}/help.out").replace("help.out >&2", f"{tmp_path}/help.out >&2")
+                      .replace("serve.out", f"{tmp_path}/serve.out"))
+    # its own mount namespace (the read-only mounts) and network namespace (port 7447 free)
+    r = subprocess.run(["unshare", "-m", "-n", "sh", str(script)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, (r.stdout[-3000:], r.stderr[-3000:])
+    assert "HELP-OK" in r.stdout
+    assert "utility    0.4844" in r.stdout, r.stdout  # the same plan as ever
+    if "compiling the planner's kernels" in r.stderr:  # a cold cache: it says where it went
+        assert str(site) not in r.stderr and str(home) not in r.stderr, r.stderr
+    assert "vantage serve: listening on tcp/127.0.0.1:7447" in r.stdout, r.stdout
+
+
+@pytest.mark.slow
+def test_with_nowhere_writable_the_kernels_compile_in_the_process():
+    """No cache folder can be written at all (every candidate is under /proc, which not
+    even root can write): planning still works, compiling in the process, and says so."""
+    code = ("import tempfile\n"
+            "tempfile.tempdir = '/proc'\n"
+            "from vantage.cli import main\n"
+            "raise SystemExit(main(['plan', 'demo-2d']))")
+    env = {**os.environ, "NUMBA_CACHE_DIR": "/proc/vantage", "VANTAGE_CACHE_DIR": "/proc/vantage",
+           "XDG_CACHE_HOME": "/proc/vantage", "HOME": "/proc/vantage"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "utility    0.4844" in r.stdout
+    assert "compiling the planner's kernels" in r.stderr and "nowhere writable" in r.stderr, r.stderr
