@@ -72,11 +72,36 @@ def obstacle_distance(blocked: np.ndarray, resolution: float) -> np.ndarray:
     """Euclidean distance (metres) from each cell centre to the nearest blocked cell's
     centre, the space outside the grid counting as blocked."""
     padded = np.pad(~blocked, 1, constant_values=False)
-    from scipy import ndimage  # at first use: 0.15 s to import
+    if padded.size * max(padded.shape) <= _SMALL_EDT:
+        dist = _edt_small(padded)
+    else:
+        from scipy import ndimage  # 0.15-0.2 s to import: only for the maps that need it
 
-    dist = ndimage.distance_transform_edt(padded)
+        dist = ndimage.distance_transform_edt(padded)
     core = tuple(slice(1, n + 1) for n in blocked.shape)
     return dist[core] * resolution
+
+
+#: Largest ``cells x longest side`` done by :func:`_edt_small` (its work and memory).
+_SMALL_EDT = 4_000_000
+
+
+def _edt_small(mask: np.ndarray) -> np.ndarray:
+    """scipy.ndimage.distance_transform_edt of ``mask`` (distance from each True cell to
+    the nearest False one), exactly: the squared distance is separable, so one min-plus
+    pass per axis, ``g'[i] = min_j g[j] + (i - j)^2``, done by broadcasting. Every value
+    is an integer below 2**53 until the square root, so the result is bitwise scipy's.
+    O(cells x side) time and memory: for small maps, where importing scipy would cost
+    more than the transform."""
+    big = float(sum(n * n for n in mask.shape)) + 1.0  # more than any squared distance
+    g = np.where(mask, big, 0.0)
+    for axis in range(mask.ndim):
+        n = mask.shape[axis]
+        idx = np.arange(n, dtype=np.float64)
+        sq = (idx[:, None] - idx[None, :]) ** 2  # (i, j)
+        moved = np.moveaxis(g, axis, -1)  # (..., j)
+        g = np.moveaxis((moved[..., None, :] + sq).min(axis=-1), -1, axis)
+    return np.sqrt(g)
 
 
 def free_view_length(blocked: np.ndarray, resolution: float, cap: float) -> np.ndarray:

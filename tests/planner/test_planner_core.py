@@ -315,3 +315,17 @@ def test_point_distances_match_dense_sampling():
         got = point_polyline_distance(points, p)
         assert got <= dense + 1e-12 and math.isclose(got, dense, abs_tol=0.01)
     assert point_segment_distance((1.0, 1.0), (1.0, 1.0), (4.0, 5.0)) == 5.0  # a segment of no length
+
+
+def test_small_map_distance_transform_is_bitwise_scipys():
+    """obstacle_distance skips importing scipy on small maps (a faster first plan): its
+    own transform must give exactly scipy's numbers, 1-D to 3-D, sparse to dense."""
+    from scipy import ndimage
+
+    from planner.risk import _edt_small
+
+    rng = np.random.default_rng(7)
+    for shape in [(1, 6), (5, 7), (16, 16), (40, 31), (9, 8, 7), (20, 3, 11)]:
+        for p in (0.02, 0.3, 0.9):
+            mask = np.pad(rng.random(shape) > p, 1, constant_values=False)
+            assert np.array_equal(_edt_small(mask), ndimage.distance_transform_edt(mask)), (shape, p)
