@@ -158,6 +158,7 @@ SCHEMAS: dict[str, dict] = {
             "risk": {"type": "object"},
             "reward": {"type": "object"},
             "tether": {"type": "object"},
+            "geo": {"type": "object"},
         },
     },
     "poi": {
@@ -520,7 +521,7 @@ def preview(raw: bytes, n: int = PREVIEW_CHARS) -> str:
 # -- map --------------------------------------------------------------------------------------
 
 _MAP_SCENE_FIELDS = ("name", "resolution", "origin", "start", "connectivity", "gamma", "altitude", "risk",
-                     "reward", "tether")
+                     "reward", "tether", "geo")
 
 
 def _occupancy_from_b64(msg: dict, max_cells: int) -> np.ndarray:

@@ -16,6 +16,7 @@ import numpy as np
 
 from .config import RewardConfig, RiskConfig
 from .errors import SceneError
+from .geo import GeoReference
 from .grid import CONNECTIVITIES, Grid
 
 __all__ = [
@@ -112,6 +113,10 @@ class Scene:
         The vehicle's cell.
     rewards : ndarray of float or None
         Viewpoint quality per cell (>= 0); ``None`` means "derive from ``poi``".
+    geo : GeoReference or None
+        The WGS-84 position of the map frame's ENU origin (the point at ENU (0, 0[, 0]),
+        not cell 0's centre), for geodetic exports; ``None`` when the map is not placed
+        on the Earth.
     """
 
     blocked: np.ndarray
@@ -126,6 +131,7 @@ class Scene:
     reward_config: RewardConfig = field(default_factory=RewardConfig)
     tether: TetherSpec | None = None
     altitude: float = DEFAULT_ALTITUDE
+    geo: GeoReference | None = None
     name: str = ""
     description: str = ""
 
@@ -247,6 +253,8 @@ class Scene:
             self._check_tether(b)
         if self.altitude > MAX_ALTITUDE:
             raise SceneError("altitude", f"must be <= {MAX_ALTITUDE:g} m above the map origin, got {self.altitude!r}")
+        if self.geo is not None:
+            self.geo.validate()
         return self
 
     def _check_tether(self, b: np.ndarray) -> None:
@@ -317,8 +325,10 @@ def _check_cell(name: str, cell, blocked: np.ndarray) -> None:
 
 _TOP_FIELDS = {
     "format", "name", "description", "resolution", "origin", "occupancy", "rewards", "poi",
-    "start", "connectivity", "gamma", "risk", "reward", "tether", "altitude",
+    "start", "connectivity", "gamma", "risk", "reward", "tether", "altitude", "geo",
 }
+
+_GEO_FIELDS = ("latitude", "longitude", "altitude")
 
 
 def _number(name, value, *, integer=False):
@@ -553,6 +563,7 @@ def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | Non
         top = (blocked.shape[2] - 0.5) * resolution
         if altitude > top:
             raise SceneError("altitude", f"{altitude!r} m is above the 3-D map's top at {top:g} m over the origin")
+    geo = _geo(data["geo"]) if data.get("geo") is not None else None
     text = data.get("name", name or "")
     if not isinstance(text, str):
         raise SceneError("name", f"must be a string, got {_short(text)}")
@@ -562,10 +573,25 @@ def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | Non
     scene = Scene(
         blocked=blocked, resolution=resolution, origin=origin, start=start,
         connectivity=connectivity, gamma=gamma, rewards=rewards, poi=poi, risk=risk,
-        reward_config=reward_config, tether=tether, altitude=altitude, name=text,
+        reward_config=reward_config, tether=tether, altitude=altitude, geo=geo, name=text,
         description=description,
     )
     return scene.validate(max_cells=max_cells)
+
+
+def _geo(value) -> GeoReference:
+    """The ``geo`` object: the WGS-84 latitude, longitude (degrees) and altitude (metres)
+    of the map's ENU origin, every field required and checked."""
+    if not isinstance(value, dict):
+        raise SceneError("geo", f"must be an object with latitude, longitude and altitude, got {_short(value)}")
+    for key in value:
+        if key not in _GEO_FIELDS:
+            raise SceneError(f"geo.{key}", f"unknown field; known fields: {', '.join(_GEO_FIELDS)}")
+    for key in _GEO_FIELDS:
+        if key not in value:
+            unit = "metres" if key == "altitude" else "degrees"
+            raise SceneError(f"geo.{key}", f"is required ({unit}, WGS-84, of the map's ENU origin)")
+    return GeoReference(*(_number(f"geo.{k}", value[k]) for k in _GEO_FIELDS)).validate()
 
 
 def _precheck_size(value, max_cells):
@@ -622,4 +648,6 @@ def scene_to_dict(scene: Scene) -> dict:
         out["tether"] = {"anchor": list(scene.tether.anchor), "max_length": scene.tether.max_length}
         if scene.tether.contacts:
             out["tether"]["contacts"] = [list(c) for c in scene.tether.contacts]
+    if scene.geo is not None:
+        out["geo"] = scene.geo.to_dict()
     return out

@@ -12,6 +12,9 @@ from planner.scene import encode_occupancy, occupancy_from_rows, occupancy_to_ro
 sketch = ["................", "................", "................", "................", ".#######........", ".#######........", ".######.........", "................", "......##....###.", ".#######....###.", ".#######....###.", ".#######........", "................", "................", "................", "................"]
 assert len(sketch) == 16 and all(len(r) == 16 for r in sketch)
 ny = len(sketch); nx = len(sketch[0])
+# WGS-84 place of the map's ENU origin, chosen so that the start cell's centre on the ground,
+# (0.75, 0.5, 0) m, is PX4 SITL's default home, where `vantage sim` puts its vehicle
+geo = {"latitude": 47.3977375031, "longitude": 8.5455840656, "altitude": 488.0}
 blocked = occupancy_from_rows(sketch[::-1]).T  # sketch row r is y = ny - 1 - r, its characters x
 rows = occupancy_to_rows(blocked)
 scene2 = {
@@ -21,7 +24,7 @@ scene2 = {
   "resolution": 0.25, "origin": [0.0, 0.0],
   "occupancy": rows, "start": [3, 2], "connectivity": 8, "gamma": 0.9,
   "poi": {"position": [2.5, 1.75], "facing": [0.0, 1.0]},
-  "tether": {"max_length": 6.0}, "altitude": 1.5,
+  "tether": {"max_length": 6.0}, "altitude": 1.5, "geo": geo,
 }
 json.dump(scene2, open(sys.argv[1], "w"), indent=1)
 
@@ -36,6 +39,6 @@ scene3 = {
   "resolution": 0.25, "origin": [0.0, 0.0, 0.0],
   "occupancy": occ3, "start": [3, 2, 4], "connectivity": 26, "gamma": 0.9,
   "poi": {"position": [2.5, 1.75, 0.25], "facing": [0.0, 1.0, 0.0]},
-  "tether": {"max_length": 6.0},
+  "tether": {"max_length": 6.0}, "geo": geo,
 }
 json.dump(scene3, open(sys.argv[1].replace("2d", "3d"), "w"), separators=(",", ":"))

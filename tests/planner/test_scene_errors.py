@@ -58,6 +58,17 @@ CASES = [
     (bad(colour="red"), "colour", "unknown"),
     (bad(poi={"position": [1.0]}), "poi.position", "[1.0]"),
     (bad(start=...), "start", "required"),
+    (bad(geo={"latitude": 91.0, "longitude": 8.5, "altitude": 400.0}), "geo.latitude", "91.0"),
+    (bad(geo={"latitude": -90.5, "longitude": 8.5, "altitude": 400.0}), "geo.latitude", "-90.5"),
+    (bad(geo={"latitude": 47.0, "longitude": 180.25, "altitude": 400.0}), "geo.longitude", "180.25"),
+    (bad(geo={"latitude": 47.0, "longitude": -200, "altitude": 400.0}), "geo.longitude", "-200"),
+    (bad(geo={"latitude": 47.0, "longitude": 8.5, "altitude": float("inf")}), "geo.altitude", "inf"),
+    (bad(geo={"latitude": 47.0, "longitude": 8.5, "altitude": float("nan")}), "geo.altitude", "nan"),
+    (bad(geo={"latitude": 47.0, "longitude": 8.5, "altitude": "high"}), "geo.altitude", "high"),
+    (bad(geo={"latitude": 47.0, "longitude": 8.5, "altitude": 1e6}), "geo.altitude", "1000000.0"),
+    (bad(geo={"latitude": 47.0, "altitude": 400.0}), "geo.longitude", "required"),
+    (bad(geo={"latitude": 47.0, "longitude": 8.5, "altitude": 1.0, "datum": "WGS-84"}), "geo.datum", "unknown"),
+    (bad(geo=[47.0, 8.5, 400.0]), "geo", "[47.0, 8.5, 400.0]"),
 ]
 
 
@@ -92,6 +103,14 @@ def test_round_trip_2d_keeps_everything():
     assert (again.blocked == scene.blocked).all()
     assert again.risk == scene.risk and again.tether == scene.tether and again.altitude == scene.altitude
     assert (again.viewpoint_quality == scene.viewpoint_quality).all()
+    assert scene.geo is not None and again.geo == scene.geo
+
+
+def test_geo_reference_is_optional_and_written_back_only_when_given():
+    plain = scene_from_dict(bad())
+    assert plain.geo is None and "geo" not in scene_to_dict(plain)
+    placed = scene_from_dict(bad(geo={"latitude": -33.5, "longitude": 151, "altitude": -2}))
+    assert scene_to_dict(placed)["geo"] == {"latitude": -33.5, "longitude": 151.0, "altitude": -2.0}
 
 
 def test_occupancy_codec_round_trips_and_names_bad_rows():
