@@ -5,17 +5,34 @@ this renderer but draws on its own: it fits any widget size (zoom, or several ce
 character with the most important mark winning), styles every character, and shows the
 live marks (vehicle heading, tether line and contacts, greedy and flying paths) a printed
 plan does not have. This renderer prints one character per cell, framed, every layer the
-path visits, for a terminal or a file.
+path visits, for a terminal or a file. The console and the exported picture
+(:mod:`mission.export`) share the colours: :data:`REWARD_COLOURS`, :data:`MARK_COLOURS`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["render_map", "format_plan", "reward_shades", "SHADES"]
+__all__ = ["render_map", "format_plan", "reward_shades", "SHADES", "REWARD_COLOURS", "MARK_COLOURS"]
 
 #: Reward shades from none to best.
 SHADES = " .:-=+%"
+#: The colour of each shade (index into :data:`SHADES`), low to high: the background of a
+#: free cell in the console and its fill in the exported picture.
+REWARD_COLOURS = ("#202830", "#1d3b4f", "#1f5560", "#27705c", "#4f8a3c", "#8f9a2a", "#c09020")
+#: The colour of each mark on a map, in the console and in the exported picture.
+MARK_COLOURS = {
+    "obstacle": "#606060",
+    "greedy": "#ff80ff",
+    "tether": "#b0b0b0",
+    "proposed": "#ffd700",
+    "approved": "#40ff40",
+    "contact": "#ff8040",
+    "anchor": "#ffffff",
+    "poi": "#00e0ff",
+    "goal": "#ffd700",
+    "vehicle": "#ff4040",
+}
 LEGEND = ("# obstacle  S start  G goal  o path  A tether anchor  P point of interest  "
           f"reward: '{SHADES[1]}' low .. '{SHADES[-1]}' high")
 

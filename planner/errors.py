@@ -4,7 +4,7 @@ Each error says what was wrong and where. The command line maps them to exit cod
 in one place (``vantage.cli``); the service maps them to replies and events.
 """
 
-__all__ = ["VantageError", "SceneError", "PlanningError", "PlanningBudgetExceeded", "InfeasiblePath"]
+__all__ = ["VantageError", "SceneError", "PlanningError", "PlanningBudgetExceeded", "InfeasiblePath", "ExportError"]
 
 
 class VantageError(Exception):
@@ -49,5 +49,12 @@ class PlanningBudgetExceeded(PlanningError):
 class InfeasiblePath(VantageError):
     """A path cannot be flown: it leaves the grid, enters a blocked cell, cuts a corner,
     revisits a cell or would pull the tether beyond its maximum length."""
+
+    exit_code = 2
+
+
+class ExportError(VantageError):
+    """A plan cannot be written as asked (an unknown format, a file that cannot be
+    written); the message names the file and the reason."""
 
     exit_code = 2

@@ -451,6 +451,28 @@ class RiskModel:
                          risk=p.risk_floor, contribution=p.risk_floor))
         return rows
 
+    def cumulative_risk(self, path) -> list[float]:
+        """The total risk of every prefix of a path of cells (``[0]`` the start alone,
+        ``[-1]`` the whole path, equal to :meth:`evaluate`'s ``risk``), stepped with the
+        incremental evaluator: the risk a vehicle has taken on when it reaches each cell.
+
+        Raises
+        ------
+        InfeasiblePath
+            As :meth:`evaluate` does (illegal move, revisit, tether too long).
+        """
+        ids = self.check_path(path)
+        label = self.start(ids[0])
+        out = [self.risk(label)]
+        for k, (a, b) in enumerate(zip(ids[:-1], ids[1:]), start=1):
+            d = self.grid.move_index(np.subtract(self.grid.cell(b), self.grid.cell(a)))
+            label = self.extend(label, b, d)
+            if label is None:
+                raise InfeasiblePath(f"the tether would be beyond its maximum of {self.tether.max_length} m "
+                                     f"at path[{k}] = {list(self.grid.cell(b))}")
+            out.append(self.risk(label))
+        return out
+
     # -- whole-path evaluation -----------------------------------------------------------
     def check_path(self, path) -> list[int]:
         """Vertex ids of a path of cells; raise :class:`InfeasiblePath` if it is not a

@@ -23,29 +23,29 @@ from rich.text import Text
 from textual.reactive import reactive
 from textual.widget import Widget
 
-from mission.render import SHADES, reward_shades
+from mission.render import MARK_COLOURS, REWARD_COLOURS, SHADES, reward_shades
 from planner.geometry import line_cells
 
 __all__ = ["MapView", "map_cells", "LEGEND", "heading_arrow"]
 
-#: Reward colour scale, low to high (background of free cells).
-REWARD_COLOURS = ("#202830", "#1d3b4f", "#1f5560", "#27705c", "#4f8a3c", "#8f9a2a", "#c09020")
 ARROWS = "→↗↑↖←↙↓↘"
 LEGEND = "# obstacle  o proposed  * flying  ~ greedy  t tether  A anchor  P POI  G goal  arrow vehicle"
 
-# What each mark is drawn as, and how much it matters when several share a character.
-_MARKS = {
-    "obstacle": ("#", "bold #e0e0e0 on #606060", 10),
-    "greedy": ("~", "bold #ff80ff", 20),
-    "tether": ("t", "#b0b0b0", 25),
-    "proposed": ("o", "bold #ffd700", 30),
-    "approved": ("*", "bold #40ff40", 40),
-    "contact": ("c", "bold #ff8040", 45),
-    "anchor": ("A", "bold #ffffff", 50),
-    "poi": ("P", "bold #00e0ff", 60),
-    "goal": ("G", "bold #ffd700", 70),
-    "vehicle": ("@", "bold #ff4040", 90),
+# What each mark is drawn as, and how much it matters when several share a character (the
+# colours are mission.render's, which the exported picture uses too).
+_GLYPHS = {
+    "obstacle": ("#", "bold #e0e0e0 on {}", 10),
+    "greedy": ("~", "bold {}", 20),
+    "tether": ("t", "{}", 25),
+    "proposed": ("o", "bold {}", 30),
+    "approved": ("*", "bold {}", 40),
+    "contact": ("c", "bold {}", 45),
+    "anchor": ("A", "bold {}", 50),
+    "poi": ("P", "bold {}", 60),
+    "goal": ("G", "bold {}", 70),
+    "vehicle": ("@", "bold {}", 90),
 }
+_MARKS = {name: (ch, style.format(MARK_COLOURS[name]), rank) for name, (ch, style, rank) in _GLYPHS.items()}
 
 #: Marks drawn across the whole cell (lines); the others take one character.
 _LINES = ("greedy", "tether", "proposed", "approved")
@@ -176,7 +176,7 @@ def _glyph(shade: int, mark: str | None, arrow: str) -> tuple[str, str]:
         if mark is None or mark in _LINES or mark == "obstacle":
             return _MARKS["obstacle"][:2]
         # a point (the vehicle, say) inside an obstacle must still be seen
-        return (arrow if mark == "vehicle" else _MARKS[mark][0]), f"{_MARKS[mark][1]} on #606060"
+        return (arrow if mark == "vehicle" else _MARKS[mark][0]), f"{_MARKS[mark][1]} on {MARK_COLOURS['obstacle']}"
     bg = REWARD_COLOURS[shade]
     if mark is None or mark == "obstacle":
         return (SHADES[shade] if shade else " ", f"#9aa0a6 on {bg}")

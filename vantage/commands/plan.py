@@ -30,6 +30,12 @@ def register(sub) -> None:
     p.add_argument("--node-limit", type=int, metavar="N",
                    help="exact: stop after N nodes and return the incumbent with its optimality gap")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the map")
+    # mission.export's FORMATS, written out: importing it (numpy, scipy) would slow --help
+    p.add_argument("--export", action="append", default=[], metavar="FILE", type=_export_file,
+                   help="also write the plan to FILE, in the format its extension names: .plan (QGroundControl "
+                   "plan), .waypoints (MAVLink waypoint file, QGC WPL 110) or .svg (a picture: map, plan, greedy "
+                   "path, tether, risk along the path); repeatable. .plan and .waypoints need the scene's "
+                   "geo-reference (docs/export.md)")
     p.set_defaults(func=_plan)
 
     s = sub.add_parser("scenes", help="list the bundled scenes")
@@ -47,6 +53,20 @@ def register(sub) -> None:
     c.add_argument("scene", metavar="SCENE")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=_count)
+
+
+def _export_file(text: str) -> str:
+    """argparse type of ``--export``: a file name with a known extension."""
+    import argparse
+
+    from mission.export import export_format
+    from planner.errors import ExportError
+
+    try:
+        export_format(text)
+    except ExportError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
 
 
 def _plan_options(args, stop) -> dict:
@@ -87,18 +107,21 @@ def _announce_compile(command: str) -> float | None:
 def _plan(args) -> int:
     import time
 
+    from mission.export import FORMATS, check_exports, export_format, write_exports
     from mission.render import format_plan, render_map
     from mission.scenes import load_scene
-    from planner import Problem, get_planner
+    from planner import Problem, get_planner, greedy_plan
 
     scene = load_scene(args.scene)
+    formats = check_exports(args.export, scene)  # a missing geo-reference fails before the search
     cold = _announce_compile("plan") if args.algorithm in ("approx", "exact") else None
     stop = threading.Event()
     planner = get_planner(args.algorithm, **_plan_options(args, stop))
+    problem = Problem(scene)
     # Ctrl-C stops an exact search cleanly: it returns the incumbent with its gap.
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        plan = planner.solve(Problem(scene))
+        plan = planner.solve(problem)
     finally:
         signal.signal(signal.SIGINT, previous)
         if "progress" in planner.config and planner.config["progress"] is not None:
@@ -112,6 +135,11 @@ def _plan(args) -> int:
     else:
         print(render_map(scene, plan))
         print(format_plan(scene, plan))
+    if args.export:
+        greedy = greedy_plan(problem) if ".svg" in formats else None
+        for path in write_exports(args.export, scene, plan, greedy=greedy, risk_model=problem.risk_model):
+            # after --json, stdout holds only the JSON object
+            print(f"wrote {path} ({FORMATS[export_format(path)]})", file=sys.stderr if args.json else sys.stdout)
     return 0
 
 
