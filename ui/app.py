@@ -18,10 +18,11 @@ Safety rules the app keeps:
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from functools import partial
 
 from textual import on, work
-from textual.app import App, ComposeResult
+from textual.app import App, ComposeResult, SystemCommand
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.css.query import NoMatches
@@ -33,7 +34,7 @@ from .map_view import LEGEND, MapView
 from .model import ConsoleModel
 from .panels import EventsLog, FlightPanel, HealthBar, PlanCard
 
-__all__ = ["ConsoleApp", "ConfirmScreen", "HelpScreen", "Received", "Liveliness", "KEYS"]
+__all__ = ["ConsoleApp", "ConfirmScreen", "HelpScreen", "Received", "Liveliness", "KEYS", "PALETTE"]
 
 #: (key, what it does): the help screen and docs/console.md show this table.
 KEYS = (
@@ -41,13 +42,30 @@ KEYS = (
     ("r", "reject the plan on screen (confirmed)"),
     ("h", "hold: stop and hover where the vehicle is (confirmed)"),
     ("l", "land where the vehicle is (confirmed)"),
-    ("b", "return to the anchor and land (confirmed)"),
+    ("b", "return along the flown path and land (confirmed)"),
     ("p", "ask the service to plan again"),
     ("x", "abort the mission (confirmed)"),
     ("[ ]", "3-D maps: altitude layer down / up"),
     ("/", "filter the events log (empty: show all)"),
     ("?", "this help"),
     ("q", "quit the console (the mission goes on)"),
+)
+
+
+#: (title, key, action, argument): the console's actions in the command palette (Ctrl+P),
+#: each the same action as its key (confirmed where the key is), described as in :data:`KEYS`.
+PALETTE = (
+    ("Approve plan", "a", "approve", None),
+    ("Reject plan", "r", "reject", None),
+    ("Hold", "h", "command", "hold"),
+    ("Land", "l", "command", "land"),
+    ("Return and land", "b", "command", "return"),
+    ("Replan", "p", "replan", None),
+    ("Abort mission", "x", "command", "abort"),
+    ("Layer down", "[", "layer", -1),
+    ("Layer up", "]", "layer", 1),
+    ("Filter events", "/", "filter", None),
+    ("Help", "?", "help", None),
 )
 
 
@@ -257,6 +275,17 @@ class ConsoleApp(App):
         main.query_one(HealthBar).refresh_from(model)
         box = main.query_one("#events-box", VerticalScroll)
         box.scroll_end(animate=False)
+
+    def get_system_commands(self, screen) -> Iterable[SystemCommand]:
+        """Textual's own commands, and on the main screen the console's (:data:`PALETTE`)."""
+        yield from super().get_system_commands(screen)
+        if not self.screen_stack or screen is not self.screen_stack[0]:
+            return  # a dialog is open: answer it first
+        help_by_key = {k: text for keys, text in KEYS for k in keys.split()}
+        for title, key, action, argument in PALETTE:
+            method = getattr(self, f"action_{action}")
+            callback = method if argument is None else partial(method, argument)
+            yield SystemCommand(f"{title} ({key})", help_by_key[key], callback)
 
     # -- actions ------------------------------------------------------------------------------
 

@@ -148,8 +148,11 @@ class ConsoleModel:
         elif topic == "plan":
             self._take_plan(msg)
         elif topic == "plans":
-            for plan in protocol.plans_from_payload(msg):
+            plans = protocol.plans_from_payload(msg)
+            for plan in plans:
                 self._take_plan(plan)
+            if plans:  # the connect query's answer is news of the plan topic too (the health bar's age)
+                self.seen["plan"] = self.clock()
         elif topic == "events":
             self._take_event(msg)
 

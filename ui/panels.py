@@ -59,7 +59,8 @@ class PlanCard(Static):
             share = row.get("contribution", 0.0) / total
             bar = "█" * int(round(8 * share))
             value = "" if row.get("kind") == "floor" else f" {_num(row.get('value'), '.2f')} {row.get('unit', '')}"
-            t.append(f"{row.get('element', '?')[:13]:<13}{row.get('contribution', 0.0):6.3f} ")
+            # 15: the longest element name, tether_contacts, whole
+            t.append(f"{row.get('element', '?')[:15]:<15}{row.get('contribution', 0.0):6.3f} ")
             t.append(f"{bar:<8}", style="red" if share > 0.5 else "yellow")
             t.append(f"{value}\n", style="dim")
         greedy = model.greedy()

@@ -309,3 +309,73 @@ def test_console_shades_rewards_as_the_text_renderer_does():
                 assert ch == SHADES[shade[i, j]], (i, j)
                 compared += 1
     assert compared > nx * ny // 2
+
+
+@sync
+async def test_command_palette_has_the_consoles_actions_and_confirms_them():
+    from ui.app import KEYS, PALETTE
+
+    keys = {k for ks, _ in KEYS for k in ks.split()}
+    sender = Recorder()
+    app = demo_app(sender=sender)
+    async with app.run_test(size=(80, 24)) as pilot:
+        titles = [c.title for c in app.get_system_commands(app.screen)]
+        assert all(f"{title} ({key})" in titles for title, key, _, _ in PALETTE)
+        assert all(key in keys for _, key, _, _ in PALETTE)
+        await pilot.press("ctrl+p")
+        await pilot.pause()
+        await pilot.press(*"Hold (h)")
+        await pilot.pause(0.5)
+        await pilot.press("enter")
+        await pilot.pause()
+        assert isinstance(app.screen, ConfirmScreen) and "Send HOLD" in screen_text(app)
+        # a dialog is open: the palette offers only Textual's own commands
+        assert not any(c.title.startswith("Approve") for c in app.get_system_commands(app.screen))
+        await pilot.press("y")
+        await app.workers.wait_for_complete()
+        assert sender.calls == [("hold", None)]
+
+
+@sync
+async def test_health_bar_dates_a_plan_from_the_connect_answer_and_names_are_whole():
+    from ui.model import ConsoleModel
+
+    scene, _ = demo()
+    model = ConsoleModel(clock=lambda: 100.0)
+    fields, poi, _ = P.scene_to_payload(scene)
+    assert model.apply("scene", P.encode(P.current_scene_to_payload(fields, poi, None, seq=1)))
+    assert model.apply("plans", P.encode(P.plans_to_payload([plan_payload("p1")])))  # no `plan` message
+    assert model.apply("state", P.encode(state_payload(pending="p1")))
+    from ui.app import ConsoleApp
+
+    app = ConsoleApp(model, tick=0, wall_clock=None)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        text = screen_text(app)
+        assert "plan p1" in text and "plan 0s" in text and "plan never" not in text
+        assert "tether_contacts " in text  # the longest element name, not cut
+
+
+def test_demo_prints_a_new_reason_for_the_same_state_without_an_arrow():
+    from vantage.commands.mission import _event_line
+
+    assert _event_line({"kind": "state", "data": {"from": "idle", "to": "idle", "reason": "waiting for a map"}}) \
+        == "state idle: waiting for a map"
+    assert _event_line({"kind": "state", "data": {"from": "idle", "to": "planning", "reason": "map changed"}}) \
+        == "state idle -> planning: map changed"
+
+
+def test_the_keys_are_the_same_in_the_help_the_readme_and_docs():
+    from pathlib import Path
+
+    from ui.app import KEYS
+
+    root = Path(__file__).resolve().parents[2]
+    for doc in ("README.md", "docs/console.md"):
+        text = (root / doc).read_text()
+        for keys, what in KEYS:
+            row = "| " + " ".join(f"`{k}`" for k in keys.split()) + " | "
+            assert row in text, (doc, keys)
+            line = text.split(row, 1)[1].split("\n", 1)[0]
+            # the help says "this help" where the docs say "help"
+            assert line.rstrip(" |") == what or (keys == "?" and what == "this help"), (doc, keys, line)

@@ -232,6 +232,8 @@ def _event_line(e: dict) -> str:
     d = e.get("data", {})
     kind = e.get("kind")
     if kind == "state":
+        if d.get("from") == d.get("to"):  # the same state for another reason
+            return f"state {d.get('to')}: {d.get('reason', '')}"
         return f"state {d.get('from')} -> {d.get('to')}: {d.get('reason', '')}"
     if kind == "plan":
         return f"plan {d['id']} proposed: {len(d['path'])} cells, utility {d['utility']:.4f}, risk {d['risk']:.4f}"
