@@ -526,6 +526,12 @@ def _legend(svg: _Svg, scene, plan, greedy, has_tether: bool, poi_note: str, x0,
 # -- writing -----------------------------------------------------------------------------
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _write(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` whole or not at all (a temporary file, renamed)."""
     folder = path.parent if str(path.parent) else Path(".")
@@ -536,6 +542,7 @@ def _write(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
             f.write(text)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's file is private; an export is an ordinary file
         os.replace(tmp, path)
     except OSError as e:
         os.unlink(tmp)

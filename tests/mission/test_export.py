@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -206,6 +207,9 @@ def test_cli_exports_every_format(tmp_path, capsys):
     out, err = capsys.readouterr()
     assert json.loads(out)["path"][0] == [3, 2]  # stdout stays one JSON object
     assert all(f.is_file() and f"wrote {f}" in err for f in files)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert all(f.stat().st_mode & 0o777 == 0o666 & ~mask for f in files)  # ordinary files, not private
 
 
 def test_cli_refuses_unknown_format_and_missing_geo_with_one_line(tmp_path):
