@@ -160,5 +160,5 @@ class EventsLog(Static):
             table.add_row("", Text("no events" + (f" matching {needle!r}" if needle else ""), style="dim"))
         for row in rows:
             style = {"fault": "bold white on dark_red", "warn": "bold yellow"}.get(row.level, "")
-            table.add_row(row.kind[:12], Text(row.text, style=style))
+            table.add_row(row.kind[:17], Text(row.text, style=style))  # the longest kind is 17
         self.update(table)
