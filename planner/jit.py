@@ -19,46 +19,11 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
-from pathlib import Path
+
+from .cachedir import CACHE_DIR, cache_state, kernels_cached
 
 __all__ = ["njit", "CACHE_DIR", "cache_state", "kernels_cached"]
 
-
-def _writable(folder: Path) -> bool:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe-"):
-            pass
-        return True
-    except OSError:
-        return False
-
-
-def _choose() -> tuple[Path | None, str]:
-    env = os.environ
-    candidates = []
-    if env.get("NUMBA_CACHE_DIR"):
-        candidates.append((Path(env["NUMBA_CACHE_DIR"]), "NUMBA_CACHE_DIR"))
-    if env.get("VANTAGE_CACHE_DIR"):
-        candidates.append((Path(env["VANTAGE_CACHE_DIR"]) / "numba", "VANTAGE_CACHE_DIR"))
-    xdg = env.get("XDG_CACHE_HOME")
-    if xdg:
-        candidates.append((Path(xdg) / "vantage" / "numba", "XDG_CACHE_HOME"))
-    home = env.get("HOME") or os.path.expanduser("~")
-    if home and home != "~":
-        candidates.append((Path(home) / ".cache" / "vantage" / "numba", "the home folder"))
-    uid = os.getuid() if hasattr(os, "getuid") else "user"
-    candidates.append((Path(tempfile.gettempdir()) / f"vantage-numba-{uid}", "the temporary folder"))
-    tried = []
-    for folder, why in candidates:
-        if _writable(folder):
-            return folder, f"{folder} ({why})"
-        tried.append(str(folder))
-    return None, "nowhere writable (tried " + ", ".join(tried) + "): kernels are compiled in every process"
-
-
-CACHE_DIR, _WHERE = _choose()
 if CACHE_DIR is not None:
     os.environ["NUMBA_CACHE_DIR"] = str(CACHE_DIR)
     if "numba" in sys.modules:  # imported before us: numba read the environment already
@@ -74,14 +39,3 @@ def njit(*args, **kwargs):
     kwargs["cache"] = bool(kwargs.get("cache", False)) and _CACHE
     return numba.njit(*args, **kwargs)
 
-
-def cache_state() -> str:
-    """Where the kernels are cached, or why they are not (one line)."""
-    return _WHERE
-
-
-def kernels_cached(module: str = "fast_kernels") -> bool:
-    """Whether the cache holds compiled kernels of ``planner.<module>`` (a warm start)."""
-    if CACHE_DIR is None or not CACHE_DIR.is_dir():
-        return False
-    return any(CACHE_DIR.rglob(f"{module}.*.nbi"))

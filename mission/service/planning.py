@@ -183,7 +183,16 @@ class PlanningWorker:
         """Start the worker and warm it up (compiled planners compile here, not in a job)."""
         cfg = self.config.planner
         executor = _new_executor(cfg.worker == "process")
+        from planner.cachedir import cache_state, kernels_cached
+
+        cold = not kernels_cached()
+        if cold:
+            log.warning("compiling the planner's kernels for this machine before the first plan, once (about 10-20 "
+                        "s); cache: %s. `vantage warmup` (e.g. the unit's ExecStartPre) does it ahead", cache_state())
+        t0 = time.monotonic()
         await asyncio.get_running_loop().run_in_executor(executor, _warm_up, cfg.algorithm)
+        if cold:
+            log.warning("planner kernels ready after %.1f s", time.monotonic() - t0)
         self._executor = executor
         self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
 

@@ -95,7 +95,7 @@ def _announce_compile(command: str) -> float | None:
     time, or None when they are cached."""
     import time
 
-    from planner import jit
+    from planner import cachedir as jit  # no numba needed to know
 
     if jit.kernels_cached():
         return None

@@ -1,0 +1,60 @@
+"""The numba cache folder, chosen with nothing heavy imported (see :mod:`planner.jit`,
+which sets it before importing numba): what a service or a command line asks to know
+whether the first plan will compile."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+__all__ = ["CACHE_DIR", "cache_state", "kernels_cached"]
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe-"):
+            pass
+        return True
+    except OSError:
+        return False
+
+
+def _choose() -> tuple[Path | None, str]:
+    env = os.environ
+    candidates = []
+    if env.get("NUMBA_CACHE_DIR"):
+        candidates.append((Path(env["NUMBA_CACHE_DIR"]), "NUMBA_CACHE_DIR"))
+    if env.get("VANTAGE_CACHE_DIR"):
+        candidates.append((Path(env["VANTAGE_CACHE_DIR"]) / "numba", "VANTAGE_CACHE_DIR"))
+    xdg = env.get("XDG_CACHE_HOME")
+    if xdg:
+        candidates.append((Path(xdg) / "vantage" / "numba", "XDG_CACHE_HOME"))
+    home = env.get("HOME") or os.path.expanduser("~")
+    if home and home != "~":
+        candidates.append((Path(home) / ".cache" / "vantage" / "numba", "the home folder"))
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    candidates.append((Path(tempfile.gettempdir()) / f"vantage-numba-{uid}", "the temporary folder"))
+    tried = []
+    for folder, why in candidates:
+        if _writable(folder):
+            return folder, f"{folder} ({why})"
+        tried.append(str(folder))
+    return None, "nowhere writable (tried " + ", ".join(tried) + "): kernels are compiled in every process"
+
+
+CACHE_DIR, _WHERE = _choose()
+
+
+def cache_state() -> str:
+    """Where the kernels are cached, or why they are not (one line)."""
+    return _WHERE
+
+
+def kernels_cached(module: str = "fast_kernels") -> bool:
+    """Whether the cache holds compiled kernels of ``planner.<module>`` (a warm start)."""
+    if CACHE_DIR is None or not CACHE_DIR.is_dir():
+        return False
+    return any(CACHE_DIR.rglob(f"{module}.*.nbi"))
+
