@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +20,7 @@ from planner.errors import VantageError
 
 __all__ = ["ConfigError", "ZenohConfig", "VehicleConfig", "PlannerConfig", "MissionConfig", "JournalConfig",
            "SecurityConfig", "ServiceConfig", "load_config", "apply_overrides", "parse_policy", "zenoh_config_json",
-           "open_zenoh_session", "ConnectError"]
+           "open_zenoh_session", "ConnectError", "check_endpoint", "check_key_chunk", "ZENOH_PROTOCOLS"]
 
 
 class ConfigError(VantageError):
@@ -170,31 +172,131 @@ class ServiceConfig:
     def validate(self) -> ServiceConfig:
         if self.zenoh.mode not in ("peer", "client"):
             raise ConfigError(f"zenoh.mode: must be 'peer' or 'client', got {self.zenoh.mode!r}")
+        for name in ("listen", "connect"):
+            for endpoint in getattr(self.zenoh, name):
+                check_endpoint(endpoint, f"zenoh.{name}")
+        _check_prefix(self.zenoh.prefix, "zenoh.prefix")
+        check_key_chunk(self.vehicle.id, "vehicle.id")
+        _check_vehicle_url(self.vehicle.url)
+        for where, low, strict, unit in _RANGES:
+            section, name = where.split(".")
+            _check_range(where, getattr(getattr(self, section), name), low, strict, unit)
+        if self.vehicle.home and not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                         and math.isfinite(v) for v in self.vehicle.home):
+            raise ConfigError(f"vehicle.home: must be [x, y, z] finite metres or empty, got {self.vehicle.home!r}")
+        _check_max_bytes(self.mission.max_bytes)
         if self.planner.worker not in ("process", "thread"):
             raise ConfigError(f"planner.worker: must be 'process' or 'thread', got {self.planner.worker!r}")
-        if not 0 < self.planner.time_limit <= 3600:
+        if not self.planner.time_limit <= 3600:
             raise ConfigError(f"planner.time_limit: must be > 0 and <= 3600 seconds, got {self.planner.time_limit!r}")
-        if not self.planner.max_labels >= 1:
-            raise ConfigError(f"planner.max_labels: must be >= 1 labels, got {self.planner.max_labels!r}")
         parse_policy(self.mission.approval)
-        if not self.mission.state_rate > 0:
-            raise ConfigError(f"mission.state_rate: must be > 0 per second, got {self.mission.state_rate!r}")
         if self.vehicle.home and len(self.vehicle.home) != 3:
             raise ConfigError(f"vehicle.home: must be [x, y, z] metres or empty, got {self.vehicle.home!r}")
-        if not self.vehicle.speed > 0:
-            raise ConfigError(f"vehicle.speed: must be > 0 m/s, got {self.vehicle.speed!r}")
         if not 1 <= self.journal.keep_scenes <= 10_000:
             raise ConfigError(f"journal.keep_scenes: must be 1 to 10000 scenes, got {self.journal.keep_scenes!r}")
         if not 1 <= self.journal.prune_every <= 100_000:
             raise ConfigError(f"journal.prune_every: must be 1 to 100000 blobs, got {self.journal.prune_every!r}")
-        if not self.vehicle.max_speed > 0:
-            raise ConfigError(f"vehicle.max_speed: must be > 0 m/s, got {self.vehicle.max_speed!r}")
-        if not self.vehicle.pose_tolerance >= 0:
-            raise ConfigError(f"vehicle.pose_tolerance: must be >= 0 m, got {self.vehicle.pose_tolerance!r}")
         if not 0 <= self.mission.low_battery < 1:
             raise ConfigError(f"mission.low_battery: must be a fraction in [0, 1), got {self.mission.low_battery!r}")
         self.security.validate()
         return self
+
+
+#: Every numeric field's lower bound: ``(field, low, strict, unit)``; strict means
+#: ``> low``, else ``>= low``. Each must also be finite. Fields with an upper bound too
+#: (``planner.time_limit``, ``mission.low_battery``, ``journal.*``) are checked in
+#: :meth:`ServiceConfig.validate`.
+_RANGES = (
+    ("zenoh.lease_ms", 0, True, "ms"),
+    ("vehicle.speed", 0, True, "m/s"),
+    ("vehicle.acceptance", 0, False, "m"),
+    ("vehicle.connect_timeout", 0, True, "seconds"),
+    ("vehicle.deviation_limit", 0, False, "m"),
+    ("vehicle.max_speed", 0, True, "m/s"),
+    ("vehicle.pose_tolerance", 0, False, "m"),
+    ("planner.max_cells", 1, False, "cells"),
+    ("planner.time_limit", 0, True, "seconds"),
+    ("planner.max_labels", 1, False, "labels"),
+    ("mission.hold_seconds", 0, False, "seconds"),
+    ("mission.state_rate", 0, True, "per second"),
+)
+
+
+def _check_range(where: str, value, low, strict: bool, unit: str) -> None:
+    if not math.isfinite(value) or not (value > low if strict else value >= low):
+        raise ConfigError(f"{where}: must be a finite number {'>' if strict else '>='} {low} {unit}, got {value!r}")
+
+
+def _check_max_bytes(limits: dict) -> None:
+    from .protocol import DEFAULT_MAX_BYTES
+
+    for topic, limit in limits.items():
+        if topic not in DEFAULT_MAX_BYTES:
+            raise ConfigError(f"mission.max_bytes.{topic}: unknown topic; known: {', '.join(DEFAULT_MAX_BYTES)}")
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit <= 0:
+            raise ConfigError(f"mission.max_bytes.{topic}: must be a whole number of bytes > 0, got {limit!r}")
+
+
+def _check_vehicle_url(url: str) -> None:
+    from vehicle.errors import UrlError
+    from vehicle.urls import parse_url
+
+    try:
+        parse_url(url)
+    except UrlError as e:
+        raise ConfigError(f"vehicle.url: {e.reason}") from None
+
+
+#: The Zenoh link protocols an endpoint may name.
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+
+
+def check_endpoint(endpoint, where: str) -> str:
+    """Check a Zenoh endpoint (``PROTOCOL/HOST:PORT``, optionally ``?metadata`` and
+    ``#config``; ``unixsock-stream/PATH``) before Zenoh sees it; return it.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``where`` (``zenoh.listen``, ``--connect``...) and the endpoint: not a
+        string, an unknown or missing protocol, no host, or a port outside 1..65535.
+    """
+    form = f"PROTOCOL/HOST:PORT with PROTOCOL one of {', '.join(ZENOH_PROTOCOLS)}"
+    if not isinstance(endpoint, str):
+        raise ConfigError(f"{where}: an endpoint must be a string ({form}), got {endpoint!r}")
+    protocol, sep, rest = endpoint.partition("/")
+    if not sep or protocol not in ZENOH_PROTOCOLS:
+        raise ConfigError(f"{where}: {endpoint!r} is not a Zenoh endpoint; expected {form}, "
+                          f"e.g. tcp/127.0.0.1:7447")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if protocol == "unixsock-stream":
+        if not address:
+            raise ConfigError(f"{where}: {endpoint!r} needs a socket path after unixsock-stream/")
+        return endpoint
+    host, colon, port = address.rpartition(":")
+    if not colon or not host or (host.startswith("[") != host.endswith("]")):
+        raise ConfigError(f"{where}: {endpoint!r} needs HOST:PORT after {protocol}/ (an IPv6 host in brackets)")
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ConfigError(f"{where}: {endpoint!r} has port {port!r}; a port must be a number in 1..65535")
+    return endpoint
+
+
+_KEY_FORBIDDEN = "*$?#/"
+
+
+def check_key_chunk(text, where: str) -> str:
+    """Check one Zenoh key chunk (a vehicle id): not empty, none of ``* $ ? # /``."""
+    if not isinstance(text, str) or not text or any(c in text for c in _KEY_FORBIDDEN) or text != text.strip():
+        raise ConfigError(f"{where}: must be one Zenoh key chunk: not empty, no spaces around it and none of "
+                          f"* $ ? # /, got {text!r}")
+    return text
+
+
+def _check_prefix(prefix: str, where: str) -> None:
+    """An explicit key prefix: chunks separated by ``/`` (a trailing one allowed)."""
+    if prefix:
+        for chunk in prefix.removesuffix("/").split("/"):
+            check_key_chunk(chunk, f"{where} {prefix!r}: a chunk")
 
 
 def parse_policy(text: str) -> tuple[str, float | None]:
@@ -318,11 +420,16 @@ def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None, security: Se
     Raises
     ------
     ConfigError
-        ``zenoh.mode`` other than ``peer`` or ``client``.
+        ``zenoh.mode`` other than ``peer`` or ``client``, or a malformed endpoint
+        (:func:`check_endpoint`): bad input, refused before Zenoh sees it.
     """
     if z.mode not in ("peer", "client"):
         raise ConfigError(f"zenoh.mode: must be 'peer' or 'client', got {z.mode!r}")
     listen = list(z.listen if listen is None else listen)
+    connect = list(z.connect if connect is None else connect)
+    for name, endpoints in (("zenoh.listen", listen), ("zenoh.connect", connect)):
+        for endpoint in endpoints:
+            check_endpoint(endpoint, name)
     transport = {"link": {"tx": {"lease": int(z.lease_ms)}}}
     if security is not None and security.enabled:
         from .security import link_settings
@@ -334,7 +441,7 @@ def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None, security: Se
     out = {
         "mode": z.mode,
         "listen": {"endpoints": listen},
-        "connect": {"endpoints": list(z.connect if connect is None else connect)},
+        "connect": {"endpoints": connect},
         "scouting": {"multicast": {"enabled": bool(z.multicast_scouting)},
                      "gossip": {"enabled": bool(z.gossip_scouting)}},
         "transport": transport,

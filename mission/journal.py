@@ -31,6 +31,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import shutil
 import sqlite3
 import tempfile
@@ -175,6 +176,10 @@ class Journal:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise JournalError(f"cannot create the journal's folder {self.path.parent}: {e.strerror}") from None
+        folder = self.path.resolve().parent
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise JournalError(f"cannot write journal {self.path}: its folder {str(folder)!r} is not writable "
+                               "(SQLite keeps the journal's -wal and -shm files beside it)")
         try:
             db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
         except sqlite3.Error as e:
@@ -392,6 +397,12 @@ def _connect_readonly(path: Path):
     read; the files SQLite needs then exist already.
     """
     wal = path.with_name(path.name + "-wal")
+    shm = path.with_name(path.name + "-shm")
+    if wal.exists() and not shm.exists() and not os.access(path.parent, os.W_OK | os.X_OK):
+        raise JournalError(f"cannot read journal {path}: entries are still in {wal.name} (a service running, or "
+                           f"stopped uncleanly) and SQLite must create {shm.name} to read them, but the folder "
+                           f"{str(path.resolve().parent)!r} is not writable: copy the journal and its -wal "
+                           "elsewhere, or run as a user who may write there")
     uri = f"file:{quote(str(path.resolve()))}?mode=ro" + ("" if wal.exists() else "&immutable=1")
     try:
         return sqlite3.connect(uri, uri=True, check_same_thread=False, isolation_level=None)

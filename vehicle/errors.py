@@ -33,9 +33,12 @@ class VehicleError(VantageError):
         What was being done, e.g. ``"arm"`` or ``"fly waypoint 3 of 9"``.
     reason : str
         Why it failed, in words an operator understands.
+
+    The command line exits 1 (the operation did not succeed); 3 for the errors that mean
+    nothing answered (:class:`ConnectError`, :class:`LinkLost`); 2 for a bad URL.
     """
 
-    exit_code = 3
+    exit_code = 1
 
     def __init__(self, step: str, reason: str):
         self.step = step
@@ -51,6 +54,8 @@ class UrlError(VehicleError):
 
 class ConnectError(VehicleError):
     """No vehicle could be reached (nothing answered within the timeout)."""
+
+    exit_code = 3
 
 
 class NotReady(VehicleError):
@@ -71,6 +76,8 @@ class CommandTimeout(VehicleError):
 
 class LinkLost(VehicleError):
     """The MAVLink link to the vehicle went silent."""
+
+    exit_code = 3
 
 
 class FlightAborted(VehicleError):

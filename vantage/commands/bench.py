@@ -27,6 +27,10 @@ def run(args) -> int:
     from bench.suite import dump, format_table
     from bench.suite import run as run_suite
 
+    from .common import UsageError, check_output_path
+
+    if args.json:
+        check_output_path(args.json, "--json")  # before the run, not after minutes of it
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
 
     def log(msg):
@@ -36,5 +40,8 @@ def run(args) -> int:
     results = run_suite(mode, log)
     print(format_table(results))
     if args.json:
-        dump(results, args.json)
+        try:
+            dump(results, args.json)
+        except OSError as e:
+            raise UsageError(f"--json {args.json}: cannot write: {e.strerror}") from None
     return 0

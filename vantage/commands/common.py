@@ -4,7 +4,33 @@ the service is and who this client is, from ``--config FILE`` (a client config s
 
 from __future__ import annotations
 
-__all__ = ["add_client_args", "client_settings"]
+from planner.errors import VantageError
+
+__all__ = ["add_client_args", "client_settings", "UsageError", "check_output_path"]
+
+
+class UsageError(VantageError):
+    """A command-line value is wrong (names the option and the value): exit 2."""
+
+    exit_code = 2
+
+
+def check_output_path(path, option: str) -> None:
+    """Refuse, before any work, an output file that cannot be written: its folder missing
+    or not writable, or the file itself a folder or read-only."""
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    folder = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise UsageError(f"{option} {path}: is a folder, not a file")
+    if not folder.is_dir():
+        raise UsageError(f"{option} {path}: no such folder {str(folder)!r}")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise UsageError(f"{option} {path}: the file is not writable")
+    if not p.exists() and not os.access(folder, os.W_OK | os.X_OK):
+        raise UsageError(f"{option} {path}: the folder {str(folder)!r} is not writable")
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
@@ -26,14 +52,19 @@ def add_client_args(p, *, connect_flag: bool = True) -> None:
 def client_settings(args):
     """``(connect endpoints, prefix, SecurityConfig or None)`` from ``--config`` and the
     flags (a flag wins over the file)."""
-    from mission.config import ServiceConfig, load_config
+    from mission.config import ServiceConfig, check_endpoint, check_key_chunk, load_config
 
     cfg = load_config(args.config) if getattr(args, "config", None) else ServiceConfig()
-    if getattr(args, "vehicle_id", None):
-        cfg.vehicle.id = args.vehicle_id
+    if getattr(args, "vehicle_id", None) is not None:
+        cfg.vehicle.id = check_key_chunk(args.vehicle_id, "--vehicle-id")
     connect = list(args.connect) if getattr(args, "connect", None) else list(cfg.zenoh.connect) or [DEFAULT_CONNECT]
     if isinstance(connect, str):
         connect = [connect]
+    for endpoint in getattr(args, "connect", None) or ():
+        check_endpoint(endpoint, "--connect")  # before any session: a typo is bad input (exit 2)
+    if getattr(args, "prefix", None):
+        for chunk in args.prefix.removesuffix("/").split("/"):
+            check_key_chunk(chunk, f"--prefix {args.prefix!r}: a chunk")
     prefix = getattr(args, "prefix", None) or cfg.prefix
     prefix = prefix if prefix.endswith("/") else prefix + "/"
     security = cfg.security if cfg.security.enabled else None
