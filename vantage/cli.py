@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="vantage",
         description="Risk-aware, reward-maximising viewpoint planning for a tethered aerial visual assistant.",
     )
+    parser.add_argument("--version", action=_Version, help="print the installed version and exit")
+    parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None,
+                        help="least severe log messages shown on stderr (default: info for serve, else warning)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for module in COMMAND_MODULES:
@@ -42,9 +45,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Version(argparse.Action):  # the version is looked up only when asked (a fast --help)
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from .logs import version
+
+        parser.exit(0, f"vantage {version()}\n")
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .logs import configure
+
+    configure(args.log_level or ("info" if args.command == "serve" else "warning"))
     try:
         code = args.func(args)
     except VantageError as e:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import time
 
@@ -33,6 +34,35 @@ from .scene import _SCENE_TOPICS, SceneInputs, SceneState
 __all__ = ["MissionService"]
 
 log = logging.getLogger("mission.service")
+
+#: Journal entries logged at WARNING (the rest at INFO): what an operator reading
+#: ``journalctl -u vantage -p warning`` should see.
+WARNING_KINDS = frozenset({"rejected", "safety_hold", "vehicle_error", "planning_failed", "plan_refused",
+                           "low_battery", "flight_error", "monitor_error", "resume_warning", "journal_empty",
+                           "planner_restarted", "approval_withheld", "plan_discarded", "link_down"})
+
+
+def entry_line(entry: dict) -> str:
+    """One line for a journal entry: ``#SEQ KIND`` and what it says, at most ~300 characters."""
+    kind, d = entry["kind"], entry.get("data")
+    if kind == "state" and isinstance(d, dict):
+        text = f"{d.get('from')} -> {d.get('to')}" + (f": {d['reason']}" if d.get("reason") else "")
+    elif kind == "plan" and isinstance(d, dict) and "path" in d:
+        text = (f"{d.get('id')}: {len(d['path'])} cells, utility {d.get('utility', float('nan')):.4g}, "
+                f"risk {d.get('risk', float('nan')):.4g}, {d.get('algorithm')}")
+    else:
+        text = json.dumps(d, separators=(",", ":"), default=str)
+    if len(text) > 300:
+        text = text[:297] + "..."
+    return f"#{entry.get('seq')} {kind} {text}"
+
+
+def log_entry(entry: dict) -> None:
+    state_failed = entry["kind"] == "state" and isinstance(entry.get("data"), dict) and \
+        entry["data"].get("to") == "failed"
+    level = logging.WARNING if entry["kind"] in WARNING_KINDS or state_failed else logging.INFO
+    if log.isEnabledFor(level):
+        log.log(level, "%s", entry_line(entry))
 
 
 class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, LinkMixin):
@@ -89,6 +119,8 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self._scene_inputs = SceneInputs(self.scene, config, self._accept_scene, self._reject, self._tasks,
                                          self._closers)
         self.started = asyncio.Event()
+        #: Called with every journal entry after it is journaled and published (on the loop).
+        self.observers: list = []
 
     @property
     def map_fields(self) -> dict | None:
@@ -121,7 +153,6 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self._closers.append(self.journal.close)
         if self.journal.was_empty:
             notice = f"the journal at {cfg.journal.path} was empty (0 bytes): its history is gone, it starts anew"
-            log.warning("vantage serve: warning: %s", notice)
             self._record("journal_empty", {"path": cfg.journal.path, "reason": notice})
         previous = self.journal.last("state")
         self.machine = MissionMachine(self._on_transition, state="idle")
@@ -203,6 +234,12 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         pub = getattr(self, "_pub", {}).get("events")
         if pub is not None:
             pub.put(P.encode({"format": "vantage.event/1", **entry}))
+        log_entry(entry)
+        for observe in self.observers:
+            try:
+                observe(entry)
+            except Exception:  # an observer (sd_notify...) must not break the journal's caller
+                log.exception("observer of %s", kind)
         return entry
 
     def _on_transition(self, old: str, new: str, reason: str) -> None:

@@ -275,7 +275,9 @@ def test_serve_on_a_missing_journal_starts_a_new_one_and_says_so(tmp_path):
         while "listening" not in out.read_text() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert f"journal {path} (new)" in out.read_text()
-        assert err.read_text() == ""
+        stderr = err.read_text()  # the log: one line per journal entry, nothing alarming
+        assert "INFO mission.service: #1 service_started " in stderr, stderr
+        assert "WARNING" not in stderr and "Traceback" not in stderr, stderr
 
 
 # -- resume over an old journal -------------------------------------------------------------------

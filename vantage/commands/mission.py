@@ -114,18 +114,36 @@ def build_config(args) -> ServiceConfig:
 
 def _serve(args) -> int:
     from mission.service import MissionService
+    from mission.systemd import Notifier, watchdog_interval
 
     cfg = build_config(args)
+    notify = Notifier()  # systemd's Type=notify: nothing when NOTIFY_SOCKET is unset
+
+    async def watchdog(interval: float):
+        while True:  # from the event loop: a blocked loop misses its pings and systemd restarts it
+            notify.send("WATCHDOG=1")
+            await asyncio.sleep(interval)
+
+    def on_entry(entry) -> None:
+        if entry["kind"] == "state" and isinstance(entry["data"], dict):
+            d = entry["data"]
+            notify.send(f"STATUS={d.get('to')}" + (f": {d['reason']}" if d.get("reason") else ""))
 
     async def main():
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
+        def stopping() -> None:
+            notify.send("STOPPING=1")
+            stop.set()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, stopping)
         service = MissionService(cfg, insecure=args.insecure)
+        service.observers.append(on_entry)
         runner = asyncio.create_task(service.run(stop))
         await asyncio.wait({runner, asyncio.create_task(service.started.wait())},
                            return_when=asyncio.FIRST_COMPLETED)
+        pinger = None
         if service.started.is_set():
             print(f"vantage serve: listening on {', '.join(cfg.zenoh.listen)}, prefix {cfg.prefix}, "
                   f"journal {cfg.journal.path}{' (new)' if service.journal.created else ''}, "
@@ -133,7 +151,17 @@ def _serve(args) -> int:
             if service.security_mode == "insecure":
                 print(f"vantage serve: warning: --insecure: anyone who can reach {', '.join(cfg.zenoh.listen)} can "
                       "feed the scene and command the vehicle", file=sys.stderr, flush=True)
-        await runner
+            state = service.machine.state if service.machine is not None else "idle"
+            notify.send("READY=1", f"STATUS={state}: listening on {', '.join(cfg.zenoh.listen)}")
+            interval = watchdog_interval()
+            if interval is not None and notify.enabled:
+                pinger = asyncio.create_task(watchdog(interval))
+        try:
+            await runner
+        finally:
+            if pinger is not None:
+                pinger.cancel()
+            notify.close()
 
     asyncio.run(main())
     return 0
