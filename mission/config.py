@@ -333,6 +333,8 @@ def _coerce(where: str, current, value):
                 value = kind(value)
             except ValueError:
                 raise ConfigError(f"{where}: must be a number, got {value!r}") from None
+        if kind is int and isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
+            raise ConfigError(f"{where}: must be a whole number, got {value!r}")
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return kind(value)
     elif kind is str:

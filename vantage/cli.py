@@ -52,7 +52,8 @@ class _Version(argparse.Action):  # the version is looked up only when asked (a 
     def __call__(self, parser, namespace, values, option_string=None):
         from .logs import version
 
-        parser.exit(0, f"vantage {version()}\n")
+        print(f"vantage {version()}")
+        parser.exit(0)
 
 
 def main(argv=None) -> int:
