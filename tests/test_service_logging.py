@@ -90,6 +90,7 @@ def test_log_lines_have_no_time_off_a_terminal_and_the_syslog_priority_on_the_jo
     assert len(stamp) == 8 and stamp[2] == ":" and rest.strip() == "INFO x: hello", line
 
 
+@pytest.mark.slow
 def test_version_is_the_installed_distribution():
     proc = subprocess.run([sys.executable, "-m", "vantage", "--version"], capture_output=True, text=True,
                           timeout=60, cwd=ROOT)
@@ -148,3 +149,16 @@ def test_serve_notifies_ready_status_watchdog_and_logs_each_journal_entry(tmp_pa
     assert any(" state idle -> planning" in line for line in lines), lines
     assert any(" plan " in line and " cells, utility " in line for line in lines), lines
     assert all(line.split(" ", 1)[0] in ("INFO", "WARNING") for line in lines), lines
+
+
+def test_the_documented_systemd_unit_notifies_and_runs_a_command_vantage_accepts():
+    from vantage.cli import build_parser
+
+    text = (ROOT / "docs" / "deployment.md").read_text()
+    unit = text.split("## systemd", 1)[1].split("```ini", 1)[1].split("```", 1)[0]
+    settings = dict(line.split("=", 1) for line in unit.splitlines() if "=" in line and not line.startswith("#"))
+    assert settings["Type"] == "notify" and float(settings["WatchdogSec"]) > 0
+    argv = settings["ExecStart"].split()
+    assert argv[0].endswith("/bin/vantage")
+    args = build_parser().parse_args(argv[1:])
+    assert args.command == "serve" and args.config == "/etc/vantage/%i.toml"
