@@ -376,9 +376,11 @@ try:
         if line.endswith("&"):
             p = subprocess.Popen([*vantage, *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             background.append(p)
-            if argv[0] == "serve":  # as a person does: wait until it says it listens
-                first = p.stdout.readline()
-                assert "listening on tls/127.0.0.1:7447" in first, first
+            if argv[0] == "serve":  # as a person does: wait until it says it listens (after its log lines)
+                seen = [p.stdout.readline() for _ in range(1)]
+                while seen[-1] and "listening on" not in seen[-1] and len(seen) < 50:
+                    seen.append(p.stdout.readline())
+                assert "listening on tls/127.0.0.1:7447" in seen[-1], seen
             continue
         r = subprocess.run([*vantage, *argv], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, (line, r.returncode, r.stdout, r.stderr)
