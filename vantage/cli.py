@@ -59,7 +59,7 @@ class _Version(argparse.Action):  # the version is looked up only when asked (a 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .logs import configure
+    from .logs import configure, unconfigure
 
     configure(args.log_level or ("info" if args.command == "serve" else "warning"))
     try:
@@ -70,4 +70,6 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"vantage {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        unconfigure()  # main() called in a process that goes on (a test) leaves logging as it was
     return int(code or 0)

@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 
-__all__ = ["LEVELS", "configure", "version"]
+__all__ = ["LEVELS", "configure", "unconfigure", "version"]
 
 LEVELS = ("debug", "info", "warning", "error")
 
@@ -39,11 +39,24 @@ def _is_journal_stream(stream) -> bool:
         return False
 
 
+class _Stderr(logging.StreamHandler):
+    """A handler on whatever ``sys.stderr`` is when it writes (as logging's own last
+    resort), not the one it was made with."""
+
+    def __init__(self):
+        logging.Handler.__init__(self)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+
 def configure(level: str = "warning", stream=None) -> logging.Handler:
-    """Send every logger's records at ``level`` and above to ``stream`` (stderr) as one
-    line each: ``LEVEL logger: message`` (with ``HH:MM:SS`` first on a terminal)."""
+    """Send every logger's records at ``level`` and above to ``stream`` (default: stderr)
+    as one line each: ``LEVEL logger: message`` (with ``HH:MM:SS`` first on a terminal).
+    Returns the handler; :func:`unconfigure` removes it."""
+    handler = _Stderr() if stream is None else logging.StreamHandler(stream)
     stream = sys.stderr if stream is None else stream
-    handler = logging.StreamHandler(stream)
     fmt = "%(levelname)s %(name)s: %(message)s"
     if _is_journal_stream(stream):
         handler.setFormatter(_JournalFormatter(fmt))
@@ -51,12 +64,26 @@ def configure(level: str = "warning", stream=None) -> logging.Handler:
         handler.setFormatter(logging.Formatter("%(asctime)s " + fmt, datefmt="%H:%M:%S"))
     else:
         handler.setFormatter(logging.Formatter(fmt))
+    global _installed
     root = logging.getLogger()
-    for old in list(root.handlers):
-        root.removeHandler(old)
+    if _installed is not None:  # called again (main() in a test): replace ours, leave others' alone
+        root.removeHandler(_installed)
+    _installed = handler
     root.addHandler(handler)
     root.setLevel(getattr(logging, level.upper()))
     return handler
+
+
+_installed: logging.Handler | None = None
+
+
+def unconfigure() -> None:
+    """Remove the handler :func:`configure` installed (``main()`` called in a process
+    that goes on, such as a test)."""
+    global _installed
+    if _installed is not None:
+        logging.getLogger().removeHandler(_installed)
+        _installed = None
 
 
 def version() -> str:

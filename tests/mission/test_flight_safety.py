@@ -88,7 +88,7 @@ def test_vantage_fly_refuses_a_first_leg_through_an_obstacle(capsys, tmp_path, u
         code = main(["fly", str(scene_file), "--url", ground_url, "--hold", "0", "--home", where, "--timeout", "20"])
         status = proc.status()
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 3 and len(err) == 1, err
+    assert code == 1 and len(err) == 1, err  # refused: the mission did not succeed (docs/deployment.md)
     assert "route check" in err[0] and "leg 1 " in err[0] and "blocked cell" in err[0], err
     assert not status["armed"] and not status["in_air"] and status["collisions"] == []
 
