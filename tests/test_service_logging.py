@@ -148,6 +148,7 @@ def test_serve_notifies_ready_status_watchdog_and_logs_each_journal_entry(tmp_pa
     assert lines[0].startswith("INFO mission.service: #1 service_started {"), lines  # no time: not a terminal
     assert any(" state idle -> planning" in line for line in lines), lines
     assert any(" plan " in line and " cells, utility " in line for line in lines), lines
+    assert "INFO mission.service: SIGTERM: stopping (closing everything in reverse order)" in lines, lines
     assert all(line.split(" ", 1)[0] in ("INFO", "WARNING") for line in lines), lines
 
 

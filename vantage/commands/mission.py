@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import signal
 import sys
 import time
@@ -132,12 +133,13 @@ def _serve(args) -> int:
     async def main():
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
-        def stopping() -> None:
+        def stopping(name: str) -> None:
+            logging.getLogger("mission.service").info("%s: stopping (closing everything in reverse order)", name)
             notify.send("STOPPING=1")
             stop.set()
 
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stopping)
+            loop.add_signal_handler(sig, stopping, sig.name)
         service = MissionService(cfg, insecure=args.insecure)
         service.observers.append(on_entry)
         runner = asyncio.create_task(service.run(stop))
