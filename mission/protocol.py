@@ -37,6 +37,7 @@ from planner.scene import (
 )
 
 from .machine import STATES
+from .names import COMMANDS, INPUT_TOPICS
 
 __all__ = [
     "ProtocolError",
@@ -76,8 +77,6 @@ __all__ = [
 ]
 
 VERSION = 1
-INPUT_TOPICS = ("map", "poi", "pose", "rewards")
-COMMANDS = ("approve", "reject", "abort", "hold", "land", "return", "replan")
 #: How the service is protected (docs/security.md): ``off`` on loopback only, ``insecure``
 #: open to the network by the operator's --insecure, else the identities' credentials.
 SECURITY_MODES = ("off", "insecure", "mtls", "mtls+password", "password")
@@ -159,6 +158,7 @@ SCHEMAS: dict[str, dict] = {
             "risk": {"type": "object"},
             "reward": {"type": "object"},
             "tether": {"type": "object"},
+            "geo": {"type": "object"},
         },
     },
     "poi": {
@@ -521,7 +521,7 @@ def preview(raw: bytes, n: int = PREVIEW_CHARS) -> str:
 # -- map --------------------------------------------------------------------------------------
 
 _MAP_SCENE_FIELDS = ("name", "resolution", "origin", "start", "connectivity", "gamma", "altitude", "risk",
-                     "reward", "tether")
+                     "reward", "tether", "geo")
 
 
 def _occupancy_from_b64(msg: dict, max_cells: int) -> np.ndarray:

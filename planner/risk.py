@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
-from scipy import ndimage
 
 from .errors import InfeasiblePath
 from .tether import TetherModel
@@ -73,9 +72,36 @@ def obstacle_distance(blocked: np.ndarray, resolution: float) -> np.ndarray:
     """Euclidean distance (metres) from each cell centre to the nearest blocked cell's
     centre, the space outside the grid counting as blocked."""
     padded = np.pad(~blocked, 1, constant_values=False)
-    dist = ndimage.distance_transform_edt(padded)
+    if padded.size * max(padded.shape) <= _SMALL_EDT:
+        dist = _edt_small(padded)
+    else:
+        from scipy import ndimage  # 0.15-0.2 s to import: only for the maps that need it
+
+        dist = ndimage.distance_transform_edt(padded)
     core = tuple(slice(1, n + 1) for n in blocked.shape)
     return dist[core] * resolution
+
+
+#: Largest ``cells x longest side`` done by :func:`_edt_small` (its work and memory).
+_SMALL_EDT = 4_000_000
+
+
+def _edt_small(mask: np.ndarray) -> np.ndarray:
+    """scipy.ndimage.distance_transform_edt of ``mask`` (distance from each True cell to
+    the nearest False one), exactly: the squared distance is separable, so one min-plus
+    pass per axis, ``g'[i] = min_j g[j] + (i - j)^2``, done by broadcasting. Every value
+    is an integer below 2**53 until the square root, so the result is bitwise scipy's.
+    O(cells x side) time and memory: for small maps, where importing scipy would cost
+    more than the transform."""
+    big = float(sum(n * n for n in mask.shape)) + 1.0  # more than any squared distance
+    g = np.where(mask, big, 0.0)
+    for axis in range(mask.ndim):
+        n = mask.shape[axis]
+        idx = np.arange(n, dtype=np.float64)
+        sq = (idx[:, None] - idx[None, :]) ** 2  # (i, j)
+        moved = np.moveaxis(g, axis, -1)  # (..., j)
+        g = np.moveaxis((moved[..., None, :] + sq).min(axis=-1), -1, axis)
+    return np.sqrt(g)
 
 
 def free_view_length(blocked: np.ndarray, resolution: float, cap: float) -> np.ndarray:
@@ -449,6 +475,28 @@ class RiskModel:
         rows.append(dict(element="floor", kind="floor", value=p.risk_floor, unit="-",
                          risk=p.risk_floor, contribution=p.risk_floor))
         return rows
+
+    def cumulative_risk(self, path) -> list[float]:
+        """The total risk of every prefix of a path of cells (``[0]`` the start alone,
+        ``[-1]`` the whole path, equal to :meth:`evaluate`'s ``risk``), stepped with the
+        incremental evaluator: the risk a vehicle has taken on when it reaches each cell.
+
+        Raises
+        ------
+        InfeasiblePath
+            As :meth:`evaluate` does (illegal move, revisit, tether too long).
+        """
+        ids = self.check_path(path)
+        label = self.start(ids[0])
+        out = [self.risk(label)]
+        for k, (a, b) in enumerate(zip(ids[:-1], ids[1:]), start=1):
+            d = self.grid.move_index(np.subtract(self.grid.cell(b), self.grid.cell(a)))
+            label = self.extend(label, b, d)
+            if label is None:
+                raise InfeasiblePath(f"the tether would be beyond its maximum of {self.tether.max_length} m "
+                                     f"at path[{k}] = {list(self.grid.cell(b))}")
+            out.append(self.risk(label))
+        return out
 
     # -- whole-path evaluation -----------------------------------------------------------
     def check_path(self, path) -> list[int]:

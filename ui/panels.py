@@ -59,7 +59,8 @@ class PlanCard(Static):
             share = row.get("contribution", 0.0) / total
             bar = "█" * int(round(8 * share))
             value = "" if row.get("kind") == "floor" else f" {_num(row.get('value'), '.2f')} {row.get('unit', '')}"
-            t.append(f"{row.get('element', '?')[:13]:<13}{row.get('contribution', 0.0):6.3f} ")
+            # 15: the longest element name, tether_contacts, whole
+            t.append(f"{row.get('element', '?')[:15]:<15}{row.get('contribution', 0.0):6.3f} ")
             t.append(f"{bar:<8}", style="red" if share > 0.5 else "yellow")
             t.append(f"{value}\n", style="dim")
         greedy = model.greedy()
@@ -159,5 +160,5 @@ class EventsLog(Static):
             table.add_row("", Text("no events" + (f" matching {needle!r}" if needle else ""), style="dim"))
         for row in rows:
             style = {"fault": "bold white on dark_red", "warn": "bold yellow"}.get(row.level, "")
-            table.add_row(row.kind[:12], Text(row.text, style=style))
+            table.add_row(row.kind[:17], Text(row.text, style=style))  # the longest kind is 17
         self.update(table)
