@@ -83,6 +83,8 @@ CASES = [
     ("no-service-publish", lambda tmp: ["publish", "map", "demo-2d", "--connect",
                                         f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout", "0.5"], 3,
      "no service alive"),
+    ("no-vehicle-land", lambda tmp: ["vehicle", "land", "--url", f"udpin://127.0.0.1:{free_udp_port()}",
+                                     "--timeout", "1"], 3, "no vehicle answered"),
     ("no-vehicle-fly", lambda tmp: ["fly", "demo-2d", "--url", f"udpin://127.0.0.1:{free_udp_port()}",
                                     "--timeout", "1"], 3, "no vehicle answered"),
 ]
