@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAVY = ("numpy", "numba", "scipy", "pymavlink", "mavsdk", "textual", "zenoh", "networkx", "cryptography", "rclpy")
+HEAVY = ("numpy", "numba", "scipy", "pymavlink", "mavsdk", "textual", "zenoh", "networkx", "cryptography", "rclpy",
+         "mcap")
 
 
 def _loaded_after(code: str) -> list[str]:

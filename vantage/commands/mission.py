@@ -75,7 +75,9 @@ def register(sub) -> None:
     js.set_defaults(func=_journal_show)
     je = jsub.add_parser("export", help="every entry as JSON lines (blobs inlined with --blobs)")
     je.add_argument("path", metavar="JOURNAL")
-    je.add_argument("--blobs", action="store_true", help="also export the stored maps and rewards")
+    jeo = je.add_mutually_exclusive_group()
+    jeo.add_argument("--blobs", action="store_true", help="also export the stored maps and rewards")
+    jeo.add_argument("--mcap", metavar="OUT", help="write an MCAP file for Foxglove instead (docs/mission.md)")
     je.set_defaults(func=_journal_export)
     jr = jsub.add_parser("recover", help="copy every readable entry of a damaged journal into a new one",
                          description="Copy every readable entry and blob of the journal SRC (only read) into "
@@ -352,9 +354,11 @@ def _journal_show(args) -> int:
 
 def _journal_export(args) -> int:
     """JSON lines, strict (RFC 8259): NaN and infinities an older version journaled go out
-    as null, said once on stderr."""
+    as null, said once on stderr. ``--mcap OUT``: an MCAP file instead (mission/journal_export.py)."""
     from mission.journal import BlobPruned, strict_json
 
+    if args.mcap:
+        return _journal_export_mcap(args)
     replaced = 0
 
     def line(obj) -> str:
@@ -381,6 +385,20 @@ def _journal_export(args) -> int:
     if replaced:
         print(f"vantage journal export: note: {replaced} non-finite numbers (NaN/Infinity, written by an older "
               "version) exported as null", file=sys.stderr)
+    return 0
+
+
+def _journal_export_mcap(args) -> int:
+    from mission.journal_export import export_mcap
+
+    report = export_mcap(args.path, args.mcap)
+    if report.replaced:
+        print(f"vantage journal export: note: {report.replaced} non-finite numbers (NaN/Infinity, written by an "
+              "older version) exported as null", file=sys.stderr)
+    if report.loose_kinds:
+        print(f"vantage journal export: note: {', '.join(report.loose_kinds)} entries that do not fit the protocol's "
+              "schema (an older version's) got a permissive schema", file=sys.stderr)
+    print(report.summary(args.path, args.mcap))
     return 0
 
 
