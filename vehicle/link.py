@@ -216,6 +216,19 @@ class _Aim:
         return self.last
 
 
+_NATIVE_POOL = None
+
+
+def _native_pool():
+    """The threads MAVSDK's blocking calls run on (see :meth:`VehicleLink._add_connection`)."""
+    global _NATIVE_POOL
+    if _NATIVE_POOL is None:
+        import concurrent.futures
+
+        _NATIVE_POOL = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="mavsdk-native")
+    return _NATIVE_POOL
+
+
 class VehicleLink:
     """One vehicle over MAVSDK.
 
@@ -258,6 +271,7 @@ class VehicleLink:
         self._mavsdk_log = mavsdk_log
         self._signing_key = signing_key
         self._relay = None
+        self._native_calls: list = []  # threading.Events of MAVSDK calls running on a thread
         self._heard: set[str] = set()  # the Telemetry fields reported at least once
         self._sdk = None
         self._system = None
@@ -317,7 +331,7 @@ class VehicleLink:
             await self._connect_signed(url, connection_error)
         else:
             try:
-                await self._sdk.add_any_connection(url)
+                await self._add_connection(url)
             except connection_error as e:
                 raise ConnectError("connect", f"MAVSDK cannot open {url}: {e}") from None
         system = await self._sdk.first_autopilot(timeout_s=timeout)
@@ -337,13 +351,29 @@ class VehicleLink:
         while self._t.position_enu is None and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
 
+    async def _add_connection(self, url: str):
+        """MAVSDK's ``add_any_connection``, on a thread as its asyncio wrapper does, but
+        tracked: when the caller is cancelled a call already running goes on to its end
+        on that thread, and :meth:`close` must not destroy MAVSDK under it (a use after
+        free: a segmentation fault seen when a service stopped while connecting)."""
+        from mavsdk.asyncio import MavsdkConnectionError
+        from mavsdk.asyncio.enums import ForwardingOption
+
+        call = _native_pool().submit(self._sdk._mavsdk.add_any_connection_with_handle_and_forwarding, url,
+                                     ForwardingOption.OFF)
+        self._native_calls.append(call)
+        try:
+            return await asyncio.wrap_future(call)  # cancelled: a call not yet started never starts
+        except Exception as e:  # as the asyncio wrapper does: one exception type for every failure
+            raise MavsdkConnectionError(str(e)) from e
+
     async def _connect_signed(self, url: str, connection_error) -> None:
         """MAVSDK on a ``raw://`` connection, its bytes signed and checked by a relay on
         the real one (MAVSDK itself cannot sign)."""
         from .signing import SigningRelay
 
         try:
-            await self._sdk.add_any_connection("raw://")
+            await self._add_connection("raw://")
         except connection_error as e:
             raise ConnectError("connect", f"MAVSDK cannot open its raw connection: {e}") from None
         relay = SigningRelay(self._sdk._mavsdk, url, self._signing_key)
@@ -424,6 +454,13 @@ class VehicleLink:
             if self._relay is not None:
                 self._relay.close()
                 self._relay = None
+            # a connection call cancelled while on its thread finishes first (it binds a
+            # socket: milliseconds); blocking here, not awaiting, so that no second
+            # cancellation can skip the destroy below
+            for call in self._native_calls:
+                with contextlib.suppress(BaseException):
+                    call.result(timeout=10.0)
+            self._native_calls.clear()
             with contextlib.suppress(Exception):
                 self._sdk.destroy()
             self._sdk = None

@@ -460,3 +460,45 @@ def test_a_connect_cancelled_at_any_point_releases_mavsdk():
             assert link._sdk is None
             del link
             gc.collect()
+
+
+_CANCEL_RACE = r"""
+import asyncio, random, socket
+from vehicle.link import VehicleLink
+
+busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+busy.bind(("127.0.0.1", 0))  # MAVSDK cannot bind it: its failure path runs on the thread
+url = f"udpin://127.0.0.1:{busy.getsockname()[1]}"
+
+async def once(delay):
+    link = VehicleLink()
+    task = asyncio.create_task(link.connect(url, timeout=5))
+    await asyncio.sleep(delay)
+    task.cancel()
+    try:
+        await task
+    except BaseException:
+        pass
+    await link.close()
+
+async def main():
+    rng = random.Random(1)
+    for _ in range(300):
+        await once(rng.random() * 0.003)
+
+asyncio.run(main())
+print("survived")
+"""
+
+
+@pytest.mark.slow
+def test_a_connect_cancelled_mid_call_never_destroys_mavsdk_under_its_thread():
+    """connect() cancelled while MAVSDK's add_any_connection runs on its thread (a service
+    stopping while it connects), then close(): close waits for that call before it
+    destroys MAVSDK. Before, 300 such rounds on a port MAVSDK cannot bind ended in a
+    segmentation fault (exit -11)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _CANCEL_RACE], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0 and "survived" in r.stdout, (r.returncode, r.stderr[-2000:])
