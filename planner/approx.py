@@ -175,7 +175,12 @@ class Approx(ApproxPython):
 
     name = "approx"
     summary = "the paper's Alg. 2+3: directional dynamical Dijkstra, then max utility (compiled)"
-    options = {"all_labels": False, "expanded_graph": False, "max_labels": None}
+    options = {"all_labels": False, "expanded_graph": False, "max_labels": None, "engine": "compiled"}
+
+    #: ``engine="auto"``: a search of at most this many labels runs in the Python engine
+    #: while its kernel is not compiled yet (a few seconds at most, against 10-20 s of
+    #: compiling); the two engines give bitwise the same plan (tests/planner).
+    AUTO_PYTHON_LABELS = 5000
 
     def solve(self, problem: Problem):
         from . import fast
@@ -183,6 +188,15 @@ class Approx(ApproxPython):
         check_label_budget(problem, self.config["max_labels"], self.name)
         t0 = time.perf_counter()
         all_labels = bool(self.config["all_labels"])
+        if self.config["engine"] not in ("compiled", "auto"):
+            from .errors import PlanningError
+
+            raise PlanningError(f"approx: engine must be 'compiled' or 'auto', got {self.config['engine']!r}")
+        if self.config["engine"] == "auto" and self.python_first(problem, fast):
+            plan = ApproxPython(all_labels=all_labels, max_labels=self.config["max_labels"]).solve(problem)
+            plan.algorithm = self.name
+            plan.stats.update(engine="python", engine_reason="compiled kernel not built yet (vantage warmup)")
+            return plan
         if self.config["expanded_graph"]:
             vertices, stats = fast.expanded_search(problem, all_labels)
             engine = "expanded-graph"
@@ -193,6 +207,22 @@ class Approx(ApproxPython):
             return super().solve(problem)
         stats.update(time_s=time.perf_counter() - t0, all_labels=all_labels, engine=engine)
         return problem.plan_from_vertices(vertices, self.name, stats)
+
+    def python_first(self, problem: Problem, fast=None) -> bool:
+        """Whether ``engine="auto"`` runs this problem in the Python engine: a small search
+        whose compiled kernel is not in the cache yet."""
+        from .cachedir import kernels_cached
+
+        if fast is None:
+            from . import fast
+
+        if self.config["expanded_graph"] or not fast.fast_path_available(problem.risk_model):
+            return False
+        n, moves = problem.neighbours.shape
+        if n * (moves + 1) > self.AUTO_PYTHON_LABELS:
+            return False
+        kernel = "_search_tethered" if problem.risk_model.tether_model is not None else "_search_free"
+        return not kernels_cached("fast_kernels", kernel)
 
 
 def _on_path(parent, lid, v, L) -> bool:

@@ -52,9 +52,10 @@ def cache_state() -> str:
     return _WHERE
 
 
-def kernels_cached(module: str = "fast_kernels") -> bool:
-    """Whether the cache holds compiled kernels of ``planner.<module>`` (a warm start)."""
+def kernels_cached(module: str = "fast_kernels", function: str = "") -> bool:
+    """Whether the cache holds compiled kernels of ``planner.<module>`` (a warm start),
+    or of its one ``function`` when named."""
     if CACHE_DIR is None or not CACHE_DIR.is_dir():
         return False
-    return any(CACHE_DIR.rglob(f"{module}.*.nbi"))
-
+    pattern = f"{module}.{function}-*.nbi" if function else f"{module}.*.nbi"
+    return any(CACHE_DIR.rglob(pattern))

@@ -105,14 +105,39 @@ wait $pid || true
 @pytest.mark.slow
 def test_with_nowhere_writable_the_kernels_compile_in_the_process():
     """No cache folder can be written at all (every candidate is under /proc, which not
-    even root can write): planning still works, compiling in the process, and says so."""
+    even root can write): `vantage warmup` still compiles, in the process, and says so."""
     code = ("import tempfile\n"
             "tempfile.tempdir = '/proc'\n"
             "from vantage.cli import main\n"
-            "raise SystemExit(main(['plan', 'demo-2d']))")
+            "raise SystemExit(main(['warmup']))")
     env = {**os.environ, "NUMBA_CACHE_DIR": "/proc/vantage", "VANTAGE_CACHE_DIR": "/proc/vantage",
            "XDG_CACHE_HOME": "/proc/vantage", "HOME": "/proc/vantage"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "utility    0.4844" in r.stdout
+    assert "kernels ready" in r.stdout and "compiled" in r.stdout
     assert "compiling the planner's kernels" in r.stderr and "nowhere writable" in r.stderr, r.stderr
+
+
+@pytest.mark.slow
+def test_a_first_small_plan_does_not_wait_for_the_compiler(tmp_path):
+    """`vantage plan` on a cold cache: a small scene is planned by the Python engine (and
+    says so), the same plan bit for bit as the compiled engine's."""
+    import json
+
+    from mission.scenes import load_scene
+    from planner import plan_scene
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache")}
+    r = subprocess.run([sys.executable, "-m", "vantage", "plan", "demo-2d", "--json"], capture_output=True, text=True,
+                       timeout=300, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    cold = json.loads(r.stdout)
+    assert cold["algorithm"] == "approx" and cold["stats"]["engine"] == "python", cold["stats"]
+    assert "planned with the Python engine" in r.stderr and "compiling" not in r.stderr
+    compiled = plan_scene(load_scene("demo-2d"), "approx")
+    assert compiled.stats["engine"] == "compiled"
+    assert [list(c) for c in compiled.cells] == cold["path"]
+    assert (compiled.utility, compiled.risk, compiled.reward) == (cold["utility"], cold["risk"], cold["reward"])
+    # with the kernel in the cache, "auto" is the compiled engine
+    auto = plan_scene(load_scene("demo-2d"), "approx", engine="auto")
+    assert auto.stats["engine"] == "compiled"

@@ -73,6 +73,8 @@ def _plan_options(args, stop) -> dict:
     options = {}
     if args.all_labels:
         options["all_labels"] = True
+    if args.algorithm == "approx":
+        options["engine"] = "auto"  # a small first plan does not wait for the compiler
     limits = {"time_limit": args.time_limit, "node_limit": args.node_limit}
     if args.algorithm == "exact":
         options.update({k: v for k, v in limits.items() if v is not None})
@@ -114,10 +116,11 @@ def _plan(args) -> int:
 
     scene = load_scene(args.scene)
     formats = check_exports(args.export, scene)  # a missing geo-reference fails before the search
-    cold = _announce_compile("plan") if args.algorithm in ("approx", "exact") else None
     stop = threading.Event()
     planner = get_planner(args.algorithm, **_plan_options(args, stop))
     problem = Problem(scene)
+    python_first = args.algorithm == "approx" and planner.python_first(problem)
+    cold = _announce_compile("plan") if args.algorithm in ("approx", "exact") and not python_first else None
     # Ctrl-C stops an exact search cleanly: it returns the incumbent with its gap.
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
@@ -128,6 +131,10 @@ def _plan(args) -> int:
             print(file=sys.stderr)
     if cold is not None:
         print(f"vantage plan: compiled and planned in {time.monotonic() - cold:.1f} s", file=sys.stderr)
+    if plan.stats.get("engine") == "python" and plan.stats.get("engine_reason"):
+        print("vantage plan: planned with the Python engine (the same plan, bit for bit): the compiled kernels "
+              "are not built yet on this machine; `vantage warmup` builds them, once (about 10-20 s)",
+              file=sys.stderr)
     if args.json:
         out = plan.to_dict()
         out["scene"] = scene.name
