@@ -50,55 +50,66 @@ def test_every_builtin_planner_is_named_without_importing_it():
     assert sorted(BUILTIN) == planner_names()
 
 
-def _read_only_tree(tmp_path: Path) -> Path:
-    """A copy of the installed packages (as site-packages would hold them)."""
-    site = tmp_path / "site"
-    for package in ("planner", "vehicle", "mission", "ui", "bench", "vantage"):
-        shutil.copytree(ROOT / package, site / package,
-                        ignore=shutil.ignore_patterns("__pycache__", "*.nbi", "*.nbc"))
-    return site
+def _installed_venv(tmp_path: Path) -> Path:
+    """A new venv with Vantage installed into it from this checkout (not editable; its
+    dependencies seen through a .pth to this interpreter's site-packages, so nothing is
+    downloaded)."""
+    import sysconfig
+
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    site = next((venv / "lib").glob("python3.*/site-packages"))
+    (site / "_vantage_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    r = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-deps", str(ROOT)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return venv
 
 
 @pytest.mark.slow
 def test_vantage_runs_from_a_read_only_install_with_no_writable_home_or_cache(tmp_path):
-    """Installed read-only (a read-only bind mount: root ignores file modes), HOME and the
-    temporary folder read-only too: --help, plan demo-2d (the kernels compiled in the
-    process, with a message saying so) and serve work."""
+    """Installed into a venv that is then read-only (a read-only bind mount: root ignores
+    file modes), HOME and the temporary folder read-only too, as a systemd unit with
+    User=vantage and a venv under /opt gives: the console script's --help, plan demo-2d
+    and serve work."""
     if os.geteuid() != 0 or shutil.which("unshare") is None:
         pytest.skip("needs root and unshare(1) for private mount and network namespaces")
-    site = _read_only_tree(tmp_path)
+    venv = _installed_venv(tmp_path)
     home, tmp = tmp_path / "home", tmp_path / "tmp"
     home.mkdir()
     tmp.mkdir()
+    out = tmp_path / "out"
+    out.mkdir()
     journal = tmp_path / "var" / "journal.sqlite"
     journal.parent.mkdir()
+    vantage = venv / "bin" / "vantage"
     script = tmp_path / "run.sh"
     script.write_text(f"""set -e
 ip link set lo up
-for d in {site} {home} {tmp}; do mount --bind "$d" "$d"; mount -o remount,ro,bind "$d"; done
-touch {site}/probe 2>/dev/null && {{ echo "site is writable"; exit 9; }}
-cd {site}
-export HOME={home} TMPDIR={tmp} PYTHONPATH={site} PYTHONDONTWRITEBYTECODE=
-unset XDG_CACHE_HOME NUMBA_CACHE_DIR VANTAGE_CACHE_DIR
-"{sys.executable}" -c "import planner, sys; assert planner.__file__.startswith('{site}'), planner.__file__"
-"{sys.executable}" -m vantage --help > help.out 2>&1 || {{ cat help.out >&2; exit 3; }}
+for d in {venv} {home} {tmp}; do mount --bind "$d" "$d"; mount -o remount,ro,bind "$d"; done
+touch {venv}/probe 2>/dev/null && {{ echo "the venv is writable"; exit 9; }}
+cd {home}
+export HOME={home} TMPDIR={tmp}
+unset XDG_CACHE_HOME NUMBA_CACHE_DIR VANTAGE_CACHE_DIR PYTHONPATH
+"{venv}/bin/python" -c "import planner; assert planner.__file__.startswith('{venv}'), planner.__file__"
+"{vantage}" --help > {out}/help.out 2>&1 || {{ cat {out}/help.out >&2; exit 3; }}
 echo HELP-OK
-"{sys.executable}" -m vantage plan demo-2d
-"{sys.executable}" -m vantage serve --journal {journal} > serve.out 2>&1 &
+"{vantage}" plan demo-2d
+"{vantage}" serve --journal {journal} > {out}/serve.out 2>&1 &
 pid=$!
-for i in $(seq 1 300); do grep -q "listening on" serve.out 2>/dev/null && break; sleep 0.2; done
-cat serve.out
+for i in $(seq 1 300); do grep -q "listening on" {out}/serve.out 2>/dev/null && break; sleep 0.2; done
+cat {out}/serve.out
 kill $pid
 wait $pid || true
-""".replace("> help.out", f"> {tmp_path}/help.out").replace("help.out >&2", f"{tmp_path}/help.out >&2")
-                      .replace("serve.out", f"{tmp_path}/serve.out"))
+""")
     # its own mount namespace (the read-only mounts) and network namespace (port 7447 free)
     r = subprocess.run(["unshare", "-m", "-n", "sh", str(script)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, (r.stdout[-3000:], r.stderr[-3000:])
     assert "HELP-OK" in r.stdout
     assert "utility    0.4844" in r.stdout, r.stdout  # the same plan as ever
-    if "compiling the planner's kernels" in r.stderr:  # a cold cache: it says where it went
-        assert str(site) not in r.stderr and str(home) not in r.stderr, r.stderr
+    for line in r.stderr.splitlines():  # wherever the kernels are cached, it is not the install or HOME
+        if "cache:" in line:
+            assert str(venv) not in line and str(home) not in line, line
     assert "vantage serve: listening on tcp/127.0.0.1:7447" in r.stdout, r.stdout
 
 
