@@ -163,3 +163,6 @@ def test_the_documented_systemd_unit_notifies_and_runs_a_command_vantage_accepts
     assert argv[0].endswith("/bin/vantage")
     args = build_parser().parse_args(argv[1:])
     assert args.command == "serve" and args.config == "/etc/vantage/%i.toml"
+    pre = settings["ExecStartPre"].split()  # the kernels compiled before the service starts
+    assert pre[0] == argv[0] and build_parser().parse_args(pre[1:]).command == "warmup"
+    assert settings["Environment"] == f"VANTAGE_CACHE_DIR=/var/cache/{settings['CacheDirectory']}"
