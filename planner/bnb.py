@@ -1,8 +1,9 @@
 """Exact planning by branch and bound: depth-first over simple paths, pruning every
 branch whose utility bound cannot beat the incumbent.
 
-The bound, for a partial path with discounted reward R and evaluator label ``lab``,
-over every extension by k >= 0 more steps (k = 0 is the path itself):
+The basic bound (``bound="basic"``), for a partial path with discounted reward R and
+evaluator label ``lab``, over every extension by k >= 0 more steps (k = 0 is the path
+itself):
 
 * reward <= gamma^k * R + sum_{j<k} gamma^j * q_j, with q_0 >= q_1 >= ... the largest
   rewards of vertices not on the path: the best the k new vertices can give, the
@@ -19,6 +20,42 @@ The utility bound is the maximum over k of the ratio. Only vertices that the cur
 end can still reach without crossing the path count as "off the path"; that set is
 recomputed per node by a flood fill on the neighbour table.
 
+The paired bound (``bound="paired"``, the default) is the basic one made tighter in
+three ways, each an upper bound on every extension's utility on its own:
+
+1. **Straight or turning.** When the model counts turns (the built-in ``turns``
+   element), an extension either repeats the last move at every step (any one direction
+   at the start, where the first move is no turn) or changes direction at least once.
+   The straight ones are one path per direction: they are evaluated exactly, with the
+   model's own evaluator (stopping where the ray meets the path, an obstacle, the grid's
+   edge or the tether's limit: no extension of an infeasible path is feasible). Every
+   other extension has at least one more turn, so its risk is bounded with the turn
+   term raised by one (both combinations are monotone in it). The bound is the larger
+   of the straight paths' best utility and the turning extensions' bound.
+2. **Rewards paired with the risk of reaching them.** For each vertex w reachable off
+   the path, rho(w) is a lower bound on the risk of every turning extension that visits
+   w: the prefix of the extension up to w is a walk from the path's end to w through
+   vertices off the path, so it adds at least D(w) to the state integral (D: the
+   least-cost such walk, a move into x costing its exact increment inc(x) * |a|, found
+   by a label-correcting search over the off-path vertices), at least steps(w) cells of
+   length (steps: the breadth-first distance) and, as above, one turn; the risk is
+   monotone in each and never decreases along the extension. Sort the reachable
+   vertices by rho and cut the order into at most 12 consecutive buckets; V_b is the
+   union of buckets 0..b and theta_b the least rho in bucket b. A turning extension
+   with k new vertices W has its vertex of largest rank in some bucket b, so W is a
+   subset of V_b (hence k <= |V_b|), its risk is >= rho of that vertex >= theta_b, and
+   the basic argument applied to V_b alone bounds its reward and its risk. So its
+   utility is at most max over b and 1 <= k <= |V_b| of
+   reward_ub_k(V_b) / max(theta_b, risk_lb_k(V_b)). A far or dangerous reward now
+   counts only with the risk that reaching it takes. Every term is at most the basic
+   bound's term for the same k (V_b is a subset, the risk only larger), so the paired
+   bound is never looser.
+3. **The Dinkelbach test, each vertex once** (weighted combination; below). Its gain
+   over k positions is also at most the sum of the k largest q(w) - lambda * w_state *
+   r_state(w) over distinct vertices (a vertex is collected once, and gamma^j <= 1);
+   and its fixed risk takes the extra turn for k >= 1 when the straight extensions
+   (evaluated by the same node's bound) do not already beat lambda.
+
 Anytime: with ``time_limit`` (seconds), ``node_limit`` or a ``stop`` event the search
 returns its incumbent, the proven upper bound over everything not yet explored, and the
 relative optimality gap ``(upper_bound - utility) / upper_bound`` (0 when proven).
@@ -32,6 +69,8 @@ import time
 import numpy as np
 
 from .base import Planner, Problem
+from .errors import PlanningError
+from .risk import Length, Turns
 
 __all__ = ["BranchAndBound"]
 
@@ -39,7 +78,7 @@ __all__ = ["BranchAndBound"]
 class _Bounder:
     """Precomputed arrays for the utility bound of one problem."""
 
-    def __init__(self, problem: Problem):
+    def __init__(self, problem: Problem, paired: bool = True, buckets: int = 12):
         # scipy.signal takes a third of a second to import; ``import planner`` (which
         # registers this planner) should not pay it, so it is imported at first use.
         from scipy.signal import lfilter
@@ -61,6 +100,15 @@ class _Bounder:
         self.gamma_pow = self.gamma ** np.arange(n + 1, dtype=np.float64)
         names = [e.name for e in model.path_elements]
         self.length_index = names.index("length") if "length" in names else -1
+        self.turns_index = next((i for i, e in enumerate(model.path_elements) if type(e) is Turns), -1)
+        if self.length_index >= 0 and type(model.path_elements[self.length_index]) is not Length:
+            self.length_index = -1  # an element of another meaning under the same name: kept at its level
+        self.paired = paired
+        self._straight = (None, 0.0)
+        # paired: every extension but the straight ones turns at least once
+        self.turn_step = 1.0 if paired and self.turns_index >= 0 else 0.0
+        self.buckets = buckets
+        self.move_len = np.asarray(problem.grid.move_lengths, dtype=np.float64)
         p = model.params
         self.params = p
         self.res = model.resolution
@@ -88,52 +136,145 @@ class _Bounder:
             frontier = nxt
         return steps
 
-    def bound(self, lab, reward: float, steps: np.ndarray) -> float:
-        """Upper bound on the utility of the path ending in ``lab`` and every extension
-        of it into the vertices ``steps`` marks reachable (see :meth:`reachable`)."""
-        m = self.model
-        available = steps > 0
-        q = self.rewards_desc[available[self.order_reward]]
-        K = len(q)
-        k = np.arange(K + 1)
-        gp = self.gamma_pow[: K + 1]
-        best_sum = np.concatenate(([0.0], np.cumsum(gp[:K] * q)))
-        # The vertex collected j steps before the end of a k-step extension is at most
-        # k - j steps away: its reward is at most M(k - j), the best within that reach.
-        # Each position's bound holds on its own, so their discounted sum bounds too.
-        by_level = np.zeros(K + 1)
-        np.maximum.at(by_level, np.minimum(steps[available], K), self.rewards[available])
-        within = np.maximum.accumulate(by_level)  # M(d), d = 0..K
-        # near_sum[k] = sum_{j<k} gamma^j M(k - j) = sum_{i=1..k} gamma^(k-i) M(i)
-        near_sum = np.concatenate(([0.0], self._lfilter([1.0], [1.0, -self.gamma], within[1:])))
-        reward_ub = gp * reward + np.minimum(best_sum, near_sum)
-        inc = self.state_asc[available[self.order_state]]
-        inc_sum = np.concatenate(([0.0], np.cumsum(inc)))
-        levels = np.array(m.path_levels(lab), dtype=np.float64)
+    def risk_lb(self, lab, d_state, d_len, d_turns=0):
+        """Lower bounds on the risk of extensions of the path ending in ``lab`` that add
+        at least ``d_state`` to the state integral (in the combination's own increments,
+        each >= 0), ``d_len`` cells of length and ``d_turns`` turns (arrays broadcast);
+        every other path element keeps its current level. Exact for the path itself
+        (all zero); monotone in each argument, as the risk is."""
         p = self.params
+        levels = np.array(self.model.path_levels(lab), dtype=np.float64)
+        d_state = np.asarray(d_state, dtype=np.float64)
+        d_len = np.asarray(d_len, dtype=np.float64)
+        d_turns = np.asarray(d_turns, dtype=np.float64)
+        shape = np.broadcast_shapes(d_state.shape, d_len.shape, d_turns.shape)
+        lv = [np.full(shape, x) for x in levels]
         if self.length_index >= 0:
             length_cells = lab.elements[self.length_index]
-            len_level = np.minimum(1.0, (length_cells + k) * self.res / p.length_ref)
+            lv[self.length_index] = np.minimum(1.0, (length_cells + d_len) * self.res / p.length_ref)
+        if self.turns_index >= 0:
+            turns = lab.elements[self.turns_index][0]
+            lv[self.turns_index] = np.minimum(1.0, (turns + d_turns) / p.turns_ref)
         if self.weighted:
-            base = levels @ self.weights if self.wsum > 0 else 0.0
-            if self.length_index >= 0 and self.wsum > 0:
-                w = self.weights[self.length_index]
-                r_path = (base - w * levels[self.length_index] + w * len_level) / self.wsum
-            else:
-                r_path = base / self.wsum if self.wsum > 0 else 0.0
-            risk_lb = p.w_state * (lab.state_acc + inc_sum) + p.w_path * r_path + p.risk_floor
-        else:
-            shares = self.weights / self.wsum if self.wsum > 0 else self.weights * 0
-            factors = 1.0 - p.path_hazard * shares * levels
-            survival_path = np.prod(factors)
-            if self.length_index >= 0:
-                j = self.length_index
-                others = np.prod(np.delete(factors, j))
-                survival_path = others * (1.0 - p.path_hazard * shares[j] * len_level)
-            survival = (1.0 - p.risk_floor) * np.exp(lab.state_acc - inc_sum) * survival_path
-            risk_lb = 1.0 - survival
-        return float(np.max(reward_ub / risk_lb))
+            r_path = sum(w * x for w, x in zip(self.weights, lv)) / self.wsum if self.wsum > 0 else 0.0
+            return p.w_state * (lab.state_acc + d_state) + p.w_path * r_path + p.risk_floor
+        survival = (1.0 - p.risk_floor) * np.exp(lab.state_acc - d_state)
+        for w, x in zip(self.weights, lv):
+            share = w / self.wsum if self.wsum > 0 else 0.0
+            survival = survival * (1.0 - p.path_hazard * share * x)
+        return 1.0 - survival
 
+    def bound(self, lab, reward: float, steps: np.ndarray, on_path: np.ndarray) -> float:
+        """Upper bound on the utility of the path ending in ``lab`` and every extension
+        of it into the vertices ``steps`` marks reachable (see :meth:`reachable`).
+
+        ``on_path`` marks the path's vertices. When ``paired``, the vertices are also
+        grouped by ``rho``, the least risk of any turning extension that visits them
+        (:meth:`visit_risk`), each group's rewards are paired with its own least risk,
+        and the straight extensions are evaluated exactly (module docstring)."""
+        straight = self.straight(lab, reward, on_path) if self.paired else 0.0
+        self._straight = (lab, straight)
+        available = steps > 0
+        K = int(available.sum())
+        current = self.risk_lb(lab, 0.0, 0.0)
+        if K == 0:
+            return float(max(reward / current, straight))
+        k = np.arange(K + 1)
+        gp = self.gamma_pow[: K + 1]
+        idx = np.flatnonzero(available)
+        if not self.paired:
+            bucket = np.zeros(K, dtype=np.int64)
+            theta = np.array([0.0])
+        else:
+            rho = self.visit_risk(lab, steps, on_path)[idx]
+            order = np.argsort(rho, kind="stable")
+            B = min(self.buckets, K)
+            # bucket b holds the vertices of ranks [edges[b], edges[b + 1]) in rho order
+            edges = (np.arange(B + 1) * K) // B
+            rank_bucket = np.searchsorted(edges, np.arange(K), side="right") - 1
+            bucket = np.empty(K, dtype=np.int64)
+            bucket[order] = rank_bucket
+            theta = rho[order][edges[:-1]]  # the least rho in each bucket
+        B = len(theta)
+        member = bucket[None, :] <= np.arange(B)[:, None]  # (B, K): vertex in V_b
+        size = member.sum(axis=1)
+        r = self.rewards[idx]
+        s = steps[idx]
+        inc = self.state_inc[idx]
+        # top-k rewards of V_b, largest first
+        q = -np.sort(np.where(member, -r, np.inf), axis=1)
+        q[~np.isfinite(q)] = 0.0  # past |V_b|: those k are not valid below
+        best_sum = np.concatenate((np.zeros((B, 1)), np.cumsum(gp[None, :K] * q, axis=1)), axis=1)
+        # M_b(d): the best reward in V_b within d steps
+        by_level = np.zeros((B, K + 1))
+        np.maximum.at(by_level, (bucket, np.minimum(s, K)), r)
+        within = np.maximum.accumulate(np.maximum.accumulate(by_level, axis=0), axis=1)
+        near_sum = np.concatenate(
+            (np.zeros((B, 1)), self._lfilter([1.0], [1.0, -self.gamma], within[:, 1:], axis=1)), axis=1)
+        reward_ub = gp[None, :] * reward + np.minimum(best_sum, near_sum)
+        inc_sorted = np.sort(np.where(member, inc, np.inf), axis=1)
+        inc_sorted[~np.isfinite(inc_sorted)] = 0.0
+        inc_sum = np.concatenate((np.zeros((B, 1)), np.cumsum(inc_sorted, axis=1)), axis=1)
+        valid = (k[None, :] >= 1) & (k[None, :] <= size[:, None])
+        inc_sum = np.where(valid, inc_sum, 0.0)
+        risk = np.maximum(theta[:, None], self.risk_lb(lab, inc_sum, k[None, :], self.turn_step))
+        ratio = np.where(valid, reward_ub / risk, -np.inf)
+        return float(max(reward / current, np.max(ratio), straight))
+
+    def straight(self, lab, reward: float, on_path: np.ndarray) -> float:
+        """The best utility among the straight continuations of the path ending in
+        ``lab``: every move repeating the last one (any single direction at the start),
+        stopping at the path, the grid's edge, an obstacle or the tether's limit. These
+        are the only extensions that add no turn."""
+        if self.turns_index < 0:
+            return 0.0
+        m = self.model
+        best = 0.0
+        dirs = [lab.direction] if lab.direction >= 0 else range(self.nb.shape[1])
+        for d in dirs:
+            cur, r = lab, reward
+            while True:
+                x = int(self.nb[cur.vertex, d])
+                if x < 0 or on_path[x]:
+                    break
+                cur = m.extend(cur, x, d)
+                if cur is None:
+                    break
+                r = self.gamma * r + float(self.rewards[x])
+                best = max(best, r / m.risk(cur))
+        return best
+
+    def visit_risk(self, lab, steps: np.ndarray, on_path: np.ndarray) -> np.ndarray:
+        """``rho(w)``: a lower bound on the risk of every extension of the path ending in
+        ``lab`` that visits ``w`` (only meaningful where ``steps > 0``).
+
+        The prefix of such an extension up to ``w`` is a walk from the end ``v`` to
+        ``w`` through vertices off the path, so it adds at least ``D(w)`` to the state
+        integral (the least-cost such walk, cost ``inc(x) * |a|`` for each move into
+        ``x``) and at least ``steps(w)`` cells of length; with ``turn_step`` (1 when the
+        model counts turns) the extensions meant are those that turn at least once (the
+        straight ones are evaluated exactly by :meth:`straight`). The risk is monotone
+        in each, and the prefix's risk bounds the whole extension's."""
+        v = lab.vertex
+        nb = self.nb
+        n, D = nb.shape
+        # D(w) by a vectorised label-correcting search (Bellman-Ford on the frontier)
+        dist = np.full(n, np.inf)
+        dist[v] = 0.0
+        frontier = np.array([v])
+        blocked = on_path.copy()
+        blocked[v] = True
+        while len(frontier):
+            w = nb[frontier]  # (F, D)
+            ok = w >= 0
+            ok[ok] = ~blocked[w[ok]]
+            cand = dist[frontier][:, None] + self.state_inc[np.where(ok, w, 0)] * self.move_len[None, :]
+            w, cand = w[ok], cand[ok]
+            old = dist[w]
+            np.minimum.at(dist, w, cand)
+            frontier = np.unique(w[dist[w] < old])
+        dist[~np.isfinite(dist)] = 0.0
+        return self.risk_lb(lab, dist, np.maximum(steps, 0), self.turn_step)
 
     def may_beat(self, lab, reward: float, steps: np.ndarray, target: float) -> bool:
         """Whether some extension of the path ending in ``lab`` could reach utility above
@@ -144,6 +285,9 @@ class _Bounder:
         position j from the end, the best ``gamma^j q(w) - target * w_state * r_state(w)``
         over reachable w: each cell's reward is paired with its own risk, unlike the
         ratio bound, which pairs the best rewards with the least risks of other cells.
+        With ``paired``, also at most the k largest ``q(w) - target * w_state * r_state(w)``
+        (each vertex used once), and, when :meth:`bound` has just evaluated this label's
+        straight extensions, one more turn for all the others.
         """
         if not self.weighted:
             return True
@@ -158,18 +302,21 @@ class _Bounder:
         best = np.max(gp[:, None] * q[None, :] - c[None, :], axis=1)  # position j = 0..K-1
         gain = np.concatenate(([0.0], np.cumsum(best)))
         k = np.arange(K + 1)
-        levels = np.array(self.model.path_levels(lab), dtype=np.float64)
-        if self.wsum > 0:
-            base = levels @ self.weights
-            if self.length_index >= 0:
-                w = self.weights[self.length_index]
-                len_level = np.minimum(1.0, (lab.elements[self.length_index] + k) * self.res / p.length_ref)
-                r_path = (base - w * levels[self.length_index] + w * len_level) / self.wsum
-            else:
-                r_path = base / self.wsum
+        if self.paired:
+            # each new vertex w is collected once, at some position j: its term is at most
+            # q(w) - c(w) (gamma^j <= 1, q >= 0), so k of them give at most the k largest
+            col = np.concatenate(([0.0], np.cumsum(-np.sort(c - q))))
+            gain = np.minimum(gain, col)
+            # the straight extensions were evaluated exactly by bound(); all others turn
+            straight_lab, straight = self._straight
+            turn = 0.0
+            if straight_lab is lab:
+                if straight * (1 + 1e-9) > target:
+                    return True
+                turn = self.turn_step
+            fixed_risk = self.risk_lb(lab, 0.0, k, np.where(k >= 1, turn, 0.0))
         else:
-            r_path = 0.0
-        fixed_risk = p.w_state * lab.state_acc + p.w_path * r_path + p.risk_floor
+            fixed_risk = self.risk_lb(lab, 0.0, k)
         margin = self.gamma_pow[: K + 1] * reward - target * fixed_risk + gain
         return bool(np.max(margin) > -1e-9 * max(1.0, target * float(np.max(fixed_risk))))
 
@@ -190,12 +337,15 @@ class BranchAndBound(Planner):
         ``progress_every`` seconds.
     stop : object with ``is_set()`` or None
         When set, the search stops and returns the incumbent (Ctrl-C in the CLI).
+    bound : str
+        ``"paired"`` (default): rewards grouped by the least risk that can reach them;
+        ``"basic"``: the earlier bound without that pairing (kept for comparison).
     """
 
     name = "exact"
     summary = "exact branch and bound over simple paths, seeded with approx, anytime"
     options = {"time_limit": None, "node_limit": None, "seed": "approx", "progress": None,
-               "progress_every": 0.5, "stop": None}
+               "progress_every": 0.5, "stop": None, "bound": "paired"}
 
     def solve(self, problem: Problem):
         """The depth-first branch and bound (docs/planners.md, "exact").
@@ -213,7 +363,9 @@ class BranchAndBound(Planner):
         gamma = problem.gamma
         start = problem.start
         n, D = nb.shape
-        bounder = _Bounder(problem)
+        if cfg["bound"] not in ("paired", "basic"):
+            raise PlanningError(f"exact: bound must be 'paired' or 'basic', got {cfg['bound']!r}")
+        bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
 
         root = model.start(start)
         best_u = float(rewards[start]) / model.risk(root)
@@ -256,8 +408,8 @@ class BranchAndBound(Planner):
                     best_path = path + [w]
                 on_path[w] = True
                 available = bounder.reachable(w, on_path)
+                ub = bounder.bound(child, r, available, on_path)
                 on_path[w] = False
-                ub = bounder.bound(child, r, available)
                 if ub * (1 + 1e-9) <= best_u or not bounder.may_beat(child, r, available, best_u):
                     pruned += 1
                     continue
@@ -266,7 +418,7 @@ class BranchAndBound(Planner):
             return out
 
         root_available = bounder.reachable(start, on_path)
-        root_ub = bounder.bound(root, float(rewards[start]), root_available)
+        root_ub = bounder.bound(root, float(rewards[start]), root_available, on_path)
         # Each frame: list of pending children (ub, d, label, reward), next index.
         frames = [[children(root, float(rewards[start])), 0]]
         nodes = 1

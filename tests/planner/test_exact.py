@@ -9,11 +9,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from planner import Problem, get_planner
+from planner.bnb import _Bounder
 from tests.helpers import random_scene
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -88,3 +90,117 @@ def test_ctrl_c_stops_an_exact_run_with_the_incumbent():
     result = json.loads(out)
     assert result["stats"]["stopped"] == "interrupted" and result["stats"]["proven"] is False
     assert result["utility"] > 0
+
+
+# -- the paired bound (issue 14): admissible at every node, never looser than the basic one ----
+
+CASES = [((4, 4), 4, None), ((3, 4), 8, None), ((3, 3), 8, 1.8), ((2, 2, 2), 26, None), ((2, 2, 3), 6, None),
+         ((2, 3, 2), 18, 1.5), ((5, 4), 4, 3.0), ((3, 3), 8, None)]
+
+
+def _best_completion(problem, lab, reward, on_path):
+    """The best utility of the path ending in ``lab`` and of every simple extension of it,
+    by exhaustive search with the model's own evaluator (the bruteforce oracle, from a node)."""
+    model, nb, rewards, gamma = problem.risk_model, problem.neighbours, problem.rewards, problem.gamma
+    best = reward / model.risk(lab)
+    for d in range(nb.shape[1]):
+        w = int(nb[lab.vertex, d])
+        if w < 0 or on_path[w]:
+            continue
+        child = model.extend(lab, w, d)
+        if child is None:
+            continue
+        on_path[w] = True
+        best = max(best, _best_completion(problem, child, gamma * reward + float(rewards[w]), on_path))
+        on_path[w] = False
+    return best
+
+
+def _random_node(problem, rng, max_depth):
+    """A random partial path from the start (a random walk of legal, feasible moves)."""
+    model, nb, rewards, gamma = problem.risk_model, problem.neighbours, problem.rewards, problem.gamma
+    lab = model.start(problem.start)
+    reward = float(rewards[problem.start])
+    on_path = np.zeros(len(rewards), dtype=bool)
+    on_path[problem.start] = True
+    for _ in range(int(rng.integers(0, max_depth + 1))):
+        moves = [(int(nb[lab.vertex, d]), d) for d in range(nb.shape[1])
+                 if nb[lab.vertex, d] >= 0 and not on_path[nb[lab.vertex, d]]]
+        rng.shuffle(moves)
+        for w, d in moves:
+            child = model.extend(lab, w, d)
+            if child is not None:
+                lab, reward = child, gamma * reward + float(rewards[w])
+                on_path[w] = True
+                break
+        else:
+            break
+    return lab, reward, on_path
+
+
+def _node_bounds(problem, lab, reward, on_path):
+    out = {}
+    for kind in ("basic", "paired"):
+        bounder = _Bounder(problem, paired=kind == "paired")
+        steps = bounder.reachable(lab.vertex, on_path)
+        out[kind] = (bounder, steps, bounder.bound(lab, reward, steps, on_path))
+    return out
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]),
+       combination=st.sampled_from(["weighted", "probabilistic"]))
+def test_paired_bound_is_admissible_at_random_nodes(seed, case, gamma, combination):
+    shape, conn, tether = case
+    problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))
+    lab, reward, on_path = _random_node(problem, np.random.default_rng(seed), max_depth=3)
+    truth = _best_completion(problem, lab, reward, on_path.copy())
+    bounds = _node_bounds(problem, lab, reward, on_path)
+    bounder, steps, paired = bounds["paired"]
+    assert paired >= truth * (1 - 1e-9)  # admissible: no completion beats it
+    assert paired <= bounds["basic"][2] * (1 + 1e-9)  # and never looser than the basic bound
+    # the Dinkelbach test never rejects a target that some completion beats
+    assert bounder.may_beat(lab, reward, steps, truth * (1 - 1e-6))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]),
+       combination=st.sampled_from(["weighted", "probabilistic"]))
+def test_paired_exact_equals_bruteforce(seed, case, gamma, combination):
+    shape, conn, tether = case
+    problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))
+    brute = get_planner("bruteforce").solve(problem)
+    exact = get_planner("exact", seed=None, bound="paired").solve(problem)
+    assert exact.utility == pytest.approx(brute.utility, rel=1e-9)
+    assert exact.stats["proven"] and exact.stats["gap"] == 0.0
+    assert exact.stats["root_bound"] >= brute.utility * (1 - 1e-9)
+    basic = get_planner("exact", seed=None, bound="basic").solve(problem)
+    assert exact.stats["root_bound"] <= basic.stats["root_bound"] * (1 + 1e-9)
+
+
+def test_paired_bound_is_tighter_where_it_matters():
+    """Not only admissible but exercised: on random nodes of small scenes the paired bound
+    is strictly below the basic one at most of them, and the search expands fewer nodes."""
+    rng = np.random.default_rng(7)
+    tighter = total = 0
+    for seed in range(12):
+        shape, conn, tether = CASES[seed % len(CASES)]
+        problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=[0.5, 0.9, 1.0][seed % 3],
+                                       combination=["weighted", "probabilistic"][seed % 2]))
+        for _ in range(3):
+            lab, reward, on_path = _random_node(problem, rng, max_depth=2)
+            b = _node_bounds(problem, lab, reward, on_path)
+            total += 1
+            tighter += b["paired"][2] < b["basic"][2] * (1 - 1e-6)
+    assert tighter >= total // 2, (tighter, total)
+    problem = Problem(random_scene(3, (5, 5), 8, gamma=1.0))
+    nodes = {kind: get_planner("exact", seed=None, bound=kind).solve(problem).stats["nodes"]
+             for kind in ("basic", "paired")}
+    assert nodes["paired"] < nodes["basic"], nodes
+
+
+def test_unknown_bound_is_refused():
+    from planner.errors import PlanningError
+
+    with pytest.raises(PlanningError, match="bound"):
+        get_planner("exact", bound="tight").solve(Problem(random_scene(0, (3, 3), 4)))
