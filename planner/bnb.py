@@ -37,7 +37,7 @@ three ways, each an upper bound on every extension's utility on its own:
    w: the prefix of the extension up to w is a walk from the path's end to w through
    vertices off the path, so it adds at least D(w) to the state integral (D: the
    least-cost such walk, a move into x costing its exact increment inc(x) * |a|, found
-   by a label-correcting search over the off-path vertices), at least steps(w) cells of
+   by Dijkstra over the off-path vertices), at least steps(w) cells of
    length (steps: the breadth-first distance) and, as above, one turn; the risk is
    monotone in each and never decreases along the extension. Sort the reachable
    vertices by rho and cut the order into at most 12 consecutive buckets; V_b is the
@@ -63,6 +63,7 @@ relative optimality gap ``(upper_bound - utility) / upper_bound`` (0 when proven
 
 from __future__ import annotations
 
+import heapq
 import math
 import time
 
@@ -105,6 +106,7 @@ class _Bounder:
             self.length_index = -1  # an element of another meaning under the same name: kept at its level
         self.paired = paired
         self._straight = (None, 0.0)
+        self._adjacency = None  # per vertex: (neighbour, state increment of the move), built at first use
         # paired: every extension but the straight ones turns at least once
         self.turn_step = 1.0 if paired and self.turns_index >= 0 else 0.0
         self.buckets = buckets
@@ -258,21 +260,29 @@ class _Bounder:
         v = lab.vertex
         nb = self.nb
         n, D = nb.shape
-        # D(w) by a vectorised label-correcting search (Bellman-Ford on the frontier)
-        dist = np.full(n, np.inf)
+        # D(w) by Dijkstra over the vertices off the path (costs >= 0)
+        if self._adjacency is None:
+            ok = nb >= 0
+            cost = np.where(ok, self.state_inc[np.where(ok, nb, 0)] * self.move_len[None, :], 0.0)
+            self._adjacency = [list(zip(nb[u][ok[u]].tolist(), cost[u][ok[u]].tolist())) for u in range(n)]
+        adjacency = self._adjacency
+        blocked = on_path.tolist()
+        dist = [math.inf] * n
         dist[v] = 0.0
-        frontier = np.array([v])
-        blocked = on_path.copy()
-        blocked[v] = True
-        while len(frontier):
-            w = nb[frontier]  # (F, D)
-            ok = w >= 0
-            ok[ok] = ~blocked[w[ok]]
-            cand = dist[frontier][:, None] + self.state_inc[np.where(ok, w, 0)] * self.move_len[None, :]
-            w, cand = w[ok], cand[ok]
-            old = dist[w]
-            np.minimum.at(dist, w, cand)
-            frontier = np.unique(w[dist[w] < old])
+        heap = [(0.0, v)]
+        pop, push = heapq.heappop, heapq.heappush
+        while heap:
+            du, u = pop(heap)
+            if du > dist[u]:
+                continue
+            for w, c in adjacency[u]:
+                if blocked[w]:
+                    continue
+                dw = du + c
+                if dw < dist[w]:
+                    dist[w] = dw
+                    push(heap, (dw, w))
+        dist = np.array(dist)
         dist[~np.isfinite(dist)] = 0.0
         return self.risk_lb(lab, dist, np.maximum(steps, 0), self.turn_step)
 
