@@ -24,8 +24,8 @@ import math
 import os
 import tempfile
 from dataclasses import dataclass
+from html import escape  # xml.sax.saxutils' escape imports urllib and http (50 ms)
 from pathlib import Path
-from xml.sax.saxutils import escape
 
 import numpy as np
 

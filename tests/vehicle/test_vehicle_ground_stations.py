@@ -227,11 +227,11 @@ def test_gcs_sysid_lets_mavsdk_fly_and_denies_another_ground_station(capsys):
         assert g.recv("MISSION_ACK", 3).type == m.MAV_MISSION_DENIED
         for _ in range(10):
             g.setpoint(3.0, 3.0, -3.0)
-        assert wait_until(lambda: sim.state().mode == "hold", 5)
+        # refused in arrival order: once a setpoint is counted, the PARAM_SET before it was handled
+        assert wait_until(lambda: sim.refused >= 8, 5), sim.refused
         state = sim.state()
         assert state.armed and state.in_air and state.mode == "hold"
         assert sim.params["MPC_XY_VEL_MAX"] == DEFAULT_PARAMS["MPC_XY_VEL_MAX"]
-        assert sim.refused >= 8
 
         assert main(["vehicle", "hold", "--url", link_ground]) == 0
         assert main(["vehicle", "land", "--url", link_ground]) == 0

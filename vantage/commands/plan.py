@@ -109,13 +109,15 @@ def _announce_compile(command: str) -> float | None:
 def _plan(args) -> int:
     import time
 
-    from mission.export import FORMATS, check_exports, export_format, write_exports
     from mission.render import format_plan, render_map
     from mission.scenes import load_scene
     from planner import Problem, get_planner, greedy_plan
 
     scene = load_scene(args.scene)
-    formats = check_exports(args.export, scene)  # a missing geo-reference fails before the search
+    if args.export:  # only then: the writers are not free to import
+        from mission.export import FORMATS, check_exports, export_format, write_exports
+
+        formats = check_exports(args.export, scene)  # a missing geo-reference fails before the search
     stop = threading.Event()
     planner = get_planner(args.algorithm, **_plan_options(args, stop))
     problem = Problem(scene)

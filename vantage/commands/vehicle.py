@@ -5,7 +5,6 @@ MAVLink; ``vantage command`` asks the mission service instead)."""
 from __future__ import annotations
 
 import argparse
-import asyncio
 import math
 import sys
 
@@ -154,6 +153,8 @@ def _keygen(args) -> int:
 
 
 def _vehicle_action(args) -> int:
+    import asyncio
+
     from vehicle.urls import check_url
 
     check_url(args.url)
@@ -211,6 +212,8 @@ async def finish_flight(action: str, url: str, *, timeout: float = 10.0, wait: f
 
 
 def _fly(args) -> int:
+    import asyncio
+
     from vehicle.urls import check_url
 
     check_url(args.url)  # before planning: a typo should not cost a plan
@@ -228,6 +231,8 @@ def _fly(args) -> int:
 
 async def _left_in(link, url: str) -> str:
     """After Ctrl-C: what state the vehicle is in, and how to finish the flight."""
+    import asyncio
+
     if link.url is None or not link.connected:
         return "no vehicle was connected; nothing was commanded"
     # the interrupted flight froze its setpoint and commanded hold: let the mode settle
@@ -252,6 +257,8 @@ async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 
     :class:`~vehicle.errors.VehicleError` for any failure (a refused route and a
     collision included). On Ctrl-C it says on stderr what state the vehicle is left in and
     how to land it."""
+    import asyncio
+
     from vehicle.frames import scene_home_enu, scene_path_enu
     from vehicle.link import LinkDown, LinkUp, Progress, StatusMessage, VehicleLink
 
