@@ -51,7 +51,11 @@ def measure(tree: Path, repeat: int, cold: int) -> dict:
     out = {}
     with tempfile.TemporaryDirectory(prefix="vantage-bench-cache-") as warm_cache:
         env = _env(tree, warm_cache)
-        _run([py, "-m", "vantage", "plan", "demo-2d"], env)  # fill the cache
+        # fill the cache: `vantage warmup` where it exists (a first small plan alone would run the
+        # Python engine and compile nothing), else the first plan
+        filled = subprocess.run([py, "-m", "vantage", "warmup"], env=env, capture_output=True, cwd=env["_CWD"])
+        if filled.returncode != 0:
+            _run([py, "-m", "vantage", "plan", "demo-2d"], env)
         cases = {"--help": [py, "-m", "vantage", "--help"], "scenes": [py, "-m", "vantage", "scenes"],
                  "plan demo-2d (warm)": [py, "-m", "vantage", "plan", "demo-2d"],
                  "import numba": [py, "-c", "import numba"]}
