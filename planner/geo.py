@@ -38,6 +38,7 @@ __all__ = [
     "geodetic_to_ecef",
     "ecef_to_geodetic",
     "enu_to_geodetic",
+    "as_xyz",
     "geodetic_to_enu",
 ]
 
@@ -143,7 +144,8 @@ def _enu_axes(ref: GeoReference) -> np.ndarray:
     return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
 
 
-def _xyz(p) -> np.ndarray:
+def as_xyz(p) -> np.ndarray:
+    """Points as float arrays of 3 coordinates (2-D points get z = 0)."""
     a = np.asarray(p, dtype=np.float64)
     if a.shape[-1] == 2:
         a = np.concatenate([a, np.zeros(a.shape[:-1] + (1,))], axis=-1)
@@ -156,7 +158,7 @@ def enu_to_geodetic(p_enu, ref: GeoReference) -> np.ndarray:
     """Map ENU point(s), metres (``(3,)`` or ``(n, 3)``; 2-D points get ``z = 0``) ->
     ``(latitude, longitude, height)`` degrees, degrees, metres, shaped alike."""
     origin = geodetic_to_ecef(ref.latitude, ref.longitude, ref.altitude)
-    return ecef_to_geodetic(origin + _xyz(p_enu) @ _enu_axes(ref))
+    return ecef_to_geodetic(origin + as_xyz(p_enu) @ _enu_axes(ref))
 
 
 def geodetic_to_enu(geodetic, ref: GeoReference) -> np.ndarray:

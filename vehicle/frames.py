@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.geo import as_xyz
+
 __all__ = [
     "EARTH_RADIUS",
     "enu_to_ned",
@@ -42,36 +44,27 @@ __all__ = [
 EARTH_RADIUS = 6_371_000.0
 
 
-def _xyz(p) -> np.ndarray:
-    a = np.asarray(p, dtype=np.float64)
-    if a.shape[-1] == 2:
-        a = np.concatenate([a, np.zeros(a.shape[:-1] + (1,))], axis=-1)
-    if a.shape[-1] != 3:
-        raise ValueError(f"expected points with 2 or 3 coordinates, got shape {a.shape}")
-    return a
-
-
 def enu_vector_to_ned(v) -> np.ndarray:
     """A direction or velocity (no offset): ENU ``(e, n, u)`` -> NED ``(n, e, -u)``.
     Accepts one vector or an ``(n, 3)`` array; 2-D input gets ``u = 0``."""
-    a = _xyz(v)
+    a = as_xyz(v)
     return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
 
 
 def ned_vector_to_enu(v) -> np.ndarray:
     """Inverse of :func:`enu_vector_to_ned`."""
-    a = _xyz(v)
+    a = as_xyz(v)
     return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
 
 
 def enu_to_ned(p_enu, home_enu=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Map ENU point(s), metres -> local NED relative to home, metres."""
-    return enu_vector_to_ned(_xyz(p_enu) - _xyz(home_enu))
+    return enu_vector_to_ned(as_xyz(p_enu) - as_xyz(home_enu))
 
 
 def ned_to_enu(p_ned, home_enu=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Local NED point(s) relative to home, metres -> map ENU, metres."""
-    return ned_vector_to_enu(p_ned) + _xyz(home_enu)
+    return ned_vector_to_enu(p_ned) + as_xyz(home_enu)
 
 
 def wrap_angle(angle: float) -> float:
@@ -93,7 +86,7 @@ def yaw_ned_to_enu(yaw_ned: float) -> float:
 def bearing_ned(from_ned, to_ned) -> float | None:
     """NED yaw (radians, clockwise from North) that points from one point to another in
     the horizontal plane, or ``None`` when they are (nearly) on one vertical."""
-    d = _xyz(to_ned) - _xyz(from_ned)
+    d = as_xyz(to_ned) - as_xyz(from_ned)
     if math.hypot(d[0], d[1]) < 1e-6:
         return None
     return math.atan2(d[1], d[0])
@@ -112,7 +105,7 @@ class GeoOrigin:
 def ned_to_geodetic(p_ned, origin: GeoOrigin) -> tuple[float, float, float]:
     """Local NED point, metres -> (latitude deg, longitude deg, altitude m AMSL),
     flat-Earth around ``origin`` (exact enough over a few hundred metres)."""
-    n, e, d = (float(c) for c in _xyz(p_ned))
+    n, e, d = (float(c) for c in as_xyz(p_ned))
     lat = origin.latitude + math.degrees(n / EARTH_RADIUS)
     lon = origin.longitude + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(origin.latitude))))
     return lat, lon, origin.altitude - d
