@@ -200,6 +200,10 @@ def check_exposure(cfg, *, insecure: bool = False) -> str:
     sec = cfg.security
     listen = list(cfg.zenoh.listen)
     if sec.enabled:
+        if listen and not (sec.certificate and sec.key):
+            raise SecurityError("security.certificate and security.key: a secured service listening on "
+                                f"{listen[0]!r} needs its own certificate and key (service/service.pem and "
+                                "service.key from `vantage security init`)")
         for ep in listen:
             if not ep.startswith("tls/"):
                 raise SecurityError(f"zenoh.listen: {ep!r} is not a tls/ endpoint, and [security] is on: every "

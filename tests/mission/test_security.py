@@ -71,6 +71,10 @@ def test_a_secured_service_must_listen_on_tls_only(pki):
     cfg.zenoh.listen = ["tcp/127.0.0.1:7447"]
     with pytest.raises(SecurityError, match=r"'tcp/127.0.0.1:7447' is not a tls/ endpoint"):
         check_exposure(cfg)
+    cfg.zenoh.listen = ["tls/127.0.0.1:7447"]
+    cfg.security.certificate = cfg.security.key = ""
+    with pytest.raises(SecurityError, match=r"needs its own certificate and key"):
+        check_exposure(cfg)
 
 
 def test_access_rules_default_deny_and_tie_commands_to_the_identity():
