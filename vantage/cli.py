@@ -68,7 +68,10 @@ def main(argv=None) -> int:
         print(f"vantage {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
-        print(f"vantage {args.command}: interrupted", file=sys.stderr)
+        from .commands.common import INTERRUPT
+
+        if not INTERRUPT["said"]:  # else the command said what it left behind, in one line
+            print(f"vantage {args.command}: interrupted", file=sys.stderr)
         return 130
     finally:
         unconfigure()  # main() called in a process that goes on (a test) leaves logging as it was

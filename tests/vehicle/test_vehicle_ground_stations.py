@@ -298,8 +298,8 @@ def test_ctrl_c_in_fly_says_what_state_the_vehicle_is_in_and_how_to_land_it():
                 proc.wait()
         state = sim.state()
     assert proc.returncode == 130, err
-    said = [line for line in err.splitlines() if "interrupted;" in line]
-    assert len(said) == 1, err
+    said = [line for line in err.splitlines() if "interrupted" in line]
+    assert len(said) == 1, err  # one line: what the vehicle is left doing (no second "interrupted")
     assert "left ARMED, in the air, in mode hold" in said[0]
     assert f"vantage vehicle land --url {ground_url}" in said[0]
     assert state.armed and state.in_air and state.mode == "hold"

@@ -6,7 +6,11 @@ from __future__ import annotations
 
 from planner.errors import VantageError
 
-__all__ = ["add_client_args", "client_settings", "UsageError", "check_output_path"]
+__all__ = ["add_client_args", "client_settings", "UsageError", "check_output_path", "INTERRUPT"]
+
+#: A command that said itself what a Ctrl-C left behind sets ``INTERRUPT["said"]``, and the
+#: command line then adds no second "interrupted" line.
+INTERRUPT = {"said": False}
 
 
 class UsageError(VantageError):

@@ -281,6 +281,9 @@ async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 
                                         radius=radius, timeout=timeout, out=out)
         except asyncio.CancelledError:  # Ctrl-C: say what the vehicle is left doing
             print(f"vantage fly: interrupted; {await _left_in(link, url)}", file=sys.stderr, flush=True)
+            from .common import INTERRUPT
+
+            INTERRUPT["said"] = True
             raise
 
 
