@@ -449,8 +449,6 @@ class BranchAndBound(Planner):
             if now:
                 if now >= deadline:
                     stopped = "time_limit"
-                elif stop is not None and stop.is_set():
-                    stopped = "interrupted"
                 elif progress is not None and now >= next_report:
                     next_report = now + cfg["progress_every"]
                     upper = max(best_u, _pending_bound(frames))
@@ -458,6 +456,10 @@ class BranchAndBound(Planner):
                                   gap=_gap(best_u, upper), elapsed=now - t0))
             if nodes >= node_limit:
                 stopped = "node_limit"
+            # at every node, not every 64: a node can take milliseconds on a field-sized scene,
+            # and the service waits for this stop before it plans a new scene
+            if not stopped and stop is not None and stop.is_set():
+                stopped = "interrupted"
             if stopped:
                 frame[1] = i  # this child is still pending
                 break
