@@ -74,6 +74,10 @@ class PlannerConfig:
                            "plan so far, any other job is stopped with `planning_failed`")
     max_labels: int = _f(20_000_000, "planning budget of `approx`, search labels (cells x (moves + 1)); a bigger "
                          "search is refused with `planning_failed` before it starts")
+    improve_seconds: float = _f(10.0, "seconds (0 to 3600; 0: off) the worker runs `exact` on a proposed plan's scene "
+                                "while it awaits the operator; a better plan replaces the proposal (docs/mission.md)")
+    improve_margin: float = _f(0.02, "relative utility (0 to 1) by which an unproven `exact` plan must beat the "
+                               "proposal to replace it; a proven optimum that is better always does")
 
 
 @dataclass
@@ -191,6 +195,12 @@ class ServiceConfig:
             raise ConfigError(f"planner.worker: must be 'process' or 'thread', got {self.planner.worker!r}")
         if not self.planner.time_limit <= 3600:
             raise ConfigError(f"planner.time_limit: must be > 0 and <= 3600 seconds, got {self.planner.time_limit!r}")
+        if not self.planner.improve_seconds <= 3600:
+            raise ConfigError(f"planner.improve_seconds: must be >= 0 and <= 3600 seconds, got "
+                              f"{self.planner.improve_seconds!r}")
+        if not self.planner.improve_margin <= 1:
+            raise ConfigError(f"planner.improve_margin: must be a fraction in [0, 1], got "
+                              f"{self.planner.improve_margin!r}")
         parse_policy(self.mission.approval)
         if self.vehicle.home and len(self.vehicle.home) != 3:
             raise ConfigError(f"vehicle.home: must be [x, y, z] metres or empty, got {self.vehicle.home!r}")
@@ -213,7 +223,7 @@ class ServiceConfig:
 
 #: Every numeric field's lower bound: ``(field, low, strict, unit)``; strict means
 #: ``> low``, else ``>= low``. Each must also be finite. Fields with an upper bound too
-#: (``planner.time_limit``, ``mission.low_battery``, ``journal.*``) are checked in
+#: (``planner.time_limit``, ``planner.improve_*``, ``mission.low_battery``, ``journal.*``) are checked in
 #: :meth:`ServiceConfig.validate`.
 _RANGES = (
     ("zenoh.lease_ms", 0, True, "ms"),
@@ -226,6 +236,8 @@ _RANGES = (
     ("planner.max_cells", 1, False, "cells"),
     ("planner.time_limit", 0, True, "seconds"),
     ("planner.max_labels", 1, False, "labels"),
+    ("planner.improve_seconds", 0, False, "seconds"),
+    ("planner.improve_margin", 0, False, "(a fraction)"),
     ("mission.hold_seconds", 0, False, "seconds"),
     ("mission.state_rate", 0, True, "per second"),
 )

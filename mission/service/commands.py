@@ -127,6 +127,7 @@ class CommandsMixin:
             problem = self._approve(cmd["plan_id"], by=by if cmd["authenticated"] else f"{by} (not authenticated)")
             return not problem, problem
         self.pending_plan_id = None
+        self._stop_improvement(f"plan {cmd['plan_id']} rejected")
         self._set_plan_state(cmd["plan_id"], "rejected", "rejected by the operator")
         if state in ("awaiting_approval", "planning"):
             self.machine.move("holding" if self._airborne() else "idle", "plan rejected")
@@ -189,6 +190,7 @@ class CommandsMixin:
     def _drop_pending(self, by: str) -> None:
         if self.pending_plan_id is not None:  # say so on `plan`, or a console shows it proposed forever
             dropped, self.pending_plan_id = self.pending_plan_id, None
+            self._stop_improvement(f"plan {dropped} dropped by the {by} command")
             self._set_plan_state(dropped, "rejected", f"dropped by the {by} command")
 
     def _flight_blocker(self) -> str:
@@ -229,6 +231,7 @@ class CommandsMixin:
                     self._publish_state()
             return problem
         self.pending_plan_id = None
+        self._stop_improvement(f"plan {plan_id} approved by {by}")  # an approved plan is never swapped
         if self.current_plan_id and self.plans[self.current_plan_id]["state"] == "approved":
             self._set_plan_state(self.current_plan_id, "superseded", f"replaced by {plan_id}")
         self.current_plan_id = plan_id

@@ -99,6 +99,8 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self.home_enu = tuple(config.vehicle.home) if config.vehicle.home else None
         self._plan_seq = 0
         self._planning_task: asyncio.Task | None = None
+        self._improvement = None  # (StopFlag, task): exact improving the proposal (planning.py)
+        self._improvement_stopped: str | None = None
         self._flight_task: asyncio.Task | None = None
         self._tasks: list[asyncio.Task] = []
         self._state_seq = 0
@@ -208,10 +210,12 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self._closers.append(token.undeclare)
 
     async def _shutdown(self) -> None:
-        for task in (self._flight_task, self._planning_task, *self._tasks):
+        self._stop_improvement("the service stopped")
+        improving = self._improvement[1] if self._improvement is not None else None
+        for task in (self._flight_task, self._planning_task, improving, *self._tasks):
             if task is not None:
                 task.cancel()
-        for task in (self._flight_task, self._planning_task, *self._tasks):
+        for task in (self._flight_task, self._planning_task, improving, *self._tasks):
             if task is not None:
                 with contextlib.suppress(BaseException):
                     await task

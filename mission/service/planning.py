@@ -19,6 +19,9 @@ import functools
 import hashlib
 import logging
 import multiprocessing
+import os
+import shutil
+import tempfile
 import time
 import uuid
 
@@ -71,8 +74,29 @@ def _with_cached_quality(scene):
     return scene, False
 
 
+class StopFlag:
+    """A stop signal that a worker process sees as well as a thread: a file that exists
+    once set (``exact`` checks ``is_set()`` at every node). Picklable: a path."""
+
+    def __init__(self, directory: str):
+        fd, self.path = tempfile.mkstemp(dir=directory, prefix="stop-")
+        os.close(fd)
+        os.unlink(self.path)
+
+    def set(self) -> None:
+        with open(self.path, "w"):
+            pass
+
+    def is_set(self) -> bool:
+        return os.path.exists(self.path)
+
+    def discard(self) -> None:
+        with contextlib.suppress(OSError):
+            os.unlink(self.path)
+
+
 def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool = True,
-             time_limit: float | None = None, max_labels: int | None = None):
+             time_limit: float | None = None, max_labels: int | None = None, stop=None):
     """Plan a scene given as ``vantage.scene/1`` data (runs in the worker).
 
     Parameters
@@ -84,6 +108,8 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
         than half of it. The service stops any job that is still running at the limit.
     max_labels : int, optional
         The label budget of ``approx`` (:func:`planner.approx.check_label_budget`).
+    stop : StopFlag, optional
+        ``exact`` returns its best plan so far once it is set (``stats.stopped``).
 
     Returns
     -------
@@ -109,6 +135,8 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
         options["time_limit"] = max(0.0, left)
     elif algorithm in ("approx", "approx-python") and max_labels is not None:
         options["max_labels"] = max_labels
+    if algorithm == "exact" and stop is not None:
+        options["stop"] = stop
     plan = plan_scene(scene, algorithm, problem=problem, **options)
     plan.evaluation = None  # not needed across the border, and heavy to pickle
     elapsed = plan.stats["service_planning_s"] = time.perf_counter() - t0
@@ -195,6 +223,8 @@ class PlanningWorker:
             log.warning("planner kernels ready after %.1f s", time.monotonic() - t0)
         self._executor = executor
         self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
+        self.stop_dir = tempfile.mkdtemp(prefix="vantage-stop-")
+        self._closers.append(lambda: shutil.rmtree(self.stop_dir, ignore_errors=True))
 
     async def plan(self, scene_data: dict):
         """:func:`plan_job` in the worker, bounded by the planning budget. A job still
@@ -224,6 +254,21 @@ class PlanningWorker:
             raise PlanningBudgetExceeded(f"over the planning budget of {cfg.time_limit:g} s (planner.time_limit): "
                                          "the planning job was stopped") from None
 
+    async def improve(self, scene_data: dict, stop: StopFlag):
+        """The ``exact`` planner on ``scene_data`` in the worker within
+        ``planner.improve_seconds`` (or until ``stop`` is set): its plan (no greedy
+        comparison), or None when the job had to be stopped (its worker replaced)."""
+        cfg = self.config.planner
+        job = functools.partial(plan_job, scene_data, "exact", cfg.max_cells, greedy=False,
+                                time_limit=cfg.improve_seconds, stop=stop)
+        future = asyncio.get_running_loop().run_in_executor(self._executor, job)
+        try:
+            plan, _ = await asyncio.wait_for(future, cfg.improve_seconds + _BUDGET_GRACE_S)
+            return plan
+        except TimeoutError:
+            self._replace()
+            return None
+
     def _replace(self) -> None:
         """Stop the planning worker (a job ran over its budget) and start a new one."""
         old = self._executor
@@ -248,6 +293,7 @@ class PlanningMixin:
         """Ask for a plan of the scene in force; requests coalesce, the latest wins."""
         self._plan_seq += 1
         self._plan_reason = reason
+        self._stop_improvement(f"a new planning request ({reason})")
         if self._resuming and self.machine.state == "holding":
             return  # restarted in the air: plan from where the vehicle is, once the link says so
         if self._planning_task is None or self._planning_task.done():
@@ -287,12 +333,14 @@ class PlanningMixin:
                 if self.machine.state in ("idle", "awaiting_approval", "holding", "done", "failed"):
                     self.machine.move("planning", reason)
                 self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
+                await self._improvement_ended()  # the worker is free before the budget's clock starts
                 t0 = time.perf_counter()
-                plan, greedy = await self.worker.plan(scene_to_dict(scene))
+                scene_data = scene_to_dict(scene)
+                plan, greedy = await self.worker.plan(scene_data)
                 if seq != self._plan_seq:
                     self._record("plan_discarded", {"scene_revision": revision, "reason": "a newer scene arrived"})
                     continue
-                self._on_plan(plan, revision, time.perf_counter() - t0, greedy)
+                self._on_plan(plan, revision, time.perf_counter() - t0, greedy, scene_data=scene_data)
                 return
             except asyncio.CancelledError:
                 raise
@@ -335,11 +383,15 @@ class PlanningMixin:
         except Exception:  # the last resort: never let a failure report kill the planning task
             log.exception("reporting a planning failure")
 
-    def _on_plan(self, plan, revision: str, elapsed: float, greedy=None) -> None:
+    def _on_plan(self, plan, revision: str, elapsed: float, greedy=None, *, scene_data: dict | None = None,
+                 improved: str | None = None) -> None:
         """A planning job's plan: checked finite, journaled, published, then approved by the
-        policy or awaiting the operator."""
+        policy or awaiting the operator. Awaiting the operator, with ``scene_data`` (the
+        scene it was planned on), it is improved meanwhile (:meth:`_improve`); ``improved``
+        is the reason of a plan that replaces its proposal so (the old one's and its own)."""
         plan_id = uuid.uuid4().hex[:10]
-        msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time(), greedy=greedy)
+        msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time(), greedy=greedy,
+                                reason=f"{improved} over {self.pending_plan_id}" if improved else None)
         # Nothing non-finite is journaled or published: the journal could not be read back
         # and the wire refuses it. The greedy comparison is only informative: drop it; a
         # non-finite plan is a failed planning job.
@@ -353,7 +405,8 @@ class PlanningMixin:
             return
         if self.pending_plan_id is not None:
             old, self.pending_plan_id = self.pending_plan_id, None
-            self._set_plan_state(old, "superseded", f"replaced by {plan_id}")
+            self._set_plan_state(old, "superseded", f"{improved}: replaced by {plan_id}" if improved
+                                 else f"replaced by {plan_id}")
         self.plans[plan_id] = msg
         self.plan_objects[plan_id] = plan
         self._record("plan", {**msg, "planning_s": float(elapsed)})
@@ -367,3 +420,75 @@ class PlanningMixin:
             self.machine.move("awaiting_approval", f"plan {plan_id} needs approval")
         else:
             self._publish_state()
+        if scene_data is not None and self.pending_plan_id == plan_id and plan.algorithm != "exact":
+            self._start_improvement(plan_id, plan, revision, greedy, scene_data)
+
+    # -- the anytime improvement: exact on the proposal's scene while it awaits approval ----------
+
+    def _start_improvement(self, plan_id: str, plan, revision: str, greedy, scene_data: dict) -> None:
+        seconds = self.config.planner.improve_seconds
+        if seconds <= 0 or not plan.cells:
+            return
+        stop = StopFlag(self.worker.stop_dir)
+        self._improvement_stopped = None
+        self._improvement = (stop, asyncio.create_task(
+            self._improve(plan_id, plan, revision, greedy, scene_data, stop, self._plan_seq), name="improvement"))
+
+    def _stop_improvement(self, why: str) -> None:
+        """Stop the improvement running (if any): its result is dropped, ``why`` journaled."""
+        running = self._improvement
+        if running is not None and not running[1].done() and not running[0].is_set():
+            self._improvement_stopped = why
+            running[0].set()
+
+    async def _improvement_ended(self) -> None:
+        running = self._improvement
+        if running is not None and not running[1].done():
+            with contextlib.suppress(Exception):
+                await running[1]
+
+    async def _improve(self, plan_id: str, old, revision: str, greedy, scene_data: dict, stop: StopFlag,
+                       seq: int) -> None:
+        """Run ``exact`` on the proposal's scene (``planner.improve_seconds``); its plan
+        replaces the proposal, still pending on the same scene, when it is better and
+        proven optimal or better by ``planner.improve_margin`` (relative utility).
+        Journaled as ``plan_improvement`` whatever the outcome."""
+        t0 = time.perf_counter()
+        entry = {"plan_id": plan_id, "scene_revision": revision}
+        try:
+            plan = await self.worker.improve(scene_data, stop)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:
+            log.exception("improving plan %s", plan_id)
+            self._record("plan_improvement", {**entry, "outcome": "failed", "reason": repr(e)})
+            return
+        finally:
+            stopped = stop.is_set()
+            stop.discard()
+        entry["improve_s"] = time.perf_counter() - t0
+        if plan is None:
+            self._record("plan_improvement", {**entry, "outcome": "failed", "reason": "over planner.improve_seconds: "
+                                              "the job was stopped"})
+            return
+        gap = plan.stats.get("gap")
+        proven = bool(plan.stats.get("proven"))
+        entry.update(utility=float(plan.utility), proposal_utility=float(old.utility), proven=proven,
+                     gap=float(gap) if gap is not None and np.isfinite(gap) else None)
+        if stopped or self.pending_plan_id != plan_id or seq != self._plan_seq:
+            why = self._improvement_stopped or "the proposal is no longer pending"
+            self._record("plan_improvement", {**entry, "outcome": "dropped", "reason": f"{why}: {plan_id} is "
+                                              f"{self.plans.get(plan_id, {}).get('state', 'gone')}"})
+            return
+        margin = self.config.planner.improve_margin
+        better = plan.utility > old.utility * (1 + 1e-9) and plan.utility > old.utility + 1e-12
+        gain = plan.utility / old.utility - 1 if old.utility > 0 else float("inf")
+        if not better or not (proven or gain >= margin):
+            why = ("no better plan" if not better else
+                   f"utility +{100 * gain:.1f}%, below planner.improve_margin {100 * margin:g}%, not proven optimal")
+            self._record("plan_improvement", {**entry, "outcome": "kept", "reason": why})
+            return
+        how = "proven optimal" if proven else f"gap {100 * (gap or 0.0):.1f}%"
+        reason = f"improved: utility +{100 * gain:.1f}%, {how}" if np.isfinite(gain) else f"improved: {how}"
+        self._record("plan_improvement", {**entry, "outcome": "replaced", "reason": reason})
+        self._on_plan(plan, revision, entry["improve_s"], greedy, improved=reason)
