@@ -6,7 +6,8 @@ Every fixture stops what it started, also when the test fails.
 * ``zenoh_pair`` - two connected Zenoh peers on 127.0.0.1 (fresh port, scouting off).
 * ``sim_vehicle`` - ``(SimVehicle, ground_url)`` on the bundled demo-2d scene, x4 speed.
 * ``mission_stack_factory`` - ``factory(scene=None, **options) -> MissionStack`` (simulated
-  vehicle + service + client); options as :class:`mission.testing.MissionStack`.
+  vehicle + service + client); options as :class:`mission.testing.MissionStack`; the anytime
+  improvement off unless ``settings`` turns it on (``planner.improve_seconds=S``).
 * ``mission_stack`` - a started stack on demo-2d with operator approval.
 """
 
@@ -54,6 +55,9 @@ def mission_stack_factory(tmp_path):
         from .scenes import load_scene
 
         options.setdefault("journal", str(tmp_path / f"journal-{len(stacks)}.sqlite"))
+        # no anytime improvement unless the test asks (its settings come after): a proposed
+        # plan keeps the id the test saw, and no exact search runs behind every proposal
+        options["settings"] = ["planner.improve_seconds=0", *options.get("settings", ())]
         stack = MissionStack(scene or load_scene("demo-2d"), **options)
         stacks.append(stack)
         return stack.start()
