@@ -40,6 +40,12 @@ def mavlink_connection(device: str, *, source_system: int, source_component: int
     return conn
 
 
+def bad_signature(msg) -> bool:
+    """Whether a received message is a packet :func:`setup_signing` refused (pymavlink
+    hands it over as BAD_DATA naming the signature)."""
+    return msg.get_type() == "BAD_DATA" and "signature" in str(getattr(msg, "reason", ""))
+
+
 def setup_signing(m, key: bytes, link_id: int = 0) -> None:
     """Sign everything MAVLink object ``m`` (a connection's ``.mav``) sends with ``key``,
     and accept only packets with a valid signature (unsigned ones become BAD_DATA).

@@ -150,6 +150,8 @@ class SigningRelay:
                     self.forwarded += 1
 
     def _incoming(self) -> None:
+        from ._mavlink import bad_signature
+
         conn = self._conn
         while not self._stop.is_set():
             fd = getattr(conn, "fd", None)
@@ -168,8 +170,7 @@ class SigningRelay:
                     if msg is None:
                         break
                     if msg.get_type() == "BAD_DATA":
-                        if "signature" in str(getattr(msg, "reason", "")):
-                            self.rejected += 1
+                        self.rejected += bad_signature(msg)
                         continue
                     batch.append(bytes(msg.get_msgbuf()))
             for buf in batch:

@@ -14,7 +14,7 @@ import select
 import struct
 import time
 
-from .._mavlink import mav, mavlink_connection, setup_signing
+from .._mavlink import bad_signature, mav, mavlink_connection, setup_signing
 from ..urls import pymavlink_url
 from .faults import FaultState
 
@@ -137,8 +137,7 @@ class MavlinkPort:
                 if msg is None:
                     break
                 if msg.get_type() == "BAD_DATA":
-                    if "signature" in str(getattr(msg, "reason", "")):
-                        self.packets_unsigned += 1
+                    self.packets_unsigned += bad_signature(msg)
                     continue
                 if self._faults.drops_packet():
                     continue
