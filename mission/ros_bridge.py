@@ -456,14 +456,19 @@ def grid_from_msg(msg) -> Grid:
                 frame=msg.header.frame_id)
 
 
+def _stamped(msg, frame: str, stamp=None):
+    """``msg`` with its header's frame and (when given) stamp set."""
+    msg.header.frame_id = frame
+    if stamp is not None:
+        msg.header.stamp = stamp
+    return msg
+
+
 def grid_to_msg(grid: Grid, stamp=None):
     """A ``nav_msgs/OccupancyGrid`` of a :class:`Grid`."""
     from nav_msgs.msg import OccupancyGrid
 
-    msg = OccupancyGrid()
-    msg.header.frame_id = grid.frame
-    if stamp is not None:
-        msg.header.stamp = stamp
+    msg = _stamped(OccupancyGrid(), grid.frame, stamp)
     msg.info.width, msg.info.height, msg.info.resolution = int(grid.width), int(grid.height), float(grid.resolution)
     msg.info.origin.position.x, msg.info.origin.position.y, msg.info.origin.position.z = (float(v) for v in grid.origin)
     o = msg.info.origin.orientation
@@ -476,10 +481,7 @@ def pose_to_msg(frame: str, pose7, stamp=None):
     """A ``geometry_msgs/PoseStamped`` of ``(x, y, z, qx, qy, qz, qw)``."""
     from geometry_msgs.msg import PoseStamped
 
-    msg = PoseStamped()
-    msg.header.frame_id = frame
-    if stamp is not None:
-        msg.header.stamp = stamp
+    msg = _stamped(PoseStamped(), frame, stamp)
     p, o = msg.pose.position, msg.pose.orientation
     p.x, p.y, p.z, o.x, o.y, o.z, o.w = (float(v) for v in pose7)
     return msg
@@ -489,10 +491,7 @@ def path_to_msg(frame: str, poses, stamp=None):
     """A ``nav_msgs/Path`` of ``(x, y, z, qx, qy, qz, qw)`` poses."""
     from nav_msgs.msg import Path
 
-    msg = Path()
-    msg.header.frame_id = frame
-    if stamp is not None:
-        msg.header.stamp = stamp
+    msg = _stamped(Path(), frame, stamp)
     msg.poses = [pose_to_msg(frame, p, stamp) for p in poses]
     return msg
 
