@@ -1,6 +1,19 @@
-"""The numba cache folder, chosen with nothing heavy imported (see :mod:`planner.jit`,
-which sets it before importing numba): what a service or a command line asks to know
-whether the first plan will compile."""
+"""Where numba keeps the compiled kernels, chosen with nothing heavy imported:
+:mod:`planner.jit` gives it to numba before importing it, and a service or a command line
+asks here whether the first plan will compile.
+
+numba's ``cache=True`` writes next to the source (``__pycache__``) or in ``~/.cache``, and
+when neither is writable (a read-only install run by a service user with no home) it
+refuses at import: ``RuntimeError: cannot cache function``. Vantage picks the folder
+itself, first writable of:
+
+1. ``$NUMBA_CACHE_DIR`` (numba's own override),
+2. ``$VANTAGE_CACHE_DIR/numba``,
+3. ``$XDG_CACHE_HOME/vantage/numba``, else ``~/.cache/vantage/numba``,
+4. ``<temp dir>/vantage-numba-<uid>``;
+
+and when none is, the kernels compile without a cache (every process pays the compile;
+:func:`cache_state` says so)."""
 
 from __future__ import annotations
 

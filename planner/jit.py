@@ -1,28 +1,15 @@
-"""Where numba keeps the compiled kernels, chosen before numba is first imported.
-
-numba's ``cache=True`` writes next to the source (``__pycache__``) or in ``~/.cache``, and
-when neither is writable (a read-only install run by a service user with no home) it
-refuses at import: ``RuntimeError: cannot cache function``. Vantage picks the folder
-itself, first writable of:
-
-1. ``$NUMBA_CACHE_DIR`` (numba's own override),
-2. ``$VANTAGE_CACHE_DIR/numba``,
-3. ``$XDG_CACHE_HOME/vantage/numba``, else ``~/.cache/vantage/numba``,
-4. ``<temp dir>/vantage-numba-<uid>``;
-
-and when none is, compiles without a cache (every process pays the compile; said once
-through :func:`cache_state`). Import :data:`njit` from here, never numba's directly, so
-this runs first.
-"""
+"""``njit`` for every kernel of the planner: numba's, with its cache in the folder
+:mod:`planner.cachedir` chose (set before numba is first imported, so import ``njit``
+from here, never numba's directly) and off when no folder is writable."""
 
 from __future__ import annotations
 
 import os
 import sys
 
-from .cachedir import CACHE_DIR, cache_state, kernels_cached
+from .cachedir import CACHE_DIR
 
-__all__ = ["njit", "CACHE_DIR", "cache_state", "kernels_cached"]
+__all__ = ["njit"]
 
 if CACHE_DIR is not None:
     os.environ["NUMBA_CACHE_DIR"] = str(CACHE_DIR)

@@ -97,12 +97,12 @@ def _announce_compile(command: str) -> float | None:
     time, or None when they are cached."""
     import time
 
-    from planner import cachedir as jit  # no numba needed to know
+    from planner import cachedir  # no numba needed to know
 
-    if jit.kernels_cached():
+    if cachedir.kernels_cached():
         return None
     print(f"vantage {command}: compiling the planner's kernels for this machine, once (about 10-20 s); "
-          f"cache: {jit.cache_state()}. `vantage warmup` does this ahead of time.", file=sys.stderr, flush=True)
+          f"cache: {cachedir.cache_state()}. `vantage warmup` does this ahead of time.", file=sys.stderr, flush=True)
     return time.monotonic()
 
 
@@ -158,7 +158,7 @@ def warm_up() -> dict:
     part and the cache's location."""
     import time
 
-    from planner import Problem, get_planner, jit, scene_from_dict
+    from planner import Problem, cachedir, get_planner, scene_from_dict
 
     base = {"format": "vantage.scene/1", "resolution": 0.5, "occupancy": ["......", "..#...", "......", "......"],
             "start": [0, 0], "connectivity": 8, "poi": {"position": [2.5, 1.5]}}
@@ -167,7 +167,7 @@ def warm_up() -> dict:
         t0 = time.monotonic()
         get_planner("approx").solve(Problem(scene_from_dict({**base, **extra})))
         out[name] = time.monotonic() - t0
-    out["cache"] = jit.cache_state()
+    out["cache"] = cachedir.cache_state()
     return out
 
 
