@@ -131,7 +131,7 @@ class MissionClient:
     def command(self, name: str, plan_id: str | None = None, timeout: float = 10.0) -> dict:
         """Send a command query; return the service's reply (raises TimeoutError)."""
         payload = P.encode(P.command_to_payload(plan_id, console=self.identity))
-        key = self.prefix + "cmd/" + name + (f"/{self.identity}" if self.authenticated else "")
+        key = P.command_key(self.prefix, name, self.identity if self.authenticated else None)
         for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())

@@ -155,8 +155,8 @@ class SecurityConfig:
                               f"{self.user!r} and {self.password_file!r}")
         from .security import SecurityError, roles_of
 
-        try:
-            roles_of(self.identities)
+        try:  # kept checked and in one shape: name -> list of roles
+            self.identities = {name: list(roles) for name, roles in roles_of(self.identities).items()}
         except SecurityError as e:
             raise ConfigError(str(e)) from None
 
@@ -282,6 +282,14 @@ def check_endpoint(endpoint, where: str) -> str:
         Naming ``where`` (``zenoh.listen``, ``--connect``...) and the endpoint: not a
         string, an unknown or missing protocol, no host, or a port outside 1..65535.
     """
+    endpoint_parts(endpoint, where)
+    return endpoint
+
+
+def endpoint_parts(endpoint, where: str = "endpoint") -> tuple[str, str, int | None]:
+    """``(protocol, host, port)`` of a Zenoh endpoint, checked as :func:`check_endpoint`
+    says; the host without an IPv6 address's brackets; for ``unixsock-stream`` the socket
+    path and no port."""
     form = f"PROTOCOL/HOST:PORT with PROTOCOL one of {', '.join(ZENOH_PROTOCOLS)}"
     if not isinstance(endpoint, str):
         raise ConfigError(f"{where}: an endpoint must be a string ({form}), got {endpoint!r}")
@@ -293,13 +301,13 @@ def check_endpoint(endpoint, where: str) -> str:
     if protocol == "unixsock-stream":
         if not address:
             raise ConfigError(f"{where}: {endpoint!r} needs a socket path after unixsock-stream/")
-        return endpoint
+        return protocol, address, None
     host, colon, port = address.rpartition(":")
     if not colon or not host or (host.startswith("[") != host.endswith("]")):
         raise ConfigError(f"{where}: {endpoint!r} needs HOST:PORT after {protocol}/ (an IPv6 host in brackets)")
     if not port.isdigit() or not 1 <= int(port) <= 65535:
         raise ConfigError(f"{where}: {endpoint!r} has port {port!r}; a port must be a number in 1..65535")
-    return endpoint
+    return protocol, host.removeprefix("[").removesuffix("]"), int(port)
 
 
 _KEY_FORBIDDEN = "*$?#/"
@@ -476,8 +484,9 @@ def zenoh_config_json(z: ZenohConfig, *, listen=None, connect=None, security: Se
 
 
 class ConnectError(VantageError):
-    """A Zenoh session could not be opened (nothing listening, or refused: a wrong
-    certificate, CA or password); exit code 3, as for a service that is not there."""
+    """Nothing answered, though nothing was wrong with the input: a Zenoh session could not
+    be opened (nothing listening, or refused: a wrong certificate, CA or password), or no
+    service is alive at the prefix. Exit code 3."""
 
     exit_code = 3
 

@@ -19,8 +19,10 @@ import datetime
 import ipaddress
 import os
 import secrets
+import tomllib
 from pathlib import Path
 
+from .config import endpoint_parts
 from .security import SecurityError, check_identity_name
 
 __all__ = ["init_security", "add_identity", "certificate_common_name"]
@@ -156,14 +158,12 @@ def _client_toml(name: str, roles, connect: str, vehicle_id: str, passwords: boo
     return "\n".join(lines) + "\n"
 
 
-def _endpoint_port(listen: str) -> str:
-    locator = listen.split("#", 1)[0]
-    if not locator.startswith("tls/") or ":" not in locator:
+def _tls_endpoint(listen: str) -> tuple[str, int]:
+    """``(host, port)`` of the service's ``--listen`` endpoint, which must be TLS."""
+    protocol, host, port = endpoint_parts(listen, "--listen")
+    if protocol != "tls":
         raise SecurityError(f"--listen: must be a tls/HOST:PORT endpoint, got {listen!r}")
-    port = locator.rsplit(":", 1)[1]
-    if not port.isdigit() or not 0 < int(port) < 65536:
-        raise SecurityError(f"--listen: port must be 1-65535, got {port!r} in {listen!r}")
-    return port
+    return host, port
 
 
 def init_security(folder, identities: dict, *, listen: str = "tls/127.0.0.1:7447", hosts=(),
@@ -185,10 +185,7 @@ def init_security(folder, identities: dict, *, listen: str = "tls/127.0.0.1:7447
         raise SecurityError("identities: name at least one (--operator, --observer or --feeder)")
     if not 1 <= days <= 3650:
         raise SecurityError(f"--days: must be 1 to 3650, got {days!r}")
-    port = _endpoint_port(listen)
-    from .security import endpoint_host
-
-    listen_host = endpoint_host(listen)
+    listen_host, port = _tls_endpoint(listen)
     specific = [listen_host] if listen_host not in ("0.0.0.0", "::", "") else []
     given = list(hosts)
     hosts = list(dict.fromkeys([*given, *specific, "127.0.0.1", "localhost", "::1"]))
@@ -256,8 +253,6 @@ def add_identity(folder, name: str, roles, *, days: int = 825) -> Path:
     for other in root.iterdir():
         client = other / "vantage.toml"
         if client.is_file():
-            import tomllib
-
             data = tomllib.loads(client.read_text())
             connect = data.get("zenoh", {}).get("connect", [connect])[0]
             vehicle_id = data.get("vehicle", {}).get("id", vehicle_id)

@@ -37,7 +37,7 @@ from planner.scene import (
 )
 
 from .machine import STATES
-from .names import COMMANDS, INPUT_TOPICS
+from .names import COMMANDS, INPUT_TOPICS, command_key
 
 __all__ = [
     "ProtocolError",
@@ -45,6 +45,7 @@ __all__ = [
     "SCHEMAS",
     "INPUT_TOPICS",
     "COMMANDS",
+    "command_key",
     "DEFAULT_MAX_BYTES",
     "validate",
     "decode_input",

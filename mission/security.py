@@ -22,8 +22,10 @@ import re
 
 from planner.errors import VantageError
 
+from .names import command_key
+
 __all__ = ["SecurityError", "ROLES", "COMMAND_ROLE", "access_control", "link_settings", "is_loopback_endpoint",
-           "check_exposure", "check_identity_name", "role_allows", "roles_of", "endpoint_host"]
+           "check_exposure", "check_identity_name", "role_allows", "roles_of"]
 
 
 class SecurityError(VantageError):
@@ -123,9 +125,9 @@ def access_control(prefix: str, identities: dict, *, mtls: bool = True, password
         subjects.append(subject)
         own = [
             {"id": f"cmd-in-{name}", "flows": ["ingress"], "permission": "allow", "messages": ["query"],
-             "key_exprs": [f"{p}cmd/*/{name}"]},
+             "key_exprs": [command_key(p, "*", name)]},
             {"id": f"cmd-out-{name}", "flows": ["egress"], "permission": "allow",
-             "messages": ["reply", "declare_queryable"], "key_exprs": [f"{p}cmd/*/{name}"]},
+             "messages": ["reply", "declare_queryable"], "key_exprs": [command_key(p, "*", name)]},
             {"id": f"token-{name}", "flows": ["ingress"], "permission": "allow", "messages": ["liveliness_token"],
              "key_exprs": [f"{p}alive/console/{name}"]},
         ]
@@ -163,20 +165,12 @@ def link_settings(sec, *, listening: bool) -> dict:
     return out
 
 
-def endpoint_host(endpoint: str) -> str:
-    """The host part of a Zenoh endpoint ``proto/host:port[#...]``."""
-    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
-    _, _, address = locator.partition("/")
-    if address.startswith("["):
-        return address[1:address.find("]")] if "]" in address else address
-    host, _, _ = address.rpartition(":")
-    return host or address
-
-
 def is_loopback_endpoint(endpoint: str) -> bool:
     """Does this listen endpoint bind loopback only (127.0.0.0/8, ::1, ``localhost``)?
     ``0.0.0.0``, ``[::]``, a name or another address are not."""
-    host = endpoint_host(endpoint)
+    from .config import endpoint_parts
+
+    _, host, _ = endpoint_parts(endpoint, "zenoh.listen")
     if host == "localhost":
         return True
     try:

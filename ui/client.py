@@ -121,7 +121,7 @@ class ZenohSource:
             Nobody answered within ``timeout`` (the service is gone).
         """
         payload = P.encode(P.command_to_payload(plan_id, console=self.console_id))
-        key = self.prefix + "cmd/" + name + (f"/{self.console_id}" if self.authenticated else "")
+        key = P.command_key(self.prefix, name, self.console_id if self.authenticated else None)
         for reply in self.session.get(key, payload=payload, timeout=self.timeout):
             if reply.ok is not None:
                 return P.decode_input("reply", reply.ok.payload.to_bytes())

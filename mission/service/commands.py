@@ -25,7 +25,7 @@ class CommandsMixin:
     """The service's commands (part of :class:`~mission.service.MissionService`)."""
 
     def _query_handler(self, name: str):
-        base = f"{self.prefix}cmd/{name}/"
+        base = P.command_key(self.prefix, name, "")  # <p>cmd/<name>/, then the identity
 
         def handler(query) -> None:
             # Every query gets a reply, whatever it holds and whatever happens on the loop.
@@ -90,7 +90,6 @@ class CommandsMixin:
         roles = self.config.security.identities.get(identity) if identity else None
         if not roles:
             return f"forbidden: {identity!r} is not an identity of this service"
-        roles = [roles] if isinstance(roles, str) else list(roles)
         if role_allows(roles, name):
             return ""
         return (f"forbidden: {identity} is {' and '.join(roles)}; {name} needs the {COMMAND_ROLE[name]} role")

@@ -163,7 +163,7 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self._record("service_started", {"prefix": self.prefix, "approval": cfg.mission.approval,
                                          "algorithm": cfg.planner.algorithm, "journal": cfg.journal.path,
                                          "security": self.security_mode,
-                                         "identities": {k: list(v) for k, v in cfg.security.identities.items()}})
+                                         "identities": cfg.security.identities})
         if previous is not None:
             self._resume(previous["data"].get("to", "idle") if isinstance(previous["data"], dict) else None)
             self._publish_scene()
@@ -199,9 +199,10 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
             # <p>cmd/<name>/<identity>: with security on, the access rules let each identity
             # query only its own keys, so the last chunk is who asked. Off, it is what the
             # sender says, and so is the plain <p>cmd/<name> (docs/security.md).
-            keys = [f"cmd/{name}/*"] if sec.enabled else [f"cmd/{name}", f"cmd/{name}/*"]
-            for key in keys:
-                q = self.session.declare_queryable(self.prefix + key, self._query_handler(name))
+            identities = ["*"] if sec.enabled else [None, "*"]
+            for identity in identities:
+                q = self.session.declare_queryable(P.command_key(self.prefix, name, identity),
+                                                   self._query_handler(name))
                 self._closers.append(q.undeclare)
         for name in ("scene", "plans"):
             q = self.session.declare_queryable(self.prefix + name, self._snapshot_handler(name))

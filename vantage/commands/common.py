@@ -36,18 +36,18 @@ def check_output_path(path, option: str) -> None:
     if not p.exists() and not os.access(folder, os.W_OK | os.X_OK):
         raise UsageError(f"{option} {path}: the folder {str(folder)!r} is not writable")
 
+
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 
-def add_client_args(p, *, connect_flag: bool = True) -> None:
+def add_client_args(p) -> None:
     """``--config``, ``--connect``, ``--prefix``/``--vehicle-id`` and ``--timeout``."""
     p.add_argument("--config", metavar="FILE",
                    help="a client config (e.g. the vantage.toml of `vantage security init`): the service's "
                    "endpoint, the vehicle id and this client's credentials")
-    if connect_flag:
-        p.add_argument("--connect", metavar="ENDPOINT", action="append",
-                       help=f"the service's Zenoh endpoint, repeatable (default: the config's zenoh.connect, "
-                       f"else {DEFAULT_CONNECT})")
+    p.add_argument("--connect", metavar="ENDPOINT", action="append",
+                   help=f"the service's Zenoh endpoint, repeatable (default: the config's zenoh.connect, "
+                   f"else {DEFAULT_CONNECT})")
     p.add_argument("--prefix", default=None, help="key prefix (default vantage/<vehicle id>/)")
     p.add_argument("--vehicle-id", default=None, help="vehicle id (default: the config's, else vehicle1)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the service")
@@ -62,8 +62,6 @@ def client_settings(args):
     if getattr(args, "vehicle_id", None) is not None:
         cfg.vehicle.id = check_key_chunk(args.vehicle_id, "--vehicle-id")
     connect = list(args.connect) if getattr(args, "connect", None) else list(cfg.zenoh.connect) or [DEFAULT_CONNECT]
-    if isinstance(connect, str):
-        connect = [connect]
     for endpoint in getattr(args, "connect", None) or ():
         check_endpoint(endpoint, "--connect")  # before any session: a typo is bad input (exit 2)
     if getattr(args, "prefix", None):

@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 
 from mission import names
-from mission.config import ConfigError, ServiceConfig, apply_overrides, load_config, parse_policy
+from mission.config import ConfigError, ConnectError, ServiceConfig, apply_overrides, load_config, parse_policy
 from planner.errors import VantageError
 
 from .common import add_client_args, client_settings
@@ -59,13 +59,13 @@ def register(sub) -> None:
     p.add_argument("topic", choices=names.INPUT_TOPICS)
     p.add_argument("file", metavar="FILE", help="a message JSON file; for map, poi and rewards also a scene file "
                    "or a bundled scene's name (its map, POI or rewards)")
-    _client_args(p)
+    add_client_args(p)
     p.set_defaults(func=_publish)
 
     c = sub.add_parser("command", help="send a command to a running service and print its reply")
     c.add_argument("name", choices=names.COMMANDS)
     c.add_argument("plan_id", nargs="?", help="the plan (approve, reject)")
-    _client_args(c)
+    add_client_args(c)
     c.set_defaults(func=_command)
 
     j = sub.add_parser("journal", help="read a service journal")
@@ -93,10 +93,6 @@ def register(sub) -> None:
     sr = scsub.add_parser("run", help="run a scenario file; exit 0 when every expectation holds")
     sr.add_argument("file", metavar="FILE", help="scenario TOML (docs/deployment.md)")
     sr.set_defaults(func=_scenario)
-
-
-def _client_args(p) -> None:
-    add_client_args(p)
 
 
 # -- serve --------------------------------------------------------------------------------------
@@ -314,12 +310,6 @@ def _message_from_file(topic: str, ref: str) -> dict:
     return data
 
 
-class NoServiceError(VantageError):
-    """Nothing bad in the input: the service is not there (or not answering)."""
-
-    exit_code = 3
-
-
 def _client(args):
     from mission.client import MissionClient
 
@@ -330,7 +320,7 @@ def _client(args):
         client.wait_service(args.timeout)
     except TimeoutError as e:
         client.close()
-        raise NoServiceError(str(e)) from None
+        raise ConnectError(str(e)) from None
     return client
 
 
