@@ -58,11 +58,20 @@ def measure(tree: Path, repeat: int, cold: int) -> dict:
             _run([py, "-m", "vantage", "plan", "demo-2d"], env)
         cases = {"--help": [py, "-m", "vantage", "--help"], "scenes": [py, "-m", "vantage", "scenes"],
                  "plan demo-2d (warm)": [py, "-m", "vantage", "plan", "demo-2d"],
+                 "plan demo-2d (warm, compiled engine)": [py, "-m", "vantage", "plan", "demo-2d", "--engine",
+                                                          "compiled"],
                  "import numba": [py, "-c", "import numba"]}
+        # a tree from before `--engine` cannot run that case: it is left out of its column
+        optional = {"plan demo-2d (warm, compiled engine)"}
         times = {k: [] for k in cases}
         for _ in range(repeat):
-            for name, argv in cases.items():
-                times[name].append(_run(argv, env)[0])
+            for name, argv in list(cases.items()):
+                try:
+                    times[name].append(_run(argv, env)[0])
+                except SystemExit:
+                    if name not in optional:
+                        raise
+                    del cases[name], times[name]
         out.update({k: statistics.median(v) for k, v in times.items()})
     colds = []
     for _ in range(cold):
@@ -84,13 +93,13 @@ def main(argv=None) -> int:
     if args.baseline_tree:
         trees = {"baseline": args.baseline_tree.resolve(), **trees}
     results = {name: measure(tree, args.repeat, args.cold) for name, tree in trees.items()}
-    names = list(next(iter(results.values())))
-    print(f"{'case (median s)':32s}" + "".join(f"{t:>12s}" for t in results)
+    names = list(dict.fromkeys(case for r in results.values() for case in r))
+    print(f"{'case (median s)':38s}" + "".join(f"{t:>12s}" for t in results)
           + ("   ratio" if len(results) == 2 else ""))
     for case in names:
-        row = [results[t][case] for t in results]
-        ratio = f"   {row[1] / row[0]:5.2f}" if len(row) == 2 and row[0] > 0 else ""
-        print(f"{case:32s}" + "".join(f"{v:12.2f}" for v in row) + ratio)
+        row = [results[t].get(case) for t in results]
+        ratio = f"   {row[1] / row[0]:5.2f}" if len(row) == 2 and None not in row and row[0] > 0 else ""
+        print(f"{case:38s}" + "".join(f"{v:12.2f}" if v is not None else f"{'-':>12s}" for v in row) + ratio)
     for t, r in results.items():
         print(f"{t}: warm plan / import numba = {r['plan demo-2d (warm)'] / r['import numba']:.2f}")
     return 0

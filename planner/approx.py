@@ -181,6 +181,12 @@ class Approx(ApproxPython):
     #: while its kernel is not compiled yet (a few seconds at most, against 10-20 s of
     #: compiling); the two engines give bitwise the same plan (tests/planner).
     AUTO_PYTHON_LABELS = 5000
+    #: ... and one of at most this many while the kernel is compiled but not loaded in
+    #: this process: numba's first use costs ~0.5 s (its registries, its BLAS check), more
+    #: than the Python engine takes for such a search (~0.2 s for demo-2d's 2304), so a
+    #: one-shot ``vantage plan`` of a small scene never pays it. A service loads the kernel
+    #: at start (its warm-up), so its searches are compiled.
+    AUTO_PYTHON_LABELS_LOADING = 2500
 
     def solve(self, problem: Problem):
         from . import fast
@@ -188,14 +194,16 @@ class Approx(ApproxPython):
         check_label_budget(problem, self.config["max_labels"], self.name)
         t0 = time.perf_counter()
         all_labels = bool(self.config["all_labels"])
-        if self.config["engine"] not in ("compiled", "auto"):
+        engine = self.config["engine"]
+        if engine not in ("compiled", "auto", "python"):
             from .errors import PlanningError
 
-            raise PlanningError(f"approx: engine must be 'compiled' or 'auto', got {self.config['engine']!r}")
-        if self.config["engine"] == "auto" and self.python_first(problem, fast):
+            raise PlanningError(f"approx: engine must be 'compiled', 'auto' or 'python', got {engine!r}")
+        reason = self.python_first(problem, fast) if engine == "auto" else "asked for" if engine == "python" else None
+        if reason:
             plan = ApproxPython(all_labels=all_labels, max_labels=self.config["max_labels"]).solve(problem)
             plan.algorithm = self.name
-            plan.stats.update(engine="python", engine_reason="compiled kernel not built yet (vantage warmup)")
+            plan.stats.update(engine="python", engine_reason=reason)
             return plan
         if self.config["expanded_graph"]:
             vertices, stats = fast.expanded_search(problem, all_labels)
@@ -208,22 +216,34 @@ class Approx(ApproxPython):
         stats.update(time_s=time.perf_counter() - t0, all_labels=all_labels, engine=engine)
         return problem.plan_from_vertices(vertices, self.name, stats)
 
-    def python_first(self, problem: Problem, fast=None) -> bool:
-        """Whether ``engine="auto"`` runs this problem in the Python engine: a small search
-        whose compiled kernel is not in the cache yet."""
+    #: :meth:`python_first`'s reasons.
+    COLD = "compiled kernel not built yet (vantage warmup)"
+    LOADING = "small search: faster than loading the compiled kernel into this process"
+
+    def python_first(self, problem: Problem, fast=None) -> str | None:
+        """Why ``engine="auto"`` runs this problem in the Python engine (:attr:`COLD` or
+        :attr:`LOADING`), or None when it runs compiled."""
+        import sys
+
         from .cachedir import kernels_cached
 
         if fast is None:
             from . import fast
 
         if self.config["expanded_graph"] or not fast.fast_path_available(problem.risk_model):
-            return False
+            return None
         n, moves = problem.neighbours.shape
-        if n * (moves + 1) > self.AUTO_PYTHON_LABELS:
-            return False
+        labels = n * (moves + 1)
+        if labels > self.AUTO_PYTHON_LABELS:
+            return None
         kernel = "_search_tethered" if problem.risk_model.tether_model is not None else "_search_free"
-        return not kernels_cached("fast_kernels", kernel)
-
+        if not kernels_cached("fast_kernels", kernel):
+            return self.COLD
+        module = sys.modules.get("planner.fast_kernels")
+        loaded = module is not None and bool(getattr(module, kernel).signatures)
+        if not loaded and labels <= self.AUTO_PYTHON_LABELS_LOADING:
+            return self.LOADING
+        return None
 
 def _on_path(parent, lid, v, L) -> bool:
     while lid >= 0:

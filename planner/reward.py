@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import njit
-
 __all__ = ["poi_rewards", "line_of_sight", "discounted_reward"]
 
 
@@ -29,7 +27,10 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
     ``numpy.linspace(0, 1, n)``), ``n`` being ``samples_per_cell`` per cell of the longest
     such segment (a soft test: reward is a preference, not a safety check; the tether
     uses the exact test in :mod:`planner.geometry`). Cells outside the grid count as
-    blocked. Compiled; each ray stops at its first blocked sample.
+    blocked. Compiled (:mod:`planner.los_kernel`; each ray stops at its first blocked
+    sample), except for a small grid in a process that has not loaded the kernel yet:
+    there numpy does the same arithmetic on every sample at once, in less time than
+    numba's first use takes (~0.5 s); the two give the same answer (tests/planner).
 
     Memory and time are bounded by the grid whatever the target: the samples are made
     one at a time, not stored, and a ray stops at its first sample outside the grid
@@ -47,9 +48,14 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
     n = max(2, int(min(np.ceil(span * samples_per_cell) + 1, _MAX_SAMPLES)))
     target_cell = np.floor(target + 0.5)
     strides = np.array([int(np.prod(blocked.shape[k + 1 :])) for k in range(ndim)], dtype=np.int64)
-    out = np.zeros(len(cells), dtype=np.bool_)
-    _los_kernel(np.ascontiguousarray(blocked).ravel(), shape, strides, cells.astype(np.float64), target,
-                target_cell, n, out)
+    if len(cells) * n <= _NUMPY_SAMPLES and not _kernel_loaded():
+        out = _los_numpy(blocked, cells.astype(np.float64), target, target_cell, n)
+    else:
+        from .los_kernel import los_kernel
+
+        out = np.zeros(len(cells), dtype=np.bool_)
+        los_kernel(np.ascontiguousarray(blocked).ravel(), shape, strides, cells.astype(np.float64), target,
+                   target_cell, n, out)
     visible[tuple(cells.T)] = out
     return visible
 
@@ -57,34 +63,42 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
 #: Most samples per ray (a bound on the count only: rays stop where they leave the grid).
 _MAX_SAMPLES = float(2**60)
 
+#: Most samples (cells x samples per ray) that :func:`_los_numpy` takes on; beyond, the
+#: compiled kernel (its early exit and constant memory win).
+_NUMPY_SAMPLES = 200_000
 
-@njit(cache=True)
-def _los_kernel(blocked_flat, shape, strides, cells, target, target_cell, n, out):  # pragma: no cover (compiled)
-    ndim = len(shape)
-    step = 1.0 / (n - 1)  # sample k is at k * step, the last at 1: numpy.linspace(0, 1, n) exactly
-    for i in range(cells.shape[0]):
-        ok = True
-        for k in range(n):
-            tk = 1.0 if k == n - 1 else k * step
-            own = True
-            outside = False
-            flat = 0
-            for a in range(ndim):
-                c = cells[i, a]
-                # the cell as a float: an int64 would overflow for a target far away
-                x = np.floor(c + (target[a] - c) * tk + 0.5)
-                if x != target_cell[a]:
-                    own = False
-                if x < 0.0 or x >= shape[a]:
-                    outside = True
-                else:
-                    flat += np.int64(x) * strides[a]
-            if own:
-                continue
-            if outside or blocked_flat[flat]:
-                ok = False
-                break
-        out[i] = ok
+
+def load_line_of_sight() -> None:
+    """Compile (or load from the cache) the line-of-sight kernel into this process, so
+    that every later :func:`line_of_sight` uses it (a service's warm-up)."""
+    from .los_kernel import los_kernel
+
+    out = np.zeros(1, dtype=np.bool_)
+    los_kernel(np.zeros(1, dtype=np.bool_), np.ones(1, dtype=np.int64), np.ones(1, dtype=np.int64),
+               np.zeros((1, 1)), np.zeros(1), np.zeros(1), 2, out)
+
+
+def _kernel_loaded() -> bool:
+    """Whether this process has the compiled kernel ready (then it is the faster one)."""
+    import sys
+
+    module = sys.modules.get("planner.los_kernel")
+    return module is not None and bool(module.los_kernel.signatures)
+
+
+def _los_numpy(blocked, cells, target, target_cell, n) -> np.ndarray:
+    """:func:`planner.los_kernel.los_kernel`'s answer by numpy: the same samples
+    (``k / (n - 1)``, the last exactly 1) and the same floating-point operations, for all
+    rays at once. Memory ``cells x n x ndim`` floats: only for small grids."""
+    shape = np.array(blocked.shape)
+    t = np.arange(n, dtype=np.float64) * (1.0 / (n - 1))
+    t[-1] = 1.0
+    x = np.floor(cells[:, None, :] + (target - cells)[:, None, :] * t[None, :, None] + 0.5)
+    own = (x == target_cell).all(axis=2)
+    outside = ((x < 0.0) | (x >= shape)).any(axis=2)
+    idx = np.clip(x, 0, shape - 1).astype(np.int64)
+    hit = blocked[tuple(idx[..., a] for a in range(blocked.ndim))]
+    return ~((outside | hit) & ~own).any(axis=1)
 
 
 def poi_rewards(scene) -> np.ndarray:

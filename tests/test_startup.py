@@ -156,3 +156,34 @@ def test_a_first_small_plan_does_not_wait_for_the_compiler(tmp_path):
     # with the kernel in the cache, "auto" is the compiled engine
     auto = plan_scene(load_scene("demo-2d"), "approx", engine="auto")
     assert auto.stats["engine"] == "compiled"
+
+
+@pytest.mark.slow
+def test_a_warm_small_plan_does_not_load_numba(tmp_path):
+    """With the kernels in the cache, a one-shot `vantage plan` of a small scene still runs
+    the Python engine: loading numba into the process (~0.5 s) would take longer than the
+    search. The same plan as `--engine compiled`, which does load the kernels."""
+    import json
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    warm = subprocess.run([sys.executable, "-m", "vantage", "warmup"], capture_output=True, text=True, timeout=600,
+                          env=env, cwd=ROOT)
+    assert warm.returncode == 0, warm.stderr
+    code = ("import json, sys\n"
+            "from vantage.cli import main\n"
+            "rc = main(sys.argv[1:])\n"
+            "print(json.dumps({'numba': 'numba' in sys.modules}), file=sys.stderr)\n"
+            "raise SystemExit(rc)")
+    runs = {}
+    for engine in ("auto", "compiled"):
+        r = subprocess.run([sys.executable, "-c", code, "plan", "demo-2d", "--json", "--engine", engine],
+                           capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+        assert r.returncode == 0, r.stderr
+        runs[engine] = (json.loads(r.stdout), json.loads(r.stderr.strip().splitlines()[-1]))
+        assert "compiling" not in r.stderr and "planned with the Python engine" not in r.stderr, r.stderr
+    (auto, auto_modules), (compiled, compiled_modules) = runs["auto"], runs["compiled"]
+    assert auto["stats"]["engine"] == "python" and "faster than loading" in auto["stats"]["engine_reason"]
+    assert not auto_modules["numba"]
+    assert compiled["stats"]["engine"] == "compiled" and compiled_modules["numba"]
+    for key in ("path", "utility", "risk", "reward"):
+        assert auto[key] == compiled[key], key

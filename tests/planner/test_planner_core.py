@@ -271,19 +271,32 @@ def test_greedy_is_the_minimum_risk_path_to_the_best_cell():
         assert ref.cells == greedy.cells
 
 
-@pytest.mark.parametrize("shape", [(30, 40), (12, 10, 6)])
-def test_compiled_line_of_sight_equals_the_vectorised_oracle(shape):
-    from planner.reward import line_of_sight
+@pytest.mark.parametrize("shape", [(30, 40), (12, 10, 6), (5, 7)])
+def test_both_line_of_sight_engines_equal_the_vectorised_oracle(shape, monkeypatch):
+    """The compiled kernel and the numpy engine (small grids in a process without the
+    kernel) give the oracle's answer; line_of_sight takes each where it should."""
+    import sys
+
+    from planner import reward
     from tests.helpers import oracle_line_of_sight
 
-    rng = np.random.default_rng(len(shape))
+    rng = np.random.default_rng(len(shape) + shape[0])
     for density in (0.05, 0.2):
         blocked = rng.random(shape) < density
         for _ in range(3):
             target = rng.random(len(shape)) * (np.array(shape) - 1)
             expected = oracle_line_of_sight(blocked, target)
-            assert (line_of_sight(blocked, target) == expected).all()
             assert expected.any()
+            for numpy_samples in (10**9, 0):  # every grid to numpy (no kernel loaded) / to the kernel
+                monkeypatch.setattr(reward, "_NUMPY_SAMPLES", numpy_samples)
+                if numpy_samples:
+                    monkeypatch.delitem(sys.modules, "planner.los_kernel", raising=False)
+                assert (reward.line_of_sight(blocked, target) == expected).all(), numpy_samples
+                assert ("planner.los_kernel" in sys.modules) == (numpy_samples == 0)
+            # once the kernel is loaded it takes every grid, however small
+            monkeypatch.setattr(reward, "_NUMPY_SAMPLES", 10**9)
+            assert reward._kernel_loaded()
+            assert (reward.line_of_sight(blocked, target) == expected).all()
 
 
 def test_line_cells_steps_one_cell_at_a_time_and_clips_to_the_grid():

@@ -29,6 +29,9 @@ def register(sub) -> None:
                    help="exact: stop after S seconds and return the incumbent with its optimality gap")
     p.add_argument("--node-limit", type=int, metavar="N",
                    help="exact: stop after N nodes and return the incumbent with its optimality gap")
+    p.add_argument("--engine", choices=("auto", "compiled", "python"), default=None,
+                   help="approx: the compiled kernels, the Python engine (the same plan, bit for bit), or auto "
+                   "(default: Python for a small search while the compiled kernel is not loaded)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the map")
     # mission.export's FORMATS, written out: importing it (numpy, scipy) would slow --help
     p.add_argument("--export", action="append", default=[], metavar="FILE", type=_export_file,
@@ -74,7 +77,9 @@ def _plan_options(args, stop) -> dict:
     if args.all_labels:
         options["all_labels"] = True
     if args.algorithm == "approx":
-        options["engine"] = "auto"  # a small first plan does not wait for the compiler
+        options["engine"] = args.engine or "auto"  # a small first plan does not wait for the compiler
+    elif args.engine is not None:
+        raise PlanningError(f"--engine applies to --algorithm approx only, not {args.algorithm}")
     limits = {"time_limit": args.time_limit, "node_limit": args.node_limit}
     if args.algorithm == "exact":
         options.update({k: v for k, v in limits.items() if v is not None})
@@ -133,7 +138,7 @@ def _plan(args) -> int:
             print(file=sys.stderr)
     if cold is not None:
         print(f"vantage plan: compiled and planned in {time.monotonic() - cold:.1f} s", file=sys.stderr)
-    if plan.stats.get("engine") == "python" and plan.stats.get("engine_reason"):
+    if plan.stats.get("engine") == "python" and plan.stats.get("engine_reason") == getattr(planner, "COLD", None):
         print("vantage plan: planned with the Python engine (the same plan, bit for bit): the compiled kernels "
               "are not built yet on this machine; `vantage warmup` builds them, once (about 10-20 s)",
               file=sys.stderr)
@@ -162,11 +167,16 @@ def warm_up() -> dict:
 
     base = {"format": "vantage.scene/1", "resolution": 0.5, "occupancy": ["......", "..#...", "......", "......"],
             "start": [0, 0], "connectivity": 8, "poi": {"position": [2.5, 1.5]}}
+    from planner.reward import load_line_of_sight
+
     out = {}
     for name, extra in (("free", {}), ("tethered", {"tether": {"anchor": [0, 0], "max_length": 10.0}})):
         t0 = time.monotonic()
-        get_planner("approx").solve(Problem(scene_from_dict({**base, **extra})))
+        get_planner("approx", engine="compiled").solve(Problem(scene_from_dict({**base, **extra})))
         out[name] = time.monotonic() - t0
+    t0 = time.monotonic()
+    load_line_of_sight()
+    out["line_of_sight"] = time.monotonic() - t0
     out["cache"] = cachedir.cache_state()
     return out
 
