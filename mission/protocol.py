@@ -275,6 +275,24 @@ SCHEMAS: dict[str, dict] = {
             "vehicle": {"type": ["object", "null"]},
             "rejected": {"type": "object"},
             "security": {"type": "string", "enum": list(SECURITY_MODES)},
+            "improving": {
+                "description": "the exact planner improving the pending proposal (planner.improve_seconds): "
+                               "its last report; null when none runs",
+                "type": ["object", "null"],
+                "required": ["plan_id", "elapsed_s", "budget_s", "proposal_utility", "utility", "upper_bound",
+                             "gap", "nodes"],
+                "additionalProperties": False,
+                "properties": {
+                    "plan_id": {"type": "string"},
+                    "elapsed_s": _NUM,
+                    "budget_s": _NUM,
+                    "proposal_utility": _NUM,
+                    "utility": {"type": ["number", "null"]},
+                    "upper_bound": {"type": ["number", "null"]},
+                    "gap": {"type": ["number", "null"]},
+                    "nodes": {"type": "integer", "minimum": 0},
+                },
+            },
         },
     },
     "current_scene": {

@@ -76,7 +76,24 @@ class PlanCard(Static):
             t.append(line, style="magenta")
         if plan.get("reason"):
             t.append(f"\n{plan['reason']}", style="italic")
+        line = improving_line(model.state, plan)
+        if line:
+            t.append(f"\n{line}", style="cyan")
         self.update(t)
+
+
+def improving_line(state: dict | None, plan: dict) -> str | None:
+    """The exact planner improving ``plan`` (the state's ``improving``), in one line: its
+    best so far against the plan, the gap it has proven, the time of its budget."""
+    imp = (state or {}).get("improving")
+    if not imp or imp.get("plan_id") != plan.get("id"):
+        return None
+    line = "exact improving:"
+    base = imp.get("proposal_utility") or 0.0
+    if imp.get("utility") is not None and base > 0:
+        line += f" best {100 * (imp['utility'] / base - 1):+.1f}%,"
+    line += f" gap {_num(imp.get('gap'), '.1%')}," if imp.get("gap") is not None else " starting,"
+    return line + f" {imp.get('elapsed_s', 0.0):.0f}/{imp.get('budget_s', 0.0):.0f} s"
 
 
 class FlightPanel(Static):

@@ -101,6 +101,7 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self._planning_task: asyncio.Task | None = None
         self._improvement = None  # (StopFlag, task): exact improving the proposal (planning.py)
         self._improvement_stopped: str | None = None
+        self._improving = None  # (plan_id, ProgressFile, start, utility) of the improvement running
         self._flight_task: asyncio.Task | None = None
         self._tasks: list[asyncio.Task] = []
         self._state_seq = 0
@@ -309,7 +310,7 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
             "pending_plan_id": self.pending_plan_id, "scene_revision": self.revision,
             "planning": self._planning_task is not None and not self._planning_task.done(), "periodic": periodic,
             "progress": list(self.progress), "vehicle": vehicle, "rejected": self.rejected,
-            "security": self.security_mode,
+            "security": self.security_mode, "improving": self.improving_payload(),
         }
 
     def _publish_state(self, periodic: bool = False) -> None:

@@ -17,7 +17,9 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import json
 import logging
+import math
 import multiprocessing
 import os
 import shutil
@@ -44,6 +46,8 @@ _QUALITY_CACHE_SIZE = 4
 #: comparison's check, returning the plan), so that a planner that stops by itself
 #: returns before the service stops the job.
 _BUDGET_MARGIN = 0.1
+#: How often an improving exact search reports its progress to the service (seconds).
+_PROGRESS_EVERY_S = 0.5
 #: Seconds the service waits past the planning budget before it stops the job.
 _BUDGET_GRACE_S = 2.0
 
@@ -95,8 +99,39 @@ class StopFlag:
             os.unlink(self.path)
 
 
+class ProgressFile:
+    """The improving search's latest progress (incumbent, bound, gap), for the service to
+    read while the job runs: a worker process cannot call back, so the planner's progress
+    callback (this object) replaces a small JSON file and :meth:`read` takes the last one.
+    Picklable: a path."""
+
+    def __init__(self, directory: str):
+        fd, self.path = tempfile.mkstemp(dir=directory, prefix="progress-", suffix=".json")
+        os.close(fd)
+        os.unlink(self.path)
+
+    def __call__(self, report: dict) -> None:
+        tmp = self.path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({k: v for k, v in report.items() if isinstance(v, (int, float))}, f)
+        os.replace(tmp, self.path)  # a reader sees the old report or the new one, never half
+
+    def read(self) -> dict | None:
+        """The last report, or None (none yet, or unreadable)."""
+        try:
+            with open(self.path) as f:
+                return json.load(f)
+        except (OSError, ValueError):
+            return None
+
+    def discard(self) -> None:
+        for path in (self.path, self.path + ".tmp"):
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+
+
 def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool = True,
-             time_limit: float | None = None, max_labels: int | None = None, stop=None):
+             time_limit: float | None = None, max_labels: int | None = None, stop=None, progress=None):
     """Plan a scene given as ``vantage.scene/1`` data (runs in the worker).
 
     Parameters
@@ -110,6 +145,8 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
         The label budget of ``approx`` (:func:`planner.approx.check_label_budget`).
     stop : StopFlag, optional
         ``exact`` returns its best plan so far once it is set (``stats.stopped``).
+    progress : ProgressFile, optional
+        ``exact`` reports its incumbent, bound and gap to it twice a second.
 
     Returns
     -------
@@ -137,6 +174,8 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
         options["max_labels"] = max_labels
     if algorithm == "exact" and stop is not None:
         options["stop"] = stop
+    if algorithm == "exact" and progress is not None:
+        options.update(progress=progress, progress_every=_PROGRESS_EVERY_S)
     plan = plan_scene(scene, algorithm, problem=problem, **options)
     plan.evaluation = None  # not needed across the border, and heavy to pickle
     elapsed = plan.stats["service_planning_s"] = time.perf_counter() - t0
@@ -174,9 +213,11 @@ def _warm_up(algorithm: str) -> bool:
     """Plan a tiny scene once, so that compiled planners are compiled before the first map."""
     tiny = {"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", ".#.", "..."], "start": [0, 0],
             "connectivity": 8, "rewards": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]}
+    from planner.reward import load_line_of_sight
+
     plan_job(tiny, algorithm, 100)
     # the line-of-sight kernel is compiled on the first POI otherwise (seconds, in a job's budget)
-    plan_job(dict(tiny, rewards=None, poi={"position": [2.0, 2.0]}), algorithm, 100, greedy=False)
+    load_line_of_sight()
     return True
 
 
@@ -254,13 +295,14 @@ class PlanningWorker:
             raise PlanningBudgetExceeded(f"over the planning budget of {cfg.time_limit:g} s (planner.time_limit): "
                                          "the planning job was stopped") from None
 
-    async def improve(self, scene_data: dict, stop: StopFlag):
+    async def improve(self, scene_data: dict, stop: StopFlag, progress: ProgressFile | None = None):
         """The ``exact`` planner on ``scene_data`` in the worker within
-        ``planner.improve_seconds`` (or until ``stop`` is set): its plan (no greedy
-        comparison), or None when the job had to be stopped (its worker replaced)."""
+        ``planner.improve_seconds`` (or until ``stop`` is set), reporting to ``progress``:
+        its plan (no greedy comparison), or None when the job had to be stopped (its
+        worker replaced)."""
         cfg = self.config.planner
         job = functools.partial(plan_job, scene_data, "exact", cfg.max_cells, greedy=False,
-                                time_limit=cfg.improve_seconds, stop=stop)
+                                time_limit=cfg.improve_seconds, stop=stop, progress=progress)
         future = asyncio.get_running_loop().run_in_executor(self._executor, job)
         try:
             plan, _ = await asyncio.wait_for(future, cfg.improve_seconds + _BUDGET_GRACE_S)
@@ -431,8 +473,28 @@ class PlanningMixin:
             return
         stop = StopFlag(self.worker.stop_dir)
         self._improvement_stopped = None
+        self._improving = (plan_id, ProgressFile(self.worker.stop_dir), time.monotonic(), float(plan.utility))
         self._improvement = (stop, asyncio.create_task(
             self._improve(plan_id, plan, revision, greedy, scene_data, stop, self._plan_seq), name="improvement"))
+
+    def improving_payload(self) -> dict | None:
+        """The improvement running, for the state message (``improving``): the proposal it
+        improves, the time spent and the budget, and the exact search's last report (its
+        best utility, the proven upper bound and the gap between them); None when none runs."""
+        running = self._improvement
+        if self._improving is None or running is None or running[1].done():
+            return None
+        plan_id, progress, t0, proposal_utility = self._improving
+        out = {"plan_id": plan_id, "elapsed_s": time.monotonic() - t0,
+               "budget_s": float(self.config.planner.improve_seconds), "proposal_utility": proposal_utility,
+               "utility": None, "upper_bound": None, "gap": None, "nodes": 0}
+        report = progress.read()
+        if report is not None:
+            for key in ("utility", "upper_bound", "gap"):
+                value = report.get(key)
+                out[key] = float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+            out["nodes"] = int(report.get("nodes", 0))
+        return out
 
     def _stop_improvement(self, why: str) -> None:
         """Stop the improvement running (if any): its result is dropped, ``why`` journaled."""
@@ -455,8 +517,9 @@ class PlanningMixin:
         Journaled as ``plan_improvement`` whatever the outcome."""
         t0 = time.perf_counter()
         entry = {"plan_id": plan_id, "scene_revision": revision}
+        progress = self._improving[1] if self._improving is not None else None
         try:
-            plan = await self.worker.improve(scene_data, stop)
+            plan = await self.worker.improve(scene_data, stop, progress)
         except asyncio.CancelledError:
             raise
         except Exception as e:
@@ -466,6 +529,10 @@ class PlanningMixin:
         finally:
             stopped = stop.is_set()
             stop.discard()
+            if progress is not None:
+                progress.discard()
+            self._improving = None
+            self._publish_state()  # the console stops showing the search at once
         entry["improve_s"] = time.perf_counter() - t0
         if plan is None:
             self._record("plan_improvement", {**entry, "outcome": "failed", "reason": "over planner.improve_seconds: "

@@ -156,6 +156,70 @@ async def test_a_secured_console_shows_who_it_is_and_hears_only_the_service(tmp_
             token.undeclare()
 
 
+@sync
+async def test_the_plan_card_shows_the_improving_search_and_its_gap_shrinking(tmp_path):
+    """demo-2d, where exact needs long to prove the optimum: while the proposal awaits
+    approval the card shows the exact search under it, its gap never growing; approving
+    stops it and the line goes."""
+    from ui.panels import improving_line
+
+    with MissionStack(load_scene("demo-2d"), journal=str(tmp_path / "j.sqlite"),
+                      settings=["planner.improve_seconds=60"]) as st:
+        app = console(st)
+        async with app.run_test(size=(100, 40)) as pilot:
+            await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
+            st.publish_scene()
+            await until(pilot, lambda: app.model.plan is not None and app.model.plan["state"] == "proposed",
+                        30, "a proposed plan")
+            reports = []
+
+            def report():
+                imp = (app.model.state or {}).get("improving")
+                if imp and imp["gap"] is not None and (not reports or imp["nodes"] != reports[-1]["nodes"]):
+                    reports.append(imp)
+                return len(reports) >= 3
+
+            await until(pilot, report, 30, "three reports of the improving search")
+            first = reports[0]["plan_id"]
+            gaps = [r["gap"] for r in reports]
+            assert all(0.0 <= b <= a + 1e-12 for a, b in zip(gaps, gaps[1:])), gaps
+            assert all(r["utility"] >= r["proposal_utility"] * (1 - 1e-12) for r in reports)
+            card = str(app.query_one("#plan").render())
+            line = improving_line(app.model.state, app.model.plans[first])
+            if app.model.plan["id"] == first:  # (a fast proof may have replaced it by now)
+                assert line and line.startswith("exact improving:") and line in card and "gap" in line
+            await pilot.press("a", "y")
+            await until(pilot, lambda: (app.model.state or {}).get("improving") is None, 15,
+                        "the search stopped by the approval")
+            assert "exact improving" not in str(app.query_one("#plan").render())
+
+
+@sync
+async def test_the_console_shows_the_proposal_replaced_by_the_proven_optimum(tmp_path):
+    """A scene where approx is not optimal: the console sees approx's plan, then the
+    replacement, its reason on the card, and the old plan superseded."""
+    from planner import scene_from_dict
+    from tests.mission.test_anytime import SUBOPTIMAL
+
+    with MissionStack(scene_from_dict(SUBOPTIMAL), journal=str(tmp_path / "j.sqlite"),
+                      settings=["planner.improve_seconds=20"]) as st:
+        app = console(st)
+        async with app.run_test(size=(100, 40)) as pilot:
+            await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
+            st.publish_scene()
+            await until(pilot, lambda: app.model.plan is not None, 30, "a plan")
+            first = next(p for p in app.model.plans.values() if p["algorithm"] == "approx")
+            await until(pilot, lambda: app.model.plan["algorithm"] == "exact" and app.model.plan["state"] == "proposed",
+                        30, "the improved proposal")
+            better = app.model.plan
+            assert better["utility"] > first["utility"] and better["gap"] == 0.0
+            await until(pilot, lambda: app.model.plans[first["id"]]["state"] == "superseded", 5,
+                        "the old one superseded")
+            card = str(app.query_one("#plan").render())
+            assert better["id"] in card and "proven optimal" in card and first["id"] in card
+            assert "exact  gap 0.0%" in card
+
+
 def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monkeypatch, capsys):
     """`vantage demo` (no --headless): the stack in the background, the console in the
     foreground over Zenoh; approve from the console, watch it fly, quit: the demo stops."""
