@@ -1,7 +1,7 @@
 """Mission service latency: map published -> plan published, and the state rate while planning.
 
     python -m bench.service_latency [--updates 50] [--worker process|thread] [--algorithm approx]
-                                    [--idle 3] [--stages] [--tls off|on|both]
+                                    [--idle 3] [--stages] [--tls off|on|both] [--improve on|off|both]
 
 For the bundled demo-2d scene and a 100x100 2-D scene: the service runs in this process
 (its own thread and loop) behind real Zenoh sessions on 127.0.0.1. Each update blocks a
@@ -17,6 +17,12 @@ so the service is planning most of the time; the share of periodic messages that
 ``planning`` is printed). For each: messages per second over the window, and the gaps
 between consecutive periodic messages (median, p99, max, ms). The rate holds when it is
 within 10% of ``mission.state_rate`` while planning (issue 5's target).
+
+``--improve both`` measures each scene with the anytime improvement off
+(``planner.improve_seconds = 0``) and on (its default), alternating rounds, and the ratio of
+the medians (issue 14: the time to the first plan unchanged); then demo-2d published once to
+a fresh service with 60 s of improvement, three times: when the first proposal came, when
+exact's better plan replaced it, and the gap proven by 10 s.
 
 ``--tls on`` runs the service secured as ``vantage security init`` makes it (mutual TLS,
 access rules; docs/security.md) with the client a feeder and operator; ``--tls both``
@@ -84,10 +90,13 @@ def _secured(cfg, tmp: str):
     return load_config(site / "bench" / "vantage.toml").security
 
 
-def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0, tls: bool = False) -> dict:
+def measure(scene, updates: int, worker: str, algorithm: str, idle: float = 3.0, tls: bool = False,
+            improve_seconds: float | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = service_config(str(Path(tmp) / "j.sqlite"), f"udpin://127.0.0.1:{free_tcp_port()}", worker=worker)
         cfg.planner.algorithm = algorithm
+        if improve_seconds is not None:
+            cfg.planner.improve_seconds = improve_seconds
         cfg.vehicle.connect_timeout = 1.0
         client_security = _secured(cfg, tmp) if tls else None
         with ServiceThread(cfg), MissionClient(cfg.prefix, cfg.zenoh.listen, security=client_security) as c:
@@ -159,11 +168,18 @@ def main(argv=None) -> int:
     ap.add_argument("--stages", action="store_true", help="also print where the latency goes")
     ap.add_argument("--tls", choices=("off", "on", "both"), default="off",
                     help="the service secured with mutual TLS and access rules; both: off and on, compared")
+    ap.add_argument("--improve", choices=("on", "off", "both"), default="on",
+                    help="the anytime improvement (planner.improve_seconds, default 10 s) on or off; both: compared, "
+                    "and the time the demo-2d proposal takes to reach exact's answer")
     args = ap.parse_args(argv)
     if args.tls == "both":
-        return _compare_tls(args)
+        return _compare(args, "TLS", lambda on: {"tls": on})
+    if args.improve == "both":
+        _compare(args, "improvement", lambda on: {"improve_seconds": None if on else 0.0, "tls": args.tls == "on"})
+        return _to_optimum(args)
     for name, scene in (("demo-2d", load_scene("demo-2d")), ("100x100", big_scene())):
-        r = measure(scene, args.updates, args.worker, args.algorithm, args.idle, tls=args.tls == "on")
+        r = measure(scene, args.updates, args.worker, args.algorithm, args.idle, tls=args.tls == "on",
+                    improve_seconds=0.0 if args.improve == "off" else None)
         target = r["state_rate_set"]
         holds = abs(r["planning"]["rate"] / target - 1) <= 0.10
         print(f"{name:8s} map->plan median {r['median_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  "
@@ -178,23 +194,69 @@ def main(argv=None) -> int:
     return 0
 
 
-def _compare_tls(args, rounds: int = 3) -> int:
-    """TLS off and on, in alternating rounds of ``updates / rounds`` each, so that both
-    see the same load; the medians of every latency measured."""
+def _compare(args, what: str, options, rounds: int = 3) -> int:
+    """``what`` off and on (``options(on)``: :func:`measure`'s keywords), in alternating
+    rounds of ``updates / rounds`` each, so that both see the same load; the medians of
+    every latency measured."""
     for name, scene in (("demo-2d", load_scene("demo-2d")), ("100x100", big_scene())):
         per = max(5, args.updates // rounds)
         got = {False: ([], []), True: ([], [])}
         for _ in range(rounds):
-            for tls in (False, True):
-                r = measure(scene, per, args.worker, args.algorithm, idle=0.5, tls=tls)
-                got[tls][0].extend(r["latencies"])
-                got[tls][1].extend(r["replan_list"])
+            for on in (False, True):
+                r = measure(scene, per, args.worker, args.algorithm, idle=0.5, **options(on))
+                got[on][0].extend(r["latencies"])
+                got[on][1].extend(r["replan_list"])
         off, on = (statistics.median(got[t][0]) for t in (False, True))
         roff, ron = (statistics.median(got[t][1]) for t in (False, True))
-        print(f"{name:8s} map->plan median: TLS off {off:7.1f} ms, on {on:7.1f} ms, ratio {on / off:5.2f}  "
+        print(f"{name:8s} map->plan median: {what} off {off:7.1f} ms, on {on:7.1f} ms, ratio {on / off:5.2f}  "
               f"[{len(got[False][0])}+{len(got[True][0])} updates, {args.worker} worker]", flush=True)
-        print(f"  replan (same map) median: TLS off {roff:7.1f} ms, on {ron:7.1f} ms, ratio {ron / roff:5.2f}  "
+        print(f"  replan (same map) median: {what} off {roff:7.1f} ms, on {ron:7.1f} ms, ratio {ron / roff:5.2f}  "
               f"[{len(got[False][1])}+{len(got[True][1])} replans]", flush=True)
+    return 0
+
+
+def _to_optimum(args, budget: float = 60.0, runs: int = 3) -> int:
+    """demo-2d published once to a fresh service with ``budget`` seconds of improvement:
+    the time from the map to the first proposal (approx's), to the replacement (exact's,
+    if it comes within the budget), and the gap the search had proven by 10 s."""
+    scene = load_scene("demo-2d")
+    rows = []
+    for _ in range(runs):
+        with tempfile.TemporaryDirectory() as tmp:
+            cfg = service_config(str(Path(tmp) / "j.sqlite"), f"udpin://127.0.0.1:{free_tcp_port()}",
+                                 worker=args.worker)
+            cfg.planner.improve_seconds = budget
+            cfg.vehicle.connect_timeout = 1.0
+            with ServiceThread(cfg), MissionClient(cfg.prefix, cfg.zenoh.listen) as c:
+                c.wait_service()
+                fields, poi, _ = P.scene_to_payload(scene)
+                c.publish("poi", P.poi_to_payload(poi))
+                time.sleep(1.5)
+                t0 = time.monotonic()
+                c.publish("map", P.map_to_payload(fields))
+                first = c.wait("plan", lambda p: p["state"] == "proposed", 60)
+                t_first = first["_received"] - t0
+                first_id = first["id"]
+                try:
+                    better = c.wait("plan", lambda p, old=first_id: p["state"] == "proposed" and p["id"] != old,
+                                    budget + 15)
+                except TimeoutError:  # none came within the budget
+                    better = None
+                reports = [s["improving"] for s in c.states if s.get("improving") and s["_received"] - t0 <= 10.0
+                           and s["improving"].get("gap") is not None]
+                gap_10 = reports[-1]["gap"] if reports else None
+                rows.append((t_first, better["_received"] - t0 if better else None,
+                             better["utility"] / first["utility"] - 1 if better else None,
+                             bool(better and better["stats"].get("proven")), gap_10))
+    for t_first, t_better, gain, proven, gap_10 in rows:
+        line = f"demo-2d  first proposal {1000 * t_first:7.1f} ms; "
+        if t_better is None:
+            line += f"no replacement within {budget:g} s"
+        else:
+            how = "proven" if proven else "unproven"
+            line += f"replaced after {t_better:5.1f} s (utility {100 * gain:+.2f}%, {how})"
+        line += f"; gap at 10 s {'-' if gap_10 is None else f'{100 * gap_10:.1f}%'}"
+        print(line, flush=True)
     return 0
 
 

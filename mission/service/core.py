@@ -100,8 +100,9 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self._plan_seq = 0
         self._planning_task: asyncio.Task | None = None
         self._improvement = None  # (StopFlag, task): exact improving the proposal (planning.py)
-        self._improvement_stopped: str | None = None
         self._improving = None  # (plan_id, ProgressFile, start, utility) of the improvement running
+        self._reaper = None  # replaces the improvement's worker when a stop is not heeded (planning.py)
+        self._stopping = False
         self._flight_task: asyncio.Task | None = None
         self._tasks: list[asyncio.Task] = []
         self._state_seq = 0
@@ -212,12 +213,13 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self._closers.append(token.undeclare)
 
     async def _shutdown(self) -> None:
+        self._stopping = True
         self._stop_improvement("the service stopped")
         improving = self._improvement[1] if self._improvement is not None else None
-        for task in (self._flight_task, self._planning_task, improving, *self._tasks):
+        for task in (self._flight_task, self._planning_task, improving, self._reaper, *self._tasks):
             if task is not None:
                 task.cancel()
-        for task in (self._flight_task, self._planning_task, improving, *self._tasks):
+        for task in (self._flight_task, self._planning_task, improving, self._reaper, *self._tasks):
             if task is not None:
                 with contextlib.suppress(BaseException):
                     await task

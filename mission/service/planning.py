@@ -50,6 +50,8 @@ _BUDGET_MARGIN = 0.1
 _PROGRESS_EVERY_S = 0.5
 #: Seconds the service waits past the planning budget before it stops the job.
 _BUDGET_GRACE_S = 2.0
+#: How long a stopped improvement may take to notice before its worker is replaced (seconds).
+_STOP_GRACE_S = 1.0
 
 
 def _quality_key(scene) -> str | None:
@@ -86,8 +88,11 @@ class StopFlag:
         fd, self.path = tempfile.mkstemp(dir=directory, prefix="stop-")
         os.close(fd)
         os.unlink(self.path)
+        self.why: str | None = None  # who stopped it (the service's side only)
 
-    def set(self) -> None:
+    def set(self, why: str | None = None) -> None:
+        if why is not None:
+            self.why = why
         with open(self.path, "w"):
             pass
 
@@ -227,6 +232,16 @@ def _new_executor(process: bool):
     return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vantage-planner")
 
 
+def _kill(executor) -> None:
+    """Kill a process executor's worker now and shut the executor down (a thread
+    executor's running job cannot be stopped: it is abandoned to finish)."""
+    if isinstance(executor, concurrent.futures.ProcessPoolExecutor):
+        for worker in list((getattr(executor, "_processes", None) or {}).values()):
+            with contextlib.suppress(Exception):
+                worker.kill()
+    executor.shutdown(wait=False, cancel_futures=True)
+
+
 class PlanningWorker:
     """The planning worker (``planner.worker``: a process, or a thread) and the planning
     budget every job runs under (``planner.time_limit``, ``planner.max_labels``).
@@ -247,6 +262,12 @@ class PlanningWorker:
         self._closers = closers
         self._executor = None
         self._warming = None  # a replaced worker's warm-up (see _replace)
+        # The anytime improvement runs in a worker of its own (the same kind), so that a new
+        # map never waits for it: it is told to stop and, if it has not within
+        # _STOP_GRACE_S, its worker is killed and replaced (a process; a thread finishes
+        # its node). Started after the planning worker, warmed up in the background.
+        self._improver = None
+        self._improver_warming = None
 
     async def start(self) -> None:
         """Start the worker and warm it up (compiled planners compile here, not in a job)."""
@@ -266,6 +287,25 @@ class PlanningWorker:
         self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
         self.stop_dir = tempfile.mkdtemp(prefix="vantage-stop-")
         self._closers.append(lambda: shutil.rmtree(self.stop_dir, ignore_errors=True))
+        if cfg.improve_seconds > 0:
+            self._start_improver()
+
+    def _start_improver(self) -> None:
+        new = _new_executor(self.config.planner.worker == "process")
+        self._improver = new
+        self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
+        self._improver_warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, "exact")
+
+    def replace_improver(self, why: str) -> None:
+        """Kill the improvement's worker (a process; a thread cannot be killed and is left
+        to finish its node) and start a fresh one, journaled ``planner_restarted``."""
+        old = self._improver
+        if old is None:
+            return
+        _kill(old)
+        self._start_improver()
+        self._record("planner_restarted", {"reason": why, "worker": self.config.planner.worker,
+                                           "role": "improvement"})
 
     async def plan(self, scene_data: dict):
         """:func:`plan_job` in the worker, bounded by the planning budget. A job still
@@ -301,26 +341,29 @@ class PlanningWorker:
         its plan (no greedy comparison), or None when the job had to be stopped (its
         worker replaced)."""
         cfg = self.config.planner
+        if self._improver is None:
+            self._start_improver()
+        if self._improver_warming is not None:
+            with contextlib.suppress(Exception):  # a failed warm-up shows in the job itself
+                await self._improver_warming
+            self._improver_warming = None
+        if stop.is_set():
+            return None
         job = functools.partial(plan_job, scene_data, "exact", cfg.max_cells, greedy=False,
                                 time_limit=cfg.improve_seconds, stop=stop, progress=progress)
-        future = asyncio.get_running_loop().run_in_executor(self._executor, job)
+        future = asyncio.get_running_loop().run_in_executor(self._improver, job)
         try:
             plan, _ = await asyncio.wait_for(future, cfg.improve_seconds + _BUDGET_GRACE_S)
             return plan
         except TimeoutError:
-            self._replace()
+            self.replace_improver("the improvement ran over planner.improve_seconds")
             return None
 
     def _replace(self) -> None:
         """Stop the planning worker (a job ran over its budget) and start a new one."""
         old = self._executor
-        process = isinstance(old, concurrent.futures.ProcessPoolExecutor)
-        if process:
-            for worker in list((getattr(old, "_processes", None) or {}).values()):
-                with contextlib.suppress(Exception):
-                    worker.kill()
-        new = _new_executor(process)
-        old.shutdown(wait=False, cancel_futures=True)
+        _kill(old)
+        new = _new_executor(isinstance(old, concurrent.futures.ProcessPoolExecutor))
         self._executor = new
         self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
         self._warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, self.config.planner.algorithm)
@@ -375,7 +418,6 @@ class PlanningMixin:
                 if self.machine.state in ("idle", "awaiting_approval", "holding", "done", "failed"):
                     self.machine.move("planning", reason)
                 self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
-                await self._improvement_ended()  # the worker is free before the budget's clock starts
                 t0 = time.perf_counter()
                 scene_data = scene_to_dict(scene)
                 plan, greedy = await self.worker.plan(scene_data)
@@ -472,7 +514,6 @@ class PlanningMixin:
         if seconds <= 0 or not plan.cells:
             return
         stop = StopFlag(self.worker.stop_dir)
-        self._improvement_stopped = None
         self._improving = (plan_id, ProgressFile(self.worker.stop_dir), time.monotonic(), float(plan.utility))
         self._improvement = (stop, asyncio.create_task(
             self._improve(plan_id, plan, revision, greedy, scene_data, stop, self._plan_seq), name="improvement"))
@@ -497,17 +538,18 @@ class PlanningMixin:
         return out
 
     def _stop_improvement(self, why: str) -> None:
-        """Stop the improvement running (if any): its result is dropped, ``why`` journaled."""
+        """Stop the improvement running (if any): its result is dropped, ``why`` journaled.
+        Nothing waits for it (it has a worker of its own); if it has not stopped within
+        :data:`_STOP_GRACE_S`, its worker is replaced, so it takes no CPU from what comes next."""
         running = self._improvement
         if running is not None and not running[1].done() and not running[0].is_set():
-            self._improvement_stopped = why
-            running[0].set()
+            running[0].set(why)
+            self._reaper = asyncio.create_task(self._reap(running[1]), name="improvement-reaper")
 
-    async def _improvement_ended(self) -> None:
-        running = self._improvement
-        if running is not None and not running[1].done():
-            with contextlib.suppress(Exception):
-                await running[1]
+    async def _reap(self, task) -> None:
+        done, _ = await asyncio.wait({task}, timeout=_STOP_GRACE_S)
+        if not done and not self._stopping:
+            self.worker.replace_improver(f"the improvement did not stop within {_STOP_GRACE_S:g} s of being told")
 
     async def _improve(self, plan_id: str, old, revision: str, greedy, scene_data: dict, stop: StopFlag,
                        seq: int) -> None:
@@ -523,6 +565,11 @@ class PlanningMixin:
         except asyncio.CancelledError:
             raise
         except Exception as e:
+            if stop.is_set():  # its worker was replaced after the stop (_reap)
+                why = stop.why or "stopped"
+                self._record("plan_improvement", {**entry, "outcome": "dropped", "improve_s": time.perf_counter() - t0,
+                                                  "reason": f"{why}: its worker was replaced ({e!r})"})
+                return
             log.exception("improving plan %s", plan_id)
             self._record("plan_improvement", {**entry, "outcome": "failed", "reason": repr(e)})
             return
@@ -534,6 +581,10 @@ class PlanningMixin:
             self._improving = None
             self._publish_state()  # the console stops showing the search at once
         entry["improve_s"] = time.perf_counter() - t0
+        if plan is None and stopped:
+            why = stop.why or "stopped"
+            self._record("plan_improvement", {**entry, "outcome": "dropped", "reason": f"{why}: before it started"})
+            return
         if plan is None:
             self._record("plan_improvement", {**entry, "outcome": "failed", "reason": "over planner.improve_seconds: "
                                               "the job was stopped"})
@@ -543,7 +594,7 @@ class PlanningMixin:
         entry.update(utility=float(plan.utility), proposal_utility=float(old.utility), proven=proven,
                      gap=float(gap) if gap is not None and np.isfinite(gap) else None)
         if stopped or self.pending_plan_id != plan_id or seq != self._plan_seq:
-            why = self._improvement_stopped or "the proposal is no longer pending"
+            why = stop.why or "the proposal is no longer pending"
             self._record("plan_improvement", {**entry, "outcome": "dropped", "reason": f"{why}: {plan_id} is "
                                               f"{self.plans.get(plan_id, {}).get('state', 'gone')}"})
             return

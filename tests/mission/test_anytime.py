@@ -78,3 +78,44 @@ def test_auto_approval_runs_no_improvement(mission_stack_factory):
     c.wait("plan", lambda p: p["id"] == first["id"] and p["state"] == "flown", 60)
     assert [p["id"] for p in c.plans if p["state"] in ("proposed", "approved")] == [first["id"]] * 2
     assert not [e for e in c.events if e["kind"] == "plan_improvement"]
+
+
+def _big_scene(blocked_extra=None):
+    """100x100 8-connected with a POI: one node of exact's paired bound takes seconds here,
+    so a stopped improvement does not notice its stop for a while."""
+    import numpy as np
+
+    from planner.scene import encode_occupancy
+
+    rng = np.random.default_rng(1)
+    blocked = rng.random((100, 100)) < 0.12
+    blocked[:3, :3] = False
+    if blocked_extra is not None:
+        blocked[blocked_extra] = True
+    return scene_from_dict({"format": "vantage.scene/1", "resolution": 0.25, "occupancy": encode_occupancy(blocked),
+                            "start": [1, 1], "connectivity": 8, "poi": {"position": [12.0, 12.0]}})
+
+
+@pytest.mark.timeout(300)
+def test_a_new_map_does_not_wait_for_the_improvement(mission_stack_factory):
+    """The improvement has a worker of its own: a new map is planned while the old search
+    is still in a long node, and that search is dropped (its worker replaced when it does
+    not stop within a second)."""
+    scene = _big_scene()
+    st = mission_stack_factory(scene, worker="process", settings=["planner.improve_seconds=600"])
+    c = st.client
+    st.publish_scene()
+    first = c.wait_plan("proposed", timeout=60)
+    # the improvement has been running for a while: its worker warmed up, the search in
+    # its seed or in a node (one takes seconds here)
+    c.wait("state", lambda s: (s.get("improving") or {}).get("plan_id") == first["id"]
+           and s["improving"]["elapsed_s"] >= 5, 120)
+    mark = len(c.plans)
+    st.publish_scene(_big_scene(blocked_extra=(50, 50)))
+    second = c.wait("plan", lambda p: p["state"] == "proposed" and p["id"] != first["id"], 60, since=mark)
+    assert second["algorithm"] == "approx" and second["scene_revision"] != first["scene_revision"]
+    dropped = c.wait_event("plan_improvement", timeout=30)["data"]
+    assert dropped["outcome"] == "dropped" and dropped["plan_id"] == first["id"]
+    assert "a new planning request" in dropped["reason"]
+    # the second proposal's own improvement starts in the (possibly replaced) improvement worker
+    c.wait("state", lambda s: (s.get("improving") or {}).get("plan_id") == second["id"], 60)
