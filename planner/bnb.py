@@ -11,10 +11,13 @@ itself):
 * risk >= the risk of the current path with the state term raised by the k smallest
   state risks of vertices off the path (each step spends at least one cell in its new
   vertex) and the length term by k cells; turns and tether terms keep their current
-  level, which is a lower bound because they never decrease. That holds for both
-  combination strategies, since each is monotone in every term. A path element that is
-  not one of the built-ins keeps its current level too (the risk-element contract is
-  that levels never decrease).
+  level, which is a lower bound because they never decrease. That holds for all three
+  combination strategies, since each is monotone in every term (weighted and
+  probabilistic by their formulas; fuzzy by the proof in docs/risk-model.md, "fuzzy":
+  non-decreasing in S and in every element's level, the levels non-decreasing in the
+  measures; its bound raises the measures and applies the membership functions). A
+  path element that is not one of the built-ins keeps its current level too (the
+  risk-element contract is that levels never decrease).
 
 The utility bound is the maximum over k of the ratio. Only vertices that the current
 end can still reach without crossing the path count as "off the path"; that set is
@@ -69,6 +72,7 @@ import time
 
 import numpy as np
 
+from . import fuzzy
 from .base import Planner, Problem
 from .errors import PlanningError
 from .risk import Length, Turns
@@ -94,8 +98,10 @@ class _Bounder:
         self.rewards_desc = self.rewards[self.order_reward]
         self.state_flat = model.state_risk_flat
         self.weighted = model.combination == "weighted"
+        self.fuzzy = model.fuzzy  # the packed rule parameters with the fuzzy combination, else None
         # per-vertex increment that a step into it adds at least (|a| >= 1)
-        self.state_inc = self.state_flat if self.weighted else -model.log_survival_flat
+        probabilistic = model.combination == "probabilistic"
+        self.state_inc = -model.log_survival_flat if probabilistic else self.state_flat
         self.order_state = np.argsort(self.state_inc, kind="stable")
         self.state_asc = self.state_inc[self.order_state]
         self.gamma_pow = self.gamma ** np.arange(n + 1, dtype=np.float64)
@@ -151,12 +157,24 @@ class _Bounder:
         d_turns = np.asarray(d_turns, dtype=np.float64)
         shape = np.broadcast_shapes(d_state.shape, d_len.shape, d_turns.shape)
         lv = [np.full(shape, x) for x in levels]
+        fz = self.fuzzy
         if self.length_index >= 0:
             length_cells = lab.elements[self.length_index]
-            lv[self.length_index] = np.minimum(1.0, (length_cells + d_len) * self.res / p.length_ref)
+            if fz is None:
+                lv[self.length_index] = np.minimum(1.0, (length_cells + d_len) * self.res / p.length_ref)
+            else:
+                lo, hi, _ = self.model.fuzzy_memberships[self.length_index]
+                lv[self.length_index] = fuzzy.membership_array((length_cells + d_len) * self.res, lo, hi)
         if self.turns_index >= 0:
             turns = lab.elements[self.turns_index][0]
-            lv[self.turns_index] = np.minimum(1.0, (turns + d_turns) / p.turns_ref)
+            if fz is None:
+                lv[self.turns_index] = np.minimum(1.0, (turns + d_turns) / p.turns_ref)
+            else:
+                lo, hi, _ = self.model.fuzzy_memberships[self.turns_index]
+                lv[self.turns_index] = fuzzy.membership_array(turns + d_turns, lo, hi)
+        if fz is not None:
+            P = sum(w * x for w, x in zip(self.weights, lv)) / self.wsum if self.wsum > 0 else 0.0
+            return np.broadcast_to(fuzzy.combine_array(lab.state_acc + d_state, P, fz), shape)
         if self.weighted:
             r_path = sum(w * x for w, x in zip(self.weights, lv)) / self.wsum if self.wsum > 0 else 0.0
             return p.w_state * (lab.state_acc + d_state) + p.w_path * r_path + p.risk_floor

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 __all__ = ["RiskConfig", "RewardConfig", "COMBINATIONS", "describe"]
 
-COMBINATIONS = ("weighted", "probabilistic")
+COMBINATIONS = ("weighted", "probabilistic", "fuzzy")
 
 
 def _resolved(config, resolution: float):
@@ -34,7 +34,7 @@ def _f(default, unit, doc, scale=None):
 class RiskConfig:
     """Weights and thresholds of the explicit risk model (see docs/risk-model.md)."""
 
-    combination: str = _f("weighted", "-", "how state and path risk combine: weighted | probabilistic")
+    combination: str = _f("weighted", "-", "how state and path risk combine: weighted | probabilistic | fuzzy")
     # state elements
     w_prox: float = _f(2.0, "-", "weight of proximity in the state risk")
     w_vis: float = _f(1.0, "-", "weight of visibility in the state risk")
@@ -56,6 +56,24 @@ class RiskConfig:
     risk_floor: float = _f(0.05, "-", "risk of doing nothing; keeps utility finite")
     state_hazard: float = _f(0.02, "1/cell", "probabilistic: failure probability per cell travelled at state risk 1")
     path_hazard: float = _f(0.3, "-", "probabilistic: failure probability at path risk 1, split by path weights")
+    # fuzzy: membership functions of the path elements ("e is risky": 0 up to lo, 1 from hi)
+    fuzzy_turns_lo: float = _f(1.0, "turns", "fuzzy: turns up to which the path is not tortuous at all")
+    fuzzy_turns_hi: float = _f(8.0, "turns", "fuzzy: turns from which the path is fully tortuous")
+    fuzzy_length_lo: float = _f(0.0, "m", "fuzzy: path length up to which length is no risk")
+    fuzzy_length_hi: float | None = _f(None, "m", "fuzzy: path length from which length is fully risky", 40.0)
+    fuzzy_tlen_lo: float = _f(0.25, "x max_length", "fuzzy: tether length up to which the tether is no risk")
+    fuzzy_tlen_hi: float = _f(1.0, "x max_length", "fuzzy: tether length from which the tether is fully risky")
+    fuzzy_tcp_lo: float = _f(0.0, "contacts", "fuzzy: contact points up to which contacts are no risk")
+    fuzzy_tcp_hi: float = _f(2.0, "contacts", "fuzzy: contact points from which contacts are fully risky")
+    # fuzzy: the rule base's input terms (low, medium, high peak at 0, mid, high)
+    fuzzy_state_mid: float = _f(2.5, "risk-cells", "fuzzy: integrated state risk S at which S is 'medium'")
+    fuzzy_state_high: float = _f(5.0, "risk-cells", "fuzzy: integrated state risk S at which S is 'high'")
+    fuzzy_path_mid: float = _f(0.5, "-", "fuzzy: path risk P at which P is 'medium' (P is 'high' at 1)")
+    # fuzzy: the output terms (Sugeno singletons), risk above risk_floor
+    fuzzy_low: float = _f(2.5, "risk", "fuzzy: output 'low', above risk_floor")
+    fuzzy_medium: float = _f(5.0, "risk", "fuzzy: output 'medium', above risk_floor")
+    fuzzy_high: float = _f(8.0, "risk", "fuzzy: output 'high', above risk_floor")
+    fuzzy_very_high: float = _f(12.0, "risk", "fuzzy: output 'very high', above risk_floor")
 
     def resolved(self, resolution: float) -> RiskConfig:
         """A copy with every resolution-scaled default filled in (metres)."""
@@ -89,6 +107,35 @@ class RiskConfig:
         for name in ("state_hazard", "path_hazard"):
             if getattr(self, name) >= 1:
                 problems.append((name, f"must be < 1, got {getattr(self, name)!r}"))
+        problems += self._fuzzy_problems()
+        return problems
+
+    def _fuzzy_problems(self) -> list[tuple[str, str]]:
+        """The fuzzy fields' own checks (docs/risk-model.md, "fuzzy"); checked whatever the
+        combination, so a scene is not valid for one and broken for another."""
+        problems = []
+        for element in ("turns", "length", "tlen", "tcp"):
+            lo, hi = f"fuzzy_{element}_lo", f"fuzzy_{element}_hi"
+            if getattr(self, hi) <= getattr(self, lo):
+                problems.append((hi, f"must be greater than {lo} ({getattr(self, lo)}), got {getattr(self, hi)}"))
+        if self.fuzzy_state_mid <= 0:
+            problems.append(("fuzzy_state_mid", f"must be > 0, got {self.fuzzy_state_mid!r}"))
+        elif self.fuzzy_state_high <= self.fuzzy_state_mid:
+            problems.append(("fuzzy_state_high", f"must be greater than fuzzy_state_mid ({self.fuzzy_state_mid}), "
+                             f"got {self.fuzzy_state_high}"))
+        if not 0 < self.fuzzy_path_mid < 1:
+            problems.append(("fuzzy_path_mid", f"must be in (0, 1), got {self.fuzzy_path_mid!r}"))
+        # the output scale must be convex: each step at least the one below it (the proof
+        # of monotonicity needs it; docs/risk-model.md)
+        prev_name, prev, prev_step = "risk_floor", 0.0, 0.0
+        for name in ("fuzzy_low", "fuzzy_medium", "fuzzy_high", "fuzzy_very_high"):
+            value = getattr(self, name)
+            step = value - prev
+            if step < prev_step:
+                problems.append((name, f"must be at least {prev + prev_step!r} (each output step at least the one "
+                                 f"below it: {prev_name} + {prev_step!r}), got {value!r}"))
+                break
+            prev_name, prev, prev_step = name, value, step
         return problems
 
 

@@ -57,13 +57,16 @@ from .approx import backtrack
 from .errors import PlanningError
 from .risk import Length, RiskModel, TetherContacts, TetherLength, Turns
 
-__all__ = ["FAST_ELEMENTS", "fast_path_available", "directional_search", "label_risks", "expanded_graph",
-           "expanded_search"]
+__all__ = ["FAST_ELEMENTS", "COMBINATION_CODES", "fast_path_available", "directional_search", "label_risks",
+           "expanded_graph", "expanded_search"]
 
 #: Built-in path elements the compiled search implements, by element class.
 FAST_ELEMENTS = {Turns: 0, Length: 1, TetherLength: 2, TetherContacts: 3}
 
-_MODEL_METHODS = ("start", "extend", "risk", "_combine", "path_levels")
+#: Combinations the compiled search implements, by their code in planner.fast_kernels.
+COMBINATION_CODES = {"weighted": 0, "probabilistic": 1, "fuzzy": 2}
+
+_MODEL_METHODS = ("start", "extend", "risk", "_combine", "path_levels", "fuzzy_level", "_path_mean")
 
 
 def fast_path_available(model: RiskModel) -> bool:
@@ -72,7 +75,7 @@ def fast_path_available(model: RiskModel) -> bool:
     a built-in of :data:`FAST_ELEMENTS` (exact class, not a subclass)."""
     if any(getattr(type(model), m) is not getattr(RiskModel, m) for m in _MODEL_METHODS):
         return False
-    if model.combination not in ("weighted", "probabilistic"):
+    if model.combination not in COMBINATION_CODES:
         return False
     return all(type(e) in FAST_ELEMENTS for e in model.path_elements)
 
@@ -106,8 +109,9 @@ def _run(problem, all_labels):
     p = model.params
     nb = np.ascontiguousarray(problem.neighbours, dtype=np.int64)
     start = problem.start
-    weighted = model.combination == "weighted"
-    state_cost = model.state_risk_flat if weighted else model.log_survival_flat
+    combination = COMBINATION_CODES[model.combination]
+    state_cost = model.log_survival_flat if model.combination == "probabilistic" else model.state_risk_flat
+    fz = np.array(model.fuzzy if model.fuzzy is not None else [0.0] * 20, dtype=np.float64)
     codes = np.array([FAST_ELEMENTS[type(e)] for e in model.path_elements], dtype=np.int64)
     weights = np.array([float(w) for w in model.path_weights], dtype=np.float64)
     has_tether = model.tether_model is not None
@@ -122,8 +126,8 @@ def _run(problem, all_labels):
     return fast_kernels.directional_search(
         nb, np.ascontiguousarray(model.move_lengths, dtype=np.float64),
         np.ascontiguousarray(state_cost, dtype=np.float64), np.ascontiguousarray(problem.rewards, dtype=np.float64),
-        float(problem.gamma), int(start), weighted, codes, weights, float(model.path_weight_sum),
-        float(p.w_state), float(p.w_path), float(p.risk_floor), float(p.path_hazard), float(p.turns_ref),
+        float(problem.gamma), int(start), combination, codes, weights, float(model.path_weight_sum),
+        float(p.w_state), float(p.w_path), float(p.risk_floor), float(p.path_hazard), fz, float(p.turns_ref),
         float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
         np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), np.array(grid.shape, dtype=np.int64), coords,
         stack, bool(all_labels))

@@ -9,6 +9,10 @@ of when these kernels may be used.
 
 Element codes (the ``elem_code`` array, in the model's element order):
 ``0`` turns, ``1`` length, ``2`` tether length, ``3`` tether contacts.
+
+Combination codes (``combination``): ``0`` weighted, ``1`` probabilistic, ``2`` fuzzy,
+whose parameters are the float array ``fz`` (:func:`planner.fuzzy.pack`'s layout; zeros
+for the other combinations).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from .jit import njit
 __all__ = ["directional_search", "expanded_lower_stage"]
 
 TURNS, LENGTH, TETHER_LENGTH, TETHER_CONTACTS = 0, 1, 2, 3
+WEIGHTED, PROBABILISTIC, FUZZY = 0, 1, 2
 
 
 # -- a binary heap keyed by (risk, push sequence) ------------------------------------------
@@ -332,7 +337,22 @@ def _dist(coords, u, v, resolution):
 
 
 @njit(cache=True)
-def _level(code, turns, length_cells, tmax, cmax, turns_ref, resolution, length_ref, max_length, contacts_ref):
+def _membership(x, lo, hi):
+    """planner.fuzzy.membership, the same operations."""
+    return min(1.0, max(0.0, (x - lo) / (hi - lo)))
+
+
+@njit(cache=True)
+def _level(code, turns, length_cells, tmax, cmax, turns_ref, resolution, length_ref, max_length, contacts_ref,
+           combination, fz):
+    if combination == FUZZY:  # the element's membership function (RiskModel.fuzzy_level)
+        if code == TURNS:
+            return _membership(turns, fz[0], fz[1])
+        if code == LENGTH:
+            return _membership(length_cells * resolution, fz[2], fz[3])
+        if code == TETHER_LENGTH:
+            return _membership(tmax / max_length, fz[4], fz[5])
+        return _membership(cmax, fz[6], fz[7])
     if code == TURNS:
         return min(1.0, turns / turns_ref)
     if code == LENGTH:
@@ -344,41 +364,56 @@ def _level(code, turns, length_cells, tmax, cmax, turns_ref, resolution, length_
 
 @njit(cache=True)
 def _r_path(turns, length_cells, tmax, cmax, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
-            max_length, contacts_ref):
-    """The weighted combination's path term r_path (the first half of RiskModel._combine)."""
+            max_length, contacts_ref, combination, fz):
+    """The weighted mean of the path levels: the weighted combination's path term r_path
+    (the first half of RiskModel._combine), the fuzzy one's P (RiskModel._path_mean)."""
     r_path = 0.0
     if wsum > 0:
         for k in range(elem_code.shape[0]):
             r_path = r_path + elem_w[k] * _level(elem_code[k], turns, length_cells, tmax, cmax, turns_ref, resolution,
-                                                 length_ref, max_length, contacts_ref)
+                                                 length_ref, max_length, contacts_ref, combination, fz)
         r_path = r_path / wsum
     return r_path
 
 
 @njit(cache=True)
-def _risk(acc, turns, length_cells, tmax, cmax, weighted, elem_code, elem_w, wsum, w_state, w_path,
-          risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref):
+def _fuzzy_combine(S, P, fz):
+    """planner.fuzzy.combine, the same operations in the same order."""
+    A1 = min(1.0, S / fz[8])
+    A2 = max(0.0, (S - fz[8]) / (fz[9] - fz[8]))
+    B1 = min(1.0, max(0.0, P / fz[10]))
+    B2 = min(1.0, max(0.0, (P - fz[10]) / (1.0 - fz[10])))
+    r = fz[11] + fz[12] * A1 + fz[13] * A2 + fz[14] * B1 + fz[15] * B2
+    return r + (fz[16] * (A1 * B1) + fz[17] * (A1 * B2) + fz[18] * (A2 * B1) + fz[19] * (A2 * B2))
+
+
+@njit(cache=True)
+def _risk(acc, turns, length_cells, tmax, cmax, combination, elem_code, elem_w, wsum, w_state, w_path,
+          risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, max_length, contacts_ref):
     """RiskModel._combine of RiskModel.path_levels, the same operations in order."""
-    if weighted:
+    if combination != PROBABILISTIC:
         r_path = _r_path(turns, length_cells, tmax, cmax, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
-                         max_length, contacts_ref)
+                         max_length, contacts_ref, combination, fz)
+        if combination == FUZZY:
+            return _fuzzy_combine(acc, r_path, fz)
         return w_state * acc + w_path * r_path + risk_floor
     survival = (1.0 - risk_floor) * math.exp(acc)
     for k in range(elem_code.shape[0]):
         share = elem_w[k] / wsum if wsum > 0 else 0.0
         r = _level(elem_code[k], turns, length_cells, tmax, cmax, turns_ref, resolution, length_ref,
-                   max_length, contacts_ref)
+                   max_length, contacts_ref, combination, fz)
         survival *= 1.0 - path_hazard * share * r
     return 1.0 - survival
 
 
-def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
-                       w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
+def directional_search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
+                       w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                        contacts_ref, has_tether, max_length, blocked, shape, coords, init_stack, all_labels):
     """Alg. 2 over (vertex, incoming direction) labels, then Alg. 3's selection.
 
     Parameters are the arrays and scalars of :class:`planner.risk.RiskModel`
-    (``state_cost`` is ``state_risk_flat`` when ``weighted`` else ``log_survival_flat``;
+    (``state_cost`` is ``log_survival_flat`` when ``combination`` is probabilistic, else
+    ``state_risk_flat``; ``fz`` the fuzzy parameters;
     ``init_stack`` is the tether stack at the start, anchor first).
 
     Returns
@@ -393,31 +428,31 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
     n_closed, relaxations : int
     """
     if not has_tether:
-        return _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
-                            w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
+        return _search_free(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
+                            w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                             all_labels)
-    return _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
-                            w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
+    return _search_tethered(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
+                            w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                             contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels)
 
 
 @njit(cache=True)
-def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
-                 w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, all_labels):
+def _search_free(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
+                 w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, all_labels):
     """The search without a tether: :func:`_search` with the tether switched off."""
-    return _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state,
-                   w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, 1.0, False, 1.0,
+    return _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state,
+                   w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, 1.0, False, 1.0,
                    np.zeros(1, np.uint8), np.ones(1, np.int64), np.zeros((1, 1), np.int64), np.zeros(1, np.int64),
                    all_labels)
 
 
 @njit(cache=True)
-def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum,
-                     w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref,
+def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
+                     w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                      contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels):
     """The search with a tether: each label carries its contact-point stack."""
-    return _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state,
-                   w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, True,
+    return _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state,
+                   w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, contacts_ref, True,
                    max_length, blocked, shape, coords, init_stack, all_labels)
 
 
@@ -456,8 +491,8 @@ def _triangle_free(keys, vals, count, blocked, shape, strides, coords, n, p, q, 
 
 
 @njit(cache=True, inline="always")
-def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state, w_path,
-            risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
+def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state, w_path,
+            risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
             blocked, shape, coords, init_stack, all_labels):
     """The one search of both entry points; with ``has_tether`` each label carries its
     contact-point stack (TetherModel.step and .length on a persistent linked list of
@@ -479,6 +514,7 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     if not has_tether:
         max_length = 1.0
         contacts_ref = 1.0
+    weighted = combination == WEIGHTED
     # int64 from the start: a literal 0 passed to a helper would compile it a second time
     zero = np.int64(0)
     n, D = nb.shape
@@ -538,11 +574,11 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
         lab_top[s_id] = top0
         lab_tmax[s_id] = tmax0
         lab_cmax[s_id] = cmax0
-    risk[s_id] = _risk(acc[s_id], zero, 0.0, tmax0, cmax0, weighted, elem_code, elem_w, wsum, w_state, w_path,
-                       risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+    risk[s_id] = _risk(acc[s_id], zero, 0.0, tmax0, cmax0, combination, elem_code, elem_w, wsum, w_state, w_path,
+                       risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, max_length, contacts_ref)
     if weighted:
         path_term[s_id] = _r_path(zero, 0.0, tmax0, cmax0, elem_code, elem_w, wsum, turns_ref, resolution, length_ref,
-                                  max_length, contacts_ref)
+                                  max_length, contacts_ref, combination, fz)
     hk = np.empty(1024, np.float64)
     hs = np.empty(1024, np.int64)
     hl = np.empty(1024, np.int64)
@@ -622,11 +658,11 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
             rp = 0.0
             if weighted:
                 rp = _r_path(nturns, nlength, ntmax, ncmax, elem_code, elem_w, wsum, turns_ref, resolution,
-                             length_ref, max_length, contacts_ref)
+                             length_ref, max_length, contacts_ref, combination, fz)
                 nr = w_state * nacc + w_path * rp + risk_floor
             else:
-                nr = _risk(nacc, nturns, nlength, ntmax, ncmax, weighted, elem_code, elem_w, wsum, w_state, w_path,
-                           risk_floor, path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+                nr = _risk(nacc, nturns, nlength, ntmax, ncmax, combination, elem_code, elem_w, wsum, w_state, w_path,
+                           risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, max_length, contacts_ref)
             if not nr < risk[tid]:
                 continue
             if closed_at_vertex[v]:

@@ -22,6 +22,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from . import fuzzy
 from .errors import InfeasiblePath
 from .tether import TetherModel
 
@@ -292,6 +293,9 @@ class TetherContacts(PathElement):
 
 # -- the model -------------------------------------------------------------------------------
 
+#: The built-in path elements (exact classes): only these have fuzzy membership fields.
+_BUILTIN_PATH = (Turns, Length, TetherLength, TetherContacts)
+
 #: Elements active by default, in breakdown order.
 DEFAULT_STATE_ELEMENTS = ("proximity", "visibility")
 DEFAULT_PATH_ELEMENTS = ("turns", "length", "tether_length", "tether_contacts")
@@ -301,7 +305,7 @@ DEFAULT_PATH_ELEMENTS = ("turns", "length", "tether_length", "tether_contacts")
 class Label:
     """The incremental evaluator's state at the end of a partial path.
 
-    ``state_acc`` is the integrated state risk S (weighted) or the log-survival of the
+    ``state_acc`` is the integrated state risk S (weighted, fuzzy) or the log-survival of the
     state hazards (probabilistic); ``elements`` holds each path element's state.
     """
 
@@ -386,6 +390,22 @@ class RiskModel:
         self.path_weight_sum = sum(self.path_weights)
         self.markov = all(e.markov for e in self.path_elements)
         self.move_lengths = self.grid.move_lengths
+        # fuzzy: the packed rule parameters, and per path element its membership function's
+        # (lo, hi, divisor of the measure), None for an element that is not a built-in (its
+        # own level is its membership)
+        self.fuzzy = None
+        self.fuzzy_memberships = []
+        if self.combination == "fuzzy":
+            self.fuzzy = fuzzy.pack(self.params)
+            for e in self.path_elements:
+                spec = fuzzy.ELEMENT_FIELDS.get(e.name) if type(e) in _BUILTIN_PATH else None
+                if spec is None:
+                    self.fuzzy_memberships.append(None)
+                    continue
+                prefix, scale = spec
+                divisor = float(self.tether.max_length) if scale == "max_length" else None
+                self.fuzzy_memberships.append((getattr(self.params, prefix + "_lo"),
+                                               getattr(self.params, prefix + "_hi"), divisor))
 
     # -- incremental evaluator -------------------------------------------------------
     def start(self, vertex: int | None = None) -> Label:
@@ -399,7 +419,7 @@ class RiskModel:
             contacts = [tm.index(c) for c in self.tether.contacts] if at_start else []
             stack = tm.initial(vertex, contacts)
             tlen = tm.length(stack, vertex)
-        if self.combination == "weighted":
+        if self.combination != "probabilistic":
             acc = float(self.state_risk_flat[vertex])
         else:
             acc = float(self.log_survival_flat[vertex])
@@ -416,7 +436,7 @@ class RiskModel:
             tlen = self.tether_model.length(stack, v)
             if tlen > self.tether.max_length + 1e-9:
                 return None
-        if self.combination == "weighted":
+        if self.combination != "probabilistic":
             acc = label.state_acc + float(self.state_risk_flat[v]) * step
         else:
             acc = label.state_acc + step * float(self.log_survival_flat[v])
@@ -425,14 +445,37 @@ class RiskModel:
         return Label(v, d, acc, elements, stack, tlen)
 
     def path_levels(self, label: Label) -> list[float]:
-        return [e.risk(s) for e, s in zip(self.path_elements, label.elements)]
+        """Each path element's level in [0, 1]: its own normalisation, or with the fuzzy
+        combination its membership function of its measure."""
+        if self.fuzzy is None:
+            return [e.risk(s) for e, s in zip(self.path_elements, label.elements)]
+        return [self.fuzzy_level(k, e.measure(s), e.risk(s))
+                for k, (e, s) in enumerate(zip(self.path_elements, label.elements))]
+
+    def fuzzy_level(self, k: int, measure: float, own_level: float) -> float:
+        """The fuzzy membership of path element ``k`` at ``measure`` (its unit); an element
+        without a membership function of its own keeps ``own_level``."""
+        spec = self.fuzzy_memberships[k]
+        if spec is None:
+            return own_level
+        lo, hi, divisor = spec
+        x = measure if divisor is None else measure / divisor
+        return fuzzy.membership(x, lo, hi)
 
     def risk(self, label: Label) -> float:
         """Total risk of the path ending in ``label``."""
         return self._combine(label.state_acc, self.path_levels(label))
 
+    def _path_mean(self, levels: list[float]) -> float:
+        """r_path (weighted) or P (fuzzy): the weighted mean of the levels."""
+        if self.path_weight_sum > 0:
+            return sum(w * r for w, r in zip(self.path_weights, levels)) / self.path_weight_sum
+        return 0.0
+
     def _combine(self, state_acc: float, levels: list[float]) -> float:
         p = self.params
+        if self.fuzzy is not None:
+            return fuzzy.combine(state_acc, self._path_mean(levels), self.fuzzy)
         if self.combination == "weighted":
             r_path = 0.0
             if self.path_weight_sum > 0:
@@ -454,7 +497,19 @@ class RiskModel:
         total = self._combine(state_acc, levels)
         rows = []
         shares = [w / self.path_weight_sum if self.path_weight_sum > 0 else 0.0 for w in self.path_weights]
-        if self.combination == "weighted":
+        if self.fuzzy is not None:
+            # Shapley values of the two inputs: each its own terms and half the interaction;
+            # the path's share split among the elements by their share of P
+            own_state, own_path, both = fuzzy.terms(state_acc, self._path_mean(levels), self.fuzzy)
+            rows.append(dict(element="state", kind="state", value=state_acc, unit="risk-cells",
+                             risk=state_acc, contribution=own_state + 0.5 * both))
+            path_part = own_path + 0.5 * both
+            weighted_levels = [w * r for w, r in zip(self.path_weights, levels)]
+            level_sum = sum(weighted_levels)
+            for e, m, wl, r in zip(self.path_elements, measures, weighted_levels, levels):
+                rows.append(dict(element=e.name, kind="path", value=m, unit=e.unit, risk=r,
+                                 contribution=path_part * wl / level_sum if level_sum > 0 else 0.0))
+        elif self.combination == "weighted":
             rows.append(dict(element="state", kind="state", value=state_acc, unit="risk-cells",
                              risk=state_acc, contribution=p.w_state * state_acc))
             for e, m, share, r in zip(self.path_elements, measures, shares, levels):
@@ -531,7 +586,7 @@ class RiskModel:
         r_state = [float(self.state_risk_flat[v]) for v in ids]
         dirs = [grid.move_index(np.subtract(grid.cell(b), grid.cell(a))) for a, b in zip(ids[:-1], ids[1:])]
         steps = [float(self.move_lengths[d]) for d in dirs]
-        if self.combination == "weighted":
+        if self.combination != "probabilistic":
             acc = r_state[0]
             for r, s in zip(r_state[1:], steps):
                 acc = acc + r * s
@@ -574,10 +629,12 @@ class RiskModel:
         levels, values = [], []
         for k, e in enumerate(self.path_elements):
             if e.name in levels_by_name:
-                levels.append(levels_by_name[e.name])
-                values.append(measures[e.name])
+                level, value = levels_by_name[e.name], measures[e.name]
             else:
-                levels.append(e.risk(custom.elements[k]))
-                values.append(e.measure(custom.elements[k]))
+                level, value = e.risk(custom.elements[k]), e.measure(custom.elements[k])
+            if self.fuzzy is not None:
+                level = self.fuzzy_level(k, value, level)
+            levels.append(level)
+            values.append(value)
         total = self._combine(acc, levels)
         return Evaluation(total, self._rows(acc, levels, values), r_state, turn_at, lengths, contacts)
