@@ -131,7 +131,7 @@ class RiskConfig:
         for name in ("fuzzy_low", "fuzzy_medium", "fuzzy_high", "fuzzy_very_high"):
             value = getattr(self, name)
             step = value - prev
-            if step < prev_step:
+            if step < prev_step - 1e-9 * max(1.0, abs(value)):  # rounding is no violation
                 problems.append((name, f"must be at least {prev + prev_step!r} (each output step at least the one "
                                  f"below it: {prev_name} + {prev_step!r}), got {value!r}"))
                 break

@@ -22,8 +22,8 @@ def random_scene(seed: int, shape=(4, 4), connectivity=4, obstacles=0.15, gamma=
 
 
 def oracle_risk(scene, path):
-    """Risk of a path of cells straight from the documented formulas (weighted and
-    probabilistic), tether elements from the shared tether model."""
+    """Risk of a path of cells straight from the documented formulas (weighted,
+    probabilistic and fuzzy), tether elements from the shared tether model."""
     from planner.tether import TetherModel
 
     p = scene.risk_params
@@ -73,7 +73,16 @@ def oracle_risk(scene, path):
     lengths = [math.sqrt(sum(x * x for x in s)) for s in steps]
     turns = sum(1 for k in range(1, len(steps)) if steps[k] != steps[k - 1])
     L = sum(lengths) * res
-    elems = {"turns": (min(1.0, turns / p.turns_ref), p.w_turn), "length": (min(1.0, L / p.length_ref), p.w_len)}
+    fuzzy = p.combination == "fuzzy"
+
+    def level(x, ref, lo, hi):
+        """The normalisation min(1, x / ref), or with fuzzy the shoulder membership."""
+        if fuzzy:
+            return 0.0 if x <= lo else 1.0 if x >= hi else (x - lo) / (hi - lo)
+        return min(1.0, x / ref)
+
+    elems = {"turns": (level(turns, p.turns_ref, p.fuzzy_turns_lo, p.fuzzy_turns_hi), p.w_turn),
+             "length": (level(L, p.length_ref, p.fuzzy_length_lo, p.fuzzy_length_hi), p.w_len)}
     if scene.tether is not None:
         tm = TetherModel(blocked, res, tuple(scene.tether.anchor), scene.tether.max_length)
         ids = [tm.index(c) for c in path]
@@ -85,9 +94,14 @@ def oracle_risk(scene, path):
             cp.append(len(stack) - 1)
         if max(tl) > scene.tether.max_length + 1e-9:
             return math.inf
-        elems["tether_length"] = (min(1.0, max(tl) / scene.tether.max_length), p.w_tlen)
-        elems["tether_contacts"] = (min(1.0, max(cp) / p.contacts_ref), p.w_tcp)
+        frac = max(tl) / scene.tether.max_length
+        elems["tether_length"] = (level(frac, 1.0, p.fuzzy_tlen_lo, p.fuzzy_tlen_hi) if fuzzy else min(1.0, frac),
+                                  p.w_tlen)
+        elems["tether_contacts"] = (level(max(cp), p.contacts_ref, p.fuzzy_tcp_lo, p.fuzzy_tcp_hi), p.w_tcp)
     wsum = sum(w for _, w in elems.values())
+    if fuzzy:
+        S = r_state(path[0]) + sum(r_state(c) * l for c, l in zip(path[1:], lengths))
+        return oracle_sugeno(p, S, sum(r * w for r, w in elems.values()) / wsum)
     if p.combination == "weighted":
         S = r_state(path[0]) + sum(r_state(c) * l for c, l in zip(path[1:], lengths))
         r_path = sum(r * w for r, w in elems.values()) / wsum
@@ -98,6 +112,47 @@ def oracle_risk(scene, path):
     for r, w in elems.values():
         survival *= 1 - p.path_hazard * (w / wsum) * r
     return 1 - survival
+
+
+def _triangles(x, peaks):
+    """Ruspini triangular memberships of x in the terms peaking at ``peaks`` (shoulders
+    at both ends)."""
+    out = []
+    for k, c in enumerate(peaks):
+        left = peaks[k - 1] if k > 0 else None
+        right = peaks[k + 1] if k + 1 < len(peaks) else None
+        if x <= c:
+            mu = 1.0 if left is None else max(0.0, (x - left) / (c - left))
+        else:
+            mu = 1.0 if right is None else max(0.0, (right - x) / (right - c))
+        out.append(mu)
+    return out
+
+
+def oracle_sugeno(p, S, P):
+    """The fuzzy risk as the textbook zero-order Sugeno system: the nine rules' firing
+    strengths (product of the input terms' memberships), the weighted average of their
+    consequents (docs/risk-model.md's rule table), and beyond the last state term the
+    linear extrapolation of the last interval."""
+    out = (0.0, p.fuzzy_low, p.fuzzy_medium, p.fuzzy_high, p.fuzzy_very_high)
+    peaks_s = (0.0, p.fuzzy_state_mid, p.fuzzy_state_high)
+    peaks_p = (0.0, p.fuzzy_path_mid, 1.0)
+
+    def sugeno(s):
+        mu, nu = _triangles(s, peaks_s), _triangles(P, peaks_p)
+        num = den = 0.0
+        for i in range(3):
+            for j in range(3):
+                w = mu[i] * nu[j]
+                num += w * (p.risk_floor + out[i + j])
+                den += w
+        return num / den
+
+    hi, mid = p.fuzzy_state_high, p.fuzzy_state_mid
+    state = S
+    if state <= hi:
+        return sugeno(state)
+    return sugeno(hi) + (state - hi) / (hi - mid) * (sugeno(hi) - sugeno(mid))
 
 
 def oracle_reward(scene, path):

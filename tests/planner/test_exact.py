@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
        case=st.sampled_from([((4, 4), 4, None), ((3, 4), 8, None), ((3, 3), 8, 1.8), ((2, 2, 2), 26, None),
                              ((2, 2, 3), 6, None), ((2, 3, 2), 18, 1.5), ((5, 4), 4, 3.0)]),
        gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]),
-       combination=st.sampled_from(["weighted", "probabilistic"]))
+       combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]))
 def test_branch_and_bound_equals_bruteforce(seed, case, gamma, combination):
     shape, conn, tether = case
     scene = random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination)
@@ -149,7 +149,7 @@ def _node_bounds(problem, lab, reward, on_path):
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]),
-       combination=st.sampled_from(["weighted", "probabilistic"]))
+       combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]))
 def test_paired_bound_is_admissible_at_random_nodes(seed, case, gamma, combination):
     shape, conn, tether = case
     problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))
@@ -165,7 +165,7 @@ def test_paired_bound_is_admissible_at_random_nodes(seed, case, gamma, combinati
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]),
-       combination=st.sampled_from(["weighted", "probabilistic"]))
+       combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]))
 def test_paired_exact_equals_bruteforce(seed, case, gamma, combination):
     shape, conn, tether = case
     problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))

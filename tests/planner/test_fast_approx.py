@@ -44,7 +44,7 @@ def _same(a, b):
 
 @SETTINGS
 @given(seed=st.integers(0, 100_000), case=st.sampled_from(SMALL),
-       combination=st.sampled_from(["weighted", "probabilistic"]), all_labels=st.booleans(),
+       combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]), all_labels=st.booleans(),
        obstacles=st.sampled_from([0.0, 0.15, 0.3]))
 def test_compiled_equals_reference(seed, case, combination, all_labels, obstacles):
     shape, conn, tether = case
@@ -58,7 +58,7 @@ def test_compiled_equals_reference(seed, case, combination, all_labels, obstacle
 
 @SETTINGS
 @given(seed=st.integers(0, 100_000), case=st.sampled_from(MEDIUM),
-       combination=st.sampled_from(["weighted", "probabilistic"]), all_labels=st.booleans(),
+       combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]), all_labels=st.booleans(),
        gamma=st.sampled_from([0.0, 0.9, 1.0]))
 def test_compiled_equals_python_incremental(seed, case, combination, all_labels, gamma):
     shape, conn, tether = case

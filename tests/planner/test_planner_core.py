@@ -62,7 +62,7 @@ def test_inverse_utility_example_from_the_paper(name):
     assert plan.reward == 16 and plan.risk / plan.reward == pytest.approx(0.5)
 
 
-@pytest.mark.parametrize("combination", ["weighted", "probabilistic"])
+@pytest.mark.parametrize("combination", ["weighted", "probabilistic", "fuzzy"])
 @pytest.mark.parametrize("conn,shape,tether", [(4, (4, 4), None), (8, (4, 5), 3.0), (6, (3, 3, 3), None),
                                                (26, (3, 3, 2), 2.5), (18, (3, 3, 2), None)])
 def test_evaluate_matches_independent_oracle(conn, shape, tether, combination):
@@ -82,7 +82,7 @@ def test_evaluate_matches_independent_oracle(conn, shape, tether, combination):
             assert sum(r["contribution"] for r in ev.breakdown) == pytest.approx(ev.risk, rel=1e-12)
 
 
-@pytest.mark.parametrize("combination", ["weighted", "probabilistic"])
+@pytest.mark.parametrize("combination", ["weighted", "probabilistic", "fuzzy"])
 def test_incremental_equals_whole_path_and_elements_never_decrease(combination):
     rng = np.random.default_rng(3)
     for seed, (shape, conn) in enumerate([((5, 5), 8), ((6, 4), 4), ((3, 4, 3), 26), ((3, 3, 3), 6)] * 4):
@@ -128,7 +128,7 @@ def _all_simple_paths_best(scene):
 @given(seed=st.integers(0, 10_000), case=st.sampled_from([((3, 4), 4, None), ((3, 3), 8, None),
                                                           ((4, 3), 4, 2.0), ((2, 2, 2), 6, None),
                                                           ((2, 2, 2), 26, None), ((3, 3), 8, 1.6)]),
-       combination=st.sampled_from(["weighted", "probabilistic"]))
+       combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]))
 def test_exact_planners_reach_the_independent_optimum(seed, case, combination):
     shape, conn, tether = case
     scene = random_scene(seed, shape, conn, tether=tether, combination=combination)

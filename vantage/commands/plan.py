@@ -30,6 +30,9 @@ def register(sub) -> None:
     p.add_argument("--node-limit", type=int, metavar="N",
                    help="exact: stop after N nodes and return the incumbent with its optimality gap")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the map")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override a field of the scene's risk or reward settings (docs/risk-model.md), e.g. "
+                   "--set risk.combination=fuzzy (repeatable; checked as the scene file's own fields)")
     # mission.export's FORMATS, written out: importing it (numpy, scipy) would slow --help
     p.add_argument("--export", action="append", default=[], metavar="FILE", type=_export_file,
                    help="also write the plan to FILE, in the format its extension names: .plan (QGroundControl "
@@ -114,6 +117,8 @@ def _plan(args) -> int:
     from planner import Problem, get_planner, greedy_plan
 
     scene = load_scene(args.scene)
+    if args.set:
+        scene = _with_settings(scene, args.set)
     if args.export:  # only then: the writers are not free to import
         from mission.export import FORMATS, check_exports, export_format, write_exports
 
@@ -150,6 +155,28 @@ def _plan(args) -> int:
             # after --json, stdout holds only the JSON object
             print(f"wrote {path} ({FORMATS[export_format(path)]})", file=sys.stderr if args.json else sys.stdout)
     return 0
+
+
+def _with_settings(scene, settings: list[str]):
+    """The scene with ``--set risk.FIELD=VALUE`` / ``reward.FIELD=VALUE`` applied: written
+    back to its file form, changed there, and read again, so every value gets the checks
+    (and the error naming the field) that the same value in a scene file gets. A VALUE is
+    read as JSON (numbers, lists), else as a string."""
+    from planner.errors import SceneError
+    from planner.scene import scene_from_dict, scene_to_dict
+
+    data = scene_to_dict(scene)
+    for item in settings:
+        key, eq, text = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not eq or not dot or not name or section not in ("risk", "reward"):
+            raise SceneError("--set", f"expected risk.FIELD=VALUE or reward.FIELD=VALUE, got {item!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        data.setdefault(section, {})[name] = value
+    return scene_from_dict(data, name=scene.name)
 
 
 def warm_up() -> dict:
