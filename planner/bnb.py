@@ -77,7 +77,12 @@ from .base import Planner, Problem
 from .errors import PlanningError
 from .risk import Length, Turns
 
-__all__ = ["BranchAndBound"]
+__all__ = ["BranchAndBound", "MONOTONE_COMBINATIONS"]
+
+#: Combinations whose risk is proven monotone in the state integral and in every path
+#: element's level (docs/risk-model.md): the property every bound here relies on. A new
+#: combination joins only with its proof; until then the planner refuses it.
+MONOTONE_COMBINATIONS = ("weighted", "probabilistic", "fuzzy")
 
 
 class _Bounder:
@@ -393,6 +398,10 @@ class BranchAndBound(Planner):
         n, D = nb.shape
         if cfg["bound"] not in ("paired", "basic"):
             raise PlanningError(f"exact: bound must be 'paired' or 'basic', got {cfg['bound']!r}")
+        if model.combination not in MONOTONE_COMBINATIONS:
+            raise PlanningError(f"exact: the bound needs a risk monotone in every term, which the combination "
+                                f"{model.combination!r} is not known to be (exact plans "
+                                f"{', '.join(MONOTONE_COMBINATIONS)}); use bruteforce or approx")
         bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
 
         root = model.start(start)

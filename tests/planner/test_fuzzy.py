@@ -202,6 +202,15 @@ def test_exact_equals_bruteforce_with_fuzzy(seed):
     assert oracle_risk(problem.scene, exact.cells) == pytest.approx(exact.risk, rel=1e-12)
 
 
+def test_exact_refuses_a_combination_without_the_monotonicity_proof():
+    from planner.errors import PlanningError
+
+    scene = random_scene(1, (3, 3), 4)
+    unproven = dataclasses.replace(scene, risk=dataclasses.replace(scene.risk, combination="neural"))
+    with pytest.raises(PlanningError, match="'neural'"):
+        get_planner("exact", seed=None).solve(Problem(unproven))
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_compiled_approx_is_the_python_engine_with_fuzzy(seed):
     from planner import fast
