@@ -449,8 +449,15 @@ class RiskModel:
         combination its membership function of its measure."""
         if self.fuzzy is None:
             return [e.risk(s) for e, s in zip(self.path_elements, label.elements)]
-        return [self.fuzzy_level(k, e.measure(s), e.risk(s))
-                for k, (e, s) in enumerate(zip(self.path_elements, label.elements))]
+        out = []
+        for e, s, spec in zip(self.path_elements, label.elements, self.fuzzy_memberships):
+            if spec is None:
+                out.append(e.risk(s))
+                continue
+            lo, hi, divisor = spec  # fuzzy_level, inlined: this is the searches' hot path
+            x = e.measure(s) if divisor is None else e.measure(s) / divisor
+            out.append(min(1.0, max(0.0, (x - lo) / (hi - lo))))
+        return out
 
     def fuzzy_level(self, k: int, measure: float, own_level: float) -> float:
         """The fuzzy membership of path element ``k`` at ``measure`` (its unit); an element
