@@ -105,7 +105,7 @@ def format_plan(scene, plan) -> str:
         f"path       {len(plan.cells)} cells: {plan.cells[0]} -> {plan.cells[-1]}",
         f"utility    {plan.utility:.4f}   (reward / risk)",
         f"reward     {plan.reward:.4f}   (discounted viewpoint quality)",
-        f"risk       {plan.risk:.4f}",
+        f"risk       {plan.risk:.4f}   ({scene.risk.combination} combination, docs/risk-model.md)",
     ]
     for row in plan.breakdown:
         value = row["value"]
