@@ -179,15 +179,16 @@ def test_breakdown_is_the_shapley_split_and_adds_up():
 @pytest.mark.parametrize("name", ["demo-2d", "demo-3d"])
 def test_bundled_scenes_order_sensibly_with_fuzzy(name):
     """The defaults' check: with fuzzy the plan still beats the greedy choice, which takes
-    on more risk (the narrow passage in demo-2d) for its reward, and the plans are the
-    weighted combination's on these scenes."""
+    on more risk (the narrow passage in demo-2d) for its reward; and fuzzy charges that
+    greedy path relatively more than the weighted sum does (its risks come together)."""
     scene = load_scene(name)
     fz = dataclasses.replace(scene, risk=dataclasses.replace(scene.risk, combination="fuzzy"))
     problem = Problem(fz)
     plan = get_planner("approx").solve(problem)
     greedy = greedy_plan(problem)
     assert plan.utility > greedy.utility and greedy.risk > plan.risk
-    assert plan.cells == get_planner("approx").solve(Problem(scene)).cells
+    weighted = RiskModel(scene)
+    assert greedy.risk / plan.risk > weighted.evaluate(greedy.cells).risk / weighted.evaluate(plan.cells).risk
 
 
 @pytest.mark.parametrize("seed", range(6))
