@@ -1,27 +1,47 @@
 """The taut-tether model: contact points, tether length, and the update rule.
 
-The tether runs from its anchor through a stack of contact points (cells where it
-bends around an obstacle) to the vehicle. After each move of the vehicle the stack is
-updated by the rule of the authors' kinked-tether planner:
+The tether runs from its anchor through a stack of contact points to the vehicle, taut:
+the shortest string in the homotopy class of the way it was laid (the anchor, then the
+vehicle's path). After each move of the vehicle the stack is updated by the authors'
+kinked-tether rule (IROS'18), **unwind** (pop the top contact when the string leaves it)
+and **wrap** (push where the string catches on an obstacle), with exact geometry.
 
-1. **Unwind**: while there is a contact point above the anchor, pop the top point
-   ``top`` if the segment from the point below it (``below``) to the vehicle is
-   obstacle-free and no blocked cell touches the triangle ``(below, top, vehicle)``:
-   the tether would slide off the obstacle that held it.
-2. **Wrap**: if the segment from the (new) top point to the vehicle touches a blocked
-   cell, push the vehicle's previous cell as a new contact point.
+**2-D (exact).** A contact point is an obstacle *corner* (cell corners, at half-integer
+coordinates), with the side the string turns to there. While the vehicle moves along the
+straight segment ``x -> x'``, the free last piece of string ``top -> x(t)`` sweeps a
+triangle. Events, in order of ``t`` (rationals, compared exactly as integers):
 
-Segments and triangles are tested exactly against closed cell boxes
-(:mod:`planner.geometry`); cells outside the grid count as blocked. Length is the sum
-of the straight segments anchor -> contacts -> vehicle, in metres.
+1. **Unwind** at the first ``t`` where the turn ``below -> top -> x(t)`` has become straight
+   (its cross product has the wrong sign or is zero): pop ``top``; the string now runs
+   straight from ``below`` past that corner. At a tie with a wrap, unwind first.
+2. **Wrap** at the first ``t < 1`` where the rotating piece ``top -> x(t)`` meets a corner
+   strictly between its ends whose blocked cell lies on the side the piece turns towards
+   (the string catches there); of corners met at the same ``t`` (collinear with ``top``),
+   the farthest, where the string actually bends. A piece that only grazes a corner or runs
+   along a face (the cell on that side is free, or the blocked run of faces continues) is
+   no contact.
 
-This module is shared by the planner's risk elements and by the simulated vehicle, so
-the tether the planner predicts is the one the simulator reports.
+Every piece of string stays in the closed free space, each contact is a convex obstacle
+corner that the string turns around, towards the obstacle: a locally shortest path, and in
+a plane domain the locally shortest path of a homotopy class is the shortest one
+(docs/risk-model.md, "The tether model", has the argument). Cells outside the grid count as
+blocked.
+
+**3-D (not yet exact).** The contact points are the vehicle's cells (the previous rule:
+unwind when the segment ``below -> vehicle`` and the triangle ``below, top, vehicle`` touch
+no blocked closed cell, wrap by pushing the previous cell), which overestimates the length.
+
+Lengths are the sums of the straight pieces anchor -> contacts -> vehicle, in metres.
+
+This module is shared by the planner's risk elements, the simulated vehicle and the
+service, so the tether the planner predicts is the one the simulator reports.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from fractions import Fraction
 
 import numpy as np
 
@@ -39,17 +59,23 @@ class TetherReplay:
     model : TetherModel
         The model it was replayed on.
     stack : tuple of int
-        The contact stack at the route's last cell (flat ids, ``stack[0]`` the anchor).
+        The contact stack at the route's last cell (``stack[0]`` the anchor's flat cell id,
+        then the contacts' codes, :meth:`TetherModel.points`).
     lengths : tuple of float
         Taut length at every cell of the route, metres (``lengths[0]`` at the first).
     counts : tuple of int
         Number of contact points at every cell of the route.
+    scene_contacts : tuple of tuple of int
+        Cells of a polyline anchor -> cells -> last cell that is laid like the tether (in
+        its homotopy class, every segment free): what a scene's ``tether.contacts`` takes
+        to give this tether's shape (:meth:`TetherModel.initial`).
     """
 
     model: TetherModel
     stack: tuple[int, ...]
     lengths: tuple[float, ...]
     counts: tuple[int, ...]
+    scene_contacts: tuple[tuple[int, ...], ...] = ()
 
     @property
     def longest(self) -> float:
@@ -57,14 +83,23 @@ class TetherReplay:
         return max(self.lengths)
 
     @property
-    def contact_cells(self) -> list[tuple[int, ...]]:
-        """The contact points at the route's end, anchor side first, as cells."""
-        return [self.model.cell(v) for v in self.stack[1:]]
+    def contact_points(self) -> np.ndarray:
+        """The contact points at the route's end, anchor side first, in cell units
+        (corners at half-integers in 2-D), shape (k, ndim)."""
+        return self.model.points(self.stack)[1:]
+
+
+def _sign(x) -> int:
+    return (x > 0) - (x < 0)
+
+
+def _cross(a, b) -> int:
+    return a[0] * b[1] - a[1] * b[0]
 
 
 @dataclass(eq=False)
 class TetherModel:
-    """Tether geometry on one occupancy grid, with cached segment and triangle tests.
+    """Tether geometry on one occupancy grid.
 
     Parameters
     ----------
@@ -77,8 +112,10 @@ class TetherModel:
     max_length : float
         Longest the tether may be, metres.
 
-    Stacks are tuples of flat cell ids, ``stack[0]`` being the anchor; the contact
-    points are ``stack[1:]``.
+    Stacks are tuples of ints, ``stack[0]`` the anchor's flat cell id; the contact
+    points are ``stack[1:]``: in 2-D corner codes ``2 * (i * (ny + 1) + j) + (turn > 0)``
+    for the corner at cell coordinates ``(i - 1/2, j - 1/2)`` (``i = 0 .. nx``), in 3-D
+    flat cell ids. :meth:`points` gives their coordinates.
     """
 
     blocked: np.ndarray
@@ -87,12 +124,21 @@ class TetherModel:
     max_length: float
     _segment_cache: dict = field(default_factory=dict, repr=False)
     _triangle_cache: dict = field(default_factory=dict, repr=False)
+    _catch_cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
         self.shape = self.blocked.shape
+        self.ndim = len(self.shape)
+        self.exact = self.ndim == 2
         self.anchor_id = self.index(self.anchor)
         strides = np.array([int(np.prod(self.shape[k + 1 :])) for k in range(len(self.shape))])
         self._strides = strides
+        self._half = 0.5 * float(self.resolution)
+        if self.exact:
+            # occupancy padded by one blocked ring: cell (i, j) is padded[i + 1, j + 1]
+            pad = np.ones((self.shape[0] + 2, self.shape[1] + 2), dtype=bool)
+            pad[1:-1, 1:-1] = self.blocked
+            self._padded = pad
 
     @classmethod
     def for_scene(cls, scene, blocked=None) -> TetherModel:
@@ -102,12 +148,41 @@ class TetherModel:
         return cls(scene.blocked if blocked is None else blocked, float(scene.resolution), tuple(t.anchor),
                    float(t.max_length))
 
-    # -- cells -------------------------------------------------------------------
+    # -- cells and points ---------------------------------------------------------------
     def index(self, cell) -> int:
         return int(np.ravel_multi_index(tuple(int(c) for c in cell), self.shape))
 
     def cell(self, vertex: int) -> tuple[int, ...]:
         return tuple(int(c) for c in np.unravel_index(int(vertex), self.shape))
+
+    def _point2(self, code: int, first: bool) -> tuple[int, ...]:
+        """Doubled integer coordinates of a stack entry (the anchor's cell centre when
+        ``first``, else a contact)."""
+        if first or not self.exact:
+            return tuple(2 * c for c in self.cell(code))
+        corner = code >> 1
+        ny1 = self.shape[1] + 1
+        return (2 * (corner // ny1) - 1, 2 * (corner % ny1) - 1)
+
+    def _code(self, p2, turn: int) -> int:
+        i, j = (p2[0] + 1) // 2, (p2[1] + 1) // 2
+        return 2 * (i * (self.shape[1] + 1) + j) + (1 if turn > 0 else 0)
+
+    @staticmethod
+    def _turn(code: int) -> int:
+        return 1 if code & 1 else -1
+
+    def points(self, stack) -> np.ndarray:
+        """Anchor and contact points of a stack in cell units (a corner at half-integer
+        coordinates), shape (len(stack), ndim); world = origin + resolution * point."""
+        return np.array([self._point2(v, k == 0) for k, v in enumerate(stack)], dtype=np.float64) / 2.0
+
+    def _blocked2(self, p2) -> bool:
+        """Whether the cell with doubled centre ``p2`` (even ints) is blocked or outside."""
+        i, j = p2[0] // 2 + 1, p2[1] // 2 + 1
+        if i < 0 or j < 0 or i >= self._padded.shape[0] or j >= self._padded.shape[1]:
+            return True
+        return bool(self._padded[i, j])
 
     def _any_blocked(self, cells: np.ndarray) -> bool:
         shape = np.array(self.shape)
@@ -116,10 +191,10 @@ class TetherModel:
             return True
         return bool(self.blocked[tuple(cells.T)].any())
 
-    # -- tests ---------------------------------------------------------------------
+    # -- closed-box tests -------------------------------------------------------------------
     def segment_free(self, u: int, v: int) -> bool:
         """Whether the straight segment between the centres of cells ``u`` and ``v``
-        (flat ids) touches no blocked cell."""
+        (flat ids) touches no blocked cell (closed boxes: grazing a corner counts)."""
         key = (u, v) if u <= v else (v, u)
         hit = self._segment_cache.get(key)
         if hit is None:
@@ -141,26 +216,156 @@ class TetherModel:
         du = np.array(np.unravel_index(u, self.shape)) - np.array(np.unravel_index(v, self.shape))
         return float(np.sqrt((du * du).sum())) * self.resolution
 
+    # -- the exact 2-D sweep ---------------------------------------------------------------
+    def _catches(self, c2, u, sigma: int) -> bool:
+        """Whether the string, pivoting with turn ``sigma`` (+1 counter-clockwise) and
+        lying along ``u`` (from the pivot to corner ``c2``, doubled coordinates), catches
+        on the corner: the cell on the side it turns towards is blocked (off an axis), or
+        the run of blocked faces it lies along ends there (along an axis)."""
+        ux, uy = u
+        a, b = _sign(ux), _sign(uy)
+        cx, cy = c2
+        if a != 0 and b != 0:
+            qx, qy = (-b, a) if sigma > 0 else (b, -a)  # the side perp(u) = (-uy, ux) points to
+            return self._blocked2((cx + qx, cy + qy))
+        if b == 0:  # along x
+            side = sigma * a
+            return self._blocked2((cx - a, cy + side)) and not self._blocked2((cx + a, cy + side))
+        side = -sigma * b  # along y
+        return self._blocked2((cx + side, cy - b)) and not self._blocked2((cx + side, cy + b))
+
+    def _first_catch(self, T, X, d, t_now: Fraction):
+        """The first corner the piece ``T -> X + t d`` catches on for ``t_now <= t < 1``:
+        ``(t, corner)`` or None (doubled coordinates; see :meth:`_catches`)."""
+        key = (T, X, d, t_now)
+        if key in self._catch_cache:
+            return self._catch_cache[key]
+        out = None
+        sigma = _sign(_cross((X[0] - T[0], X[1] - T[1]), d))
+        if sigma != 0:
+            Xn = (X[0] + d[0], X[1] + d[1])
+            nx, ny = self.shape
+            lo = [max(min(T[k], X[k], Xn[k]), -1) for k in range(2)]
+            hi = [min(max(T[k], X[k], Xn[k]), 2 * (nx, ny)[k] - 1) for k in range(2)]
+            # corners are the odd coordinates in range
+            xs = np.arange(lo[0] | 1, hi[0] + 1, 2, dtype=np.int64)
+            ys = np.arange(lo[1] | 1, hi[1] + 1, 2, dtype=np.int64)
+            if xs.size and ys.size:
+                cx, cy = (a.ravel() for a in np.meshgrid(xs, ys, indexing="ij"))
+                ux, uy = cx - T[0], cy - T[1]
+                g0 = (X[0] - T[0]) * uy - (X[1] - T[1]) * ux
+                g1 = d[0] * uy - d[1] * ux
+                ok = g1 != 0
+                num, den = -g0, g1
+                neg = den < 0
+                num, den = np.where(neg, -num, num), np.where(neg, -den, den)
+                # t_now <= t < 1
+                ok &= num * t_now.denominator >= t_now.numerator * den
+                ok &= num < den
+                # the corner strictly between T and x(t) (on the dominant axis of u)
+                xt_x = X[0] * den + num * d[0] - cx * den
+                xt_y = X[1] * den + num * d[1] - cy * den
+                along_x = np.abs(ux) >= np.abs(uy)
+                ok &= np.where(along_x, np.sign(xt_x) == np.sign(ux), np.sign(xt_y) == np.sign(uy))
+                ok &= (ux != 0) | (uy != 0)
+                best = None
+                for k in np.nonzero(ok)[0]:
+                    c2 = (int(cx[k]), int(cy[k]))
+                    u = (int(ux[k]), int(uy[k]))
+                    t = Fraction(int(num[k]), int(den[k]))
+                    if best is not None and t > best[0]:
+                        continue
+                    if not self._catches(c2, u, sigma):
+                        continue
+                    far = u[0] * u[0] + u[1] * u[1]
+                    if best is None or t < best[0] or far > best[2]:
+                        best = (t, c2, far)
+                if best is not None:
+                    out = (best[0], best[1], sigma)
+        self._catch_cache[key] = out
+        return out
+
+    def _sweep(self, pts: list, turns: list, X, Xn) -> None:
+        """Move the vehicle from ``X`` to ``Xn`` (doubled coordinates) along a straight
+        segment in the free space, updating the string's points and turns in place."""
+        d = (Xn[0] - X[0], Xn[1] - X[1])
+        if d == (0, 0):
+            return
+        t_now = Fraction(0)
+        for _ in range(100000):
+            T = pts[-1]
+            pop_t = None
+            if len(pts) > 1:
+                B, s = pts[-2], turns[-1]
+                e = (T[0] - B[0], T[1] - B[1])
+                f0 = _cross(e, (X[0] - T[0], X[1] - T[1]))
+                f1 = _cross(e, d)
+                if s * f1 < 0:
+                    tu = Fraction(-f0, f1)
+                    if tu <= 1:
+                        pop_t = max(tu, t_now)
+            catch = self._first_catch(T, X, d, t_now)
+            if pop_t is not None and (catch is None or pop_t <= catch[0]):
+                pts.pop()
+                turns.pop()
+                t_now = pop_t
+            elif catch is not None:
+                t_now, c2, sigma = catch
+                pts.append(c2)
+                turns.append(sigma)
+            else:
+                return
+        raise RuntimeError("the tether sweep did not settle")  # pragma: no cover - a bug
+
+    def _unpack(self, stack):
+        pts = [self._point2(v, k == 0) for k, v in enumerate(stack)]
+        turns = [0] + [self._turn(v) for v in stack[1:]]
+        return pts, turns
+
+    def _pack(self, pts, turns) -> tuple[int, ...]:
+        return (self.anchor_id, *(self._code(p, s) for p, s in zip(pts[1:], turns[1:])))
+
+    def _move(self, stack, X, Xn) -> tuple[int, ...]:
+        pts, turns = self._unpack(stack)
+        self._sweep(pts, turns, X, Xn)
+        return self._pack(pts, turns)
+
     # -- the rule ----------------------------------------------------------------------
     def initial(self, vehicle: int, contacts=()) -> tuple[int, ...]:
-        """The stack for a vehicle at ``vehicle`` with known contact points (flat ids).
+        """The stack for a vehicle at ``vehicle`` whose tether was laid along the
+        polyline anchor -> ``contacts`` (flat cell ids) -> vehicle.
+
+        In 2-D the tether is the taut string laid like that polyline (the polyline's
+        corners are where it was laid, not contacts: the string is pulled taut from it);
+        in 3-D the given cells are the contact points.
 
         Raises
         ------
         ValueError
-            When a tether segment of that configuration touches a blocked cell.
+            When a segment of that polyline touches a blocked cell.
         """
-        stack = (self.anchor_id, *(int(c) for c in contacts))
-        points = (*stack, int(vehicle))
-        for u, v in zip(points[:-1], points[1:]):
+        cells = (self.anchor_id, *(int(c) for c in contacts), int(vehicle))
+        for u, v in zip(cells[:-1], cells[1:]):
             if not self.segment_free(u, v):
                 raise ValueError(
                     f"tether segment {self.cell(u)} -> {self.cell(v)} passes through a blocked cell"
                 )
+        if not self.exact:
+            return cells[:-1]
+        stack = (self.anchor_id,)
+        for u, v in zip(cells[:-1], cells[1:]):
+            stack = self._move(stack, self._point2(u, True), self._point2(v, True))
         return stack
 
     def step(self, stack: tuple[int, ...], previous: int, vehicle: int) -> tuple[int, ...]:
-        """The stack after the vehicle moves from cell ``previous`` to ``vehicle``."""
+        """The stack after the vehicle moves from cell ``previous`` to ``vehicle`` (a legal
+        move: the segment between the two centres is in the free space)."""
+        if self.exact:
+            return self._move(stack, self._point2(previous, True), self._point2(vehicle, True))
+        return self._cell_step(stack, previous, vehicle)
+
+    def _cell_step(self, stack, previous, vehicle):
+        """The rule on cells (3-D, and the homotopic cell polyline of 2-D replays)."""
         while len(stack) >= 2:
             below, top = stack[-2], stack[-1]
             if self.segment_free(below, vehicle) and self.triangle_free(below, top, vehicle):
@@ -173,8 +378,16 @@ class TetherModel:
 
     def length(self, stack: tuple[int, ...], vehicle: int) -> float:
         """Taut tether length in metres: anchor -> contact points -> vehicle."""
-        points = (*stack, vehicle)
-        return sum(self.distance(u, v) for u, v in zip(points[:-1], points[1:]))
+        pts = [self._point2(v, k == 0) for k, v in enumerate(stack)]
+        pts.append(self._point2(vehicle, True))
+        half = self._half
+        total = 0.0
+        for a, b in zip(pts[:-1], pts[1:]):
+            s = 0
+            for x, y in zip(a, b):
+                s += (x - y) * (x - y)
+            total = total + math.sqrt(float(s)) * half
+        return total
 
     def contacts(self, stack: tuple[int, ...]) -> int:
         """Number of contact points (the anchor is not one)."""
@@ -199,9 +412,14 @@ class TetherModel:
             raise ValueError("a tether replay needs at least one cell")
         given = [int(v) for v in contacts] if flat else [self.index(c) for c in contacts]
         stack = self.initial(ids[0], given)
+        cells = (self.anchor_id, *given)  # the homotopic polyline on cells
         lengths, counts = [self.length(stack, ids[0])], [len(stack) - 1]
         for a, b in zip(ids[:-1], ids[1:]):
             stack = self.step(stack, a, b)
+            if self.exact:
+                cells = self._cell_step(cells, a, b)
             lengths.append(self.length(stack, b))
             counts.append(len(stack) - 1)
-        return TetherReplay(self, stack, tuple(lengths), tuple(counts))
+        if not self.exact:
+            cells = stack
+        return TetherReplay(self, stack, tuple(lengths), tuple(counts), tuple(self.cell(v) for v in cells[1:]))

@@ -25,9 +25,9 @@ def _loop(tm: TetherModel, ids, contacts=()):
 
 
 def _taut_length(tm: TetherModel, stack, vehicle) -> float:
-    """anchor -> contacts -> vehicle, from the cells (not TetherModel.length)."""
-    cells = [np.array(tm.cell(v), dtype=float) for v in (*stack, vehicle)]
-    return sum(float(np.linalg.norm(b - a)) for a, b in zip(cells[:-1], cells[1:])) * tm.resolution
+    """anchor -> contacts -> vehicle, from the points (not TetherModel.length)."""
+    pts = [*tm.points(stack), np.array(tm.cell(vehicle), dtype=float)]
+    return sum(float(np.linalg.norm(b - a)) for a, b in zip(pts[:-1], pts[1:])) * tm.resolution
 
 
 @pytest.mark.parametrize("shape,conn", [((6, 6), 8), ((7, 5), 4), ((4, 4, 3), 6)])
@@ -45,7 +45,7 @@ def test_replay_equals_the_stepping_loop(shape, conn):
             assert r.lengths == pytest.approx(lengths)
             assert list(r.counts) == counts
             assert r.longest == pytest.approx(max(lengths))
-            assert r.contact_cells == [tm.cell(v) for v in stack[1:]]
+            assert np.array_equal(r.contact_points, tm.points(stack)[1:])
         assert replay.lengths[-1] == pytest.approx(_taut_length(tm, replay.stack, tm.index(cells[-1])))
         walks += len(cells) > 1
     assert walks >= 20  # the walks really moved
@@ -59,8 +59,9 @@ def test_replay_starts_from_the_given_contacts():
     r = tm.replay([(3, 4), (4, 3)], given)
     stack, lengths, counts = _loop(tm, [tm.index((3, 4)), tm.index((4, 3))], [tm.index((1, 4))])
     assert r.stack == stack and list(r.counts) == counts and r.lengths == pytest.approx(lengths)
-    assert r.counts[0] == 1 and r.contact_cells[0] == (1, 4)
-    assert r.lengths[0] == pytest.approx(_taut_length(tm, r.stack[:2], tm.index((3, 4))))
+    # laid around the wall's end: taut, it bends at the wall's corner (1.5, 3.5)
+    assert r.counts[0] == 1 and r.contact_points[0].tolist() == [1.5, 3.5]
+    assert r.lengths[0] == pytest.approx(math.dist((0, 2), (1.5, 3.5)) + math.dist((1.5, 3.5), (3, 4)))
 
 
 def test_for_scene_is_the_scene_tether_and_takes_another_occupancy():
@@ -89,3 +90,127 @@ def test_replay_refuses_an_empty_route_and_an_unknown_shape():
     assert max(r.counts) >= 1 and r.counts[-1] == 0
     assert r.longest > math.dist((0, 2), (4, 2))
     assert r.lengths[-1] == pytest.approx(0.0)
+
+
+# -- the taut string (issue 15) ----------------------------------------------------------------
+
+#: The issue's example: 6x6, 1 m cells, the wall ``####..`` across row 2, anchored at the
+#: start (0, 2); 4-connected, up the near side of the wall, around its end and down the far
+#: side. The cell model said 8.36 m (contacts at the cells (1, 4) and (3, 4), the first
+#: recorded where the straight tether to (2, 4) only grazes the wall's corner).
+WALL_PATH = [(0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (3, 4), (3, 3), (3, 2), (3, 1), (3, 0), (4, 0)]
+
+
+def _wall_model():
+    blocked = np.zeros((6, 6), dtype=bool)
+    blocked[2, :4] = True
+    return TetherModel(blocked, 1.0, (0, 2), 100.0)
+
+
+def test_the_wall_example_is_the_taut_string():
+    tm = _wall_model()
+    r = tm.replay(WALL_PATH)
+    # anchor -> corner (1.5, 3.5) -> corner (2.5, 3.5) -> (4, 0): 3/sqrt 2 + 1 + sqrt(58)/2
+    taut = 3 / math.sqrt(2) + 1 + math.sqrt(58) / 2
+    assert r.lengths[-1] == pytest.approx(taut, rel=1e-12)
+    assert round(r.lengths[-1], 2) == 6.93
+    assert r.contact_points.tolist() == [[1.5, 3.5], [2.5, 3.5]]
+    # at (2, 4) the straight tether from (0, 2) only grazes the corner (1.5, 3.5): no contact
+    k = WALL_PATH.index((2, 4))
+    assert r.counts[k] == 0 and r.lengths[k] == pytest.approx(math.dist((0, 2), (2, 4)))
+    # it wraps on the next step, when the string turns into the wall
+    assert r.counts[k + 1] == 1
+
+
+def test_the_wall_example_was_8_36_m_on_cells():
+    # the cell polyline the replay keeps for scene files is the old model's stack
+    tm = _wall_model()
+    r = tm.replay(WALL_PATH)
+    assert r.scene_contacts == ((1, 4), (3, 4))
+    cells = [(0, 2), *r.scene_contacts, (4, 0)]
+    old = sum(math.dist(a, b) for a, b in zip(cells[:-1], cells[1:]))
+    assert round(old, 2) == 8.36
+
+
+def test_running_along_a_face_is_no_contact():
+    # along the wall's far face, then past its end: the string lies on the face, no contact
+    blocked = np.zeros((5, 6), dtype=bool)
+    blocked[2, 1:4] = True
+    tm = TetherModel(blocked, 1.0, (1, 0), 100.0)
+    r = tm.replay([(1, 0), (1, 1), (1, 2), (1, 3), (1, 4), (1, 5)])
+    assert max(r.counts) == 0
+    r = tm.replay([(1, 0), (1, 1), (1, 2), (1, 3), (1, 4), (2, 4), (3, 4)])
+    assert r.contact_points.tolist() == [[1.5, 3.5]]
+
+
+def _random_cases(shapes, seeds, max_len):
+    from tests.helpers import random_scene, random_walk
+
+    for shape, conn in shapes:
+        for seed in seeds:
+            scene = random_scene(seed, shape, conn, obstacles=0.25, tether=1e3)
+            yield scene, random_walk(scene, np.random.default_rng(seed), max_len=max_len)
+
+
+@pytest.mark.parametrize("shape,conn", [((6, 6), 4), ((6, 6), 8), ((7, 5), 4), ((8, 8), 8)])
+def test_taut_length_equals_the_homotopy_oracle(shape, conn):
+    from tests.tether_oracle import HomotopyOracle
+
+    compared = 0
+    for scene, cells in _random_cases([(shape, conn)], range(20), 22):
+        tm = TetherModel.for_scene(scene)
+        oracle = HomotopyOracle(scene.blocked)
+        r = tm.replay(cells)
+        for k in range(1, len(cells)):
+            ref = oracle.shortest(cells[: k + 1]) * scene.resolution
+            assert r.lengths[k] == pytest.approx(ref, rel=1e-9), (scene.blocked.tolist(), cells[: k + 1])
+            compared += 1
+    assert compared >= 80  # the walks really moved
+
+
+def test_the_oracle_tells_the_classes_apart():
+    from tests.tether_oracle import HomotopyOracle
+
+    blocked = np.zeros((6, 6), dtype=bool)
+    blocked[2, 1:4] = True  # a hole: the wall no longer touches the border
+    oracle = HomotopyOracle(blocked)
+    over = [(0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (3, 4), (3, 3), (3, 2), (3, 1), (3, 0), (4, 0)]
+    under = [(0, 2), (1, 2), (1, 1), (1, 0), (2, 0), (3, 0), (4, 0)]
+    assert oracle.shortest(over) == pytest.approx(3 / math.sqrt(2) + 1 + math.sqrt(58) / 2)
+    assert oracle.shortest(under) == pytest.approx(3 / math.sqrt(2) + math.sqrt(6.5))
+    tm = TetherModel(blocked, 1.0, (0, 2), 100.0)
+    assert tm.replay(over).lengths[-1] == pytest.approx(oracle.shortest(over))
+    assert tm.replay(under).lengths[-1] == pytest.approx(oracle.shortest(under))
+
+
+def test_contacts_are_strict_bends_around_blocked_corners():
+    for scene, cells in _random_cases([((8, 8), 8), ((7, 5), 4)], range(20), 25):
+        tm = TetherModel.for_scene(scene)
+        stack = tm.initial(tm.index(cells[0]))
+        for a, b in zip(cells[:-1], cells[1:]):
+            stack = tm.step(stack, tm.index(a), tm.index(b))
+            pts = [*tm.points(stack), np.array(b, dtype=float)]
+            for k in range(1, len(pts) - 1):
+                u, w = pts[k] - pts[k - 1], pts[k + 1] - pts[k]
+                turn = u[0] * w[1] - u[1] * w[0]
+                assert turn != 0  # a straight string through a corner only grazes it
+                # the corner is a cell corner with a blocked cell on the inner side
+                corner = pts[k]
+                assert (corner * 2 % 2 == 1).all()
+                inner = corner + 0.25 * np.sign(w / np.linalg.norm(w) - u / np.linalg.norm(u))
+                cell = tuple(int(v) for v in np.floor(inner + 0.5))
+                inside = all(0 <= c < n for c, n in zip(cell, scene.shape))
+                assert not inside or scene.blocked[cell]
+
+
+def test_laid_contacts_give_the_stepped_string():
+    # initial() with the walk's cells as the laid polyline == stepping along the walk, and
+    # the replay's scene_contacts lay the same string again
+    for scene, cells in _random_cases([((8, 8), 8), ((7, 5), 4)], range(20), 25):
+        if len(cells) < 3:
+            continue
+        tm = TetherModel.for_scene(scene)
+        r = tm.replay(cells)
+        ids = [tm.index(c) for c in cells]
+        assert tm.initial(ids[-1], ids[1:-1]) == r.stack
+        assert tm.initial(ids[-1], [tm.index(c) for c in r.scene_contacts]) == r.stack
