@@ -58,7 +58,7 @@ from .errors import PlanningError
 from .risk import Length, RiskModel, TetherContacts, TetherLength, Turns
 
 __all__ = ["FAST_ELEMENTS", "fast_path_available", "directional_search", "label_risks", "expanded_graph",
-           "expanded_search"]
+           "expanded_search", "tether_stack_rows"]
 
 #: Built-in path elements the compiled search implements, by element class.
 FAST_ELEMENTS = {Turns: 0, Length: 1, TetherLength: 2, TetherContacts: 3}
@@ -112,10 +112,10 @@ def _run(problem, all_labels):
     weights = np.array([float(w) for w in model.path_weights], dtype=np.float64)
     has_tether = model.tether_model is not None
     if has_tether:
-        stack = np.array(model.start(start).stack, dtype=np.int64)
+        stack = tether_stack_rows(model.tether_model, model.start(start).stack)
         max_length = float(model.tether.max_length)
     else:
-        stack = np.zeros(1, dtype=np.int64)
+        stack = np.zeros((1, 5), dtype=np.int64)
         max_length = 1.0
     grid = problem.grid
     coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
@@ -127,6 +127,20 @@ def _run(problem, all_labels):
         float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
         np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), np.array(grid.shape, dtype=np.int64), coords,
         stack, bool(all_labels))
+
+
+def tether_stack_rows(tm, stack) -> np.ndarray:
+    """A :class:`planner.tether.TetherModel` stack as the compiled kernels' rows, one per
+    entry, anchor first: ``(cell id or -1, turn, doubled x, y, z)`` (a 2-D corner's cell id
+    is -1 and its turn +1 / -1; a 3-D contact's turn is 0; z is 0 in 2-D)."""
+    rows = np.zeros((len(stack), 5), dtype=np.int64)
+    p2 = np.rint(tm.points(stack) * 2).astype(np.int64)
+    for k, code in enumerate(stack):
+        contact = k > 0 and tm.exact
+        rows[k, 0] = -1 if contact else int(code)
+        rows[k, 1] = tm._turn(code) if contact else 0
+        rows[k, 2 : 2 + p2.shape[1]] = p2[k]
+    return rows
 
 
 def _expanded_supported(model: RiskModel) -> str | None:

@@ -319,16 +319,193 @@ def _triangle_blocked(blocked, shape, strides, a, b, c):
             return False
 
 
-# -- the directional dynamical search (Alg. 2) and selection (Alg. 3) ---------------------
+# -- the taut string in 2-D (planner/tether.py's sweep, the same integer arithmetic) -------
+# Points are doubled integer coordinates (cell centres even, corners odd); ``padded`` is the
+# occupancy with a ring of blocked cells around it (cell (i, j) at padded[i + 1, j + 1]).
+# Event times are rationals num / den (den > 0) compared by cross-multiplication.
+
+
+@njit(cache=True, inline="always")
+def _sgn(x):
+    return (x > 0) - (x < 0)
 
 
 @njit(cache=True)
-def _dist(coords, u, v, resolution):
-    s = 0
-    for k in range(coords.shape[1]):
-        x = coords[u, k] - coords[v, k]
-        s += x * x
-    return math.sqrt(float(s)) * resolution
+def _blocked2(padded, x, y):
+    """Whether the cell with doubled centre (x, y) is blocked or outside the grid."""
+    i = x // 2 + 1
+    j = y // 2 + 1
+    if i < 0 or j < 0 or i >= padded.shape[0] or j >= padded.shape[1]:
+        return True
+    return padded[i, j] != 0
+
+
+@njit(cache=True)
+def _catches(padded, cx, cy, ux, uy, sigma):
+    """TetherModel._catches: whether the string along (ux, uy), turning ``sigma``,
+    catches on corner (cx, cy)."""
+    a = _sgn(ux)
+    b = _sgn(uy)
+    if a != 0 and b != 0:
+        if sigma > 0:
+            return _blocked2(padded, cx - b, cy + a)
+        return _blocked2(padded, cx + b, cy - a)
+    if b == 0:
+        side = sigma * a
+        return _blocked2(padded, cx - a, cy + side) and not _blocked2(padded, cx + a, cy + side)
+    side = -sigma * b
+    return _blocked2(padded, cx + side, cy - b) and not _blocked2(padded, cx + side, cy + b)
+
+
+@njit(cache=True)
+def tether_first_catch(padded, tx, ty, x0, y0, dx, dy, tn_num, tn_den):
+    """The first corner the piece of string from (tx, ty) to the vehicle moving from
+    (x0, y0) by (dx, dy) catches on, at a time ``tn_num / tn_den <= t < 1``
+    (TetherModel._first_catch).
+
+    Returns ``(found, t_num, t_den, cx, cy, sigma)``: the time, the corner and the turn
+    (+1 counter-clockwise) of the new contact."""
+    sigma = _sgn((x0 - tx) * dy - (y0 - ty) * dx)
+    if sigma == 0:
+        return False, np.int64(0), np.int64(1), np.int64(0), np.int64(0), np.int64(0)
+    cx_max = 2 * (padded.shape[0] - 2) - 1
+    cy_max = 2 * (padded.shape[1] - 2) - 1
+    lox = max(min(tx, x0, x0 + dx), -1) | 1
+    hix = min(max(tx, x0, x0 + dx), cx_max)
+    loy = max(min(ty, y0, y0 + dy), -1) | 1
+    hiy = min(max(ty, y0, y0 + dy), cy_max)
+    found = False
+    bn = np.int64(0)
+    bd = np.int64(1)
+    bx = np.int64(0)
+    by = np.int64(0)
+    bfar = np.int64(0)
+    for cx in range(lox, hix + 1, 2):
+        ux = cx - tx
+        for cy in range(loy, hiy + 1, 2):
+            uy = cy - ty
+            if ux == 0 and uy == 0:
+                continue
+            g1 = dx * uy - dy * ux
+            if g1 == 0:
+                continue
+            num = -((x0 - tx) * uy - (y0 - ty) * ux)
+            den = g1
+            if den < 0:
+                num = -num
+                den = -den
+            if num * tn_den < tn_num * den or num >= den:
+                continue
+            # the corner strictly between the pivot and the vehicle, on u's dominant axis
+            if abs(ux) >= abs(uy):
+                if _sgn(x0 * den + num * dx - cx * den) != _sgn(ux):
+                    continue
+            elif _sgn(y0 * den + num * dy - cy * den) != _sgn(uy):
+                continue
+            if found and num * bd > bn * den:
+                continue
+            if not _catches(padded, cx, cy, ux, uy, sigma):
+                continue
+            far = ux * ux + uy * uy
+            if not found or num * bd < bn * den or far > bfar:
+                found = True
+                bn = num
+                bd = den
+                bx = cx
+                by = cy
+                bfar = far
+    return found, bn, bd, bx, by, np.int64(sigma)
+
+
+@njit(cache=True)
+def tether_sweep(padded, node_p2, node_turn, node_below, top, x0, y0, x1, y1, push_p2, push_turn):
+    """The 2-D tether step (TetherModel.step): the vehicle moves from (x0, y0) to (x1, y1)
+    (doubled coordinates) with the string's stack the persistent linked list of nodes
+    ending at ``top`` (``node_p2[k]`` its point, ``node_turn[k]`` its turn, +1 / -1, 0 at
+    the anchor, ``node_below[k]`` the node under it, -1 under the anchor).
+
+    Nothing is written to the nodes. Returns ``(base, n_push)``: after the step the stack
+    is the nodes up to ``base`` and then ``push_p2[:n_push]`` / ``push_turn[:n_push]`` on
+    top (to be appended by the caller if it keeps the move). An array stack is the same
+    list with ``node_below[k] = k - 1``."""
+    dx = x1 - x0
+    dy = y1 - y0
+    base = top
+    n = 0
+    if dx == 0 and dy == 0:
+        return base, n
+    tn = np.int64(0)
+    td = np.int64(1)
+    for _ in range(100000):
+        if n > 0:
+            tx = push_p2[n - 1, 0]
+            ty = push_p2[n - 1, 1]
+            s = push_turn[n - 1]
+            has_below = True
+            if n > 1:
+                bx = push_p2[n - 2, 0]
+                by = push_p2[n - 2, 1]
+            else:
+                bx = node_p2[base, 0]
+                by = node_p2[base, 1]
+        else:
+            tx = node_p2[base, 0]
+            ty = node_p2[base, 1]
+            s = node_turn[base]
+            b = node_below[base]
+            has_below = b >= 0
+            bx = node_p2[b, 0] if has_below else tx
+            by = node_p2[b, 1] if has_below else ty
+        pop = False
+        pn = np.int64(0)
+        pd = np.int64(1)
+        if has_below:
+            ex = tx - bx
+            ey = ty - by
+            f0 = ex * (y0 - ty) - ey * (x0 - tx)
+            f1 = ex * dy - ey * dx
+            if s * f1 < 0:
+                pn = -f0
+                pd = f1
+                if pd < 0:
+                    pn = -pn
+                    pd = -pd
+                if pn <= pd:
+                    pop = True
+                    if pn * td < tn * pd:
+                        pn = tn
+                        pd = td
+        found, cn, cd, cx, cy, sigma = tether_first_catch(padded, tx, ty, x0, y0, dx, dy, tn, td)
+        if pop and (not found or pn * cd <= cn * pd):
+            if n > 0:
+                n -= 1
+            else:
+                base = node_below[base]
+            tn = pn
+            td = pd
+        elif found:
+            if n == push_p2.shape[0]:
+                raise RuntimeError("tether_sweep: push buffer full")
+            push_p2[n, 0] = cx
+            push_p2[n, 1] = cy
+            push_turn[n] = sigma
+            n += 1
+            tn = cn
+            td = cd
+        else:
+            return base, n
+    raise RuntimeError("tether_sweep did not settle")
+
+
+@njit(cache=True, inline="always")
+def tether_piece(ax, ay, az, bx, by, bz, half):
+    """Length in metres of a straight piece between doubled points (``half`` = resolution
+    / 2): TetherModel.length's term, the same operations."""
+    s = (ax - bx) * (ax - bx) + (ay - by) * (ay - by) + (az - bz) * (az - bz)
+    return math.sqrt(float(s)) * half
+
+
+# -- the directional dynamical search (Alg. 2) and selection (Alg. 3) ---------------------
 
 
 @njit(cache=True)
@@ -379,7 +556,8 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, weighted
 
     Parameters are the arrays and scalars of :class:`planner.risk.RiskModel`
     (``state_cost`` is ``state_risk_flat`` when ``weighted`` else ``log_survival_flat``;
-    ``init_stack`` is the tether stack at the start, anchor first).
+    ``init_stack`` is the tether stack at the start, anchor first, one row per entry:
+    ``(cell id or -1, turn, doubled x, y, z)``, :func:`planner.fast.tether_stack_rows`).
 
     Returns
     -------
@@ -407,7 +585,7 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, weighted, elem
     """The search without a tether: :func:`_search` with the tether switched off."""
     return _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state,
                    w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, 1.0, False, 1.0,
-                   np.zeros(1, np.uint8), np.ones(1, np.int64), np.zeros((1, 1), np.int64), np.zeros(1, np.int64),
+                   np.zeros(1, np.uint8), np.ones(1, np.int64), np.zeros((1, 1), np.int64), np.zeros((1, 5), np.int64),
                    all_labels)
 
 
@@ -504,6 +682,8 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     node_below = np.empty(cap, np.int64)
     node_cum = np.empty(cap)
     node_depth = np.empty(cap, np.int64)
+    node_turn = np.zeros(cap, np.int64)
+    node_p2 = np.zeros((cap, 3), np.int64)
     n_nodes = 0
     cap = 1 << 12 if has_tether else 1
     seg_keys = np.full(cap, -1, np.int64)
@@ -518,6 +698,17 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     for k in range(ndim - 1, -1, -1):
         strides[k] = s
         s *= shape[k]
+    # the 2-D taut string (tether_sweep) on the padded occupancy; 3-D keeps cell contacts
+    exact = has_tether and ndim == 2
+    half = 0.5 * resolution
+    padded = np.ones((shape[0] + 2, shape[1] + 2) if exact else (1, 1), np.uint8)
+    if exact:
+        for i in range(shape[0]):
+            for j in range(shape[1]):
+                padded[i + 1, j + 1] = blocked[i * strides[0] + j]
+    cap = 4 * (shape[0] + shape[1]) + 16 if exact else 1
+    push_p2 = np.zeros((cap, 2), np.int64)
+    push_turn = np.zeros(cap, np.int64)
 
     s_id = start * L + D
     acc[s_id] = state_cost[start]
@@ -526,14 +717,20 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     cmax0 = np.int64(0)
     if has_tether:
         for k in range(init_stack.shape[0]):
-            node_point[k] = init_stack[k]
+            node_point[k] = init_stack[k, 0]
+            node_turn[k] = init_stack[k, 1]
+            for c in range(3):
+                node_p2[k, c] = init_stack[k, 2 + c]
             node_below[k] = k - 1
             node_depth[k] = k
-            node_cum[k] = 0.0 if k == 0 else node_cum[k - 1] + _dist(coords, init_stack[k - 1], init_stack[k],
-                                                                     resolution)
+            node_cum[k] = 0.0 if k == 0 else node_cum[k - 1] + tether_piece(
+                node_p2[k - 1, 0], node_p2[k - 1, 1], node_p2[k - 1, 2], node_p2[k, 0], node_p2[k, 1], node_p2[k, 2],
+                half)
         n_nodes = init_stack.shape[0]
         top0 = n_nodes - 1
-        tmax0 = node_cum[top0] + _dist(coords, node_point[top0], start, resolution)
+        sz = 2 * coords[start, 2] if ndim == 3 else 0
+        tmax0 = node_cum[top0] + tether_piece(node_p2[top0, 0], node_p2[top0, 1], node_p2[top0, 2],
+                                              2 * coords[start, 0], 2 * coords[start, 1], sz, half)
         cmax0 = node_depth[top0]
         lab_top[s_id] = top0
         lab_tmax[s_id] = tmax0
@@ -586,35 +783,56 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
             nlength = len_l + step
             ntmax = 0.0
             ncmax = zero
-            push = False
             new_top = 0
+            n_push = 0
             if has_tether:
-                # unwind, then wrap (TetherModel.step), then the length (TetherModel.length)
                 top = lab_top[lid]
-                while node_depth[top] >= 1:
-                    below = node_below[top]
-                    pb = node_point[below]
-                    free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked,
-                                                                        shape, strides, coords, n, pb, v)
-                    if not free:
-                        break
-                    free, tri_keys, tri_vals, tri_count = _triangle_free(tri_keys, tri_vals, tri_count, blocked,
-                                                                         shape, strides, coords, n, pb,
-                                                                         node_point[top], v)
-                    if not free:
-                        break
-                    top = below
-                pt = node_point[top]
-                free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked, shape,
-                                                                    strides, coords, n, pt, v)
-                push = not free
-                new_top = top
-                if push:
-                    tlen = (node_cum[top] + _dist(coords, pt, u, resolution)) + _dist(coords, u, v, resolution)
-                    cnew = node_depth[top] + 1
+                vz = 2 * coords[v, 2] if ndim == 3 else 0
+                if exact:
+                    # the taut string's sweep (TetherModel.step), then its length
+                    new_top, n_push = tether_sweep(padded, node_p2, node_turn, node_below, top, 2 * coords[u, 0],
+                                                   2 * coords[u, 1], 2 * coords[v, 0], 2 * coords[v, 1], push_p2,
+                                                   push_turn)
+                    tlen = node_cum[new_top]
+                    px = node_p2[new_top, 0]
+                    py = node_p2[new_top, 1]
+                    for k in range(n_push):
+                        tlen = tlen + tether_piece(px, py, 0, push_p2[k, 0], push_p2[k, 1], 0, half)
+                        px = push_p2[k, 0]
+                        py = push_p2[k, 1]
+                    tlen = tlen + tether_piece(px, py, 0, 2 * coords[v, 0], 2 * coords[v, 1], 0, half)
+                    cnew = node_depth[new_top] + n_push
                 else:
-                    tlen = node_cum[top] + _dist(coords, pt, v, resolution)
-                    cnew = node_depth[top]
+                    # 3-D cells: unwind, then wrap (TetherModel._cell_step), then the length
+                    while node_depth[top] >= 1:
+                        below = node_below[top]
+                        pb = node_point[below]
+                        free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked,
+                                                                            shape, strides, coords, n, pb, v)
+                        if not free:
+                            break
+                        free, tri_keys, tri_vals, tri_count = _triangle_free(tri_keys, tri_vals, tri_count, blocked,
+                                                                             shape, strides, coords, n, pb,
+                                                                             node_point[top], v)
+                        if not free:
+                            break
+                        top = below
+                    pt = node_point[top]
+                    free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked,
+                                                                        shape, strides, coords, n, pt, v)
+                    new_top = top
+                    if not free:
+                        n_push = 1
+                        uz = 2 * coords[u, 2] if ndim == 3 else 0
+                        tlen = (node_cum[top] + tether_piece(node_p2[top, 0], node_p2[top, 1], node_p2[top, 2],
+                                                             2 * coords[u, 0], 2 * coords[u, 1], uz, half)
+                                ) + tether_piece(2 * coords[u, 0], 2 * coords[u, 1], uz, 2 * coords[v, 0],
+                                                 2 * coords[v, 1], vz, half)
+                        cnew = node_depth[top] + 1
+                    else:
+                        tlen = node_cum[top] + tether_piece(node_p2[top, 0], node_p2[top, 1], node_p2[top, 2],
+                                                            2 * coords[v, 0], 2 * coords[v, 1], vz, half)
+                        cnew = node_depth[top]
                 if tlen > max_length + 1e-9:
                     continue
                 ntmax = max(lab_tmax[lid], tlen)
@@ -648,23 +866,40 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
                 path_term[tid] = rp
             reward[tid] = gamma * reward[lid] + rewards[v]
             if has_tether:
-                if push:
+                for k in range(n_push):
                     if n_nodes == node_point.shape[0]:
                         cap = 2 * n_nodes
                         p2 = np.empty(cap, np.int64)
                         b2 = np.empty(cap, np.int64)
                         c2 = np.empty(cap)
                         d2 = np.empty(cap, np.int64)
+                        t2 = np.zeros(cap, np.int64)
+                        q2 = np.zeros((cap, 3), np.int64)
                         p2[:n_nodes] = node_point[:n_nodes]
                         b2[:n_nodes] = node_below[:n_nodes]
                         c2[:n_nodes] = node_cum[:n_nodes]
                         d2[:n_nodes] = node_depth[:n_nodes]
-                        node_point, node_below, node_cum, node_depth = p2, b2, c2, d2
-                    node_point[n_nodes] = u
-                    node_below[n_nodes] = new_top
-                    node_cum[n_nodes] = node_cum[new_top] + _dist(coords, node_point[new_top], u, resolution)
-                    node_depth[n_nodes] = node_depth[new_top] + 1
-                    new_top = n_nodes
+                        t2[:n_nodes] = node_turn[:n_nodes]
+                        q2[:n_nodes] = node_p2[:n_nodes]
+                        node_point, node_below, node_cum, node_depth, node_turn, node_p2 = p2, b2, c2, d2, t2, q2
+                    m = n_nodes
+                    if exact:
+                        node_point[m] = -1
+                        node_turn[m] = push_turn[k]
+                        node_p2[m, 0] = push_p2[k, 0]
+                        node_p2[m, 1] = push_p2[k, 1]
+                        node_p2[m, 2] = 0
+                    else:
+                        node_point[m] = u
+                        node_turn[m] = 0
+                        for c in range(ndim):
+                            node_p2[m, c] = 2 * coords[u, c]
+                    node_below[m] = new_top
+                    node_cum[m] = node_cum[new_top] + tether_piece(node_p2[new_top, 0], node_p2[new_top, 1],
+                                                                   node_p2[new_top, 2], node_p2[m, 0], node_p2[m, 1],
+                                                                   node_p2[m, 2], half)
+                    node_depth[m] = node_depth[new_top] + 1
+                    new_top = m
                     n_nodes += 1
                 lab_top[tid] = new_top
                 lab_tmax[tid] = ntmax

@@ -138,6 +138,51 @@ def test_compiled_geometry_matches_the_tether_model():
             assert fk._triangle_blocked(flat, dims, strides, ca, cb, cc) == (not tm.triangle_free(a, b, c))
 
 
+def test_compiled_tether_sweep_matches_the_tether_model():
+    """fast_kernels.tether_sweep on an array stack (node_below[k] = k - 1), the way a
+    depth-first search would call it, against TetherModel.step and .length, bitwise."""
+    from planner import fast_kernels as fk
+    from planner.fast import tether_stack_rows
+    from tests.helpers import random_walk
+
+    steps = 0
+    for seed in range(40):
+        shape, conn = ((9, 7), 8) if seed % 2 else ((8, 8), 4)
+        scene = random_scene(seed, shape, conn, obstacles=0.25, tether=1e3)
+        tm = TetherModel.for_scene(scene)
+        pad = np.ones((shape[0] + 2, shape[1] + 2), dtype=np.uint8)
+        pad[1:-1, 1:-1] = scene.blocked
+        cells = random_walk(scene, np.random.default_rng(seed), max_len=30)
+        stack = tm.initial(tm.index(cells[0]))
+        rows = tether_stack_rows(tm, stack)
+        cap = 64
+        p2 = np.zeros((cap, 3), np.int64)
+        turn = np.zeros(cap, np.int64)
+        below = np.arange(-1, cap - 1, dtype=np.int64)
+        p2[: len(rows)] = rows[:, 2:]
+        turn[: len(rows)] = rows[:, 1]
+        top = len(rows) - 1
+        push_p2 = np.zeros((32, 2), np.int64)
+        push_turn = np.zeros(32, np.int64)
+        for a, b in zip(cells[:-1], cells[1:]):
+            stack = tm.step(stack, tm.index(a), tm.index(b))
+            base, n_push = fk.tether_sweep(pad, p2, turn, below, top, 2 * a[0], 2 * a[1], 2 * b[0], 2 * b[1],
+                                           push_p2, push_turn)
+            p2[base + 1 : base + 1 + n_push, :2] = push_p2[:n_push]
+            turn[base + 1 : base + 1 + n_push] = push_turn[:n_push]
+            top = base + n_push
+            expect = tether_stack_rows(tm, stack)
+            assert top + 1 == len(expect)
+            assert (p2[: top + 1] == expect[:, 2:]).all() and (turn[: top + 1] == expect[:, 1]).all()
+            length = 0.0
+            pts = [*p2[: top + 1], np.array([2 * b[0], 2 * b[1], 0])]
+            for x, y in zip(pts[:-1], pts[1:]):
+                length = length + fk.tether_piece(x[0], x[1], x[2], y[0], y[1], y[2], 0.5 * tm.resolution)
+            assert length == tm.length(stack, tm.index(b))
+            steps += 1
+    assert steps >= 300
+
+
 def _unsaturated(scene, seed):
     """A risk model whose turn and length levels never saturate on these small grids, with
     the state risk perturbed so that no two paths tie in risk."""
