@@ -282,12 +282,14 @@ class _Svg:
 
 
 def _tether_at_goal(scene, plan):
-    """The anchor, the contact points and the goal of the tether at the plan's end (cells),
-    or None without a tether."""
+    """The anchor, the contact points and the goal of the tether at the plan's end (cell
+    coordinates; a contact in 2-D is an obstacle corner, at half-integers), or None without
+    a tether."""
     if scene.tether is None:
         return None
     replay = TetherModel.for_scene(scene).replay(plan.cells, scene.tether.contacts)
-    return [tuple(scene.tether.anchor), *replay.contact_cells, tuple(plan.cells[-1])]
+    return [tuple(scene.tether.anchor), *(tuple(float(v) for v in p) for p in replay.contact_points),
+            tuple(plan.cells[-1])]
 
 
 def plan_svg(scene, plan, *, greedy=None, risk_model: RiskModel | None = None) -> str:

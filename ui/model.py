@@ -20,6 +20,7 @@ True
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections import deque
@@ -239,12 +240,13 @@ class ConsoleModel:
     def tether_contacts(self) -> list[tuple[int, ...]] | None:
         """Cells of the tether's contact points from the state's vehicle snapshot (the
         service's model along the vehicle's track, ``tether_contacts_modelled``), anchor
-        side first; None when the snapshot has none (no tether, older service)."""
+        side first; None when the snapshot has none (no tether, older service). A contact
+        on an obstacle corner is drawn in a free cell at that corner."""
         points = self.vehicle.get("tether_contacts_modelled")
         scene = self.scene
         if points is None or scene is None:
             return None
-        return [scene.world_to_cell(p) for p in points]
+        return [_free_cell_at(scene, p) for p in points]
 
     def vehicle_yaw(self) -> float | None:
         """Heading, radians counter-clockwise from East."""
@@ -347,3 +349,14 @@ def _short(value, n: int = 40) -> str:
     if isinstance(value, float) and math.isfinite(value):
         text = f"{value:.4g}"
     return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _free_cell_at(scene, point) -> tuple[int, ...]:
+    """The cell containing a map point, or, for a point on cell boundaries (an obstacle
+    corner the tether wraps), the first free cell of those touching it."""
+    rel = [(float(v) - o) / scene.resolution for v, o in zip(point[: scene.ndim], scene.origin_array)]
+    choices = [sorted({math.floor(r + 0.5 - 1e-6), math.floor(r + 0.5 + 1e-6)}) for r in rel]
+    cells = [tuple(c) for c in itertools.product(*choices)]
+    inside = [c for c in cells if all(0 <= v < n for v, n in zip(c, scene.shape))]
+    free = [c for c in inside if not scene.grid.is_blocked(c)]
+    return (free or inside or cells)[0]

@@ -82,8 +82,9 @@ class TetherTrack:
         return limit is None or len(line) < limit
 
     def contact_points(self) -> list[list[float]]:
-        """The contact points, anchor side first, as map ENU positions (metres)."""
-        return [[float(v) for v in self.scene.cell_to_world(self.model.cell(u))] for u in self.stack[1:]]
+        """The contact points, anchor side first, as map ENU positions (metres): in 2-D the
+        obstacle corners the taut tether wraps."""
+        return [[float(v) for v in p] for p in self.scene.cell_to_world(self.model.points(self.stack)[1:])]
 
     def length(self, height: float = 0.0) -> float:
         """Taut length from the anchor through the contacts to the vehicle's cell, metres.
@@ -184,15 +185,17 @@ class SafetyMixin:
         return cells
 
     def _contacts(self, scene, start) -> list | None:
-        """The tether's contact cells with the vehicle at ``start``, replayed along the
-        flown path on ``scene`` (None when its shape is unknown there)."""
+        """The tether's shape with the vehicle at ``start``, replayed along the flown path on
+        ``scene``, as the scene format's ``tether.contacts`` (cells of a polyline laid like
+        the tether, :attr:`planner.tether.TetherReplay.scene_contacts`); None when its shape
+        is unknown there."""
         from planner.tether import TetherModel
 
         try:
             replay = TetherModel.for_scene(scene).replay(_dedupe(self._flown_cells(scene) + [tuple(start)]))
         except (ValueError, IndexError):
             return None
-        return replay.contact_cells
+        return list(replay.scene_contacts)
 
     def _route_problem(self, scene, here, path_enu) -> str:
         """Why flying from ``here`` (the vehicle's measured map ENU position) through

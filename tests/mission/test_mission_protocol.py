@@ -260,5 +260,10 @@ def test_tether_track_follows_the_planners_tether_model(demo):
         if route is plan.cells:
             assert seen == evaluation.contacts[1:]
     points = track.contact_points()
-    assert all(far.grid.is_blocked(far.world_to_cell(p)) is False for p in points)
     assert all(len(p) == 2 for p in points)  # map ENU on a 2-D map
+    # each one an obstacle corner: at half-integer cell coordinates, a blocked cell at it
+    for p in points:
+        rel = (np.asarray(p) - far.origin_array) / far.resolution
+        assert np.allclose(rel * 2 % 2, 1.0)
+        around = [(int(np.floor(rel[0])) + i, int(np.floor(rel[1])) + j) for i in (0, 1) for j in (0, 1)]
+        assert any(far.grid.is_blocked(c) for c in around)

@@ -1,6 +1,6 @@
-"""The simulated tether: where it wraps around obstacles (the cell stack of
-:class:`planner.tether.TetherModel`), how long it is taut in 3-D, and how it stops the
-vehicle at its maximum length."""
+"""The simulated tether: where it wraps around obstacles (the contact stack of
+:class:`planner.tether.TetherModel`: in 2-D the obstacle corners the taut string wraps),
+how long it is taut in 3-D, and how it stops the vehicle at its maximum length."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ class SimTether:
         return self.model.max_length
 
     def contacts(self) -> int:
-        """How many obstacle corners the tether wraps around."""
+        """How many contact points the tether has (in 2-D: obstacle corners it wraps)."""
         return self.model.contacts(self.stack)
 
     def moved(self, previous, cell) -> None:
@@ -47,7 +47,7 @@ class SimTether:
 
     def points(self) -> np.ndarray:
         """Anchor and contact points, map ENU metres (in the map's dimensions)."""
-        return np.array([self.scene.cell_to_world(self.model.cell(v)) for v in self.stack])
+        return self.scene.cell_to_world(self.model.points(self.stack))
 
     def geometry(self, p_ned):
         """The taut tether to a vehicle at ``p_ned``, unfolded into a plane.
