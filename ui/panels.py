@@ -28,6 +28,12 @@ def _age(seconds: float | None) -> str:
         return "never"
     return f"{seconds:.0f}s" if seconds < 100 else f"{seconds / 60:.0f}m"
 
+#: The flight panel names the service's modelled tether length when the measured one differs
+#: from it by more than this many metres, or one cell if that is more (the two agree within
+#: centimetres while the vehicle holds a cell centre; between cells the model uses the cell
+#: the vehicle is in).
+TETHER_LENGTH_NOTE_M = 0.5
+
 
 class PlanCard(Static):
     """The plan on screen: its id, numbers, per-element risk and the greedy comparison."""
@@ -114,6 +120,10 @@ class FlightPanel(Static):
             modelled = v.get("tether_contacts_modelled")
             if modelled is not None and len(modelled) != measured:  # the service's model disagrees: say so
                 t.append(f" (model {len(modelled)})", style="yellow")
+            m_len, length = v.get("tether_length_modelled"), v.get("tether_length")
+            cell = model.scene.resolution if model.scene is not None else 0.0
+            if m_len is not None and length is not None and abs(m_len - length) > max(TETHER_LENGTH_NOTE_M, cell):
+                t.append(f" (model {m_len:.2f} m)", style="yellow")
             t.append("\n")
         k, n = (state.get("progress") or [0, 0])[:2]
         t.append(f"waypoint {k} of {n}")

@@ -290,6 +290,33 @@ async def test_tether_is_drawn_through_the_modelled_contact_points():
         assert "0 cp (model 1)" in screen_text(app)
 
 
+@sync
+async def test_a_contact_on_an_obstacle_corner_is_drawn_in_a_free_cell_and_lengths_compared():
+    scene, _ = demo()
+    blocked = [tuple(int(v) for v in c) for c in np.argwhere(scene.blocked)]
+    # an obstacle corner the taut tether wraps: the lower-left corner of the first blocked cell
+    cell = blocked[0]
+    corner = scene.cell_to_world((cell[0] - 0.5, cell[1] - 0.5))
+    vehicle = tuple(scene.start)
+    app = demo_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        app.feed("state", P.encode(state_payload(
+            position=[*scene.cell_to_world(vehicle), 1.5], contacts=[corner], measured_contacts=1,
+            measured_length=3.2, modelled_length=2.1, seq=2)))
+        await pilot.pause()
+        drawn = app.model.tether_contacts()[0]
+        assert max(abs(a - b) for a, b in zip(drawn, cell)) <= 1 and not scene.grid.is_blocked(drawn)
+        rows = app.query_one(MapView).text_rows()
+        assert rows[scene.shape[1] - 1 - drawn[1]][2 * drawn[0]] == "c"
+        text = screen_text(app)
+        assert "tether 3.20 m / 1 cp (model 2.10 m)" in text and "(model 1)" not in text
+        app.feed("state", P.encode(state_payload(
+            position=[*scene.cell_to_world(vehicle), 1.5], contacts=[corner], measured_contacts=1,
+            measured_length=2.2, modelled_length=2.1, seq=3)))
+        await pilot.pause()
+        assert "(model" not in screen_text(app)  # within half a metre: nothing to say
+
+
 def test_console_shades_rewards_as_the_text_renderer_does():
     from mission.render import SHADES, render_map
     from ui.map_view import cell_marks

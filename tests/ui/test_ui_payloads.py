@@ -52,9 +52,9 @@ def plan_payload(plan_id: str = "p0001", state: str = "proposed", greedy: bool =
 
 def state_payload(state: str = "awaiting_approval", *, pending: str | None = "p0001", plan_id: str | None = None,
                   position=None, yaw: float = 0.0, progress=(0, 0), seq: int = 1, contacts=(),
-                  measured_contacts: int = 0) -> dict:
+                  measured_contacts: int = 0, measured_length: float = 0.0, modelled_length: float = 0.0) -> dict:
     """A state message; ``contacts`` are the modelled contact points (ENU), the measured
-    count is ``measured_contacts``."""
+    count is ``measured_contacts``; tether lengths in metres."""
     scene, _ = demo()
     if position is None:
         position = [*scene.cell_to_world(scene.start), 0.0]
@@ -63,10 +63,10 @@ def state_payload(state: str = "awaiting_approval", *, pending: str | None = "p0
         "plan_id": plan_id, "pending_plan_id": pending, "scene_revision": P.scene_revision(scene),
         "planning": False, "progress": list(progress),
         "vehicle": {"position": [float(c) for c in position], "velocity": [0.0, 0.0, 0.0], "yaw": yaw,
-                    "mode": "hold", "armed": False, "in_air": False, "battery": 0.87, "tether_length": 0.0,
+                    "mode": "hold", "armed": False, "in_air": False, "battery": 0.87, "tether_length": measured_length,
                     "tether_contacts": measured_contacts, "tether_at_limit": False, "link_alive": True,
                     "tether_contacts_modelled": [[float(v) for v in p] for p in contacts],
-                    "tether_length_modelled": 0.0},
+                    "tether_length_modelled": modelled_length},
         "rejected": {"map": {}, "poi": {}, "pose": {}, "rewards": {}, "command": {}},
     }
 
