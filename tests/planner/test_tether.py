@@ -214,3 +214,21 @@ def test_laid_contacts_give_the_stepped_string():
         ids = [tm.index(c) for c in cells]
         assert tm.initial(ids[-1], ids[1:-1]) == r.stack
         assert tm.initial(ids[-1], [tm.index(c) for c in r.scene_contacts]) == r.stack
+
+
+def test_a_scene_with_cell_contacts_loads_as_the_taut_string():
+    # a scene written for the cell model: the tether laid through cell (1, 4) around the
+    # wall's end to the start (3, 4); it loads unchanged and means the taut string
+    from planner import Problem, scene_from_dict
+    from planner.errors import SceneError
+
+    data = {"format": "vantage.scene/1", "resolution": 1.0,
+            "occupancy": ["......", "......", "####..", "......", "......", "......"], "start": [3, 4],
+            "connectivity": 4, "tether": {"anchor": [0, 2], "max_length": 10.0, "contacts": [[1, 4]]}}
+    scene = scene_from_dict(data)
+    label = Problem(scene).risk_model.start()
+    assert label.tether_length == pytest.approx(math.dist((0, 2), (1.5, 3.5)) + math.dist((1.5, 3.5), (3, 4)))
+    assert TetherModel.for_scene(scene).points(label.stack)[1:].tolist() == [[1.5, 3.5]]
+    # a laid polyline through the wall is still refused, naming the field
+    with pytest.raises(SceneError, match="tether"):
+        scene_from_dict(dict(data, tether={"anchor": [0, 2], "max_length": 10.0, "contacts": [[4, 2]]}))
