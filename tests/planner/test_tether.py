@@ -232,3 +232,31 @@ def test_a_scene_with_cell_contacts_loads_as_the_taut_string():
     # a laid polyline through the wall is still refused, naming the field
     with pytest.raises(SceneError, match="tether"):
         scene_from_dict(dict(data, tether={"anchor": [0, 2], "max_length": 10.0, "contacts": [[4, 2]]}))
+
+
+@pytest.mark.parametrize("shape,conn,obstacles", [((8, 8), 8, 0.2), ((9, 7), 4, 0.2), ((10, 10), 8, 0.3)])
+def test_taut_length_on_walks_that_loop_and_come_back(shape, conn, obstacles):
+    # walks that may revisit cells: they wind around obstacles and unwind again
+    from tests.helpers import random_scene
+    from tests.tether_oracle import HomotopyOracle
+
+    wrapped = 0
+    for seed in range(15):
+        scene = random_scene(seed, shape, conn, obstacles=obstacles, tether=1e3)
+        tm, grid = TetherModel.for_scene(scene), scene.grid
+        rng = np.random.default_rng(seed + 1000)
+        v = grid.index(scene.start)
+        cells = [grid.cell(v)]
+        for _ in range(60):
+            options = [int(w) for w in grid.neighbours[v] if w >= 0]
+            if not options:
+                break
+            v = options[int(rng.integers(len(options)))]
+            cells.append(grid.cell(v))
+        oracle = HomotopyOracle(scene.blocked)
+        r = tm.replay(cells)
+        wrapped += max(r.counts) >= 2
+        for k in range(5, len(cells), 5):
+            ref = oracle.shortest(cells[: k + 1]) * scene.resolution
+            assert r.lengths[k] == pytest.approx(ref, rel=1e-9), (scene.blocked.tolist(), cells[: k + 1])
+    assert wrapped >= 3  # some walks really wound the tether around obstacles
