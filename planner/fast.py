@@ -9,7 +9,9 @@ step: the same closing order (a heap keyed by (risk, push sequence)), the same s
 relaxations into a vertex on the label's path, the same strict-improvement rule, the
 same floating-point operations in the same order; so it returns the same plan, bitwise.
 With a tether, each label carries its contact-point stack (a persistent linked list
-shared between labels) and the segment and triangle tests are cached per search.
+shared between labels); the step is :func:`planner.fast_kernels.tether_sweep` in 2-D (the
+taut string's exact sweep) and :func:`planner.fast_kernels.tether_cell_step` in 3-D (the
+cell rule, its segment and triangle tests cached per search).
 
 It may be used only when the risk model is the built-in one and every active path
 element is a built-in it implements (:data:`FAST_ELEMENTS`); state elements are always

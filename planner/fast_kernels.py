@@ -9,6 +9,12 @@ of when these kernels may be used.
 
 Element codes (the ``elem_code`` array, in the model's element order):
 ``0`` turns, ``1`` length, ``2`` tether length, ``3`` tether contacts.
+
+The tether step is behind a few functions that other compiled searches may call:
+:func:`tether_sweep` (the 2-D taut string's step on a node list, with
+:func:`tether_first_catch` inside it and :func:`tether_padded` to prepare the occupancy),
+:func:`tether_piece` (one straight piece's length) and :func:`tether_cell_step` (the 3-D
+cell rule); :func:`planner.fast.tether_stack_rows` turns a Python stack into node rows.
 """
 
 from __future__ import annotations
@@ -19,7 +25,8 @@ import numpy as np
 
 from .jit import njit
 
-__all__ = ["directional_search", "expanded_lower_stage"]
+__all__ = ["directional_search", "expanded_lower_stage", "tether_first_catch", "tether_sweep", "tether_piece",
+           "tether_cell_step", "tether_padded"]
 
 TURNS, LENGTH, TETHER_LENGTH, TETHER_CONTACTS = 0, 1, 2, 3
 
@@ -634,6 +641,43 @@ def _triangle_free(keys, vals, count, blocked, shape, strides, coords, n, p, q, 
 
 
 @njit(cache=True, inline="always")
+def tether_cell_step(seg_keys, seg_vals, seg_count, tri_keys, tri_vals, tri_count, blocked, shape, strides, coords,
+                     node_point, node_below, node_depth, top, v):
+    """The 3-D (cell) tether step's tests (TetherModel._cell_step) on a node list as
+    :func:`tether_sweep`'s (``node_point`` the cells, ``node_depth`` 0 at the anchor): unwind
+    from ``top`` for the vehicle at vertex ``v``. Returns ``(top, free, caches...)``: the node
+    after the pops and whether the segment from it to ``v`` is free (if not, the caller
+    pushes the previous vertex), and the segment and triangle caches (grown when full)."""
+    n = coords.shape[0]
+    while node_depth[top] >= 1:
+        below = node_below[top]
+        pb = node_point[below]
+        free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked, shape, strides,
+                                                            coords, n, pb, v)
+        if not free:
+            break
+        free, tri_keys, tri_vals, tri_count = _triangle_free(tri_keys, tri_vals, tri_count, blocked, shape, strides,
+                                                             coords, n, pb, node_point[top], v)
+        if not free:
+            break
+        top = below
+    free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked, shape, strides,
+                                                        coords, n, node_point[top], v)
+    return top, free, seg_keys, seg_vals, seg_count, tri_keys, tri_vals, tri_count
+
+
+@njit(cache=True)
+def tether_padded(blocked, shape):
+    """The 2-D occupancy (flat, row-major, ``shape`` (nx, ny)) with a ring of blocked cells
+    around it, as :func:`tether_sweep` takes it: cell (i, j) at ``[i + 1, j + 1]``."""
+    padded = np.ones((shape[0] + 2, shape[1] + 2), np.uint8)
+    for i in range(shape[0]):
+        for j in range(shape[1]):
+            padded[i + 1, j + 1] = blocked[i * shape[1] + j]
+    return padded
+
+
+@njit(cache=True, inline="always")
 def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state, w_path,
             risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
             blocked, shape, coords, init_stack, all_labels):
@@ -701,11 +745,7 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     # the 2-D taut string (tether_sweep) on the padded occupancy; 3-D keeps cell contacts
     exact = has_tether and ndim == 2
     half = 0.5 * resolution
-    padded = np.ones((shape[0] + 2, shape[1] + 2) if exact else (1, 1), np.uint8)
-    if exact:
-        for i in range(shape[0]):
-            for j in range(shape[1]):
-                padded[i + 1, j + 1] = blocked[i * strides[0] + j]
+    padded = tether_padded(blocked, shape) if exact else np.ones((1, 1), np.uint8)
     cap = 4 * (shape[0] + shape[1]) + 16 if exact else 1
     push_p2 = np.zeros((cap, 2), np.int64)
     push_turn = np.zeros(cap, np.int64)
@@ -804,22 +844,10 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
                     cnew = node_depth[new_top] + n_push
                 else:
                     # 3-D cells: unwind, then wrap (TetherModel._cell_step), then the length
-                    while node_depth[top] >= 1:
-                        below = node_below[top]
-                        pb = node_point[below]
-                        free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked,
-                                                                            shape, strides, coords, n, pb, v)
-                        if not free:
-                            break
-                        free, tri_keys, tri_vals, tri_count = _triangle_free(tri_keys, tri_vals, tri_count, blocked,
-                                                                             shape, strides, coords, n, pb,
-                                                                             node_point[top], v)
-                        if not free:
-                            break
-                        top = below
-                    pt = node_point[top]
-                    free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked,
-                                                                        shape, strides, coords, n, pt, v)
+                    (top, free, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
+                     tri_count) = tether_cell_step(seg_keys, seg_vals, seg_count, tri_keys, tri_vals, tri_count,
+                                                   blocked, shape, strides, coords, node_point, node_below,
+                                                   node_depth, top, v)
                     new_top = top
                     if not free:
                         n_push = 1
