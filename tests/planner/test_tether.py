@@ -260,3 +260,15 @@ def test_taut_length_on_walks_that_loop_and_come_back(shape, conn, obstacles):
             ref = oracle.shortest(cells[: k + 1]) * scene.resolution
             assert r.lengths[k] == pytest.approx(ref, rel=1e-9), (scene.blocked.tolist(), cells[: k + 1])
     assert wrapped >= 3  # some walks really wound the tether around obstacles
+
+
+def test_a_7_m_tether_now_allows_the_wall_path():
+    # the cell model's 8.36 m made this path infeasible on a 7 m tether; the taut 6.93 m fits
+    from planner import Problem, scene_from_dict
+
+    scene = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0,
+                             "occupancy": ["......", "......", "####..", "......", "......", "......"],
+                             "start": [0, 2], "connectivity": 4, "tether": {"max_length": 7.0}})
+    ev = Problem(scene).risk_model.evaluate(WALL_PATH)
+    assert max(ev.tether_length) == pytest.approx(3 / math.sqrt(2) + 1 + math.sqrt(58) / 2)
+    assert ev.contacts[-1] == 2
