@@ -387,9 +387,34 @@ def tether_first_catch(padded, tx, ty, x0, y0, dx, dy, tn_num, tn_den):
     bx = np.int64(0)
     by = np.int64(0)
     bfar = np.int64(0)
+    x1 = x0 + dx
+    y1 = y0 + dy
     for cx in range(lox, hix + 1, 2):
         ux = cx - tx
-        for cy in range(loy, hiy + 1, 2):
+        # only the corners of this column inside the triangle (tx, ty), (x0, y0), (x1, y1): its
+        # y-range on the column, widened by one unit (a superset; the tests below are exact)
+        ylo = math.inf
+        yhi = -math.inf
+        for e in range(3):
+            if e == 0:
+                px, py, qx, qy = tx, ty, x0, y0
+            elif e == 1:
+                px, py, qx, qy = x0, y0, x1, y1
+            else:
+                px, py, qx, qy = x1, y1, tx, ty
+            if min(px, qx) <= cx <= max(px, qx):
+                if px == qx:
+                    ylo = min(ylo, float(min(py, qy)))
+                    yhi = max(yhi, float(max(py, qy)))
+                else:
+                    y = py + (cx - px) * (qy - py) / (qx - px)
+                    ylo = min(ylo, y)
+                    yhi = max(yhi, y)
+        if ylo > yhi:
+            continue
+        cy_lo = max(loy, (np.int64(math.floor(ylo)) - 1) | 1)
+        cy_hi = min(hiy, np.int64(math.ceil(yhi)) + 1)
+        for cy in range(cy_lo, cy_hi + 1, 2):
             uy = cy - ty
             if ux == 0 and uy == 0:
                 continue
