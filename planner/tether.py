@@ -49,6 +49,9 @@ from .geometry import segment_cells, triangle_cells
 
 __all__ = ["TetherModel", "TetherReplay"]
 
+#: Most first-catch answers a model keeps (each a few hundred bytes).
+_CATCH_CACHE_SIZE = 200_000
+
 
 @dataclass(frozen=True)
 class TetherReplay:
@@ -282,6 +285,8 @@ class TetherModel:
                         best = (t, c2, far)
                 if best is not None:
                     out = (best[0], best[1], sigma)
+        if len(self._catch_cache) >= _CATCH_CACHE_SIZE:  # a long search: start again rather than grow
+            self._catch_cache.clear()
         self._catch_cache[key] = out
         return out
 
