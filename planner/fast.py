@@ -9,7 +9,9 @@ step: the same closing order (a heap keyed by (risk, push sequence)), the same s
 relaxations into a vertex on the label's path, the same strict-improvement rule, the
 same floating-point operations in the same order; so it returns the same plan, bitwise.
 With a tether, each label carries its contact-point stack (a persistent linked list
-shared between labels) and the segment and triangle tests are cached per search.
+shared between labels); the step is :func:`planner.fast_kernels.tether_sweep` in 2-D (the
+taut string's exact sweep) and :func:`planner.fast_kernels.tether_cell_step` in 3-D (the
+cell rule, its segment and triangle tests cached per search).
 
 It may be used only when the risk model is the built-in one and every active path
 element is a built-in it implements (:data:`FAST_ELEMENTS`); state elements are always
@@ -58,7 +60,7 @@ from .errors import PlanningError
 from .risk import Length, RiskModel, TetherContacts, TetherLength, Turns
 
 __all__ = ["FAST_ELEMENTS", "COMBINATION_CODES", "fast_path_available", "directional_search", "label_risks",
-           "expanded_graph", "expanded_search"]
+           "expanded_graph", "expanded_search", "tether_stack_rows"]
 
 #: Built-in path elements the compiled search implements, by element class.
 FAST_ELEMENTS = {Turns: 0, Length: 1, TetherLength: 2, TetherContacts: 3}
@@ -116,10 +118,10 @@ def _run(problem, all_labels):
     weights = np.array([float(w) for w in model.path_weights], dtype=np.float64)
     has_tether = model.tether_model is not None
     if has_tether:
-        stack = np.array(model.start(start).stack, dtype=np.int64)
+        stack = tether_stack_rows(model.tether_model, model.start(start).stack)
         max_length = float(model.tether.max_length)
     else:
-        stack = np.zeros(1, dtype=np.int64)
+        stack = np.zeros((1, 5), dtype=np.int64)
         max_length = 1.0
     grid = problem.grid
     coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
@@ -131,6 +133,20 @@ def _run(problem, all_labels):
         float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
         np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), np.array(grid.shape, dtype=np.int64), coords,
         stack, bool(all_labels))
+
+
+def tether_stack_rows(tm, stack) -> np.ndarray:
+    """A :class:`planner.tether.TetherModel` stack as the compiled kernels' rows, one per
+    entry, anchor first: ``(cell id or -1, turn, doubled x, y, z)`` (a 2-D corner's cell id
+    is -1 and its turn +1 / -1; a 3-D contact's turn is 0; z is 0 in 2-D)."""
+    rows = np.zeros((len(stack), 5), dtype=np.int64)
+    p2 = np.rint(tm.points(stack) * 2).astype(np.int64)
+    for k, code in enumerate(stack):
+        contact = k > 0 and tm.exact
+        rows[k, 0] = -1 if contact else int(code)
+        rows[k, 1] = tm._turn(code) if contact else 0
+        rows[k, 2 : 2 + p2.shape[1]] = p2[k]
+    return rows
 
 
 def _expanded_supported(model: RiskModel) -> str | None:
