@@ -190,8 +190,10 @@ def _warmup(args) -> int:
 
 
 def _scenes(args) -> int:
-    for name, description in bundled_scenes().items():
-        print(f"{name:<12} {description}")
+    scenes = bundled_scenes()
+    width = max(map(len, scenes), default=0)
+    for name, description in scenes.items():
+        print(f"{name:<{width}}  {description}")
     return 0
 
 
