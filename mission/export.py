@@ -290,7 +290,8 @@ def _tether_at_goal(scene, plan):
     return [tuple(scene.tether.anchor), *replay.contact_cells, tuple(plan.cells[-1])]
 
 
-def plan_svg(scene, plan, *, greedy=None, risk_model: RiskModel | None = None) -> str:
+def plan_svg(scene, plan, *, greedy=None, risk_model: RiskModel | None = None,
+             greedy_label: str | None = None) -> str:
     """The picture of a plan as SVG text.
 
     A 3-D scene is drawn top-down at the layer of the plan's goal (the path is drawn
@@ -298,6 +299,8 @@ def plan_svg(scene, plan, *, greedy=None, risk_model: RiskModel | None = None) -
     plan cell; the greedy path (``id="greedy-path"``), the tether at the viewpoint
     (``id="tether"``) and the cumulative risk per waypoint (``id="risk-plot"``, one point
     per plan cell, from :meth:`planner.risk.RiskModel.cumulative_risk`) likewise.
+    ``greedy_label`` names another path drawn in the greedy path's place (docs/paper.md
+    compares a plan with a second path that way); default: the greedy path's own label.
     """
     rm = risk_model or RiskModel(scene)
     nx, ny = scene.shape[0], scene.shape[1]
@@ -420,7 +423,7 @@ def plan_svg(scene, plan, *, greedy=None, risk_model: RiskModel | None = None) -
     svg.text(map_x + map_w, by + 4, "N \u2191", size=12, fill=_DIM, anchor="end")
 
     _risk_plot(svg, rm, plan, greedy, plot_x, plot_y, plot_w, plot_h)
-    _legend(svg, scene, plan, greedy, tether is not None, poi_note, legend_x, map_y, legend_w)
+    _legend(svg, scene, plan, greedy, tether is not None, poi_note, legend_x, map_y, legend_w, greedy_label)
     svg.add("</svg>")
     return "\n".join(svg.parts) + "\n"
 
@@ -464,7 +467,8 @@ def _risk_plot(svg: _Svg, rm: RiskModel, plan, greedy, x0, y0, w, h) -> None:
     svg.add("</g>")
 
 
-def _legend(svg: _Svg, scene, plan, greedy, has_tether: bool, poi_note: str, x0, y0, w) -> None:
+def _legend(svg: _Svg, scene, plan, greedy, has_tether: bool, poi_note: str, x0, y0, w,
+            greedy_label: str | None = None) -> None:
     svg.add('<g id="legend">')
     y = y0 + 4
     svg.text(x0, y + 10, "legend", size=13, weight="bold")
@@ -479,7 +483,8 @@ def _legend(svg: _Svg, scene, plan, greedy, has_tether: bool, poi_note: str, x0,
     line = '<path d="M{x} {y}H{x2}" stroke="%s" stroke-width="3"%s/>'
     entry(line % (MARK_COLOURS["proposed"], ""), f"plan: {len(plan.cells)} waypoints")
     if greedy is not None:
-        entry(line % (MARK_COLOURS["greedy"], ' stroke-dasharray="6 4"'), "greedy: best single viewpoint")
+        entry(line % (MARK_COLOURS["greedy"], ' stroke-dasharray="6 4"'),
+              greedy_label or "greedy: best single viewpoint")
     if has_tether:
         entry(line % (MARK_COLOURS["tether"], ' stroke-dasharray="3 3"'), "tether at the viewpoint")
         entry(f'<rect x="{{x}}" y="{{y1}}" width="12" height="12" fill="none" stroke="{MARK_COLOURS["anchor"]}" '
@@ -514,7 +519,7 @@ def _legend(svg: _Svg, scene, plan, greedy, has_tether: bool, poi_note: str, x0,
         y += 15
     if greedy is not None:
         y += 8
-        svg.text(x0, y, "greedy", size=13, weight="bold")
+        svg.text(x0, y, (greedy_label or "greedy").split(":")[0], size=13, weight="bold")
         y += 18
         for name, value in (("utility", greedy.utility), ("reward", greedy.reward), ("risk", greedy.risk)):
             svg.text(x0, y, name, size=12, fill=_DIM)

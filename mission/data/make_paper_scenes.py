@@ -6,10 +6,10 @@ Writes ``paper-corridors``, ``paper-approx-gap`` and ``paper-narrow-pass`` into
 - ``paper-corridors`` (Sec. III, Fig. 1): two corridors one cell wide from the start to the
   one rewarding cell, 14 moves each; path B turns twice, path A six times. Drawn in
   :data:`CORRIDOR_SKETCH`, where the letters mark the two paths.
-- ``paper-approx-gap`` (Sec. IV, Fig. 3): a 4x4 grid, 4-connected, where approx's plan (Alg.
+- ``paper-approx-gap`` (Sec. IV, Fig. 2): a 4x4 grid, 4-connected, where approx's plan (Alg.
   2+3) is worse than the optimum. Found by :func:`find_approx_gap`, a seeded search over
   random grids (the smallest explainable case: fewest rewarding cells, then obstacles).
-- ``paper-narrow-pass`` (Fig. 4, Sec. V): the demonstration space, the map of ``demo-2d``
+- ``paper-narrow-pass`` (Fig. 5, Sec. V): the demonstration space, the map of ``demo-2d``
   (made by make_demo_scenes.py) under the figure's name.
 """
 
@@ -99,7 +99,7 @@ def _random_grid(rng: random.Random, n: int = 4) -> dict:
 def find_approx_gap(seeds=range(3000)) -> tuple[int, dict]:
     """The seed and scene of the most explainable random 4x4 grid (4-connected, start in
     a corner, one or two obstacles, rewards 0 or 1) where approx loses utility against
-    the optimum in the paper's way (Fig. 3): the optimum ends at approx's goal, by a
+    the optimum in the paper's way (Fig. 2): the optimum ends at approx's goal, by a
     longer path that collects more reward, and approx misses it even when its lower stage
     scores every (cell, direction) label. Explainable: the fewest rewarding free cells,
     then the fewest obstacles, then the shortest optimum; the lowest seed on ties.
@@ -133,7 +133,7 @@ def approx_gap_scene(seeds=range(3000)) -> dict:
     return {
         "format": "vantage.scene/1",
         "name": "paper-approx-gap",
-        "description": f"Fig. 3: a 4x4 grid where approx (Alg. 2+3) misses the optimum that exact finds "
+        "description": f"Fig. 2: a 4x4 grid where approx (Alg. 2+3) misses the optimum that exact finds "
                        f"(seed {seed} of make_paper_scenes)",
         **{k: v for k, v in data.items() if k != "format"},
     }
@@ -141,7 +141,7 @@ def approx_gap_scene(seeds=range(3000)) -> dict:
 
 def narrow_pass_scene(demo: dict) -> dict:
     return {**demo, "name": "paper-narrow-pass",
-            "description": "Fig. 4, Sec. V: the best viewpoint lies behind a narrow pass that the greedy path "
+            "description": "Fig. 5, Sec. V: the best viewpoint lies behind a narrow pass that the greedy path "
                            "takes and the plan avoids (demo-2d's map)"}
 
 

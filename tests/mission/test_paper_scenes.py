@@ -100,7 +100,7 @@ def test_the_planners_choose_the_less_tortuous_corridor(corridors, algorithm):
     assert [tuple(c) for c in plan.cells] == [tuple(c) for c in straight]
 
 
-# -- (b) Fig. 3: where the approximate algorithm is approximate ------------------------------
+# -- (b) Fig. 2: where the approximate algorithm is approximate ------------------------------
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +146,7 @@ def test_approx_dropped_the_optimum_at_the_label_it_kept(gap):
     assert on_way and not [c for c in approx.cells[:-1] if q[c] > 0]
 
 
-# -- (c) Fig. 4, Sec. V: the narrow pass ------------------------------------------------------
+# -- (c) Fig. 5, Sec. V: the narrow pass ------------------------------------------------------
 
 
 def _narrow(scene, cell) -> bool:

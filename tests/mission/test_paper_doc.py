@@ -1,0 +1,30 @@
+"""docs/paper.md and its pictures are what the code computes today (they cannot drift)."""
+
+from __future__ import annotations
+
+import difflib
+from pathlib import Path
+
+from mission.data import make_paper_doc
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_paper_doc_is_up_to_date():
+    stale = []
+    for rel, text in make_paper_doc.render().items():
+        path = ROOT / rel
+        old = path.read_text() if path.is_file() else ""
+        if old != text:
+            lines = difflib.unified_diff(old.splitlines(True), text.splitlines(True), rel, "now", n=1)
+            diff = "".join(list(lines)[:20])
+            stale.append(f"{rel} differs from what the code computes now:\n{diff}")
+    assert not stale, ("\n".join(stale) + f"\nRegenerate with `{make_paper_doc.COMMAND}` (the risk model or a planner "
+                       "changed the numbers) and commit what it writes.")
+
+
+def test_paper_doc_shows_every_picture_and_scene():
+    text = (ROOT / "docs" / "paper.md").read_text()
+    for name in ("paper-corridors", "paper-approx-gap", "paper-narrow-pass"):
+        assert f"]({name}.svg)" in text and (ROOT / "docs" / f"{name}.svg").is_file()
+        assert f"$ vantage plan {name}" in text
