@@ -42,6 +42,10 @@ class RiskConfig:
     d_safe: float | None = _f(None, "m", "distance from which proximity risk is 0", 3.0)
     v_poor: float | None = _f(None, "m", "mean free view length at which visibility risk is 1", 1.0)
     v_good: float | None = _f(None, "m", "mean free view length from which visibility risk is 0 (ray cap)", 8.0)
+    w_alt: float = _f(0.0, "-", "weight of altitude (closeness to the floor or ceiling) in the state risk; 0: off")
+    alt_min: float | None = _f(None, "m", "clearance from the floor or the ceiling at which altitude risk is 1", 0.5)
+    alt_safe: float | None = _f(None, "m", "clearance from the floor and the ceiling from which altitude risk is 0",
+                                3.0)
     # path elements
     turns_ref: float = _f(10.0, "turns", "number of turns at which turn risk saturates at 1")
     length_ref: float | None = _f(None, "m", "path length at which length risk saturates at 1", 40.0)
@@ -84,8 +88,16 @@ class RiskConfig:
             problems.append(("d_safe", f"must be greater than d_min ({self.d_min}), got {self.d_safe}"))
         if self.v_good <= self.v_poor:
             problems.append(("v_good", f"must be greater than v_poor ({self.v_poor}), got {self.v_good}"))
-        if self.w_prox + self.w_vis <= 0:
-            problems.append(("w_prox", "w_prox + w_vis must be > 0"))
+        if self.alt_safe <= self.alt_min:
+            problems.append(("alt_safe", f"must be greater than alt_min ({self.alt_min}), got {self.alt_safe}"))
+        from .scene import MAX_ALTITUDE  # scene imports this module; by call time both are loaded
+
+        for name in ("alt_min", "alt_safe"):
+            if getattr(self, name) > MAX_ALTITUDE:
+                problems.append((name, f"must be <= {MAX_ALTITUDE:g} m (the highest flight altitude), "
+                                 f"got {getattr(self, name)!r}"))
+        if self.w_prox + self.w_vis + self.w_alt <= 0:
+            problems.append(("w_prox", "w_prox + w_vis + w_alt must be > 0"))
         for name in ("state_hazard", "path_hazard"):
             if getattr(self, name) >= 1:
                 problems.append((name, f"must be < 1, got {getattr(self, name)!r}"))

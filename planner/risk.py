@@ -30,6 +30,7 @@ __all__ = [
     "PathElement",
     "Proximity",
     "Visibility",
+    "Altitude",
     "Turns",
     "Length",
     "TetherLength",
@@ -151,6 +152,45 @@ class Visibility(StateElement):
     def compute(self, scene, params):
         v = free_view_length(scene.blocked, scene.resolution, params.v_good)
         return np.clip((params.v_good - v) / (params.v_good - params.v_poor), 0.0, 1.0)
+
+
+def vertical_clearance(scene) -> np.ndarray:
+    """Clearance (metres) from each cell's centre to the floor and to the ceiling, the
+    smaller of the two.
+
+    3-D: the floor under a cell is the top face of the nearest blocked cell below it in
+    its column, or the grid's bottom face; the ceiling the bottom face of the nearest
+    blocked cell above it, or the grid's top face (the space outside the grid counts as
+    blocked, as everywhere). 2-D: the scene flies at ``scene.altitude`` metres above the
+    map origin, the ground, under no known ceiling, so every cell's clearance is that."""
+    if scene.ndim == 2:
+        return np.full(scene.shape, float(scene.altitude))
+    blocked = scene.blocked
+    nz = blocked.shape[2]
+    below = np.empty(blocked.shape)  # cells from the centre down to the floor's face
+    last = np.full(blocked.shape[:2], -1.0)
+    for k in range(nz):
+        below[:, :, k] = k - last - 0.5
+        last = np.where(blocked[:, :, k], float(k), last)
+    above = np.empty(blocked.shape)
+    last = np.full(blocked.shape[:2], float(nz))
+    for k in range(nz - 1, -1, -1):
+        above[:, :, k] = last - k - 0.5
+        last = np.where(blocked[:, :, k], float(k), last)
+    return np.minimum(below, above) * scene.resolution
+
+
+class Altitude(StateElement):
+    """``clip((alt_safe - h) / (alt_safe - alt_min), 0, 1)`` with ``h`` the clearance
+    (metres) to the floor or the ceiling, whichever is closer
+    (:func:`vertical_clearance`). Off unless ``w_alt`` > 0."""
+
+    name = "altitude"
+    weight = "w_alt"
+
+    def compute(self, scene, params):
+        h = vertical_clearance(scene)
+        return np.clip((params.alt_safe - h) / (params.alt_safe - params.alt_min), 0.0, 1.0)
 
 
 # -- path elements --------------------------------------------------------------------------
@@ -293,7 +333,7 @@ class TetherContacts(PathElement):
 # -- the model -------------------------------------------------------------------------------
 
 #: Elements active by default, in breakdown order.
-DEFAULT_STATE_ELEMENTS = ("proximity", "visibility")
+DEFAULT_STATE_ELEMENTS = ("proximity", "visibility", "altitude")
 DEFAULT_PATH_ELEMENTS = ("turns", "length", "tether_length", "tether_contacts")
 
 
@@ -363,7 +403,10 @@ class RiskModel:
         if scene.tether is not None:
             self.tether_model = TetherModel.for_scene(scene)
         # state risk per cell
-        self.state_elements = [STATE_ELEMENTS[n]() for n in state_elements]
+        # an element of weight 0 is off: not computed, and the state risk bitwise what it
+        # is without it (altitude is off by default)
+        self.state_elements = [STATE_ELEMENTS[n]() for n in state_elements
+                               if getattr(self.params, STATE_ELEMENTS[n].weight) > 0]
         self.state_levels = {e.name: e.compute(scene, self.params) for e in self.state_elements}
         weights = [getattr(self.params, e.weight) for e in self.state_elements]
         wsum = sum(weights)

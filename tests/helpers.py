@@ -66,8 +66,18 @@ def oracle_risk(scene, path):
 
     del free_cells
 
+    def altitude(c):
+        if blocked.ndim == 2:
+            h = scene.altitude
+        else:  # walk the column down and up to the nearest blocked cell or the grid's face
+            down = next((k for k in range(c[2] - 1, -1, -1) if blocked[c[0], c[1], k]), -1)
+            up = next((k for k in range(c[2] + 1, blocked.shape[2]) if blocked[c[0], c[1], k]), blocked.shape[2])
+            h = min(c[2] - down - 0.5, up - c[2] - 0.5) * res
+        return min(1.0, max(0.0, (p.alt_safe - h) / (p.alt_safe - p.alt_min)))
+
     def r_state(c):
-        return (p.w_prox * proximity(c) + p.w_vis * visibility(c)) / (p.w_prox + p.w_vis)
+        alt = p.w_alt * altitude(c) if p.w_alt > 0 else 0.0
+        return (p.w_prox * proximity(c) + p.w_vis * visibility(c) + alt) / (p.w_prox + p.w_vis + p.w_alt)
 
     steps = [tuple(b - a for a, b in zip(path[k - 1], path[k])) for k in range(1, len(path))]
     lengths = [math.sqrt(sum(x * x for x in s)) for s in steps]
