@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import difflib
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 from mission.data import make_paper_doc
 
@@ -28,3 +32,22 @@ def test_paper_doc_shows_every_picture_and_scene():
     for name in ("paper-corridors", "paper-approx-gap", "paper-narrow-pass"):
         assert f"]({name}.svg)" in text and (ROOT / "docs" / f"{name}.svg").is_file()
         assert f"$ vantage plan {name}" in text
+
+
+def _block(text: str, command: str) -> list[str]:
+    """The lines of the fenced block that starts with ``$ command``."""
+    start = text.index(f"$ {command}\n")
+    return text[start:].split("```", 1)[0].splitlines()[1:]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", ["vantage plan paper-corridors", "vantage plan paper-approx-gap",
+                                     "vantage plan paper-approx-gap --algorithm exact",
+                                     "vantage plan paper-narrow-pass"])
+def test_the_numbers_shown_are_what_vantage_plan_prints(command):
+    doc = (ROOT / "docs" / "paper.md").read_text()
+    proc = subprocess.run([sys.executable, "-m", "vantage", *command.split()[1:]], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    printed = [line for line in proc.stdout.splitlines() if not line.startswith("stats ")]
+    assert _block(doc, command) == printed

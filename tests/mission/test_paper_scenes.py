@@ -184,3 +184,40 @@ def test_the_plan_avoids_the_pass_the_greedy_path_takes(narrow_pass):
     assert plan.cells[-1] != greedy.cells[-1]
     assert plan.risk < greedy.risk and plan.utility > greedy.utility
     assert max(greedy.evaluation.contacts) > max(plan.evaluation.contacts) == 0
+
+
+# -- the generator ------------------------------------------------------------------------------
+
+
+def _bundled(name):
+    from importlib import resources
+
+    return json.loads((resources.files("mission") / "data" / "scenes" / f"{name}.json").read_text())
+
+
+def _gap_seed() -> int:
+    import re
+
+    return int(re.search(r"seed (\d+)", _bundled("paper-approx-gap")["description"]).group(1))
+
+
+def test_bundled_scenes_are_what_the_generator_makes():
+    assert _bundled("paper-corridors") == json.loads(json.dumps(make_paper_scenes.corridor_scene()))
+    assert _bundled("paper-narrow-pass") == make_paper_scenes.narrow_pass_scene(_bundled("demo-2d"))
+    # the seed still qualifies and still makes the bundled grid (the whole search, 3000
+    # seeds, takes ~20 s: python -m mission.data.make_paper_scenes)
+    seed = _gap_seed()
+    assert _bundled("paper-approx-gap") == make_paper_scenes.approx_gap_scene(range(seed, seed + 1))
+
+
+@pytest.mark.slow
+def test_vantage_scenes_lists_each_paper_scene_on_one_line():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "vantage", "scenes"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = {line.split()[0]: line for line in proc.stdout.splitlines()}
+    for name, description in bundled_scenes().items():
+        assert lines[name].split(None, 1)[1] == description
+    assert {"paper-corridors", "paper-approx-gap", "paper-narrow-pass"} <= set(lines)
