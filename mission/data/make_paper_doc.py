@@ -124,7 +124,6 @@ def _approx_gap(out: dict) -> list[str]:
     approx, exact = _plan("approx", problem), _plan("exact", problem)
     every = _plan("approx", problem, all_labels=True)
     brute = _plan("bruteforce", problem)
-    approx.algorithm = "approx"
     out["docs/paper-approx-gap.svg"] = plan_svg(scene, exact, greedy=approx, risk_model=problem.risk_model,
                                                 greedy_label="approx: Alg. 2+3")
     q = scene.viewpoint_quality
@@ -162,7 +161,7 @@ def _approx_gap(out: dict) -> list[str]:
         f"one in the label, so Alg. 3 never sees the detour, whose reward ({exact.reward:.4f} against "
         f"{approx.reward:.4f}) is worth its extra risk: utility {exact.utility:.4f} against "
         f"{approx.utility:.4f} ({100 * (exact.utility / approx.utility - 1):.1f}% better). Scoring every label "
-        f"(`--all-labels`) does not help, since the detour was never a label's path. The exact branch and "
+        f"(`--all-labels`) does not help: the label the detour arrives in holds the direct path. The exact branch and "
         f"bound proves the optimum (proven: {exact.stats['proven']}) and agrees with the enumeration of "
         f"every simple path (`bruteforce`).",
         "",

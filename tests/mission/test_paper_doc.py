@@ -51,3 +51,13 @@ def test_the_numbers_shown_are_what_vantage_plan_prints(command):
     assert proc.returncode == 0, proc.stderr
     printed = [line for line in proc.stdout.splitlines() if not line.startswith("stats ")]
     assert _block(doc, command) == printed
+
+
+@pytest.mark.slow
+def test_the_pictures_are_what_vantage_plan_exports(tmp_path):
+    """docs/paper-narrow-pass.svg is byte for byte `vantage plan paper-narrow-pass --export`."""
+    out = tmp_path / "plan.svg"
+    proc = subprocess.run([sys.executable, "-m", "vantage", "plan", "paper-narrow-pass", "--export", str(out)],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_text() == (ROOT / "docs" / "paper-narrow-pass.svg").read_text()
