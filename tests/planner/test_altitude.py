@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mission.scenes import bundled_scenes, load_scene
-from planner import Problem, get_planner, scene_from_dict
+from planner import Problem, get_planner, greedy_plan, scene_from_dict
 from planner.errors import SceneError
 from planner.risk import STATE_ELEMENTS, Altitude, RiskModel, vertical_clearance
 
@@ -139,9 +139,13 @@ def test_demo_3d_plan_is_the_same_with_altitude_on():
     base = get_planner("approx").solve(Problem(scene))
     h = vertical_clearance(scene)
     assert min(h[c] for c in base.cells) == pytest.approx(0.875)
+    assert all(c[2] == 4 for c in base.cells)  # 1.0 m
     for w in (1.0, 2.0):
         on = dataclasses.replace(scene, risk=dataclasses.replace(scene.risk, w_alt=w))
         assert get_planner("approx").solve(Problem(on)).cells == base.cells
+    # the greedy path climbs under the ceiling to pass over an obstacle; the plan does not
+    greedy = greedy_plan(Problem(scene))
+    assert min(h[c] for c in greedy.cells) == pytest.approx(0.125)
 
 
 @pytest.fixture(scope="module")
