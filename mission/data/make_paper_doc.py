@@ -110,8 +110,8 @@ def _corridors(out: dict) -> list[str]:
         f"The difference is exactly the four extra turns: w_path x w_turn / (w_turn + w_len) x 4 / turns_ref = "
         f"{p.w_path:g} x {p.w_turn / (p.w_turn + p.w_len):g} x 4 / {p.turns_ref:g} = "
         f"{ev['A'].risk - ev['B'].risk:.4f}. A model of state risk only rates the two paths the same; the "
-        f"path term makes the less tortuous one the less risky. Every planner chooses path B: approx "
-        f"{chosen['approx']}, exact {chosen['exact']}, bruteforce {chosen['bruteforce']}.",
+        f"path term makes the less tortuous one the less risky. The path each planner chooses: "
+        f"{', '.join(f'{name} {k}' for name, k in chosen.items())}.",
         "",
         *_card(scene, plans["approx"], "vantage plan paper-corridors"),
         "",
@@ -179,6 +179,11 @@ def _narrow(scene, cell) -> bool:
     return (blocked((x - 1, y)) and blocked((x + 1, y))) or (blocked((x, y - 1)) and blocked((x, y + 1)))
 
 
+def _compare(mine: float, theirs: float, what: str) -> str:
+    word = "less" if mine < theirs else "more" if mine > theirs else "the same"
+    return f"{word} {what} ({mine:.4f} against {theirs:.4f})"
+
+
 def _narrow_pass(out: dict) -> list[str]:
     scene = load_scene("paper-narrow-pass")
     problem = Problem(scene)
@@ -215,10 +220,12 @@ def _narrow_pass(out: dict) -> list[str]:
         *rows,
         "",
         f"The greedy path reaches the best viewpoint {greedy.cells[-1]} through the pass one cell wide at "
-        f"{', '.join(map(str, pass_cells))} (blocked on both sides), and its tether wraps "
-        f"{max(greedy.evaluation.contacts)} contact points. The plan takes no cell of a pass one cell wide, "
-        f"keeps the tether straight, and stops at {plan.cells[-1]}: less reward, much less risk, the higher "
-        f"utility ({plan.utility:.4f} against {greedy.utility:.4f}).",
+        f"{', '.join(map(str, pass_cells))} (blocked on both sides), and its tether wraps up to "
+        f"{max(greedy.evaluation.contacts)} contact points. The plan takes "
+        f"{len([c for c in plan.cells if _narrow(scene, c)])} cells of a pass one cell wide, its tether "
+        f"wraps up to {max(plan.evaluation.contacts)}, and it stops at {plan.cells[-1]}: "
+        f"{_compare(plan.reward, greedy.reward, 'reward')}, {_compare(plan.risk, greedy.risk, 'risk')}, "
+        f"{_compare(plan.utility, greedy.utility, 'utility')}.",
         "",
         *_card(scene, plan, "vantage plan paper-narrow-pass"),
         "",
