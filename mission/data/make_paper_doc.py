@@ -84,6 +84,7 @@ def _corridors(out: dict) -> list[str]:
         rows.append(f"| {k} | {len(p) - 1} | {length:g} m | {_turns(p)} | {_contribution(e, 'state'):.4f} | "
                     f"{_path_part(e):.4f} | {e.risk:.4f} | {ev0[k].risk:.4f} |")
     p = scene.risk_params
+    extra = _turns(paths["A"]) - _turns(paths["B"])
     return [
         "## Fig. 1: the twisty corridor (`paper-corridors`)",
         "",
@@ -107,8 +108,9 @@ def _corridors(out: dict) -> list[str]:
         "",
         *rows,
         "",
-        f"The difference is exactly the four extra turns: w_path x w_turn / (w_turn + w_len) x 4 / turns_ref = "
-        f"{p.w_path:g} x {p.w_turn / (p.w_turn + p.w_len):g} x 4 / {p.turns_ref:g} = "
+        f"The difference is the {extra} extra turns: w_path x w_turn / (w_turn + w_len) x {extra} / turns_ref = "
+        f"{p.w_path:g} x {p.w_turn / (p.w_turn + p.w_len):g} x {extra} / {p.turns_ref:g} = "
+        f"{p.w_path * p.w_turn / (p.w_turn + p.w_len) * extra / p.turns_ref:.4f}, and the risks differ by "
         f"{ev['A'].risk - ev['B'].risk:.4f}. A model of state risk only rates the two paths the same; the "
         f"path term makes the less tortuous one the less risky. The path each planner chooses: "
         f"{', '.join(f'{name} {k}' for name, k in chosen.items())}.",
