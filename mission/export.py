@@ -312,7 +312,7 @@ def plan_svg(scene, plan, *, greedy=None, risk_model: RiskModel | None = None,
     px = min(40.0, max(1.0, 480.0 / max(nx, ny)))  # pixels per cell
     map_w, map_h = nx * px, ny * px
     margin, title_h, gap = 20.0, 44.0, 36.0
-    plot_w, plot_h = max(map_w, 420.0), 190.0
+    plot_w, plot_h = max(map_w, 470.0), 190.0  # at least the width of the plot's title
     legend_w = 270.0
     map_x, map_y = margin, margin + title_h
     plot_x, plot_y = margin, map_y + map_h + gap
