@@ -226,10 +226,29 @@ def _warm_up(algorithm: str) -> bool:
     return True
 
 
-def _new_executor(process: bool):
+#: The improvement's worker process runs at this niceness: it is background work, and on a
+#: loaded machine the planning worker and the service come first (a thread cannot be niced).
+_IMPROVER_NICE = 10
+
+
+def _lower_priority(nice: int) -> None:
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(nice)
+
+
+def _new_executor(process: bool, nice: int = 0):
     if process:
-        return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                      initializer=_lower_priority if nice else None,
+                                                      initargs=(nice,) if nice else ())
     return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vantage-planner")
+
+
+def _retrieved(future) -> None:
+    """Take a background future's exception (a warm-up in a worker killed meanwhile), so
+    that asyncio does not report it as never retrieved; the next job shows any real fault."""
+    if not future.cancelled():
+        future.exception()
 
 
 def _kill(executor) -> None:
@@ -291,19 +310,21 @@ class PlanningWorker:
             self._start_improver()
 
     def _start_improver(self) -> None:
-        new = _new_executor(self.config.planner.worker == "process")
+        new = _new_executor(self.config.planner.worker == "process", nice=_IMPROVER_NICE)
         self._improver = new
         self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
         self._improver_warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, "exact")
+        self._improver_warming.add_done_callback(_retrieved)
 
     def replace_improver(self, why: str) -> None:
         """Kill the improvement's worker (a process; a thread cannot be killed and is left
-        to finish its node) and start a fresh one, journaled ``planner_restarted``."""
+        to finish its node), journaled ``planner_restarted``. The next improvement starts
+        a fresh one: not now, when the plan that made us stop it is being computed."""
         old = self._improver
         if old is None:
             return
         _kill(old)
-        self._start_improver()
+        self._improver = self._improver_warming = None
         self._record("planner_restarted", {"reason": why, "worker": self.config.planner.worker,
                                            "role": "improvement"})
 
@@ -367,6 +388,7 @@ class PlanningWorker:
         self._executor = new
         self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
         self._warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, self.config.planner.algorithm)
+        self._warming.add_done_callback(_retrieved)
         self._record("planner_restarted", {"reason": "a planning job ran over its budget",
                                            "worker": self.config.planner.worker})
 
@@ -579,7 +601,8 @@ class PlanningMixin:
             if progress is not None:
                 progress.discard()
             self._improving = None
-            self._publish_state()  # the console stops showing the search at once
+            if not self._stopping:
+                self._publish_state()  # the console stops showing the search at once
         entry["improve_s"] = time.perf_counter() - t0
         if plan is None and stopped:
             why = stop.why or "stopped"
