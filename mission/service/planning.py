@@ -51,7 +51,7 @@ _PROGRESS_EVERY_S = 0.5
 #: Seconds the service waits past the planning budget before it stops the job.
 _BUDGET_GRACE_S = 2.0
 #: How long a stopped improvement may take to notice before its worker is replaced (seconds).
-_STOP_GRACE_S = 1.0
+_STOP_GRACE_S = 0.25
 
 
 def _quality_key(scene) -> str | None:
@@ -159,6 +159,7 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
         The plan, and with ``greedy`` the minimum-risk path to the single best viewpoint
         on the same problem (:func:`planner.greedy_plan`, the operator's comparison);
         None when there is none (no reward anywhere, unreachable, or not asked).
+        ``(None, None)`` when ``stop`` was set before the search began.
 
     Raises
     ------
@@ -169,10 +170,14 @@ def plan_job(scene_data: dict, algorithm: str, max_cells: int, *, greedy: bool =
 
     t0 = time.perf_counter()
     scene, cached = _with_cached_quality(scene_from_dict(scene_data, max_cells=max_cells))
+    if stop is not None and stop.is_set():  # (stopped while this job waited or built its scene)
+        return None, None
     problem = Problem(scene)
     options = {}
     if algorithm == "exact" and time_limit is not None:
         _ = scene.viewpoint_quality  # part of the budget: the search gets what is left
+        if stop is not None and stop.is_set():
+            return None, None
         left = time_limit * (1 - _BUDGET_MARGIN) - (time.perf_counter() - t0)
         options["time_limit"] = max(0.0, left)
     elif algorithm in ("approx", "approx-python") and max_labels is not None:
