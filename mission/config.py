@@ -78,6 +78,8 @@ class PlannerConfig:
                                 "while it awaits the operator; a better plan replaces the proposal (docs/mission.md)")
     improve_margin: float = _f(0.02, "relative utility (0 to 1) by which an unproven `exact` plan must beat the "
                                "proposal to replace it; a proven optimum that is better always does")
+    improve_max_cells: int = _f(4096, "largest map (cells) whose proposal is improved; `exact` cannot prove or "
+                                "much improve a bigger one in seconds (docs/performance.md), so it is not tried")
 
 
 @dataclass
@@ -198,6 +200,9 @@ class ServiceConfig:
         if not self.planner.improve_seconds <= 3600:
             raise ConfigError(f"planner.improve_seconds: must be >= 0 and <= 3600 seconds, got "
                               f"{self.planner.improve_seconds!r}")
+        if not self.planner.improve_max_cells >= 1:
+            raise ConfigError(f"planner.improve_max_cells: must be a number of cells >= 1, got "
+                              f"{self.planner.improve_max_cells!r}")
         if not self.planner.improve_margin <= 1:
             raise ConfigError(f"planner.improve_margin: must be a fraction in [0, 1], got "
                               f"{self.planner.improve_margin!r}")

@@ -22,12 +22,15 @@ def _resolved(config, resolution: float):
     for f in dataclasses.fields(config):
         scale = f.metadata.get("scale")
         if scale is not None and getattr(config, f.name) is None:
-            updates[f.name] = scale * resolution
+            value = scale * resolution
+            cap = f.metadata.get("cap")
+            updates[f.name] = value if cap is None else min(value, cap)
     return dataclasses.replace(config, **updates)
 
 
-def _f(default, unit, doc, scale=None):
-    return field(default=default, metadata={"unit": unit, "doc": doc, "scale": scale})
+def _f(default, unit, doc, scale=None, cap=None):
+    """A field; ``scale``: its default is ``scale x resolution`` (at most ``cap``)."""
+    return field(default=default, metadata={"unit": unit, "doc": doc, "scale": scale, "cap": cap})
 
 
 @dataclass(frozen=True)
@@ -43,9 +46,11 @@ class RiskConfig:
     v_poor: float | None = _f(None, "m", "mean free view length at which visibility risk is 1", 1.0)
     v_good: float | None = _f(None, "m", "mean free view length from which visibility risk is 0 (ray cap)", 8.0)
     w_alt: float = _f(0.0, "-", "weight of altitude (closeness to the floor or ceiling) in the state risk; 0: off")
-    alt_min: float | None = _f(None, "m", "clearance from the floor or the ceiling at which altitude risk is 1", 0.5)
+    # capped: a coarse grid's default must not break the 120 m limit of the explicit values
+    alt_min: float | None = _f(None, "m", "clearance from the floor or the ceiling at which altitude risk is 1", 0.5,
+                               cap=60.0)
     alt_safe: float | None = _f(None, "m", "clearance from the floor and the ceiling from which altitude risk is 0",
-                                3.0)
+                                3.0, cap=120.0)
     # path elements
     turns_ref: float = _f(10.0, "turns", "number of turns at which turn risk saturates at 1")
     length_ref: float | None = _f(None, "m", "path length at which length risk saturates at 1", 40.0)
@@ -177,5 +182,7 @@ def describe(cls) -> list[tuple[str, object, str, str]]:
     for f in dataclasses.fields(cls):
         scale = f.metadata.get("scale")
         default = f"{scale:g} x resolution" if scale is not None else f.default
+        if scale is not None and f.metadata.get("cap") is not None:
+            default += f", at most {f.metadata['cap']:g}"
         rows.append((f.name, default, f.metadata.get("unit", ""), f.metadata.get("doc", "")))
     return rows

@@ -540,6 +540,13 @@ class PlanningMixin:
         seconds = self.config.planner.improve_seconds
         if seconds <= 0 or not plan.cells:
             return
+        cells = int(np.prod(self.scene.base.shape))
+        limit = self.config.planner.improve_max_cells
+        if cells > limit:
+            self._record("plan_improvement", {"plan_id": plan_id, "scene_revision": revision, "outcome": "skipped",
+                                              "reason": f"a map of {cells} cells, over planner.improve_max_cells "
+                                                        f"({limit})"})
+            return
         stop = StopFlag(self.worker.stop_dir)
         self._improving = (plan_id, ProgressFile(self.worker.stop_dir), time.monotonic(), float(plan.utility))
         self._improvement = (stop, asyncio.create_task(

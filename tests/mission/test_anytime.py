@@ -102,7 +102,8 @@ def test_a_new_map_does_not_wait_for_the_improvement(mission_stack_factory):
     is still in a long node, and that search is dropped (its worker replaced when it does
     not stop within a second)."""
     scene = _big_scene()
-    st = mission_stack_factory(scene, worker="process", settings=["planner.improve_seconds=600"])
+    st = mission_stack_factory(scene, worker="process", settings=["planner.improve_seconds=600",
+                                                                  "planner.improve_max_cells=20000"])
     c = st.client
     st.publish_scene()
     first = c.wait_plan("proposed", timeout=60)
@@ -119,3 +120,14 @@ def test_a_new_map_does_not_wait_for_the_improvement(mission_stack_factory):
     assert "a new planning request" in dropped["reason"]
     # the second proposal's own improvement starts in the (possibly replaced) improvement worker
     c.wait("state", lambda s: (s.get("improving") or {}).get("plan_id") == second["id"], 60)
+
+
+def test_a_map_over_improve_max_cells_is_not_improved(mission_stack_factory):
+    st = mission_stack_factory(_big_scene(), settings=["planner.improve_seconds=60"])
+    c = st.client
+    st.publish_scene()
+    first = c.wait_plan("proposed", timeout=60)
+    entry = c.wait_event("plan_improvement", timeout=10)["data"]
+    assert entry["outcome"] == "skipped" and entry["plan_id"] == first["id"]
+    assert "10000 cells, over planner.improve_max_cells (4096)" in entry["reason"]
+    assert c.wait("state", lambda s: s["pending_plan_id"] == first["id"], 5)["improving"] is None
