@@ -14,11 +14,14 @@ Combination codes (``combination``): ``0`` weighted, ``1`` probabilistic, ``2`` 
 whose parameters are the float array ``fz`` (:func:`planner.fuzzy.pack`'s layout; zeros
 for the other combinations).
 
-The tether step is behind a few functions that other compiled searches may call:
-:func:`tether_sweep` (the 2-D taut string's step on a node list, with
-:func:`tether_first_catch` inside it and :func:`tether_padded` to prepare the occupancy),
-:func:`tether_piece` (one straight piece's length) and :func:`tether_cell_step` (the 3-D
-cell rule); :func:`planner.fast.tether_stack_rows` turns a Python stack into node rows.
+The tether is stepped by three functions that other compiled searches call too (exact's
+branch and bound): :func:`tether_init` (the start's stack as nodes),
+:func:`tether_step` (one move: the 2-D taut string's :func:`tether_sweep` or the 3-D cell
+rule :func:`tether_cell_step`, then the length) and :func:`tether_push` (the new contact
+points as nodes, once the move is kept); below them :func:`tether_first_catch`,
+:func:`tether_piece` (one straight piece's length) and :func:`tether_padded` (the
+occupancy the sweep takes). :func:`planner.fast.tether_stack_rows` turns a Python stack
+into the node rows :func:`tether_init` takes.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ import numpy as np
 
 from .jit import njit
 
-__all__ = ["directional_search", "expanded_lower_stage", "tether_first_catch", "tether_sweep", "tether_piece",
+__all__ = ["directional_search", "expanded_lower_stage", "tether_init", "tether_step", "tether_push",
+           "tether_grow", "tether_push_into", "tether_first_catch", "tether_sweep", "tether_piece",
            "tether_cell_step", "tether_padded"]
 
 TURNS, LENGTH, TETHER_LENGTH, TETHER_CONTACTS = 0, 1, 2, 3
@@ -737,13 +741,165 @@ def tether_padded(blocked, shape):
     return padded
 
 
+# -- the tether step on a persistent node list ---------------------------------------------
+# A node is one stack entry: its point (``node_p2``, doubled coordinates, z = 0 in 2-D), its
+# cell (``node_point``, a vertex; -1 for a 2-D corner), its turn (``node_turn``, +1 / -1 for a
+# 2-D corner, 0 otherwise), the node below it (-1 under the anchor), the tether length from
+# the anchor to it (``node_cum``, metres) and its depth (``node_depth``, 0 at the anchor). A
+# label holds its top node; nodes are never changed once made, so labels share them. These
+# three functions are the only places the searches (approx's directional search here,
+# exact's branch and bound in :mod:`planner.bnb_kernels`) touch the tether rule: ``exact``
+# (2-D) is the taut string on ``padded`` (:func:`tether_padded`), otherwise the 3-D cell rule
+# on ``blocked`` with its segment and triangle caches; ``half`` is resolution / 2.
+
+
+@njit(cache=True, inline="always")
+def tether_init(init_stack, start, node_point, node_below, node_cum, node_depth, node_turn, node_p2, coords, half):
+    """Write the start's stack (:func:`planner.fast.tether_stack_rows`' rows, anchor first)
+    as nodes ``0..len - 1`` (the arrays must have room); returns the node count, the top
+    node, the tether length at vertex ``start`` (metres) and its contact count."""
+    for k in range(init_stack.shape[0]):
+        node_point[k] = init_stack[k, 0]
+        node_turn[k] = init_stack[k, 1]
+        for c in range(3):
+            node_p2[k, c] = init_stack[k, 2 + c]
+        node_below[k] = k - 1
+        node_depth[k] = k
+        node_cum[k] = 0.0 if k == 0 else node_cum[k - 1] + tether_piece(
+            node_p2[k - 1, 0], node_p2[k - 1, 1], node_p2[k - 1, 2], node_p2[k, 0], node_p2[k, 1], node_p2[k, 2],
+            half)
+    n_nodes = init_stack.shape[0]
+    top = n_nodes - 1
+    sz = 2 * coords[start, 2] if coords.shape[1] == 3 else 0
+    tlen = node_cum[top] + tether_piece(node_p2[top, 0], node_p2[top, 1], node_p2[top, 2], 2 * coords[start, 0],
+                                        2 * coords[start, 1], sz, half)
+    return n_nodes, top, tlen, node_depth[top]
+
+
+@njit(cache=True, inline="always")
+def tether_step(top, u, v, node_point, node_below, node_cum, node_depth, node_turn, node_p2, seg_keys, seg_vals,
+                seg_count, tri_keys, tri_vals, tri_count, blocked, shape, strides, coords, padded, push_p2, push_turn,
+                exact, half):
+    """The vehicle moves from vertex ``u`` to ``v`` with the stack whose top node is ``top``
+    (TetherModel.step, then TetherModel.length). Nothing is written to the nodes.
+
+    Returns ``(new_top, n_push, tlen, contacts, seg_keys, seg_vals, seg_count, tri_keys,
+    tri_vals, tri_count)``: the node the new stack keeps up to, the number of contact points
+    to push on it (2-D: ``push_p2[:n_push]`` / ``push_turn[:n_push]``, any number; 3-D: 0 or
+    1, vertex ``u``), made by :func:`tether_push` once the move is kept, the tether length at
+    ``v`` (metres), its contact count, and the caches (grown when full; untouched in 2-D)."""
+    ndim = coords.shape[1]
+    vz = 2 * coords[v, 2] if ndim == 3 else 0
+    if exact:
+        # the taut string's sweep (TetherModel.step), then its length
+        new_top, n_push = tether_sweep(padded, node_p2, node_turn, node_below, top, 2 * coords[u, 0],
+                                       2 * coords[u, 1], 2 * coords[v, 0], 2 * coords[v, 1], push_p2, push_turn)
+        tlen = node_cum[new_top]
+        px = node_p2[new_top, 0]
+        py = node_p2[new_top, 1]
+        for k in range(n_push):
+            tlen = tlen + tether_piece(px, py, 0, push_p2[k, 0], push_p2[k, 1], 0, half)
+            px = push_p2[k, 0]
+            py = push_p2[k, 1]
+        tlen = tlen + tether_piece(px, py, 0, 2 * coords[v, 0], 2 * coords[v, 1], 0, half)
+        cnew = node_depth[new_top] + n_push
+    else:
+        # 3-D cells: unwind, then wrap (TetherModel._cell_step), then the length
+        (new_top, free, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
+         tri_count) = tether_cell_step(seg_keys, seg_vals, seg_count, tri_keys, tri_vals, tri_count, blocked, shape,
+                                       strides, coords, node_point, node_below, node_depth, top, v)
+        if not free:
+            n_push = 1
+            uz = 2 * coords[u, 2] if ndim == 3 else 0
+            tlen = (node_cum[new_top] + tether_piece(node_p2[new_top, 0], node_p2[new_top, 1], node_p2[new_top, 2],
+                                                     2 * coords[u, 0], 2 * coords[u, 1], uz, half)
+                    ) + tether_piece(2 * coords[u, 0], 2 * coords[u, 1], uz, 2 * coords[v, 0], 2 * coords[v, 1], vz,
+                                     half)
+            cnew = node_depth[new_top] + 1
+        else:
+            n_push = 0
+            tlen = node_cum[new_top] + tether_piece(node_p2[new_top, 0], node_p2[new_top, 1], node_p2[new_top, 2],
+                                                    2 * coords[v, 0], 2 * coords[v, 1], vz, half)
+            cnew = node_depth[new_top]
+    return new_top, n_push, tlen, cnew, seg_keys, seg_vals, seg_count, tri_keys, tri_vals, tri_count
+
+
+@njit(cache=True, inline="always")
+def tether_push(node_point, node_below, node_cum, node_depth, node_turn, node_p2, n_nodes, top, n_push, u, push_p2,
+                push_turn, coords, exact, half):
+    """Make the ``n_push`` contact points of :func:`tether_step` as nodes on node ``top``
+    (2-D: ``push_p2`` / ``push_turn``'s first rows; 3-D: vertex ``u``); returns the node
+    arrays (each grown when full), the new top node and the node count.
+
+    :func:`tether_grow` and :func:`tether_push_into`, the two halves, are what a hot loop
+    calls instead: this function hands six arrays back on every call, and their reference
+    counting alone costs approx's 3-D search about 15 %."""
+    if n_nodes + n_push > node_point.shape[0]:
+        (node_point, node_below, node_cum, node_depth, node_turn,
+         node_p2) = tether_grow(node_point, node_below, node_cum, node_depth, node_turn, node_p2, n_nodes,
+                                n_nodes + n_push)
+    top, n_nodes = tether_push_into(node_point, node_below, node_cum, node_depth, node_turn, node_p2, n_nodes, top,
+                                    n_push, u, push_p2, push_turn, coords, exact, half)
+    return node_point, node_below, node_cum, node_depth, node_turn, node_p2, top, n_nodes
+
+
+@njit(cache=True)
+def tether_grow(node_point, node_below, node_cum, node_depth, node_turn, node_p2, n_nodes, need):
+    """The node arrays with room for ``need`` nodes (capacity doubled until it fits), the
+    first ``n_nodes`` copied."""
+    cap = node_point.shape[0]
+    while cap < need:
+        cap = 2 * cap
+    p2 = np.empty(cap, np.int64)
+    b2 = np.empty(cap, np.int64)
+    c2 = np.empty(cap)
+    d2 = np.empty(cap, np.int64)
+    t2 = np.zeros(cap, np.int64)
+    q2 = np.zeros((cap, 3), np.int64)
+    p2[:n_nodes] = node_point[:n_nodes]
+    b2[:n_nodes] = node_below[:n_nodes]
+    c2[:n_nodes] = node_cum[:n_nodes]
+    d2[:n_nodes] = node_depth[:n_nodes]
+    t2[:n_nodes] = node_turn[:n_nodes]
+    q2[:n_nodes] = node_p2[:n_nodes]
+    return p2, b2, c2, d2, t2, q2
+
+
+@njit(cache=True, inline="always")
+def tether_push_into(node_point, node_below, node_cum, node_depth, node_turn, node_p2, n_nodes, top, n_push, u,
+                     push_p2, push_turn, coords, exact, half):
+    """:func:`tether_push` into arrays with room for ``n_push`` more nodes
+    (:func:`tether_grow`); returns the new top node and the node count."""
+    for k in range(n_push):
+        m = n_nodes
+        if exact:
+            node_point[m] = -1
+            node_turn[m] = push_turn[k]
+            node_p2[m, 0] = push_p2[k, 0]
+            node_p2[m, 1] = push_p2[k, 1]
+            node_p2[m, 2] = 0
+        else:
+            node_point[m] = u
+            node_turn[m] = 0
+            for c in range(coords.shape[1]):
+                node_p2[m, c] = 2 * coords[u, c]
+        node_below[m] = top
+        node_cum[m] = node_cum[top] + tether_piece(node_p2[top, 0], node_p2[top, 1], node_p2[top, 2], node_p2[m, 0],
+                                                   node_p2[m, 1], node_p2[m, 2], half)
+        node_depth[m] = node_depth[top] + 1
+        top = m
+        n_nodes += 1
+    return top, n_nodes
+
+
 @njit(cache=True, inline="always")
 def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state, w_path,
             risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
             blocked, shape, coords, init_stack, all_labels):
     """The one search of both entry points; with ``has_tether`` each label carries its
     contact-point stack (TetherModel.step and .length on a persistent linked list of
-    nodes), and a move whose tether would be longer than ``max_length`` is not made.
+    nodes: :func:`tether_init`, :func:`tether_step`, :func:`tether_push`), and a move whose
+    tether would be longer than ``max_length`` is not made.
 
     Long on purpose: it is the hot loop of the compiled planner, and splitting it into
     numba functions that are not inlined costs a call per relaxation.
@@ -817,22 +973,8 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
     tmax0 = 0.0
     cmax0 = np.int64(0)
     if has_tether:
-        for k in range(init_stack.shape[0]):
-            node_point[k] = init_stack[k, 0]
-            node_turn[k] = init_stack[k, 1]
-            for c in range(3):
-                node_p2[k, c] = init_stack[k, 2 + c]
-            node_below[k] = k - 1
-            node_depth[k] = k
-            node_cum[k] = 0.0 if k == 0 else node_cum[k - 1] + tether_piece(
-                node_p2[k - 1, 0], node_p2[k - 1, 1], node_p2[k - 1, 2], node_p2[k, 0], node_p2[k, 1], node_p2[k, 2],
-                half)
-        n_nodes = init_stack.shape[0]
-        top0 = n_nodes - 1
-        sz = 2 * coords[start, 2] if ndim == 3 else 0
-        tmax0 = node_cum[top0] + tether_piece(node_p2[top0, 0], node_p2[top0, 1], node_p2[top0, 2],
-                                              2 * coords[start, 0], 2 * coords[start, 1], sz, half)
-        cmax0 = node_depth[top0]
+        n_nodes, top0, tmax0, cmax0 = tether_init(init_stack, start, node_point, node_below, node_cum, node_depth,
+                                                  node_turn, node_p2, coords, half)
         lab_top[s_id] = top0
         lab_tmax[s_id] = tmax0
         lab_cmax[s_id] = cmax0
@@ -887,41 +1029,11 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
             new_top = 0
             n_push = 0
             if has_tether:
-                top = lab_top[lid]
-                vz = 2 * coords[v, 2] if ndim == 3 else 0
-                if exact:
-                    # the taut string's sweep (TetherModel.step), then its length
-                    new_top, n_push = tether_sweep(padded, node_p2, node_turn, node_below, top, 2 * coords[u, 0],
-                                                   2 * coords[u, 1], 2 * coords[v, 0], 2 * coords[v, 1], push_p2,
-                                                   push_turn)
-                    tlen = node_cum[new_top]
-                    px = node_p2[new_top, 0]
-                    py = node_p2[new_top, 1]
-                    for k in range(n_push):
-                        tlen = tlen + tether_piece(px, py, 0, push_p2[k, 0], push_p2[k, 1], 0, half)
-                        px = push_p2[k, 0]
-                        py = push_p2[k, 1]
-                    tlen = tlen + tether_piece(px, py, 0, 2 * coords[v, 0], 2 * coords[v, 1], 0, half)
-                    cnew = node_depth[new_top] + n_push
-                else:
-                    # 3-D cells: unwind, then wrap (TetherModel._cell_step), then the length
-                    (top, free, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
-                     tri_count) = tether_cell_step(seg_keys, seg_vals, seg_count, tri_keys, tri_vals, tri_count,
-                                                   blocked, shape, strides, coords, node_point, node_below,
-                                                   node_depth, top, v)
-                    new_top = top
-                    if not free:
-                        n_push = 1
-                        uz = 2 * coords[u, 2] if ndim == 3 else 0
-                        tlen = (node_cum[top] + tether_piece(node_p2[top, 0], node_p2[top, 1], node_p2[top, 2],
-                                                             2 * coords[u, 0], 2 * coords[u, 1], uz, half)
-                                ) + tether_piece(2 * coords[u, 0], 2 * coords[u, 1], uz, 2 * coords[v, 0],
-                                                 2 * coords[v, 1], vz, half)
-                        cnew = node_depth[top] + 1
-                    else:
-                        tlen = node_cum[top] + tether_piece(node_p2[top, 0], node_p2[top, 1], node_p2[top, 2],
-                                                            2 * coords[v, 0], 2 * coords[v, 1], vz, half)
-                        cnew = node_depth[top]
+                (new_top, n_push, tlen, cnew, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
+                 tri_count) = tether_step(lab_top[lid], u, v, node_point, node_below, node_cum, node_depth,
+                                          node_turn, node_p2, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
+                                          tri_count, blocked, shape, strides, coords, padded, push_p2, push_turn,
+                                          exact, half)
                 if tlen > max_length + 1e-9:
                     continue
                 ntmax = max(lab_tmax[lid], tlen)
@@ -955,41 +1067,14 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
                 path_term[tid] = rp
             reward[tid] = gamma * reward[lid] + rewards[v]
             if has_tether:
-                for k in range(n_push):
-                    if n_nodes == node_point.shape[0]:
-                        cap = 2 * n_nodes
-                        p2 = np.empty(cap, np.int64)
-                        b2 = np.empty(cap, np.int64)
-                        c2 = np.empty(cap)
-                        d2 = np.empty(cap, np.int64)
-                        t2 = np.zeros(cap, np.int64)
-                        q2 = np.zeros((cap, 3), np.int64)
-                        p2[:n_nodes] = node_point[:n_nodes]
-                        b2[:n_nodes] = node_below[:n_nodes]
-                        c2[:n_nodes] = node_cum[:n_nodes]
-                        d2[:n_nodes] = node_depth[:n_nodes]
-                        t2[:n_nodes] = node_turn[:n_nodes]
-                        q2[:n_nodes] = node_p2[:n_nodes]
-                        node_point, node_below, node_cum, node_depth, node_turn, node_p2 = p2, b2, c2, d2, t2, q2
-                    m = n_nodes
-                    if exact:
-                        node_point[m] = -1
-                        node_turn[m] = push_turn[k]
-                        node_p2[m, 0] = push_p2[k, 0]
-                        node_p2[m, 1] = push_p2[k, 1]
-                        node_p2[m, 2] = 0
-                    else:
-                        node_point[m] = u
-                        node_turn[m] = 0
-                        for c in range(ndim):
-                            node_p2[m, c] = 2 * coords[u, c]
-                    node_below[m] = new_top
-                    node_cum[m] = node_cum[new_top] + tether_piece(node_p2[new_top, 0], node_p2[new_top, 1],
-                                                                   node_p2[new_top, 2], node_p2[m, 0], node_p2[m, 1],
-                                                                   node_p2[m, 2], half)
-                    node_depth[m] = node_depth[new_top] + 1
-                    new_top = m
-                    n_nodes += 1
+                if n_push > 0:  # tether_push's halves (see there)
+                    if n_nodes + n_push > node_point.shape[0]:
+                        (node_point, node_below, node_cum, node_depth, node_turn,
+                         node_p2) = tether_grow(node_point, node_below, node_cum, node_depth, node_turn, node_p2,
+                                                n_nodes, n_nodes + n_push)
+                    new_top, n_nodes = tether_push_into(node_point, node_below, node_cum, node_depth, node_turn,
+                                                        node_p2, n_nodes, new_top, n_push, u, push_p2, push_turn,
+                                                        coords, exact, half)
                 lab_top[tid] = new_top
                 lab_tmax[tid] = ntmax
                 lab_cmax[tid] = ncmax

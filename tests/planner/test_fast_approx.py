@@ -183,6 +183,73 @@ def test_compiled_tether_sweep_matches_the_tether_model():
     assert steps >= 300
 
 
+
+def _chain(node_p2, node_turn, node_below, top):
+    rows = []
+    while top >= 0:
+        rows.append((int(node_turn[top]), *(int(x) for x in node_p2[top])))
+        top = node_below[top]
+    return rows[::-1]
+
+
+def test_compiled_tether_step_functions_match_the_tether_model():
+    """fast_kernels.tether_init / tether_step / tether_push, the three functions a compiled
+    search steps the tether with (approx's here, exact's branch and bound), on random walks
+    in 2-D (the taut string) and 3-D (the cell rule), against TetherModel.step, .length and
+    .contacts, bitwise; the node arrays start full, so every push grows them, and every
+    earlier label's node chain must still be its stack at the end (nodes are shared)."""
+    from planner import fast_kernels as fk
+    from planner.fast import tether_stack_rows
+    from tests.helpers import random_walk
+
+    steps = pushes = 0
+    for seed in range(24):
+        shape, conn = (((9, 7), 8), ((8, 8), 4), ((5, 6, 4), 26))[seed % 3]
+        scene = random_scene(seed, shape, conn, obstacles=0.25, tether=1e3)
+        tm = TetherModel.for_scene(scene)
+        blocked = np.ascontiguousarray(scene.blocked.ravel(), dtype=np.uint8)
+        dims = np.array(shape, dtype=np.int64)
+        strides = np.array([int(np.prod(shape[k + 1:])) for k in range(len(shape))], dtype=np.int64)
+        coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(blocked.size), shape)).T, dtype=np.int64)
+        exact = len(shape) == 2
+        padded = fk.tether_padded(blocked, dims) if exact else np.ones((1, 1), np.uint8)
+        half = 0.5 * tm.resolution
+        cells = random_walk(scene, np.random.default_rng(seed), max_len=30)
+        vertices = [tm.index(c) for c in cells]
+        stack = tm.initial(vertices[0])
+        rows = tether_stack_rows(tm, stack)
+        cap = len(rows)
+        point, below, cum = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
+        depth, turn, p2 = np.empty(cap, np.int64), np.zeros(cap, np.int64), np.zeros((cap, 3), np.int64)
+        n_nodes, top, tlen, contacts = fk.tether_init(rows, vertices[0], point, below, cum, depth, turn, p2, coords,
+                                                      half)
+        assert (n_nodes, top) == (len(rows), len(rows) - 1)
+        assert tlen == tm.length(stack, vertices[0]) and contacts == tm.contacts(stack)
+        caches = [np.full(16, -1, np.int64), np.zeros(16, np.int8), 0, np.full(16, -1, np.int64),
+                  np.zeros(16, np.int8), 0]
+        push_p2, push_turn = np.zeros((64, 2), np.int64), np.zeros(64, np.int64)
+        labels = [(stack, top)]
+        for u, v in zip(vertices[:-1], vertices[1:]):
+            stack = tm.step(stack, u, v)
+            (new_top, n_push, tlen, contacts, *caches) = fk.tether_step(
+                top, u, v, point, below, cum, depth, turn, p2, *caches, blocked, dims, strides, coords, padded,
+                push_p2, push_turn, exact, half)
+            assert tlen == tm.length(stack, v) and contacts == tm.contacts(stack)
+            point, below, cum, depth, turn, p2, top, n_nodes = fk.tether_push(
+                point, below, cum, depth, turn, p2, n_nodes, new_top, n_push, u, push_p2, push_turn, coords, exact,
+                half)
+            expect = tether_stack_rows(tm, stack)
+            assert _chain(p2, turn, below, top) == [tuple(int(x) for x in r[1:]) for r in expect]
+            assert depth[top] == len(expect) - 1 and cum[top] + fk.tether_piece(
+                *p2[top], *(2 * coords[v]), *([0] if exact else []), half) == tm.length(stack, v)
+            labels.append((stack, top))
+            steps += 1
+            pushes += n_push
+        for stack, top in labels:
+            expect = tether_stack_rows(tm, stack)
+            assert _chain(p2, turn, below, top) == [tuple(int(x) for x in r[1:]) for r in expect]
+    assert steps >= 300 and pushes >= 30
+
 def _unsaturated(scene, seed):
     """A risk model whose turn and length levels never saturate on these small grids, with
     the state risk perturbed so that no two paths tie in risk."""
