@@ -59,6 +59,13 @@ three ways, each an upper bound on every extension's utility on its own:
 Anytime: with ``time_limit`` (seconds), ``node_limit`` or a ``stop`` event the search
 returns its incumbent, the proven upper bound over everything not yet explored, and the
 relative optimality gap ``(upper_bound - utility) / upper_bound`` (0 when proven).
+
+Two engines run this search: ``"python"`` (:meth:`BranchAndBound.solve`'s loop and
+:class:`_Bounder`, the readable reference) and ``"compiled"`` (:mod:`planner.bnb_kernels`,
+the same operations in the same order: the same plan, bound, node counts and proof,
+bitwise; for the models :func:`planner.fast.fast_path_available` accepts). The compiled
+search runs in slices of nodes, so the clock, the ``stop`` flag and the progress callback
+are looked at between slices (every ~20 ms) rather than at every node.
 """
 
 from __future__ import annotations
@@ -160,7 +167,9 @@ class _Bounder:
         if self.weighted:
             r_path = sum(w * x for w, x in zip(self.weights, lv)) / self.wsum if self.wsum > 0 else 0.0
             return p.w_state * (lab.state_acc + d_state) + p.w_path * r_path + p.risk_floor
-        survival = (1.0 - p.risk_floor) * np.exp(lab.state_acc - d_state)
+        # libm's exp, the evaluator's and the compiled kernels' (numpy's vectorised exp can
+        # differ in the last bit, and the compiled search is tested equal to this one)
+        survival = (1.0 - p.risk_floor) * _exp(lab.state_acc - d_state)
         for w, x in zip(self.weights, lv):
             share = w / self.wsum if self.wsum > 0 else 0.0
             survival = survival * (1.0 - p.path_hazard * share * x)
@@ -350,43 +359,94 @@ class BranchAndBound(Planner):
     bound : str
         ``"paired"`` (default): rewards grouped by the least risk that can reach them;
         ``"basic"``: the earlier bound without that pairing (kept for comparison).
+    engine : str
+        ``"auto"`` (default): ``"compiled"`` when the model allows it
+        (:func:`planner.fast.fast_path_available`) unless the kernels are not compiled
+        yet and the search is small (:meth:`python_first`); else ``"python"``.
+        ``"compiled"`` on a model it does not implement runs the Python reference (and
+        says why in ``stats.engine_reason``).
     """
 
     name = "exact"
     summary = "exact branch and bound over simple paths, seeded with approx, anytime"
     options = {"time_limit": None, "node_limit": None, "seed": "approx", "progress": None,
-               "progress_every": 0.5, "stop": None, "bound": "paired"}
+               "progress_every": 0.5, "stop": None, "bound": "paired", "engine": "auto"}
+
+    #: ``engine="auto"``: a search of at most this many labels (cells x (moves + 1)) runs
+    #: in Python while the compiled kernels are not in the cache: compiling them takes
+    #: 20-40 s, more than such a search usually needs in Python (approx's rule, the same
+    #: threshold); a larger one compiles, once per machine.
+    AUTO_PYTHON_LABELS = 5000
+
+    def python_first(self, problem: Problem) -> bool:
+        """Whether ``engine="auto"`` runs this problem in Python because the kernels are
+        not compiled yet and the search is small."""
+        from .cachedir import kernels_cached
+        from .fast import fast_path_available
+
+        if self.config["engine"] != "auto" or not fast_path_available(problem.risk_model):
+            return False
+        n, moves = problem.neighbours.shape
+        if n * (moves + 1) > self.AUTO_PYTHON_LABELS:
+            return False
+        return not kernels_cached("bnb_kernels", "resume")
+
+    def _engine(self, problem: Problem) -> tuple[str, str | None]:
+        """The engine this problem runs in, and why when it is not the one asked for."""
+        from .fast import fast_path_available
+
+        engine = self.config["engine"]
+        if engine not in ("auto", "compiled", "python"):
+            raise PlanningError(f"exact: engine must be 'auto', 'compiled' or 'python', got {engine!r}")
+        if engine == "python":
+            return "python", None
+        if not fast_path_available(problem.risk_model):
+            return "python", "the compiled search implements only the built-in risk elements and combinations"
+        if engine == "auto" and self.python_first(problem):
+            return "python", "compiled kernel not built yet (vantage warmup)"
+        return "compiled", None
+
+    def _seed(self, problem: Problem):
+        """The incumbent to start from: the unit path, or the seed planner's plan when better;
+        and the seed's statistics."""
+        from .base import get_planner
+
+        model, start = problem.risk_model, problem.start
+        best_u = float(problem.rewards[start]) / model.risk(model.start(start))
+        best_path = [start]
+        seed_stats = {}
+        if self.config["seed"]:
+            seed_plan = get_planner(self.config["seed"]).solve(problem)
+            seed_stats = {"seed": self.config["seed"], "seed_utility": seed_plan.utility}
+            if seed_plan.utility > best_u:
+                best_u = seed_plan.utility
+                best_path = [problem.grid.index(c) for c in seed_plan.cells]
+        return best_u, best_path, seed_stats
 
     def solve(self, problem: Problem):
         """The depth-first branch and bound (docs/planners.md, "exact").
 
         One loop on purpose: the search state (the stack of labels, the incumbent, the
         counters) lives in locals of this frame, which is what keeps a Python search at
-        about a millisecond a node; the bound itself is :class:`_Bounder`."""
-        from .base import get_planner
-
+        about a millisecond a node; the bound itself is :class:`_Bounder`. The compiled
+        engine (:meth:`_solve_compiled`) repeats it."""
         t0 = time.perf_counter()
         cfg = self.config
+        if cfg["bound"] not in ("paired", "basic"):
+            raise PlanningError(f"exact: bound must be 'paired' or 'basic', got {cfg['bound']!r}")
+        engine, why = self._engine(problem)
+        if engine == "compiled":
+            return self._solve_compiled(problem, t0)
         model = problem.risk_model
         nb = problem.neighbours
         rewards = problem.rewards
         gamma = problem.gamma
         start = problem.start
         n, D = nb.shape
-        if cfg["bound"] not in ("paired", "basic"):
-            raise PlanningError(f"exact: bound must be 'paired' or 'basic', got {cfg['bound']!r}")
         bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
 
         root = model.start(start)
-        best_u = float(rewards[start]) / model.risk(root)
-        best_path = [start]
-        seed_stats = {}
-        if cfg["seed"]:
-            seed_plan = get_planner(cfg["seed"]).solve(problem)
-            seed_stats = {"seed": cfg["seed"], "seed_utility": seed_plan.utility}
-            if seed_plan.utility > best_u:
-                best_u = seed_plan.utility
-                best_path = [problem.grid.index(c) for c in seed_plan.cells]
+        best_u, best_path, seed_stats = self._seed(problem)
 
         on_path = np.zeros(n, dtype=bool)
         on_path[start] = True
@@ -479,9 +539,125 @@ class BranchAndBound(Planner):
             "proven": stopped is None,
             "stopped": stopped,
             "time_s": time.perf_counter() - t0,
+            "engine": "python",
             **seed_stats,
         }
+        if why is not None:
+            stats["engine_reason"] = why
         return problem.plan_from_vertices(best_path, self.name, stats)
+
+    def _solve_compiled(self, problem: Problem, t0: float):
+        """:meth:`solve` in :mod:`planner.bnb_kernels`, slice by slice: between slices the
+        driver looks at the clock, the ``stop`` flag and the progress callback, and sizes
+        the next slice to take about 20 ms."""
+        from . import bnb_kernels as bk
+
+        cfg = self.config
+        bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
+        M, init_stack = _compiled_model(problem, bounder)
+        n, D = problem.neighbours.shape
+        best_u, best_path, seed_stats = self._seed(problem)
+        state = bk.new_state(n, D, len(init_stack), problem.risk_model.tether_model is not None)
+        ints, bytes_, floats, F, W, path, on_path, best_arr, C, best_box = state
+        T = (ints, bytes_, floats)
+        best_box[0] = best_u
+        best_arr[: len(best_path)] = best_path
+        C[bk.BEST_LEN] = len(best_path)
+        args = (M, T, F, W, path, on_path, best_arr, C, best_box)
+        root_ub = float(bk.start(*args, init_stack, int(problem.start)))
+
+        deadline = t0 + cfg["time_limit"] if cfg["time_limit"] is not None else math.inf
+        node_limit = int(cfg["node_limit"]) if cfg["node_limit"] is not None else np.iinfo(np.int64).max
+        stop, progress = cfg["stop"], cfg["progress"]
+        next_report = t0 + cfg["progress_every"]
+        stopped = None
+        chunk = 64
+        while True:
+            pause_at = int(min(node_limit, int(C[bk.NODES]) + chunk))
+            ts = time.perf_counter()
+            status = bk.resume(*args, node_limit, pause_at)
+            now = time.perf_counter()
+            if status == bk.FINISHED:
+                break
+            if status == bk.NODE_LIMIT:
+                stopped = "node_limit"
+                break
+            # a slice of about 20 ms: the stop flag is seen that soon, the calls cost nothing
+            spent = now - ts
+            chunk = int(min(1 << 20, max(1, chunk * 2 if spent < 0.01 else chunk // 2 if spent > 0.04 else chunk)))
+            if now >= deadline:
+                stopped = "time_limit"
+            elif stop is not None and stop.is_set():
+                stopped = "interrupted"
+            if stopped:
+                break
+            if progress is not None and now >= next_report:
+                next_report = now + cfg["progress_every"]
+                upper = max(float(best_box[0]), bk.pending_bound(F, C))
+                progress(dict(nodes=int(C[bk.NODES]), pruned=int(C[bk.PRUNED]), utility=float(best_box[0]),
+                              upper_bound=upper, gap=_gap(float(best_box[0]), upper), elapsed=now - t0))
+        best_u = float(best_box[0])
+        upper = best_u if not stopped else max(best_u, bk.pending_bound(F, C))
+        stats = {
+            "nodes": int(C[bk.NODES]),
+            "pruned": int(C[bk.PRUNED]),
+            "upper_bound": upper,
+            "root_bound": root_ub,
+            "gap": _gap(best_u, upper),
+            "proven": stopped is None,
+            "stopped": stopped,
+            "time_s": time.perf_counter() - t0,
+            "engine": "compiled",
+            **seed_stats,
+        }
+        vertices = [int(v) for v in best_arr[: int(C[bk.BEST_LEN])]]
+        return problem.plan_from_vertices(vertices, self.name, stats)
+
+
+def _compiled_model(problem: Problem, bounder: _Bounder):
+    """The ``M`` tuple of :mod:`planner.bnb_kernels` (its module docstring) and the start's
+    tether stack (anchor first; one zero without a tether)."""
+    from .fast import FAST_ELEMENTS
+
+    model = problem.risk_model
+    p = model.params
+    grid = problem.grid
+    f64 = np.float64
+    weighted = model.combination == "weighted"
+    has_tether = model.tether_model is not None
+    if has_tether:
+        init_stack = np.array(model.start(problem.start).stack, dtype=np.int64)
+        max_length = float(model.tether.max_length)
+    else:
+        init_stack = np.zeros(1, dtype=np.int64)
+        max_length = 1.0
+    shape = np.array(grid.shape, dtype=np.int64)
+    strides = np.array([int(np.prod(grid.shape[k + 1:])) for k in range(len(grid.shape))], dtype=np.int64)
+    coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
+    M = (np.ascontiguousarray(problem.neighbours, dtype=np.int64),
+         np.ascontiguousarray(model.move_lengths, dtype=f64),
+         np.ascontiguousarray(model.state_risk_flat if weighted else model.log_survival_flat, dtype=f64),
+         np.ascontiguousarray(bounder.state_inc, dtype=f64),
+         np.ascontiguousarray(model.state_risk_flat, dtype=f64),
+         np.ascontiguousarray(problem.rewards, dtype=f64),
+         np.ascontiguousarray(bounder.gamma_pow, dtype=f64),
+         float(problem.gamma), weighted,
+         np.array([FAST_ELEMENTS[type(e)] for e in model.path_elements], dtype=np.int64),
+         np.array([float(w) for w in model.path_weights], dtype=f64), float(model.path_weight_sum),
+         float(p.w_state), float(p.w_path), float(p.risk_floor), float(p.path_hazard), float(p.turns_ref),
+         float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
+         np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), shape, strides, coords,
+         int(bounder.length_index), int(bounder.turns_index), bool(bounder.paired), float(bounder.turn_step),
+         int(bounder.buckets))
+    return M, init_stack
+
+
+def _exp(x):
+    """``math.exp`` elementwise (scalars and arrays)."""
+    if np.ndim(x) == 0:
+        return math.exp(float(x))
+    x = np.asarray(x, dtype=np.float64)
+    return np.fromiter((math.exp(t) for t in x.ravel()), dtype=np.float64, count=x.size).reshape(x.shape)
 
 
 def _pending_bound(frames) -> float:

@@ -19,7 +19,7 @@ import numpy as np
 
 from .jit import njit
 
-__all__ = ["directional_search", "expanded_lower_stage"]
+__all__ = ["directional_search", "expanded_lower_stage", "tether_init", "tether_step", "tether_push"]
 
 TURNS, LENGTH, TETHER_LENGTH, TETHER_CONTACTS = 0, 1, 2, 3
 
@@ -455,6 +455,88 @@ def _triangle_free(keys, vals, count, blocked, shape, strides, coords, n, p, q, 
     return free, keys, vals, count
 
 
+# -- the tether's contact-point stack (TetherModel.initial, .step, .length) --------------
+# A persistent linked list of nodes shared between labels: node ``k`` holds a contact
+# point (``node_point``, a vertex; the anchor at depth 0), the node below it, the tether
+# length from the anchor to it (``node_cum``) and its depth (contacts below it + 1). A
+# label holds its top node. These three are the only places the searches (approx's
+# directional search here, exact's branch and bound in :mod:`planner.bnb_kernels`) touch
+# the tether rule.
+
+
+@njit(cache=True, inline="always")
+def tether_init(init_stack, start, node_point, node_below, node_cum, node_depth, coords, resolution):
+    """Write the start's stack (anchor first) as nodes ``0..len - 1``; returns the node
+    count, the top node, the tether length at ``start`` (metres) and its contacts."""
+    for k in range(init_stack.shape[0]):
+        node_point[k] = init_stack[k]
+        node_below[k] = k - 1
+        node_depth[k] = k
+        node_cum[k] = 0.0 if k == 0 else node_cum[k - 1] + _dist(coords, init_stack[k - 1], init_stack[k],
+                                                                 resolution)
+    n_nodes = init_stack.shape[0]
+    top = n_nodes - 1
+    return n_nodes, top, node_cum[top] + _dist(coords, node_point[top], start, resolution), node_depth[top]
+
+
+@njit(cache=True, inline="always")
+def tether_step(top, u, v, node_point, node_below, node_cum, node_depth, seg_keys, seg_vals, seg_count, tri_keys,
+                tri_vals, tri_count, blocked, shape, strides, coords, resolution):
+    """The vehicle moves from vertex ``u`` to ``v`` with the stack whose top node is ``top``:
+    unwind, then wrap (TetherModel.step), then the length (TetherModel.length).
+
+    Returns the new top node (before any push), whether ``u`` is pushed as a new contact
+    point (then :func:`tether_push` makes its node, once the move is kept), the tether
+    length at ``v`` (metres), its contact count, and the segment and triangle caches
+    (grown when full)."""
+    n = blocked.shape[0]  # the cache keys are vertex pairs and triples
+    while node_depth[top] >= 1:
+        below = node_below[top]
+        pb = node_point[below]
+        free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked, shape, strides,
+                                                            coords, n, pb, v)
+        if not free:
+            break
+        free, tri_keys, tri_vals, tri_count = _triangle_free(tri_keys, tri_vals, tri_count, blocked, shape, strides,
+                                                             coords, n, pb, node_point[top], v)
+        if not free:
+            break
+        top = below
+    pt = node_point[top]
+    free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked, shape, strides,
+                                                        coords, n, pt, v)
+    push = not free
+    if push:
+        tlen = (node_cum[top] + _dist(coords, pt, u, resolution)) + _dist(coords, u, v, resolution)
+        cnew = node_depth[top] + 1
+    else:
+        tlen = node_cum[top] + _dist(coords, pt, v, resolution)
+        cnew = node_depth[top]
+    return top, push, tlen, cnew, seg_keys, seg_vals, seg_count, tri_keys, tri_vals, tri_count
+
+
+@njit(cache=True, inline="always")
+def tether_push(node_point, node_below, node_cum, node_depth, n_nodes, top, u, coords, resolution):
+    """Push vertex ``u`` as a contact point on node ``top`` (the wrap of :func:`tether_step`);
+    returns the node arrays (grown when full), the new node and the node count."""
+    if n_nodes == node_point.shape[0]:
+        cap = 2 * n_nodes
+        p2 = np.empty(cap, np.int64)
+        b2 = np.empty(cap, np.int64)
+        c2 = np.empty(cap)
+        d2 = np.empty(cap, np.int64)
+        p2[:n_nodes] = node_point[:n_nodes]
+        b2[:n_nodes] = node_below[:n_nodes]
+        c2[:n_nodes] = node_cum[:n_nodes]
+        d2[:n_nodes] = node_depth[:n_nodes]
+        node_point, node_below, node_cum, node_depth = p2, b2, c2, d2
+    node_point[n_nodes] = u
+    node_below[n_nodes] = top
+    node_cum[n_nodes] = node_cum[top] + _dist(coords, node_point[top], u, resolution)
+    node_depth[n_nodes] = node_depth[top] + 1
+    return node_point, node_below, node_cum, node_depth, n_nodes, n_nodes + 1
+
+
 @njit(cache=True, inline="always")
 def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code, elem_w, wsum, w_state, w_path,
             risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
@@ -525,16 +607,8 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
     tmax0 = 0.0
     cmax0 = np.int64(0)
     if has_tether:
-        for k in range(init_stack.shape[0]):
-            node_point[k] = init_stack[k]
-            node_below[k] = k - 1
-            node_depth[k] = k
-            node_cum[k] = 0.0 if k == 0 else node_cum[k - 1] + _dist(coords, init_stack[k - 1], init_stack[k],
-                                                                     resolution)
-        n_nodes = init_stack.shape[0]
-        top0 = n_nodes - 1
-        tmax0 = node_cum[top0] + _dist(coords, node_point[top0], start, resolution)
-        cmax0 = node_depth[top0]
+        n_nodes, top0, tmax0, cmax0 = tether_init(init_stack, start, node_point, node_below, node_cum, node_depth,
+                                                  coords, resolution)
         lab_top[s_id] = top0
         lab_tmax[s_id] = tmax0
         lab_cmax[s_id] = cmax0
@@ -589,32 +663,10 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
             push = False
             new_top = 0
             if has_tether:
-                # unwind, then wrap (TetherModel.step), then the length (TetherModel.length)
-                top = lab_top[lid]
-                while node_depth[top] >= 1:
-                    below = node_below[top]
-                    pb = node_point[below]
-                    free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked,
-                                                                        shape, strides, coords, n, pb, v)
-                    if not free:
-                        break
-                    free, tri_keys, tri_vals, tri_count = _triangle_free(tri_keys, tri_vals, tri_count, blocked,
-                                                                         shape, strides, coords, n, pb,
-                                                                         node_point[top], v)
-                    if not free:
-                        break
-                    top = below
-                pt = node_point[top]
-                free, seg_keys, seg_vals, seg_count = _segment_free(seg_keys, seg_vals, seg_count, blocked, shape,
-                                                                    strides, coords, n, pt, v)
-                push = not free
-                new_top = top
-                if push:
-                    tlen = (node_cum[top] + _dist(coords, pt, u, resolution)) + _dist(coords, u, v, resolution)
-                    cnew = node_depth[top] + 1
-                else:
-                    tlen = node_cum[top] + _dist(coords, pt, v, resolution)
-                    cnew = node_depth[top]
+                (new_top, push, tlen, cnew, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
+                 tri_count) = tether_step(lab_top[lid], u, v, node_point, node_below, node_cum, node_depth, seg_keys,
+                                          seg_vals, seg_count, tri_keys, tri_vals, tri_count, blocked, shape,
+                                          strides, coords, resolution)
                 if tlen > max_length + 1e-9:
                     continue
                 ntmax = max(lab_tmax[lid], tlen)
@@ -649,23 +701,8 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, weighted, elem_code
             reward[tid] = gamma * reward[lid] + rewards[v]
             if has_tether:
                 if push:
-                    if n_nodes == node_point.shape[0]:
-                        cap = 2 * n_nodes
-                        p2 = np.empty(cap, np.int64)
-                        b2 = np.empty(cap, np.int64)
-                        c2 = np.empty(cap)
-                        d2 = np.empty(cap, np.int64)
-                        p2[:n_nodes] = node_point[:n_nodes]
-                        b2[:n_nodes] = node_below[:n_nodes]
-                        c2[:n_nodes] = node_cum[:n_nodes]
-                        d2[:n_nodes] = node_depth[:n_nodes]
-                        node_point, node_below, node_cum, node_depth = p2, b2, c2, d2
-                    node_point[n_nodes] = u
-                    node_below[n_nodes] = new_top
-                    node_cum[n_nodes] = node_cum[new_top] + _dist(coords, node_point[new_top], u, resolution)
-                    node_depth[n_nodes] = node_depth[new_top] + 1
-                    new_top = n_nodes
-                    n_nodes += 1
+                    node_point, node_below, node_cum, node_depth, new_top, n_nodes = tether_push(
+                        node_point, node_below, node_cum, node_depth, n_nodes, new_top, u, coords, resolution)
                 lab_top[tid] = new_top
                 lab_tmax[tid] = ntmax
                 lab_cmax[tid] = ncmax

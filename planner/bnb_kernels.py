@@ -1,0 +1,560 @@
+"""Compiled kernels of the exact planner's branch and bound (numba, ``cache=True``).
+
+The same search as :meth:`planner.bnb.BranchAndBound.solve` (the readable reference) and
+the same bounds as :class:`planner.bnb._Bounder`, operation by operation in the same
+order, so bounds, pruning decisions, the order children are searched in, node counts and
+the plan are the reference's, bitwise; :mod:`planner.bnb` holds the driver and the rules
+of when these kernels may be used, tests/planner/test_exact_compiled.py checks it.
+
+Labels are flat scalars: vertex, incoming direction (-1 at the start), the state
+integral, turns, length (cells), the tether's top node, the longest tether so far
+(metres) and the most contacts so far. The tether itself is the persistent node list of
+:mod:`planner.fast_kernels`, stepped only by its :func:`~planner.fast_kernels.tether_init`,
+:func:`~planner.fast_kernels.tether_step` and :func:`~planner.fast_kernels.tether_push`
+(one place for the tether rule); the risk is its ``_risk``. A frame's nodes are dropped when
+the search leaves the frame, so the node list stays within ``n * D`` plus the start's stack.
+
+The search runs in slices (:func:`resume` returns after a given node count) so that the
+driver can look at the clock, the stop flag and the progress callback between slices;
+all of its state lives in the arrays of :func:`new_state`.
+
+Arguments are grouped in tuples, built by :func:`planner.bnb._compiled_model`:
+
+``M`` (the problem): nb, move_len, state_cost (the evaluator's per-cell increment: state
+risk, or log-survival), state_inc (the bound's, >= 0), state_flat, rewards, gamma_pow,
+gamma, weighted, elem_code, elem_w, wsum, w_state, w_path, risk_floor, path_hazard,
+turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length, blocked, shape,
+strides, coords, length_index, turns_index, paired, turn_step, buckets.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import fast_kernels as fk
+from .jit import njit
+
+__all__ = ["new_state", "start", "resume", "pending_bound"]
+
+# counters (the int64 array ``C`` of the state)
+N_FRAMES, PATH_LEN, BEST_LEN, NODES, PRUNED, N_NODES, SEG_COUNT, TRI_COUNT = range(8)
+# resume's answer
+FINISHED, NODE_LIMIT, PAUSED = 0, 1, 2
+
+
+def new_state(n, D, init_stack_len, has_tether):
+    """The search's arrays for ``n`` vertices and ``D`` moves (plain numpy; the kernels
+    fill them)."""
+    from numba.typed import List
+
+    cap = init_stack_len + n * D + n + 8 if has_tether else 1
+    ints = List()  # grown by the caches and the node list: a typed list, so a kernel can swap them
+    for size in (1 << 12, 1 << 12, cap, cap, cap):  # segment keys, triangle keys, point, below, depth
+        ints.append(np.full(size, -1, np.int64))
+    bytes_ = List()
+    for _ in range(2):  # segment and triangle answers
+        bytes_.append(np.zeros(1 << 12, np.int8))
+    floats = List()
+    floats.append(np.zeros(cap))  # node_cum
+    frames = dict(
+        count=np.zeros(n + 1, np.int64), next=np.zeros(n + 1, np.int64), mark=np.zeros(n + 1, np.int64),
+        ub=np.zeros((n + 1, D)), d=np.zeros((n + 1, D), np.int64), v=np.zeros((n + 1, D), np.int64),
+        acc=np.zeros((n + 1, D)), turns=np.zeros((n + 1, D), np.int64), length=np.zeros((n + 1, D)),
+        top=np.zeros((n + 1, D), np.int64), tmax=np.zeros((n + 1, D)), cmax=np.zeros((n + 1, D), np.int64),
+        reward=np.zeros((n + 1, D)))
+    F = tuple(frames[k] for k in ("count", "next", "mark", "ub", "d", "v", "acc", "turns", "length", "top", "tmax",
+                                  "cmax", "reward"))
+    # work arrays of the bound: BFS steps, Dijkstra distances, heap (room for every push)
+    W = (np.zeros(n, np.int64), np.zeros(n), np.zeros(n * D + 2), np.zeros(n * D + 2, np.int64),
+         np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64))
+    path = np.zeros(n + 1, np.int64)
+    on_path = np.zeros(n, np.bool_)
+    best_path = np.zeros(n + 1, np.int64)
+    C = np.zeros(8, np.int64)
+    best_u = np.zeros(1)
+    return (ints, bytes_, floats, F, W, path, on_path, best_path, C, best_u)
+
+
+# -- labels ----------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _extend(M, T, C, u, last, acc, turns, length, top, tmax, cmax, v, d):
+    """RiskModel.extend: the label after move ``d`` from ``u`` to ``v``; ``ok`` False when
+    the tether would be over its maximum (no node is made then)."""
+    (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
+     wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+    step = move_len[d]
+    if weighted:
+        nacc = acc + state_cost[v] * step
+    else:
+        nacc = acc + step * state_cost[v]
+    nturns = turns + (1 if last >= 0 and d != last else 0)
+    nlength = length + step
+    ntop = top
+    ntmax = tmax
+    ncmax = cmax
+    if has_tether:
+        ints, bytes_, floats = T
+        (ntop, push, tlen, cnew, sk, sv, sc, tk, tv, tc) = fk.tether_step(
+            top, u, v, ints[2], ints[3], floats[0], ints[4], ints[0], bytes_[0], C[SEG_COUNT], ints[1], bytes_[1],
+            C[TRI_COUNT], blocked, shape, strides, coords, resolution)
+        ints[0] = sk
+        bytes_[0] = sv
+        C[SEG_COUNT] = sc
+        ints[1] = tk
+        bytes_[1] = tv
+        C[TRI_COUNT] = tc
+        if tlen > max_length + 1e-9:
+            return False, nacc, nturns, nlength, ntop, ntmax, ncmax
+        if push:
+            point, below, cum, depth, ntop, count = fk.tether_push(ints[2], ints[3], floats[0], ints[4],
+                                                                   C[N_NODES], ntop, u, coords, resolution)
+            ints[2] = point
+            ints[3] = below
+            floats[0] = cum
+            ints[4] = depth
+            C[N_NODES] = count
+        ntmax = max(tmax, tlen)
+        ncmax = max(cmax, cnew)
+    return True, nacc, nturns, nlength, ntop, ntmax, ncmax
+
+
+@njit(cache=True)
+def _risk(M, acc, turns, length, tmax, cmax):
+    """RiskModel.risk of a label (fast_kernels' ``_risk``, bitwise the evaluator's)."""
+    (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
+     wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+    return fk._risk(acc, turns, length, tmax, cmax, weighted, elem_code, elem_w, wsum, w_state, w_path, risk_floor,
+                    path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
+
+
+@njit(cache=True)
+def _risk_lb(M, acc, turns, length, tmax, cmax, d_state, d_len, d_turns):
+    """_Bounder.risk_lb for one extension: the state integral raised by ``d_state``, the
+    length by ``d_len`` cells and the turns by ``d_turns``, other elements at their level."""
+    (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
+     wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+    if weighted:
+        r_path = 0.0
+        if wsum > 0:
+            for k in range(elem_code.shape[0]):
+                r_path = r_path + elem_w[k] * _lb_level(M, k, turns, length, tmax, cmax, d_len, d_turns)
+            r_path = r_path / wsum
+        return w_state * (acc + d_state) + w_path * r_path + risk_floor
+    survival = (1.0 - risk_floor) * math.exp(acc - d_state)
+    for k in range(elem_code.shape[0]):
+        share = elem_w[k] / wsum if wsum > 0 else 0.0
+        survival = survival * (1.0 - path_hazard * share * _lb_level(M, k, turns, length, tmax, cmax, d_len,
+                                                                      d_turns))
+    return 1.0 - survival
+
+
+@njit(cache=True, inline="always")
+def _lb_level(M, k, turns, length, tmax, cmax, d_len, d_turns):
+    elem_code = M[9]
+    resolution, length_ref = M[17], M[18]
+    turns_ref, contacts_ref, max_length = M[16], M[19], M[21]
+    if k == M[26]:  # length_index
+        return min(1.0, (length + d_len) * resolution / length_ref)
+    if k == M[27]:  # turns_index
+        return min(1.0, (turns + d_turns) / turns_ref)
+    return fk._level(elem_code[k], turns, length, tmax, cmax, turns_ref, resolution, length_ref, max_length,
+                     contacts_ref)
+
+
+# -- the bound (planner.bnb._Bounder) -------------------------------------------------------
+
+
+@njit(cache=True)
+def _reachable(nb, v, on_path, steps, queue):
+    """_Bounder.reachable into ``steps``: breadth-first steps from ``v`` avoiding the path
+    (-1 where unreachable and at ``v``); returns how many vertices are reachable."""
+    n, D = nb.shape
+    for x in range(n):
+        steps[x] = -1
+    seen_v = on_path[v]
+    on_path[v] = True
+    head = 0
+    tail = 0
+    queue[tail] = v
+    tail += 1
+    count = 0
+    while head < tail:
+        u = queue[head]
+        head += 1
+        level = 0 if u == v else steps[u]
+        for d in range(D):
+            w = nb[u, d]
+            if w < 0 or on_path[w] or steps[w] >= 0:
+                continue
+            steps[w] = level + 1
+            queue[tail] = w
+            tail += 1
+            count += 1
+    on_path[v] = seen_v
+    return count
+
+
+@njit(cache=True)
+def _dijkstra(nb, move_len, state_inc, v, on_path, dist, hk, hs, hl):
+    """D(w) of _Bounder.visit_risk: least state increment of a walk from ``v`` through
+    vertices off the path (inf where none); a heap keyed by (distance, vertex), heapq's order."""
+    n, D = nb.shape
+    for x in range(n):
+        dist[x] = math.inf
+    dist[v] = 0.0
+    size = fk._heap_push(hk, hs, hl, np.int64(0), 0.0, np.int64(v), np.int64(v))
+    while size > 0:
+        du = hk[0]
+        u, size = fk._heap_pop(hk, hs, hl, size)
+        if du > dist[u]:
+            continue
+        for d in range(D):
+            w = nb[u, d]
+            if w < 0 or on_path[w]:
+                continue
+            dw = du + state_inc[w] * move_len[d]
+            if dw < dist[w]:
+                dist[w] = dw
+                size = fk._heap_push(hk, hs, hl, size, dw, np.int64(w), np.int64(w))
+
+
+@njit(cache=True)
+def _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward):
+    """_Bounder.straight: the best utility of the straight continuations."""
+    nb, gamma, rewards = M[0], M[7], M[5]
+    if M[27] < 0:
+        return 0.0
+    best = 0.0
+    D = nb.shape[1]
+    lo, hi = (last, last + 1) if last >= 0 else (0, D)
+    for d in range(lo, hi):
+        mark = C[N_NODES]
+        cu, cl, ca, ct, cn, cp, cx, cc, r = v, last, acc, turns, length, top, tmax, cmax, reward
+        while True:
+            x = nb[cu, d]
+            if x < 0 or on_path[x]:
+                break
+            ok, ca, ct, cn, cp, cx, cc = _extend(M, T, C, cu, cl, ca, ct, cn, cp, cx, cc, x, d)
+            if not ok:
+                break
+            cu, cl = x, d
+            r = gamma * r + rewards[x]
+            best = max(best, r / _risk(M, ca, ct, cn, cx, cc))
+        C[N_NODES] = mark  # the ray's contact points are not needed again
+    return best
+
+
+@njit(cache=True)
+def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, reward):
+    """_Bounder.bound (its docstring and the module docstring of planner.bnb), with the
+    straight extensions' best utility (for :func:`_may_beat`); ``W[0]`` holds the steps."""
+    (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
+     wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+    steps, dist, hk, hs, hl, queue = W
+    straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
+    n = steps.shape[0]
+    K = 0
+    for x in range(n):
+        if steps[x] > 0:
+            K += 1
+    current = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, 0.0, 0.0)
+    if K == 0:
+        return max(reward / current, straight), straight
+    idx = np.empty(K, np.int64)
+    j = 0
+    for x in range(n):
+        if steps[x] > 0:
+            idx[j] = x
+            j += 1
+    bucket = np.zeros(K, np.int64)
+    if not paired:
+        B = 1
+        theta = np.zeros(1)
+    else:
+        _dijkstra(nb, move_len, state_inc, v, on_path, dist, hk, hs, hl)
+        rho = np.empty(K)
+        for j in range(K):
+            x = idx[j]
+            dx = dist[x] if math.isfinite(dist[x]) else 0.0
+            rho[j] = _risk_lb(M, acc, turns, length, tmax, cmax, dx, float(steps[x]), turn_step)
+        order = np.argsort(rho, kind="mergesort")
+        B = min(buckets, K)
+        theta = np.empty(B)
+        for b in range(B):
+            e0 = (b * K) // B
+            e1 = ((b + 1) * K) // B
+            for rank in range(e0, e1):
+                bucket[order[rank]] = b
+            theta[b] = rho[order[e0]]
+    # rewards, largest first, and increments, smallest first, each with its bucket
+    r_order = np.argsort(-rewards[idx], kind="mergesort")
+    i_order = np.argsort(state_inc[idx], kind="mergesort")
+    # within[b, d]: the best reward with bucket <= b within d steps
+    within = np.zeros((B, K + 1))
+    for j in range(K):
+        lev = min(steps[idx[j]], K)
+        r = rewards[idx[j]]
+        if r > within[bucket[j], lev]:
+            within[bucket[j], lev] = r
+    for b in range(B):
+        for lev in range(K + 1):
+            if b > 0 and within[b - 1, lev] > within[b, lev]:
+                within[b, lev] = within[b - 1, lev]
+    for b in range(B):
+        for lev in range(1, K + 1):
+            if within[b, lev - 1] > within[b, lev]:
+                within[b, lev] = within[b, lev - 1]
+    best = max(reward / current, straight)
+    ratio_best = -math.inf
+    for b in range(B):
+        best_sum = 0.0
+        near = 0.0
+        inc_sum = 0.0
+        k = 0
+        ii = 0
+        for jr in range(K):
+            j = r_order[jr]
+            if bucket[j] > b:
+                continue
+            # the k-th new vertex: the next-largest reward, and the next-smallest increment
+            while bucket[i_order[ii]] > b:
+                ii += 1
+            inc_sum = inc_sum + state_inc[idx[i_order[ii]]]
+            ii += 1
+            best_sum = best_sum + gamma_pow[k] * rewards[idx[j]]
+            near = within[b, k + 1] + gamma * near if k > 0 else within[b, 1]
+            k += 1
+            reward_ub = gamma_pow[k] * reward + min(best_sum, near)
+            risk = max(theta[b], _risk_lb(M, acc, turns, length, tmax, cmax, inc_sum, float(k), turn_step))
+            q = reward_ub / risk
+            if q > ratio_best:
+                ratio_best = q
+    return max(best, ratio_best), straight
+
+
+@njit(cache=True)
+def _may_beat(M, W, v, last, acc, turns, length, tmax, cmax, reward, straight, target):
+    """_Bounder.may_beat (the Dinkelbach test) against utility ``target``."""
+    (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
+     wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+    if not weighted:
+        return True
+    steps = W[0]
+    n = steps.shape[0]
+    K = 0
+    for x in range(n):
+        if steps[x] > 0:
+            K += 1
+    if K == 0:
+        return True
+    q = np.empty(K)
+    c = np.empty(K)
+    tw = target * w_state
+    j = 0
+    for x in range(n):
+        if steps[x] > 0:
+            q[j] = rewards[x]
+            c[j] = tw * state_flat[x]
+            j += 1
+    # max over w of gamma^j q(w) - c(w): a vertex with no more reward and no less cost than
+    # another is never the maximum (rounding is monotone), so only the Pareto front is scanned
+    by_q = np.argsort(-q, kind="mergesort")
+    front = np.empty(K, np.int64)
+    m = 0
+    jj = 0
+    while jj < K:
+        # among equal rewards, the least cost
+        e = jj
+        cmin = c[by_q[jj]]
+        arg = by_q[jj]
+        while e + 1 < K and q[by_q[e + 1]] == q[by_q[jj]]:
+            e += 1
+            if c[by_q[e]] < cmin:
+                cmin = c[by_q[e]]
+                arg = by_q[e]
+        if m == 0 or cmin < c[front[m - 1]]:
+            front[m] = arg
+            m += 1
+        jj = e + 1
+    gain = np.empty(K + 1)
+    gain[0] = 0.0
+    for p in range(K):
+        g = gamma_pow[p]
+        bp = -math.inf
+        for t in range(m):
+            w = front[t]
+            val = g * q[w] - c[w]
+            if val > bp:
+                bp = val
+        gain[p + 1] = gain[p] + bp
+    turn = 0.0
+    if paired:
+        diff = np.sort(c - q)
+        col = 0.0
+        for p in range(K):
+            col = col + -diff[p]
+            if col < gain[p + 1]:
+                gain[p + 1] = col
+        if straight * (1 + 1e-9) > target:
+            return True
+        turn = turn_step
+    best = -math.inf
+    fr_max = -math.inf
+    for k in range(K + 1):
+        fr = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, float(k), turn if k >= 1 else 0.0)
+        if fr > fr_max:
+            fr_max = fr
+        margin = gamma_pow[k] * reward - target * fr + gain[k]
+        if margin > best:
+            best = margin
+    return best > -1e-9 * max(1.0, target * fr_max)
+
+
+# -- the search --------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, turns, length, top, tmax, cmax,
+              reward):
+    """BranchAndBound.solve's ``children``: the feasible children of the path's end, best
+    bound first (ties by direction), as frame ``f``; updates the incumbent."""
+    nb, rewards, gamma = M[0], M[5], M[7]
+    count, nxt, mark, kub, kd, kv, kacc, kturns, klen, ktop, ktmax, kcmax, kreward = F
+    steps = W[0]
+    queue = W[5]
+    mark[f] = C[N_NODES]
+    plen = C[PATH_LEN]
+    m = 0
+    for d in range(nb.shape[1]):
+        w = nb[v, d]
+        if w < 0 or on_path[w]:
+            continue
+        ok, a2, t2, l2, p2, x2, c2 = _extend(M, T, C, v, last, acc, turns, length, top, tmax, cmax, w, d)
+        if not ok:
+            continue
+        r = gamma * reward + rewards[w]
+        u = r / _risk(M, a2, t2, l2, x2, c2)
+        if u > best_u[0]:
+            best_u[0] = u
+            for k in range(plen):
+                best_path[k] = path[k]
+            best_path[plen] = w
+            C[BEST_LEN] = plen + 1
+        on_path[w] = True
+        _reachable(nb, w, on_path, steps, queue)
+        ub, straight = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r)
+        on_path[w] = False
+        if ub * (1 + 1e-9) <= best_u[0] or not _may_beat(M, W, w, d, a2, t2, l2, x2, c2, r, straight, best_u[0]):
+            C[PRUNED] += 1
+            continue
+        # insert in order: larger bound first, then smaller direction (d grows, so after equals)
+        i = m
+        while i > 0 and kub[f, i - 1] < ub:
+            kub[f, i] = kub[f, i - 1]
+            kd[f, i] = kd[f, i - 1]
+            kv[f, i] = kv[f, i - 1]
+            kacc[f, i] = kacc[f, i - 1]
+            kturns[f, i] = kturns[f, i - 1]
+            klen[f, i] = klen[f, i - 1]
+            ktop[f, i] = ktop[f, i - 1]
+            ktmax[f, i] = ktmax[f, i - 1]
+            kcmax[f, i] = kcmax[f, i - 1]
+            kreward[f, i] = kreward[f, i - 1]
+            i -= 1
+        kub[f, i] = ub
+        kd[f, i] = d
+        kv[f, i] = w
+        kacc[f, i] = a2
+        kturns[f, i] = t2
+        klen[f, i] = l2
+        ktop[f, i] = p2
+        ktmax[f, i] = x2
+        kcmax[f, i] = c2
+        kreward[f, i] = r
+        m += 1
+    count[f] = m
+    nxt[f] = 0
+
+
+@njit(cache=True)
+def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
+    """Set up the search from the start vertex ``s`` (the incumbent already in
+    ``best_path``/``best_u``): the root's bound (returned) and its children as frame 0."""
+    rewards = M[5]
+    state_cost = M[2]
+    has_tether = M[20]
+    top0 = 0
+    tmax0 = 0.0
+    cmax0 = 0
+    if has_tether:
+        ints, bytes_, floats = T
+        n_nodes, top0, tmax0, cmax0 = fk.tether_init(init_stack, s, ints[2], ints[3], floats[0], ints[4], M[25],
+                                                     M[17])
+        C[N_NODES] = n_nodes
+    acc0 = state_cost[s]
+    path[0] = s
+    on_path[s] = True
+    C[PATH_LEN] = 1
+    _reachable(M[0], s, on_path, W[0], W[5])
+    root_ub, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s])
+    _children(M, T, F, W, path, on_path, best_path, C, best_u, 0, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0,
+              rewards[s])
+    C[N_FRAMES] = 1
+    C[NODES] = 1
+    return root_ub
+
+
+@njit(cache=True)
+def resume(M, T, F, W, path, on_path, best_path, C, best_u, node_limit, pause_at):
+    """Run the depth-first loop until it finishes (FINISHED), reaches ``node_limit``
+    nodes (NODE_LIMIT) or ``pause_at`` nodes (PAUSED: call again to go on); a stopped or
+    paused search leaves the child it was about to expand pending."""
+    count, nxt, mark, kub, kd, kv, kacc, kturns, klen, ktop, ktmax, kcmax, kreward = F
+    while C[N_FRAMES] > 0:
+        f = C[N_FRAMES] - 1
+        i = nxt[f]
+        if i >= count[f]:
+            C[N_FRAMES] -= 1
+            C[N_NODES] = mark[f]
+            if C[PATH_LEN] > 1:
+                C[PATH_LEN] -= 1
+                on_path[path[C[PATH_LEN]]] = False
+            continue
+        nxt[f] = i + 1
+        if kub[f, i] * (1 + 1e-9) <= best_u[0]:  # the incumbent improved since this child was made
+            C[PRUNED] += 1
+            continue
+        if C[NODES] >= node_limit:
+            nxt[f] = i
+            return NODE_LIMIT
+        if C[NODES] >= pause_at:
+            nxt[f] = i
+            return PAUSED
+        w = kv[f, i]
+        path[C[PATH_LEN]] = w
+        C[PATH_LEN] += 1
+        on_path[w] = True
+        C[NODES] += 1
+        _children(M, T, F, W, path, on_path, best_path, C, best_u, f + 1, w, kd[f, i], kacc[f, i], kturns[f, i],
+                  klen[f, i], ktop[f, i], ktmax[f, i], kcmax[f, i], kreward[f, i])
+        C[N_FRAMES] += 1
+    return FINISHED
+
+
+def pending_bound(F, C) -> float:
+    """The largest bound among the children not yet explored (``_pending_bound``)."""
+    count, nxt, _, kub = F[0], F[1], F[2], F[3]
+    best = 0.0
+    for f in range(int(C[N_FRAMES])):
+        if nxt[f] < count[f]:
+            best = max(best, float(kub[f, nxt[f]:count[f]].max()))
+    return best
