@@ -87,11 +87,6 @@ class _Bounder:
     """Precomputed arrays for the utility bound of one problem."""
 
     def __init__(self, problem: Problem, paired: bool = True, buckets: int = 12):
-        # scipy.signal takes a third of a second to import; ``import planner`` (which
-        # registers this planner) should not pay it, so it is imported at first use.
-        from scipy.signal import lfilter
-
-        self._lfilter = lfilter
         model = problem.risk_model
         self.model = model
         self.gamma = problem.gamma
@@ -220,8 +215,13 @@ class _Bounder:
         by_level = np.zeros((B, K + 1))
         np.maximum.at(by_level, (bucket, np.minimum(s, K)), r)
         within = np.maximum.accumulate(np.maximum.accumulate(by_level, axis=0), axis=1)
+        # scipy.signal takes a third of a second to import (more on a loaded machine):
+        # ``import planner`` and the compiled engine, which fills its arrays from this
+        # class, should not pay it, so only the Python bound imports it, at first use
+        from scipy.signal import lfilter
+
         near_sum = np.concatenate(
-            (np.zeros((B, 1)), self._lfilter([1.0], [1.0, -self.gamma], within[:, 1:], axis=1)), axis=1)
+            (np.zeros((B, 1)), lfilter([1.0], [1.0, -self.gamma], within[:, 1:], axis=1)), axis=1)
         reward_ub = gp[None, :] * reward + np.minimum(best_sum, near_sum)
         inc_sorted = np.sort(np.where(member, inc, np.inf), axis=1)
         inc_sorted[~np.isfinite(inc_sorted)] = 0.0

@@ -33,8 +33,12 @@ import math
 
 import numpy as np
 
+from .jit import njit  # first: it gives numba its cache folder
+
+# isort: split
+from numba.typed import List
+
 from . import fast_kernels as fk
-from .jit import njit
 
 __all__ = ["new_state", "start", "resume", "pending_bound"]
 
@@ -47,17 +51,8 @@ FINISHED, NODE_LIMIT, PAUSED = 0, 1, 2
 def new_state(n, D, init_stack_len, has_tether):
     """The search's arrays for ``n`` vertices and ``D`` moves (plain numpy; the kernels
     fill them)."""
-    from numba.typed import List
-
     cap = init_stack_len + n * D + n + 8 if has_tether else 1
-    ints = List()  # grown by the caches and the node list: a typed list, so a kernel can swap them
-    for size in (1 << 12, 1 << 12, cap, cap, cap):  # segment keys, triangle keys, point, below, depth
-        ints.append(np.full(size, -1, np.int64))
-    bytes_ = List()
-    for _ in range(2):  # segment and triangle answers
-        bytes_.append(np.zeros(1 << 12, np.int8))
-    floats = List()
-    floats.append(np.zeros(cap))  # node_cum
+    ints, bytes_, floats = _tether_lists(cap)
     frames = dict(
         count=np.zeros(n + 1, np.int64), next=np.zeros(n + 1, np.int64), mark=np.zeros(n + 1, np.int64),
         ub=np.zeros((n + 1, D)), d=np.zeros((n + 1, D), np.int64), v=np.zeros((n + 1, D), np.int64),
@@ -75,6 +70,23 @@ def new_state(n, D, init_stack_len, has_tether):
     C = np.zeros(8, np.int64)
     best_u = np.zeros(1)
     return (ints, bytes_, floats, F, W, path, on_path, best_path, C, best_u)
+
+
+@njit(cache=True)
+def _tether_lists(cap):
+    """The tether's arrays in typed lists, so that a kernel can swap an array it grew: the
+    segment and triangle cache keys, the nodes' point, below and depth (``ints``), the
+    caches' answers (``bytes_``), the nodes' cumulative length (``floats``). Made here,
+    not in Python: a typed list built by the interpreter compiles its methods first (2 s)."""
+    ints = List()
+    for size in (1 << 12, 1 << 12, cap, cap, cap):
+        ints.append(np.full(size, -1, np.int64))
+    bytes_ = List()
+    for _ in range(2):
+        bytes_.append(np.zeros(1 << 12, np.int8))
+    floats = List()
+    floats.append(np.zeros(cap))
+    return ints, bytes_, floats
 
 
 # -- labels ----------------------------------------------------------------------------------
@@ -168,6 +180,41 @@ def _lb_level(M, k, turns, length, tmax, cmax, d_len, d_turns):
                      contacts_ref)
 
 
+@njit(cache=True)
+def _lb_table(M, turns, length, tmax, cmax, K, d_turns):
+    """The part of :func:`_risk_lb` that depends on the added length only, for ``d_len`` =
+    0..K cells (row k) and ``d_turns``: the path term r_path (weighted, column 0) or each
+    element's survival factor (probabilistic), computed as :func:`_risk_lb` does."""
+    elem_code, elem_w, wsum, weighted, path_hazard = M[9], M[10], M[11], M[8], M[15]
+    E = elem_code.shape[0]
+    tab = np.zeros((K + 1, max(E, 1)))
+    for k in range(K + 1):
+        if weighted:
+            r_path = 0.0
+            if wsum > 0:
+                for e in range(E):
+                    r_path = r_path + elem_w[e] * _lb_level(M, e, turns, length, tmax, cmax, float(k), d_turns)
+                r_path = r_path / wsum
+            tab[k, 0] = r_path
+        else:
+            for e in range(E):
+                share = elem_w[e] / wsum if wsum > 0 else 0.0
+                tab[k, e] = 1.0 - path_hazard * share * _lb_level(M, e, turns, length, tmax, cmax, float(k), d_turns)
+    return tab
+
+
+@njit(cache=True, inline="always")
+def _lb_from(tab, k, weighted, w_state, w_path, risk_floor, acc, d_state):
+    """:func:`_risk_lb` with ``d_len = k`` from its table row (:func:`_lb_table`): the same
+    operations in the same order."""
+    if weighted:
+        return w_state * (acc + d_state) + w_path * tab[k, 0] + risk_floor
+    survival = (1.0 - risk_floor) * math.exp(acc - d_state)
+    for e in range(tab.shape[1]):
+        survival = survival * tab[k, e]
+    return 1.0 - survival
+
+
 # -- the bound (planner.bnb._Bounder) -------------------------------------------------------
 
 
@@ -254,7 +301,8 @@ def _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, re
 @njit(cache=True)
 def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, reward):
     """_Bounder.bound (its docstring and the module docstring of planner.bnb), with the
-    straight extensions' best utility (for :func:`_may_beat`); ``W[0]`` holds the steps."""
+    straight extensions' best utility and the :func:`_lb_table` (for :func:`_may_beat`);
+    ``W[0]`` holds the steps."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
@@ -267,7 +315,7 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
             K += 1
     current = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, 0.0, 0.0)
     if K == 0:
-        return max(reward / current, straight), straight
+        return max(reward / current, straight), straight, np.zeros((1, 1))
     idx = np.empty(K, np.int64)
     j = 0
     for x in range(n):
@@ -275,6 +323,8 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
             idx[j] = x
             j += 1
     bucket = np.zeros(K, np.int64)
+    # every extension bounded below has 0..K more cells and turn_step more turns
+    tab = _lb_table(M, turns, length, tmax, cmax, K, turn_step)
     if not paired:
         B = 1
         theta = np.zeros(1)
@@ -284,7 +334,7 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
         for j in range(K):
             x = idx[j]
             dx = dist[x] if math.isfinite(dist[x]) else 0.0
-            rho[j] = _risk_lb(M, acc, turns, length, tmax, cmax, dx, float(steps[x]), turn_step)
+            rho[j] = _lb_from(tab, steps[x], weighted, w_state, w_path, risk_floor, acc, dx)
         order = np.argsort(rho, kind="mergesort")
         B = min(buckets, K)
         theta = np.empty(B)
@@ -333,15 +383,15 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
             near = within[b, k + 1] + gamma * near if k > 0 else within[b, 1]
             k += 1
             reward_ub = gamma_pow[k] * reward + min(best_sum, near)
-            risk = max(theta[b], _risk_lb(M, acc, turns, length, tmax, cmax, inc_sum, float(k), turn_step))
+            risk = max(theta[b], _lb_from(tab, k, weighted, w_state, w_path, risk_floor, acc, inc_sum))
             q = reward_ub / risk
             if q > ratio_best:
                 ratio_best = q
-    return max(best, ratio_best), straight
+    return max(best, ratio_best), straight, tab
 
 
 @njit(cache=True)
-def _may_beat(M, W, v, last, acc, turns, length, tmax, cmax, reward, straight, target):
+def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straight, target):
     """_Bounder.may_beat (the Dinkelbach test) against utility ``target``."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
@@ -410,7 +460,12 @@ def _may_beat(M, W, v, last, acc, turns, length, tmax, cmax, reward, straight, t
     best = -math.inf
     fr_max = -math.inf
     for k in range(K + 1):
-        fr = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, float(k), turn if k >= 1 else 0.0)
+        if k == 0:
+            fr = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, 0.0, 0.0)
+        elif turn == turn_step:  # the bound's table has these rows
+            fr = _lb_from(tab, k, weighted, w_state, w_path, risk_floor, acc, 0.0)
+        else:
+            fr = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, float(k), turn)
         if fr > fr_max:
             fr_max = fr
         margin = gamma_pow[k] * reward - target * fr + gain[k]
@@ -451,9 +506,10 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
             C[BEST_LEN] = plen + 1
         on_path[w] = True
         _reachable(nb, w, on_path, steps, queue)
-        ub, straight = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r)
+        ub, straight, tab = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r)
         on_path[w] = False
-        if ub * (1 + 1e-9) <= best_u[0] or not _may_beat(M, W, w, d, a2, t2, l2, x2, c2, r, straight, best_u[0]):
+        if ub * (1 + 1e-9) <= best_u[0] or not _may_beat(M, W, tab, w, d, a2, t2, l2, x2, c2, r, straight,
+                                                         best_u[0]):
             C[PRUNED] += 1
             continue
         # insert in order: larger bound first, then smaller direction (d grows, so after equals)
@@ -505,7 +561,7 @@ def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
     on_path[s] = True
     C[PATH_LEN] = 1
     _reachable(M[0], s, on_path, W[0], W[5])
-    root_ub, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s])
+    root_ub, _, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s])
     _children(M, T, F, W, path, on_path, best_path, C, best_u, 0, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0,
               rewards[s])
     C[N_FRAMES] = 1

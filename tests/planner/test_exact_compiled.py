@@ -1,0 +1,186 @@
+"""The compiled branch and bound (planner/bnb_kernels.py) is the Python reference's search:
+the same plan, utility, bounds, node and prune counts and proof, on random 2-D and 3-D
+scenes of every connectivity, with and without a tether, both combinations, gamma 0..1,
+both bounds; exact against bruteforce with the compiled engine; the engine choice; the
+anytime stops (node limit, time limit, the service's stop flag)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from planner import Problem, RiskModel, get_planner
+from planner.errors import PlanningError
+from planner.risk import PathElement
+from tests.helpers import random_scene
+
+# (shape, connectivity, tether max length in metres or None): small enough for the Python engine
+CASES = [((4, 4), 4, None), ((4, 5), 8, None), ((4, 4), 4, 2.0), ((4, 4), 8, 2.5), ((3, 3), 8, 1.8),
+         ((2, 2, 2), 26, None), ((2, 2, 3), 6, None), ((3, 3, 2), 6, 1.6), ((2, 3, 2), 18, 1.5),
+         ((2, 3, 3), 26, 2.0), ((5, 4), 4, 3.0)]
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _same_search(a, b):
+    """Both engines ran the same search: the same plan and the same statistics, bitwise."""
+    assert a.cells == b.cells
+    assert a.utility == b.utility  # the same path, evaluated by the same evaluator
+    assert abs(a.utility - b.utility) <= 1e-12
+    for key in ("nodes", "pruned", "proven", "stopped", "root_bound", "upper_bound", "gap"):
+        assert a.stats[key] == b.stats[key], (key, a.stats[key], b.stats[key])
+
+
+def _both(problem, **options):
+    python = get_planner("exact", engine="python", **options).solve(problem)
+    compiled = get_planner("exact", engine="compiled", **options).solve(problem)
+    assert python.stats["engine"] == "python" and compiled.stats["engine"] == "compiled"
+    return python, compiled
+
+
+@SETTINGS
+@given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.3, 0.9, 1.0]),
+       combination=st.sampled_from(["weighted", "probabilistic"]), bound=st.sampled_from(["paired", "basic"]),
+       seed_with=st.sampled_from(["approx", None]), obstacles=st.sampled_from([0.0, 0.15, 0.3]))
+def test_compiled_equals_python(seed, case, gamma, combination, bound, seed_with, obstacles):
+    shape, conn, tether = case
+    scene = random_scene(seed, shape, conn, obstacles=obstacles, tether=tether, gamma=gamma,
+                         combination=combination)
+    _same_search(*_both(Problem(scene), bound=bound, seed=seed_with))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape, conn, tether, gamma, combination", [
+    ((8, 8), 4, None, 1.0, "weighted"), ((7, 7), 8, None, 0.9, "probabilistic"), ((7, 7), 8, 5.0, 0.9, "weighted"),
+    ((4, 4, 3), 26, None, 0.9, "weighted"), ((4, 4, 3), 6, 3.0, 1.0, "probabilistic")])
+@pytest.mark.parametrize("bound", ["paired", "basic"])
+def test_compiled_equals_python_when_cut_by_nodes(shape, conn, tether, gamma, combination, bound):
+    """Cut half-way by the node limit: the same incumbent, the same pending bound."""
+    problem = Problem(random_scene(3, shape, conn, obstacles=0.1, tether=tether, gamma=gamma,
+                                   combination=combination))
+    python, compiled = _both(problem, bound=bound, node_limit=150)
+    _same_search(python, compiled)
+    if compiled.stats["stopped"] == "node_limit":
+        assert compiled.stats["nodes"] == 150 and compiled.stats["upper_bound"] >= compiled.utility
+
+
+@pytest.mark.slow
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 100_000),
+       case=st.sampled_from([((4, 4), 4, None), ((3, 4), 8, None), ((3, 3), 8, 1.8), ((2, 2, 2), 26, None),
+                             ((2, 2, 3), 6, None), ((2, 3, 2), 18, 1.5), ((5, 4), 4, 3.0)]),
+       gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]), combination=st.sampled_from(["weighted", "probabilistic"]),
+       bound=st.sampled_from(["paired", "basic"]))
+def test_compiled_exact_equals_bruteforce(seed, case, gamma, combination, bound):
+    shape, conn, tether = case
+    problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))
+    brute = get_planner("bruteforce").solve(problem)
+    exact = get_planner("exact", engine="compiled", bound=bound, seed=None).solve(problem)
+    assert exact.stats["engine"] == "compiled"
+    assert exact.utility == pytest.approx(brute.utility, rel=1e-9)
+    assert exact.stats["proven"] and exact.stats["gap"] == 0.0
+    assert exact.stats["root_bound"] >= brute.utility * (1 - 1e-9)
+
+
+class _Detour(PathElement):
+    """A custom path element (cells off the straight line from the start): not compiled."""
+
+    name = ""  # not registered
+
+    def initial(self, start, stack, tether_length):
+        return 0
+
+    def step(self, state, ctx):
+        return state + (1 if ctx.d % 2 else 0)
+
+    def measure(self, state):
+        return float(state)
+
+    def risk(self, state):
+        return min(1.0, state / 20)
+
+
+def test_engine_choice():
+    scene = random_scene(5, (4, 4), 8, tether=3.0)
+    problem = Problem(scene)
+    assert get_planner("exact", engine="compiled").solve(problem).stats["engine"] == "compiled"
+    assert get_planner("exact", engine="python").solve(problem).stats["engine"] == "python"
+    assert "engine_reason" not in get_planner("exact", engine="python").solve(problem).stats
+    # a custom path element is never guessed at: the Python reference runs, and says why
+    model = RiskModel(scene)
+    model.path_elements = [*model.path_elements, _Detour(model)]
+    model.path_weights = [*model.path_weights, 1.0]
+    model.path_weight_sum = sum(model.path_weights)
+    custom = Problem(scene, model)
+    for engine in ("auto", "compiled"):
+        plan = get_planner("exact", engine=engine).solve(custom)
+        assert plan.stats["engine"] == "python" and "built-in" in plan.stats["engine_reason"]
+    with pytest.raises(PlanningError, match="engine"):
+        get_planner("exact", engine="fast").solve(problem)
+
+
+def test_auto_runs_python_only_for_a_small_search_before_the_kernels_are_built(monkeypatch):
+    from planner import cachedir
+    from planner.bnb import BranchAndBound
+
+    small = Problem(random_scene(0, (4, 4), 4))
+    big = Problem(random_scene(0, (30, 30), 8, obstacles=0.0))
+    planner = get_planner("exact")
+    monkeypatch.setattr(cachedir, "kernels_cached", lambda module="", function="": False)
+    assert planner.python_first(small) and not planner.python_first(big)
+    assert big.neighbours.shape[0] * 9 > BranchAndBound.AUTO_PYTHON_LABELS
+    plan = planner.solve(small)
+    assert plan.stats["engine"] == "python" and "vantage warmup" in plan.stats["engine_reason"]
+    monkeypatch.setattr(cachedir, "kernels_cached", lambda module="", function="": True)
+    assert not planner.python_first(small)
+    assert planner.solve(small).stats["engine"] == "compiled"
+
+
+def test_time_limit_and_progress():
+    seen = []
+    problem = Problem(random_scene(1, (16, 16), 8, obstacles=0.1, gamma=1.0))
+    t0 = time.perf_counter()
+    plan = get_planner("exact", engine="compiled", time_limit=0.5, progress=seen.append,
+                       progress_every=0.0).solve(problem)
+    assert time.perf_counter() - t0 < 10
+    if plan.stats["stopped"] == "time_limit":
+        assert not plan.stats["proven"] and plan.stats["upper_bound"] >= plan.utility
+        assert plan.stats["gap"] == pytest.approx((plan.stats["upper_bound"] - plan.utility)
+                                                  / plan.stats["upper_bound"])
+    assert all(p["upper_bound"] >= p["utility"] and set(p) >= {"nodes", "gap", "elapsed"} for p in seen)
+
+
+def test_the_service_stop_flag_stops_a_compiled_search(tmp_path):
+    """mission's StopFlag (a file a worker process sees) is looked at between slices."""
+    from mission.service.planning import StopFlag
+
+    stop = StopFlag(str(tmp_path))
+    problem = Problem(random_scene(2, (24, 24), 8, obstacles=0.1, gamma=1.0, tether=12.0))
+    get_planner("exact", engine="compiled", node_limit=5).solve(problem)  # kernels loaded, not timed
+    timer = threading.Timer(0.5, stop.set)
+    timer.start()
+    try:
+        t0 = time.perf_counter()
+        plan = get_planner("exact", engine="compiled", stop=stop).solve(problem)
+        took = time.perf_counter() - t0
+    finally:
+        timer.cancel()
+        stop.discard()
+    if plan.stats["proven"]:  # finished before the flag: nothing to check about stopping
+        return
+    assert plan.stats["stopped"] == "interrupted" and took < 0.5 + 5.0
+    assert plan.stats["upper_bound"] >= plan.utility > 0
+
+
+def test_compiled_state_is_per_solve():
+    """Two solves in a row (and a problem solved twice) give the same answer: nothing of one
+    search is left in the next."""
+    problem = Problem(random_scene(4, (6, 6), 8, obstacles=0.1, tether=4.0, gamma=0.9))
+    a = get_planner("exact", engine="compiled").solve(problem)
+    b = get_planner("exact", engine="compiled").solve(problem)
+    assert a.cells == b.cells and a.stats["nodes"] == b.stats["nodes"]
+    assert np.isfinite(a.stats["root_bound"])
