@@ -249,6 +249,15 @@ def _reachable(nb, v, on_path, steps, queue):
 
 
 @njit(cache=True)
+def _count_reachable(steps):
+    K = 0
+    for x in range(steps.shape[0]):
+        if steps[x] > 0:
+            K += 1
+    return K
+
+
+@njit(cache=True)
 def _dijkstra(nb, move_len, state_inc, v, on_path, dist, hk, hs, hl):
     """D(w) of _Bounder.visit_risk: least state increment of a walk from ``v`` through
     vertices off the path (inf where none); a heap keyed by (distance, vertex), heapq's order."""
@@ -299,15 +308,16 @@ def _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, re
 
 
 @njit(cache=True)
-def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, reward):
+def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, reward, straight):
     """_Bounder.bound (its docstring and the module docstring of planner.bnb), with the
-    straight extensions' best utility and the :func:`_lb_table` (for :func:`_may_beat`);
-    ``W[0]`` holds the steps."""
+    straight extensions' best utility (``straight``: already known, or < 0 to compute it)
+    and the :func:`_lb_table`; ``W[0]`` holds the steps."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
     steps, dist, hk, hs, hl, queue = W
-    straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
+    if straight < 0:
+        straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
     n = steps.shape[0]
     K = 0
     for x in range(n):
@@ -506,12 +516,28 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
             C[BEST_LEN] = plen + 1
         on_path[w] = True
         _reachable(nb, w, on_path, steps, queue)
-        ub, straight, tab = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r)
-        on_path[w] = False
-        if ub * (1 + 1e-9) <= best_u[0] or not _may_beat(M, W, tab, w, d, a2, t2, l2, x2, c2, r, straight,
-                                                         best_u[0]):
-            C[PRUNED] += 1
-            continue
+        # The reference computes the bound, then the Dinkelbach test; the child is pruned
+        # when either says so, and its bound is kept only when it is not. So the cheap test
+        # goes first here (with the straight extensions and the table it needs), and the
+        # bound is computed only for a child that passes it: the same decisions.
+        if M[8]:  # weighted: the test applies
+            straight = _straight(M, T, C, on_path, w, d, a2, t2, l2, p2, x2, c2, r) if M[28] else 0.0
+            tab = _lb_table(M, t2, l2, x2, c2, _count_reachable(steps), M[29])
+            if not _may_beat(M, W, tab, w, d, a2, t2, l2, x2, c2, r, straight, best_u[0]):
+                on_path[w] = False
+                C[PRUNED] += 1
+                continue
+            ub, _, _ = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r, straight)
+            on_path[w] = False
+            if ub * (1 + 1e-9) <= best_u[0]:
+                C[PRUNED] += 1
+                continue
+        else:
+            ub, _, _ = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r, -1.0)
+            on_path[w] = False
+            if ub * (1 + 1e-9) <= best_u[0]:  # (the Dinkelbach test is for the weighted combination)
+                C[PRUNED] += 1
+                continue
         # insert in order: larger bound first, then smaller direction (d grows, so after equals)
         i = m
         while i > 0 and kub[f, i - 1] < ub:
@@ -561,7 +587,7 @@ def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
     on_path[s] = True
     C[PATH_LEN] = 1
     _reachable(M[0], s, on_path, W[0], W[5])
-    root_ub, _, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s])
+    root_ub, _, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s], -1.0)
     _children(M, T, F, W, path, on_path, best_path, C, best_u, 0, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0,
               rewards[s])
     C[N_FRAMES] = 1

@@ -92,14 +92,14 @@ def _show_progress(p: dict) -> None:
           end="", file=sys.stderr, flush=True)
 
 
-def _announce_compile(command: str) -> float | None:
-    """Say on stderr that the kernels are about to be compiled (a cold cache); the start
-    time, or None when they are cached."""
+def _announce_compile(command: str, modules=("fast_kernels",)) -> float | None:
+    """Say on stderr that the kernels of ``modules`` are about to be compiled (a cold
+    cache); the start time, or None when they are cached."""
     import time
 
     from planner import cachedir  # no numba needed to know
 
-    if cachedir.kernels_cached():
+    if all(cachedir.kernels_cached(m) for m in modules):
         return None
     print(f"vantage {command}: compiling the planner's kernels for this machine, once (about 10-20 s); "
           f"cache: {cachedir.cache_state()}. `vantage warmup` does this ahead of time.", file=sys.stderr, flush=True)
@@ -121,8 +121,10 @@ def _plan(args) -> int:
     stop = threading.Event()
     planner = get_planner(args.algorithm, **_plan_options(args, stop))
     problem = Problem(scene)
-    python_first = args.algorithm == "approx" and planner.python_first(problem)
-    cold = _announce_compile("plan") if args.algorithm in ("approx", "exact") and not python_first else None
+    python_first = args.algorithm in ("approx", "exact") and planner.python_first(problem)
+    kernels = ("fast_kernels", "bnb_kernels") if args.algorithm == "exact" else ("fast_kernels",)
+    cold = (_announce_compile("plan", kernels) if args.algorithm in ("approx", "exact") and not python_first
+            else None)
     # Ctrl-C stops an exact search cleanly: it returns the incumbent with its gap.
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
@@ -154,8 +156,9 @@ def _plan(args) -> int:
 
 def warm_up() -> dict:
     """Compile (or load) every kernel: the free and the tethered directional search, the
-    expanded lower stage and the POI line of sight, on a small scene. Returns seconds per
-    part and the cache's location."""
+    expanded lower stage and the POI line of sight, on a small scene, and the exact
+    planner's compiled branch and bound (one set of kernels for every scene). Returns
+    seconds per part and the cache's location."""
     import time
 
     from planner import Problem, cachedir, get_planner, scene_from_dict
@@ -167,14 +170,19 @@ def warm_up() -> dict:
         t0 = time.monotonic()
         get_planner("approx").solve(Problem(scene_from_dict({**base, **extra})))
         out[name] = time.monotonic() - t0
+    t0 = time.monotonic()
+    tethered = Problem(scene_from_dict({**base, "tether": {"anchor": [0, 0], "max_length": 10.0}}))
+    get_planner("exact", engine="compiled", node_limit=20).solve(tethered)
+    out["exact"] = time.monotonic() - t0
     out["cache"] = cachedir.cache_state()
     return out
 
 
 def _warmup(args) -> int:
-    cold = _announce_compile("warmup")
+    cold = _announce_compile("warmup", ("fast_kernels", "bnb_kernels"))
     times = warm_up()
-    print(f"kernels ready: {times['free']:.1f} s (free), {times['tethered']:.1f} s (tethered); "
+    print(f"kernels ready: {times['free']:.1f} s (free), {times['tethered']:.1f} s (tethered), "
+          f"{times['exact']:.1f} s (exact); "
           f"{'compiled' if cold is not None else 'loaded from the cache'}; cache: {times['cache']}")
     return 0
 
