@@ -108,6 +108,7 @@ class _Bounder:
             self.length_index = -1  # an element of another meaning under the same name: kept at its level
         self.paired = paired
         self._straight = (None, 0.0)
+        self._walk = None
         self._adjacency = None  # per vertex: (neighbour, state increment of the move), built at first use
         # paired: every extension but the straight ones turns at least once
         self.turn_step = 1.0 if paired and self.turns_index >= 0 else 0.0
@@ -334,10 +335,63 @@ class _Bounder:
                     return True
                 turn = self.turn_step
             fixed_risk = self.risk_lb(lab, 0.0, k, np.where(k >= 1, turn, 0.0))
+            # and each extension is a walk of cells from a neighbour of the end (4. above)
+            gain = np.minimum(gain, self.walk_gain(lab.vertex, steps, target, K))
         else:
             fixed_risk = self.risk_lb(lab, 0.0, k)
         margin = self.gamma_pow[: K + 1] * reward - target * fixed_risk + gain
         return bool(np.max(margin) > -1e-9 * max(1.0, target * float(np.max(fixed_risk))))
+
+
+    def walk_table(self, target: float):
+        """``E[p, y]``: the most ``sum_j gamma^j q(w_j) - target * w_state * inc(w_j)`` of a
+        walk of p + 1 cells starting at ``y`` (position p from the end; its own entering
+        cost not counted), each cell entered by its move's exact state increment, path or
+        not; and ``enter[y, d]``, minus the cost of entering ``nb[y, d]`` (-inf where there
+        is none). Layers p < :data:`WALK_HORIZON` (and below the cell budget), recomputed
+        when ``target`` changes (the incumbent improved)."""
+        if self._walk is not None and self._walk[0] == target:
+            return self._walk[1], self._walk[2]
+        nb = self.nb
+        n, D = nb.shape
+        ok = nb >= 0
+        nbz = np.where(ok, nb, 0)
+        c = target * self.params.w_state * self.state_flat
+        enter = np.where(ok, -(c[nbz] * self.move_len[None, :]), -np.inf)
+        E = np.empty((walk_horizon(n), n))
+        E[0] = self.rewards
+        for p in range(1, len(E)):
+            E[p] = self.gamma_pow[p] * self.rewards + np.max(E[p - 1][nbz] + enter, axis=1)
+        self._walk = (target, E, enter)
+        return E, enter
+
+    def walk_gain(self, v: int, steps: np.ndarray, target: float, K: int) -> np.ndarray:
+        """Per k = 0..K, an upper bound on ``sum_j gamma^j q(w_j) - target * w_state * inc(w_j)``
+        over the k new cells of any extension from ``v`` (+inf past the table's layers): the
+        extension is a walk from a neighbour of ``v`` off the path (``steps == 1``)."""
+        E, enter = self.walk_table(target)
+        h = min(K, len(E))
+        out = np.full(K + 1, -np.inf)
+        out[0] = 0.0
+        for d in range(self.nb.shape[1]):
+            w = int(self.nb[v, d])
+            if w < 0 or steps[w] != 1:
+                continue
+            out[1: h + 1] = np.maximum(out[1: h + 1], E[:h, w] + enter[v, d])
+        out[h + 1:] = np.inf
+        return out
+
+
+#: Layers of the walk table (:meth:`_Bounder.walk_table`) at most, and its cells at most
+#: (layers x vertices): past them the walk term is not used (a longer extension keeps the
+#: other terms of the test), so memory stays within 32 MB on any map.
+WALK_HORIZON = 256
+WALK_CELLS = 4_000_000
+
+
+def walk_horizon(n: int) -> int:
+    """Layers of the walk table for ``n`` vertices."""
+    return max(1, min(n, WALK_HORIZON, WALK_CELLS // max(1, n)))
 
 
 class BranchAndBound(Planner):
@@ -557,7 +611,8 @@ class BranchAndBound(Planner):
         M, init_stack = _compiled_model(problem, bounder)
         n, D = problem.neighbours.shape
         best_u, best_path, seed_stats = self._seed(problem)
-        state = bk.new_state(n, D, len(init_stack), problem.risk_model.tether_model is not None)
+        state = bk.new_state(n, D, len(init_stack), problem.risk_model.tether_model is not None,
+                             walk_horizon(n) if bounder.paired and bounder.weighted else 1)
         ints, bytes_, floats, F, W, path, on_path, best_arr, C, best_box = state
         T = (ints, bytes_, floats)
         best_box[0] = best_u

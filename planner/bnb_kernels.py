@@ -48,9 +48,9 @@ N_FRAMES, PATH_LEN, BEST_LEN, NODES, PRUNED, N_NODES, SEG_COUNT, TRI_COUNT = ran
 FINISHED, NODE_LIMIT, PAUSED = 0, 1, 2
 
 
-def new_state(n, D, init_stack_len, has_tether):
+def new_state(n, D, init_stack_len, has_tether, walk_layers):
     """The search's arrays for ``n`` vertices and ``D`` moves (plain numpy; the kernels
-    fill them)."""
+    fill them), with ``walk_layers`` layers of the walk table."""
     cap = init_stack_len + n * D + n + 8 if has_tether else 1
     ints, bytes_, floats = _tether_lists(cap)
     frames = dict(
@@ -61,9 +61,11 @@ def new_state(n, D, init_stack_len, has_tether):
         reward=np.zeros((n + 1, D)))
     F = tuple(frames[k] for k in ("count", "next", "mark", "ub", "d", "v", "acc", "turns", "length", "top", "tmax",
                                   "cmax", "reward"))
-    # work arrays of the bound: BFS steps, Dijkstra distances, heap (room for every push)
+    # work arrays of the bound: BFS steps, Dijkstra distances, heap (room for every push),
+    # BFS queue; the walk table, its entering costs and the target it was made for
     W = (np.zeros(n, np.int64), np.zeros(n), np.zeros(n * D + 2), np.zeros(n * D + 2, np.int64),
-         np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64))
+         np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64), np.zeros((walk_layers, n)), np.zeros((n, D)),
+         np.full(1, np.nan))
     path = np.zeros(n + 1, np.int64)
     on_path = np.zeros(n, np.bool_)
     best_path = np.zeros(n + 1, np.int64)
@@ -315,7 +317,7 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
-    steps, dist, hk, hs, hl, queue = W
+    steps, dist, hk, hs, hl = W[0], W[1], W[2], W[3], W[4]
     if straight < 0:
         straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
     n = steps.shape[0]
@@ -467,6 +469,20 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
         if straight * (1 + 1e-9) > target:
             return True
         turn = turn_step
+        # each extension is a walk from a neighbour of the end (_Bounder.walk_gain)
+        E, enter = _walk_table(M, W, target)
+        h = min(K, E.shape[0])
+        for k in range(1, h + 1):
+            gw = -math.inf
+            for d in range(nb.shape[1]):
+                w = nb[v, d]
+                if w < 0 or steps[w] != 1:
+                    continue
+                val = E[k - 1, w] + enter[v, d]
+                if val > gw:
+                    gw = val
+            if gw < gain[k]:
+                gain[k] = gw
     best = -math.inf
     fr_max = -math.inf
     for k in range(K + 1):
@@ -482,6 +498,36 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
         if margin > best:
             best = margin
     return best > -1e-9 * max(1.0, target * fr_max)
+
+
+@njit(cache=True)
+def _walk_table(M, W, target):
+    """_Bounder.walk_table into ``W[6]`` (the table) and ``W[7]`` (the entering costs),
+    made again only when ``target`` is not the one ``W[8]`` holds."""
+    nb, move_len, state_flat, rewards, gamma_pow, w_state = M[0], M[1], M[4], M[5], M[6], M[12]
+    E, enter, made_for = W[6], W[7], W[8]
+    if made_for[0] == target:
+        return E, enter
+    n, D = nb.shape
+    tw = target * w_state
+    for y in range(n):
+        for d in range(D):
+            w = nb[y, d]
+            enter[y, d] = -((tw * state_flat[w]) * move_len[d]) if w >= 0 else -math.inf
+    for y in range(n):
+        E[0, y] = rewards[y]
+    for p in range(1, E.shape[0]):
+        for y in range(n):
+            best = -math.inf
+            for d in range(D):
+                w = nb[y, d]
+                if w >= 0:
+                    val = E[p - 1, w] + enter[y, d]
+                    if val > best:
+                        best = val
+            E[p, y] = gamma_pow[p] * rewards[y] + best
+    made_for[0] = target
+    return E, enter
 
 
 # -- the search --------------------------------------------------------------------------
