@@ -127,13 +127,14 @@ def _approx_cases(sizes, log):
     return out
 
 
-def _exact_planner(time_limit):
+def _exact_planner(time_limit, engine=None):
     """The registered "exact" planner, bounded: by time where it supports it, else by
-    the number of paths it may evaluate."""
+    the number of paths it may evaluate; in ``engine`` where it has engines."""
     get_planner("approx")  # load the built-in planners
     opts = type(get_planner("exact")).options
+    extra = {"engine": engine} if engine is not None and "engine" in opts else {}
     if "time_limit" in opts:
-        return get_planner("exact", time_limit=time_limit)
+        return get_planner("exact", time_limit=time_limit, **extra)
     if "max_paths" in opts:
         return get_planner("exact", max_paths=2_000_000)
     return get_planner("exact")
@@ -147,16 +148,26 @@ def _exact_cases(sizes, log):
     import scipy.signal  # noqa: F401  exact imports it on its first solve (kept out of `import planner`): not timed
 
     out = []
-    planner = _exact_planner(sizes["exact_time_limit"])
+    # the compiled engine (compiled on a cold cache by the untimed first call below), and the
+    # baseline in the same run: the Python reference engine (where the planner has engines)
+    planner = _exact_planner(sizes["exact_time_limit"], engine="compiled")
+    baseline = _exact_planner(sizes["exact_time_limit"], engine="python")
+    has_engines = "engine" in planner.config
     for shape in sizes["exact"]:
         log(f"exact {shape[0]}x{shape[1]} ...")
-        times, nodes, proven, counts, complete = [], [], [], [], []
+        times, nodes, proven, counts, complete, base_times, engines = [], [], [], [], [], [], set()
         for scene in _exact_instances(shape, sizes["exact_instances"], 0.9):
             problem = Problem(scene)
             problem.risk_model  # noqa: B018
+            if has_engines:
+                get_planner("exact", engine="compiled", node_limit=1).solve(problem)  # kernels loaded: not timed
+                t0 = time.perf_counter()
+                baseline.solve(problem)
+                base_times.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             plan = planner.solve(problem)
             times.append(time.perf_counter() - t0)
+            engines.add(plan.stats.get("engine", "python"))
             nodes.append(int(plan.stats.get("nodes", 0)))
             proven.append(bool(plan.stats.get("proven", False)))
             c, ok = count_simple_paths_fast(problem, sizes["count_limit"])
@@ -165,7 +176,10 @@ def _exact_cases(sizes, log):
         name = f"exact-{shape[0]}x{shape[1]}"
         target = {"exact-6x6": TARGETS["exact-6x6-mean-s"], "exact-8x8": TARGETS["exact-8x8-mean-s"]}.get(name)
         mean = statistics.fmean(times)
+        base_mean = statistics.fmean(base_times) if base_times else None
         out.append({"case": name, "instances": len(times), "planner": planner.name,
+                    "engine": ",".join(sorted(engines)), "python_mean_s": base_mean,
+                    "speedup": base_mean / mean if base_mean else None,
                     "mean_s": mean, "max_s": max(times), "times_s": times,
                     "nodes_mean": statistics.fmean(nodes), "nodes_max": max(nodes), "proven": sum(proven),
                     "bruteforce_paths_mean": statistics.fmean(counts), "bruteforce_paths_complete": all(complete),
@@ -288,12 +302,16 @@ def format_table(results: dict) -> str:
         else:
             lines.append(f"\ncold first call (empty numba cache): {c['no_tether_first_call_s']:.2f} s without tether, "
                          f"+{c['tether_first_call_s']:.2f} s for the tether kernel")
-    lines += ["", "| case | planner | mean | max | nodes mean | bruteforce paths mean | proven | target | holds |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "| case | planner | engine | mean | max | Python engine mean | speed-up | nodes mean "
+              "| bruteforce paths mean | proven | target | holds |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results["exact"]:
         paths = f"{r['bruteforce_paths_mean']:.3g}" + ("" if r["bruteforce_paths_complete"] else " (at least)")
-        lines.append(f"| {r['case']} | {r['planner']} | {_s(r['mean_s'])} | {_s(r['max_s'])} | {r['nodes_mean']:.3g} "
-                     f"| {paths} | {r['proven']}/{r['instances']} | {r['target']} | {'yes' if r['holds'] else 'NO'} |")
+        base = _s(r["python_mean_s"]) if r.get("python_mean_s") else "-"
+        speedup = f"{r['speedup']:.1f}x" if r.get("speedup") else "-"
+        lines.append(f"| {r['case']} | {r['planner']} | {r.get('engine', '')} | {_s(r['mean_s'])} | {_s(r['max_s'])} "
+                     f"| {base} | {speedup} | {r['nodes_mean']:.3g} | {paths} | {r['proven']}/{r['instances']} "
+                     f"| {r['target']} | {'yes' if r['holds'] else 'NO'} |")
     lines += ["", "| quality (approx / exact utility) | instances | exact proven | mean | worst |",
               "|---|---|---|---|---|"]
     for r in results["quality"]:

@@ -21,7 +21,7 @@ end can still reach without crossing the path count as "off the path"; that set 
 recomputed per node by a flood fill on the neighbour table.
 
 The paired bound (``bound="paired"``, the default) is the basic one made tighter in
-three ways, each an upper bound on every extension's utility on its own:
+four ways, each an upper bound on every extension's utility on its own:
 
 1. **Straight or turning.** When the model counts turns (the built-in ``turns``
    element), an extension either repeats the last move at every step (any one direction
@@ -55,6 +55,19 @@ three ways, each an upper bound on every extension's utility on its own:
    r_state(w) over distinct vertices (a vertex is collected once, and gamma^j <= 1);
    and its fixed risk takes the extra turn for k >= 1 when the straight extensions
    (evaluated by the same node's bound) do not already beat lambda.
+4. **Walks from the end** (weighted, in the Dinkelbach test). The k new cells of an
+   extension are a walk w_1..w_k, w_1 a neighbour of the end off the path, each w_i
+   entered by a move a_i. Their part of reward - lambda * risk is at most
+   sum_i gamma^(k-i) q(w_i) - lambda * w_state * r_state(w_i) * |a_i| (the state term is
+   exactly that, the others are in the fixed risk), and the most of that sum over *all*
+   walks of k cells from that neighbour (revisits and the path's own cells allowed: a
+   relaxation) is the table ``E[k-1, w_1]`` minus w_1's entering cost, by dynamic
+   programming from the walk's end: E[0, y] = q(y), E[p, y] = gamma^p q(y) + max over
+   moves y -> y' of E[p-1, y'] - lambda w_state r_state(y') |a|. The table depends on
+   lambda (the incumbent) only, not on the node: it is made again when the incumbent
+   improves (layers p < 256, and at most 4e6 cells; past that the term is not used). It
+   pairs each reward with the risk of the cells that lead to it, which the other terms
+   cannot: a far reward costs the state risk of the way there.
 
 Anytime: with ``time_limit`` (seconds), ``node_limit`` or a ``stop`` event the search
 returns its incumbent, the proven upper bound over everything not yet explored, and the

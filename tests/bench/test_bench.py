@@ -31,6 +31,8 @@ def test_bench_tiny_writes_json(tmp_path, capsys):
         assert r["engine"] == "compiled"
     for r in data["exact"]:
         assert {"mean_s", "max_s", "nodes_mean", "bruteforce_paths_mean", "proven", "instances", "holds"} <= set(r)
+        # the compiled engine, its Python baseline measured in the same run
+        assert r["engine"] == "compiled" and r["python_mean_s"] > 0 and r["speedup"] > 0
     variants = {(r["gamma"], r["variant"]) for r in data["quality"]}
     assert variants == {(g, v) for g in (0.9, 1.0) for v in ("per-vertex", "all-labels")}
     for r in data["quality"]:
