@@ -429,7 +429,7 @@ class BranchAndBound(Planner):
     engine : str
         ``"auto"`` (default): ``"compiled"`` when the model allows it
         (:func:`planner.fast.fast_path_available`) unless the kernels are not compiled
-        yet and the search is small (:meth:`python_first`); else ``"python"``.
+        yet and the search is small or time-limited (:meth:`python_first`); else ``"python"``.
         ``"compiled"`` on a model it does not implement runs the Python reference (and
         says why in ``stats.engine_reason``).
     """
@@ -447,16 +447,18 @@ class BranchAndBound(Planner):
 
     def python_first(self, problem: Problem) -> bool:
         """Whether ``engine="auto"`` runs this problem in Python because the kernels are
-        not compiled yet and the search is small."""
+        not compiled yet and the search is small, or has a time limit (an anytime search,
+        the service's: compiling would spend its budget, and a worker stopped at the limit
+        would lose the compile)."""
         from .cachedir import kernels_cached
         from .fast import fast_path_available
 
         if self.config["engine"] != "auto" or not fast_path_available(problem.risk_model):
             return False
-        n, moves = problem.neighbours.shape
-        if n * (moves + 1) > self.AUTO_PYTHON_LABELS:
+        if kernels_cached("bnb_kernels", "resume"):
             return False
-        return not kernels_cached("bnb_kernels", "resume")
+        n, moves = problem.neighbours.shape
+        return n * (moves + 1) <= self.AUTO_PYTHON_LABELS or self.config["time_limit"] is not None
 
     def _engine(self, problem: Problem) -> tuple[str, str | None]:
         """The engine this problem runs in, and why when it is not the one asked for."""

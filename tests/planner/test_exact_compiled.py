@@ -132,6 +132,8 @@ def test_auto_runs_python_only_for_a_small_search_before_the_kernels_are_built(m
     planner = get_planner("exact")
     monkeypatch.setattr(cachedir, "kernels_cached", lambda module="", function="": False)
     assert planner.python_first(small) and not planner.python_first(big)
+    # an anytime search (the service's) does not spend its budget on the compiler
+    assert get_planner("exact", time_limit=5.0).python_first(big)
     assert big.neighbours.shape[0] * 9 > BranchAndBound.AUTO_PYTHON_LABELS
     plan = planner.solve(small)
     assert plan.stats["engine"] == "python" and "vantage warmup" in plan.stats["engine_reason"]

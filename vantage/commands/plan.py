@@ -101,7 +101,8 @@ def _announce_compile(command: str, modules=("fast_kernels",)) -> float | None:
 
     if all(cachedir.kernels_cached(m) for m in modules):
         return None
-    print(f"vantage {command}: compiling the planner's kernels for this machine, once (about 10-20 s); "
+    took = "about a minute" if "bnb_kernels" in modules else "about 10-20 s"  # exact's kernels: ~45 s of CPU more
+    print(f"vantage {command}: compiling the planner's kernels for this machine, once ({took}); "
           f"cache: {cachedir.cache_state()}. `vantage warmup` does this ahead of time.", file=sys.stderr, flush=True)
     return time.monotonic()
 
