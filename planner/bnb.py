@@ -641,7 +641,7 @@ class BranchAndBound(Planner):
         stop, progress = cfg["stop"], cfg["progress"]
         next_report = t0 + cfg["progress_every"]
         stopped = None
-        chunk = 64
+        chunk = 1  # grows to ~20 ms of nodes: a node can take tens of milliseconds on a big tethered map
         while True:
             pause_at = int(min(node_limit, int(C[bk.NODES]) + chunk))
             ts = time.perf_counter()

@@ -174,7 +174,7 @@ def test_the_service_stop_flag_stops_a_compiled_search(tmp_path):
         stop.discard()
     if plan.stats["proven"]:  # finished before the flag: nothing to check about stopping
         return
-    assert plan.stats["stopped"] == "interrupted" and took < 0.5 + 5.0
+    assert plan.stats["stopped"] == "interrupted" and took < 0.5 + 3.0
     assert plan.stats["upper_bound"] >= plan.utility > 0
 
 
