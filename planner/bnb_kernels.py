@@ -686,3 +686,17 @@ def pending_bound(F, C) -> float:
         if nxt[f] < count[f]:
             best = max(best, float(kub[f, nxt[f]:count[f]].max()))
     return best
+
+
+def _drop_stale_cache() -> None:
+    """This module's kernels inline fast_kernels' (the tether rule, the risk, the heap):
+    numba's cache does not know, so when fast_kernels.py changes this module's cached
+    kernels are dropped (:func:`planner.cachedir.drop_stale`)."""
+    from .cachedir import drop_stale
+
+    folder = getattr(getattr(resume, "_cache", None), "_cache_path", None)  # numba's, per source folder
+    if folder is not None:
+        drop_stale(folder, __name__.rpartition(".")[2], [fk.__file__])
+
+
+_drop_stale_cache()

@@ -21,7 +21,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["CACHE_DIR", "cache_state", "kernels_cached"]
+__all__ = ["CACHE_DIR", "cache_state", "kernels_cached", "drop_stale"]
 
 
 def _writable(folder: Path) -> bool:
@@ -72,3 +72,38 @@ def kernels_cached(module: str = "fast_kernels", function: str = "") -> bool:
         return False
     pattern = f"{module}.{function}-*.nbi" if function else f"{module}.*.nbi"
     return any(CACHE_DIR.rglob(pattern))
+
+
+def drop_stale(folder, module: str, dependencies) -> bool:
+    """Remove ``module``'s cached kernels from ``folder`` (numba's cache folder of that
+    module's source) when the source files ``dependencies`` changed since they were cached.
+
+    numba keys a cached kernel by its own source file only; a kernel that inlines or calls
+    kernels of another file keeps their old machine code when that file changes. So a
+    hash of the other files is kept beside the cache (``<module>.deps``), and on a
+    mismatch the module's cache files go: numba compiles them again at first use. Returns
+    whether it removed anything."""
+    import hashlib
+
+    folder = Path(folder)
+    digest = hashlib.sha256()
+    for source in dependencies:
+        digest.update(Path(source).read_bytes())
+    stamp = digest.hexdigest()
+    mark = folder / f"{module}.deps"
+    try:
+        if mark.read_text() == stamp:
+            return False
+    except OSError:
+        pass
+    removed = False
+    try:
+        for f in folder.glob(f"{module}.*"):
+            if f.suffix in (".nbi", ".nbc"):
+                f.unlink(missing_ok=True)
+                removed = True
+        folder.mkdir(parents=True, exist_ok=True)
+        mark.write_text(stamp)
+    except OSError:
+        pass  # a read-only cache: numba cannot write it either
+    return removed

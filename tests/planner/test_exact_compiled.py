@@ -186,3 +186,25 @@ def test_compiled_state_is_per_solve():
     b = get_planner("exact", engine="compiled").solve(problem)
     assert a.cells == b.cells and a.stats["nodes"] == b.stats["nodes"]
     assert np.isfinite(a.stats["root_bound"])
+
+
+def test_stale_kernels_are_dropped_when_a_file_they_inline_changes(tmp_path):
+    """numba's cache keys bnb_kernels by its own file; cachedir.drop_stale removes its cached
+    kernels when fast_kernels.py (inlined into them) changes, and only then."""
+    from planner.cachedir import drop_stale
+
+    dep = tmp_path / "fast_kernels.py"
+    dep.write_text("x = 1\n")
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    kept = cache / "fast_kernels._search-1.py311.nbi"
+    files = [cache / "bnb_kernels.resume-1.py311.nbi", cache / "bnb_kernels.resume-1.py311.1.nbc"]
+    for f in [*files, kept]:
+        f.write_bytes(b"")
+    assert drop_stale(cache, "bnb_kernels", [dep])  # no stamp yet: what is there may be stale
+    assert not any(f.exists() for f in files) and kept.exists()
+    for f in files:
+        f.write_bytes(b"")  # compiled again
+    assert not drop_stale(cache, "bnb_kernels", [dep]) and all(f.exists() for f in files)
+    dep.write_text("x = 2\n")  # the other file changed
+    assert drop_stale(cache, "bnb_kernels", [dep]) and not any(f.exists() for f in files)
