@@ -61,9 +61,10 @@ four ways, each an upper bound on every extension's utility on its own:
    sum_i gamma^(k-i) q(w_i) - lambda * w_state * r_state(w_i) * |a_i| (the state term is
    exactly that, the others are in the fixed risk), and the most of that sum over *all*
    walks of k cells from that neighbour (revisits and the path's own cells allowed: a
-   relaxation) is the table ``E[k-1, w_1]`` minus w_1's entering cost, by dynamic
-   programming from the walk's end: E[0, y] = q(y), E[p, y] = gamma^p q(y) + max over
-   moves y -> y' of E[p-1, y'] - lambda w_state r_state(y') |a|. The table depends on
+   relaxation; walks never step straight back, as a simple path never does) is the
+   table ``E[k-1, w_1, a_1]`` minus w_1's entering cost, by dynamic programming from the
+   walk's end: E[0, y, d] = q(y), E[p, y, d] = gamma^p q(y) + max over moves e != -d,
+   y -> y' of E[p-1, y', e] - lambda w_state r_state(y') |e|. The table depends on
    lambda (the incumbent) only, not on the node: it is made again when the incumbent
    improves (layers p < 256, and at most 4e6 cells; past that the term is not used). It
    pairs each reward with the risk of the cells that lead to it, which the other terms
@@ -127,6 +128,8 @@ class _Bounder:
         self.turn_step = 1.0 if paired and self.turns_index >= 0 else 0.0
         self.buckets = buckets
         self.move_len = np.asarray(problem.grid.move_lengths, dtype=np.float64)
+        # the move back along each move (a simple path never makes it next)
+        self.opposite = np.array([problem.grid.move_index(-m) for m in problem.grid.moves], dtype=np.int64)
         p = model.params
         self.params = p
         self.res = model.resolution
@@ -357,12 +360,12 @@ class _Bounder:
 
 
     def walk_table(self, target: float):
-        """``E[p, y]``: the most ``sum_j gamma^j q(w_j) - target * w_state * inc(w_j)`` of a
-        walk of p + 1 cells starting at ``y`` (position p from the end; its own entering
-        cost not counted), each cell entered by its move's exact state increment, path or
-        not; and ``enter[y, d]``, minus the cost of entering ``nb[y, d]`` (-inf where there
-        is none). Layers p < :data:`WALK_HORIZON` (and below the cell budget), recomputed
-        when ``target`` changes (the incumbent improved)."""
+        """``E[p, y, d]``: the most ``sum_j gamma^j q(w_j) - target * w_state * inc(w_j)`` of a
+        walk of p + 1 cells starting at ``y``, entered by move ``d`` (position p from the
+        end; its own entering cost not counted), that never steps straight back, each cell
+        entered at its move's exact state increment, path or not; and ``enter[y, d]``,
+        minus the cost of entering ``nb[y, d]`` (-inf where there is none). Layers
+        p < :func:`walk_horizon`, recomputed when ``target`` changes (the incumbent improved)."""
         if self._walk is not None and self._walk[0] == target:
             return self._walk[1], self._walk[2]
         nb = self.nb
@@ -371,10 +374,15 @@ class _Bounder:
         nbz = np.where(ok, nb, 0)
         c = target * self.params.w_state * self.state_flat
         enter = np.where(ok, -(c[nbz] * self.move_len[None, :]), -np.inf)
-        E = np.empty((walk_horizon(n), n))
-        E[0] = self.rewards
+        # allowed[d, e]: move e may follow move d (not its reverse)
+        allowed = np.ones((D, D), dtype=bool)
+        allowed[np.arange(D), self.opposite] = False
+        E = np.empty((walk_horizon(n, D), n, D))
+        E[0] = self.rewards[:, None]
         for p in range(1, len(E)):
-            E[p] = self.gamma_pow[p] * self.rewards + np.max(E[p - 1][nbz] + enter, axis=1)
+            follow = E[p - 1][nbz, np.arange(D)[None, :]] + enter  # (y, e): continue by move e
+            best = np.max(np.where(allowed[None, :, :], follow[:, None, :], -np.inf), axis=2)
+            E[p] = self.gamma_pow[p] * self.rewards[:, None] + best
         self._walk = (target, E, enter)
         return E, enter
 
@@ -390,21 +398,21 @@ class _Bounder:
             w = int(self.nb[v, d])
             if w < 0 or steps[w] != 1:
                 continue
-            out[1: h + 1] = np.maximum(out[1: h + 1], E[:h, w] + enter[v, d])
+            out[1: h + 1] = np.maximum(out[1: h + 1], E[:h, w, d] + enter[v, d])
         out[h + 1:] = np.inf
         return out
 
 
-#: Layers of the walk table (:meth:`_Bounder.walk_table`) at most, and its cells at most
-#: (layers x vertices): past them the walk term is not used (a longer extension keeps the
-#: other terms of the test), so memory stays within 32 MB on any map.
+#: Layers of the walk table (:meth:`_Bounder.walk_table`) at most, and its entries at most
+#: (layers x vertices x moves): past them the walk term is not used (a longer extension
+#: keeps the other terms of the test), so memory stays within 32 MB on any map.
 WALK_HORIZON = 256
 WALK_CELLS = 4_000_000
 
 
-def walk_horizon(n: int) -> int:
-    """Layers of the walk table for ``n`` vertices."""
-    return max(1, min(n, WALK_HORIZON, WALK_CELLS // max(1, n)))
+def walk_horizon(n: int, moves: int) -> int:
+    """Layers of the walk table for ``n`` vertices and ``moves`` moves."""
+    return max(1, min(n, WALK_HORIZON, WALK_CELLS // max(1, n * moves)))
 
 
 class BranchAndBound(Planner):
@@ -627,7 +635,7 @@ class BranchAndBound(Planner):
         n, D = problem.neighbours.shape
         best_u, best_path, seed_stats = self._seed(problem)
         state = bk.new_state(n, D, len(init_stack), problem.risk_model.tether_model is not None,
-                             walk_horizon(n) if bounder.paired and bounder.weighted else 1)
+                             walk_horizon(n, D) if bounder.paired and bounder.weighted else 1)
         ints, bytes_, floats, F, W, path, on_path, best_arr, C, best_box = state
         T = (ints, bytes_, floats)
         best_box[0] = best_u
@@ -718,7 +726,7 @@ def _compiled_model(problem: Problem, bounder: _Bounder):
          float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
          np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), shape, strides, coords,
          int(bounder.length_index), int(bounder.turns_index), bool(bounder.paired), float(bounder.turn_step),
-         int(bounder.buckets))
+         int(bounder.buckets), np.ascontiguousarray(bounder.opposite, dtype=np.int64))
     return M, init_stack
 
 

@@ -24,7 +24,8 @@ Arguments are grouped in tuples, built by :func:`planner.bnb._compiled_model`:
 risk, or log-survival), state_inc (the bound's, >= 0), state_flat, rewards, gamma_pow,
 gamma, weighted, elem_code, elem_w, wsum, w_state, w_path, risk_floor, path_hazard,
 turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length, blocked, shape,
-strides, coords, length_index, turns_index, paired, turn_step, buckets.
+strides, coords, length_index, turns_index, paired, turn_step, buckets, opposite (the
+reverse of each move).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def new_state(n, D, init_stack_len, has_tether, walk_layers):
     # work arrays of the bound: BFS steps, Dijkstra distances, heap (room for every push),
     # BFS queue; the walk table, its entering costs and the target it was made for
     W = (np.zeros(n, np.int64), np.zeros(n), np.zeros(n * D + 2), np.zeros(n * D + 2, np.int64),
-         np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64), np.zeros((walk_layers, n)), np.zeros((n, D)),
+         np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64), np.zeros((walk_layers, n, D)), np.zeros((n, D)),
          np.full(1, np.nan))
     path = np.zeros(n + 1, np.int64)
     on_path = np.zeros(n, np.bool_)
@@ -100,7 +101,8 @@ def _extend(M, T, C, u, last, acc, turns, length, top, tmax, cmax, v, d):
     the tether would be over its maximum (no node is made then)."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
-     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
+     opposite) = M
     step = move_len[d]
     if weighted:
         nacc = acc + state_cost[v] * step
@@ -142,7 +144,8 @@ def _risk(M, acc, turns, length, tmax, cmax):
     """RiskModel.risk of a label (fast_kernels' ``_risk``, bitwise the evaluator's)."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
-     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
+     opposite) = M
     return fk._risk(acc, turns, length, tmax, cmax, weighted, elem_code, elem_w, wsum, w_state, w_path, risk_floor,
                     path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
 
@@ -153,7 +156,8 @@ def _risk_lb(M, acc, turns, length, tmax, cmax, d_state, d_len, d_turns):
     length by ``d_len`` cells and the turns by ``d_turns``, other elements at their level."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
-     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
+     opposite) = M
     if weighted:
         r_path = 0.0
         if wsum > 0:
@@ -316,7 +320,8 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
     and the :func:`_lb_table`; ``W[0]`` holds the steps."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
-     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
+     opposite) = M
     steps, dist, hk, hs, hl = W[0], W[1], W[2], W[3], W[4]
     if straight < 0:
         straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
@@ -407,7 +412,8 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
     """_Bounder.may_beat (the Dinkelbach test) against utility ``target``."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
-     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets) = M
+     max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
+     opposite) = M
     if not weighted:
         return True
     steps = W[0]
@@ -478,7 +484,7 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
                 w = nb[v, d]
                 if w < 0 or steps[w] != 1:
                     continue
-                val = E[k - 1, w] + enter[v, d]
+                val = E[k - 1, w, d] + enter[v, d]
                 if val > gw:
                     gw = val
             if gw < gain[k]:
@@ -514,18 +520,22 @@ def _walk_table(M, W, target):
         for d in range(D):
             w = nb[y, d]
             enter[y, d] = -((tw * state_flat[w]) * move_len[d]) if w >= 0 else -math.inf
+    opposite = M[31]
     for y in range(n):
-        E[0, y] = rewards[y]
+        for d in range(D):
+            E[0, y, d] = rewards[y]
+    follow = np.empty(D)
     for p in range(1, E.shape[0]):
         for y in range(n):
-            best = -math.inf
-            for d in range(D):
-                w = nb[y, d]
-                if w >= 0:
-                    val = E[p - 1, w] + enter[y, d]
-                    if val > best:
-                        best = val
-            E[p, y] = gamma_pow[p] * rewards[y] + best
+            for e in range(D):  # continue by move e
+                w = nb[y, e]
+                follow[e] = E[p - 1, w, e] + enter[y, e] if w >= 0 else -math.inf
+            for d in range(D):  # entered by move d: any continuation but straight back
+                best = -math.inf
+                for e in range(D):
+                    if e != opposite[d] and follow[e] > best:
+                        best = follow[e]
+                E[p, y, d] = gamma_pow[p] * rewards[y] + best
     made_for[0] = target
     return E, enter
 
