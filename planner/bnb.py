@@ -453,15 +453,27 @@ class BranchAndBound(Planner):
     #: threshold); a larger one compiles, once per machine.
     AUTO_PYTHON_LABELS = 5000
 
+    #: Combinations the compiled search implements (its bounds and risk): another one, even
+    #: one the compiled approx search knows, runs the Python reference.
+    COMPILED_COMBINATIONS = ("weighted", "probabilistic")
+
+    def compiled_supported(self, problem: Problem) -> bool:
+        """Whether the compiled search computes exactly what the reference does on this
+        problem's model: built-in elements only (:func:`planner.fast.fast_path_available`)
+        and a combination of :data:`COMPILED_COMBINATIONS`."""
+        from .fast import fast_path_available
+
+        model = problem.risk_model
+        return model.combination in self.COMPILED_COMBINATIONS and fast_path_available(model)
+
     def python_first(self, problem: Problem) -> bool:
         """Whether ``engine="auto"`` runs this problem in Python because the kernels are
         not compiled yet and the search is small, or has a time limit (an anytime search,
         the service's: compiling would spend its budget, and a worker stopped at the limit
         would lose the compile)."""
         from .cachedir import kernels_cached
-        from .fast import fast_path_available
 
-        if self.config["engine"] != "auto" or not fast_path_available(problem.risk_model):
+        if self.config["engine"] != "auto" or not self.compiled_supported(problem):
             return False
         if kernels_cached("bnb_kernels", "resume"):
             return False
@@ -470,15 +482,14 @@ class BranchAndBound(Planner):
 
     def _engine(self, problem: Problem) -> tuple[str, str | None]:
         """The engine this problem runs in, and why when it is not the one asked for."""
-        from .fast import fast_path_available
-
         engine = self.config["engine"]
         if engine not in ("auto", "compiled", "python"):
             raise PlanningError(f"exact: engine must be 'auto', 'compiled' or 'python', got {engine!r}")
         if engine == "python":
             return "python", None
-        if not fast_path_available(problem.risk_model):
-            return "python", "the compiled search implements only the built-in risk elements and combinations"
+        if not self.compiled_supported(problem):
+            return "python", ("the compiled search implements only the built-in risk elements and the "
+                              f"combinations {', '.join(self.COMPILED_COMBINATIONS)}")
         if engine == "auto" and self.python_first(problem):
             return "python", "compiled kernel not built yet (vantage warmup)"
         return "compiled", None

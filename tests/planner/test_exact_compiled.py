@@ -119,6 +119,10 @@ def test_engine_choice():
     for engine in ("auto", "compiled"):
         plan = get_planner("exact", engine=engine).solve(custom)
         assert plan.stats["engine"] == "python" and "built-in" in plan.stats["engine_reason"]
+    # nor a combination the compiled search does not implement (another helper's, say)
+    other = RiskModel(scene)
+    other.combination = "another"
+    assert not get_planner("exact").compiled_supported(Problem(scene, other))
     with pytest.raises(PlanningError, match="engine"):
         get_planner("exact", engine="fast").solve(problem)
 
