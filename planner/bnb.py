@@ -18,7 +18,9 @@ itself):
 
 The utility bound is the maximum over k of the ratio. Only vertices that the current
 end can still reach without crossing the path count as "off the path"; that set is
-recomputed per node by a flood fill on the neighbour table.
+recomputed per node by a flood fill on the neighbour table. Cells farther from the
+tether's anchor than its maximum length are never reachable (the taut tether is at least
+that straight distance, and a longer tether refuses the move).
 
 The paired bound (``bound="paired"``, the default) is the basic one made tighter in
 four ways, each an upper bound on every extension's utility on its own:
@@ -128,6 +130,15 @@ class _Bounder:
         self.turn_step = 1.0 if paired and self.turns_index >= 0 else 0.0
         self.buckets = buckets
         self.move_len = np.asarray(problem.grid.move_lengths, dtype=np.float64)
+        # cells no feasible path visits: the taut tether is at least the straight distance from
+        # its anchor (a polyline from it), so where that is over the maximum the move is refused
+        self.out_of_reach = np.zeros(n, dtype=bool)
+        if model.tether_model is not None:
+            tm = model.tether_model
+            cells = np.array(np.unravel_index(np.arange(n), problem.grid.shape), dtype=np.float64).T
+            anchor = np.array(tm.cell(tm.anchor_id), dtype=np.float64)
+            straight = np.sqrt(((cells - anchor) ** 2).sum(axis=1)) * model.resolution
+            self.out_of_reach = straight > float(model.tether.max_length) + 2e-9  # rounding of the sums: 1e-14 m
         # the move back along each move (a simple path never makes it next)
         self.opposite = np.array([problem.grid.move_index(-m) for m in problem.grid.moves], dtype=np.int64)
         p = model.params
@@ -140,7 +151,7 @@ class _Bounder:
     def reachable(self, v: int, on_path: np.ndarray) -> np.ndarray:
         """Steps from ``v`` to every vertex reachable without touching the path (-1 where
         unreachable, and at ``v`` itself), by breadth-first flood fill."""
-        seen = on_path.copy()
+        seen = on_path | self.out_of_reach
         frontier = np.array([v])
         steps = np.full(len(on_path), -1, dtype=np.int64)
         nb = self.nb
@@ -292,7 +303,7 @@ class _Bounder:
             cost = np.where(ok, self.state_inc[np.where(ok, nb, 0)] * self.move_len[None, :], 0.0)
             self._adjacency = [list(zip(nb[u][ok[u]].tolist(), cost[u][ok[u]].tolist())) for u in range(n)]
         adjacency = self._adjacency
-        blocked = on_path.tolist()
+        blocked = (on_path | self.out_of_reach).tolist()
         dist = [math.inf] * n
         dist[v] = 0.0
         heap = [(0.0, v)]
@@ -370,8 +381,8 @@ class _Bounder:
             return self._walk[1], self._walk[2]
         nb = self.nb
         n, D = nb.shape
-        ok = nb >= 0
-        nbz = np.where(ok, nb, 0)
+        nbz = np.where(nb >= 0, nb, 0)
+        ok = (nb >= 0) & ~self.out_of_reach[nbz]
         c = target * self.params.w_state * self.state_flat
         enter = np.where(ok, -(c[nbz] * self.move_len[None, :]), -np.inf)
         # allowed[d, e]: move e may follow move d (not its reverse)
@@ -737,7 +748,8 @@ def _compiled_model(problem: Problem, bounder: _Bounder):
          float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
          np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), shape, strides, coords,
          int(bounder.length_index), int(bounder.turns_index), bool(bounder.paired), float(bounder.turn_step),
-         int(bounder.buckets), np.ascontiguousarray(bounder.opposite, dtype=np.int64))
+         int(bounder.buckets), np.ascontiguousarray(bounder.opposite, dtype=np.int64),
+         np.ascontiguousarray(bounder.out_of_reach, dtype=np.bool_))
     return M, init_stack
 
 

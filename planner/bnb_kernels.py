@@ -25,7 +25,7 @@ risk, or log-survival), state_inc (the bound's, >= 0), state_flat, rewards, gamm
 gamma, weighted, elem_code, elem_w, wsum, w_state, w_path, risk_floor, path_hazard,
 turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length, blocked, shape,
 strides, coords, length_index, turns_index, paired, turn_step, buckets, opposite (the
-reverse of each move).
+reverse of each move), out_of_reach (cells beyond the tether's reach, _Bounder.out_of_reach).
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def _extend(M, T, C, u, last, acc, turns, length, top, tmax, cmax, v, d):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite) = M
+     opposite, out_of_reach) = M
     step = move_len[d]
     if weighted:
         nacc = acc + state_cost[v] * step
@@ -145,7 +145,7 @@ def _risk(M, acc, turns, length, tmax, cmax):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite) = M
+     opposite, out_of_reach) = M
     return fk._risk(acc, turns, length, tmax, cmax, weighted, elem_code, elem_w, wsum, w_state, w_path, risk_floor,
                     path_hazard, turns_ref, resolution, length_ref, max_length, contacts_ref)
 
@@ -157,7 +157,7 @@ def _risk_lb(M, acc, turns, length, tmax, cmax, d_state, d_len, d_turns):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite) = M
+     opposite, out_of_reach) = M
     if weighted:
         r_path = 0.0
         if wsum > 0:
@@ -225,9 +225,10 @@ def _lb_from(tab, k, weighted, w_state, w_path, risk_floor, acc, d_state):
 
 
 @njit(cache=True)
-def _reachable(nb, v, on_path, steps, queue):
+def _reachable(nb, v, on_path, out_of_reach, steps, queue):
     """_Bounder.reachable into ``steps``: breadth-first steps from ``v`` avoiding the path
-    (-1 where unreachable and at ``v``); returns how many vertices are reachable."""
+    and the cells out of the tether's reach (-1 where unreachable and at ``v``); returns
+    how many vertices are reachable."""
     n, D = nb.shape
     for x in range(n):
         steps[x] = -1
@@ -244,7 +245,7 @@ def _reachable(nb, v, on_path, steps, queue):
         level = 0 if u == v else steps[u]
         for d in range(D):
             w = nb[u, d]
-            if w < 0 or on_path[w] or steps[w] >= 0:
+            if w < 0 or on_path[w] or out_of_reach[w] or steps[w] >= 0:
                 continue
             steps[w] = level + 1
             queue[tail] = w
@@ -264,7 +265,7 @@ def _count_reachable(steps):
 
 
 @njit(cache=True)
-def _dijkstra(nb, move_len, state_inc, v, on_path, dist, hk, hs, hl):
+def _dijkstra(nb, move_len, state_inc, v, on_path, out_of_reach, dist, hk, hs, hl):
     """D(w) of _Bounder.visit_risk: least state increment of a walk from ``v`` through
     vertices off the path (inf where none); a heap keyed by (distance, vertex), heapq's order."""
     n, D = nb.shape
@@ -279,7 +280,7 @@ def _dijkstra(nb, move_len, state_inc, v, on_path, dist, hk, hs, hl):
             continue
         for d in range(D):
             w = nb[u, d]
-            if w < 0 or on_path[w]:
+            if w < 0 or on_path[w] or out_of_reach[w]:
                 continue
             dw = du + state_inc[w] * move_len[d]
             if dw < dist[w]:
@@ -321,7 +322,7 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite) = M
+     opposite, out_of_reach) = M
     steps, dist, hk, hs, hl = W[0], W[1], W[2], W[3], W[4]
     if straight < 0:
         straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
@@ -346,7 +347,7 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
         B = 1
         theta = np.zeros(1)
     else:
-        _dijkstra(nb, move_len, state_inc, v, on_path, dist, hk, hs, hl)
+        _dijkstra(nb, move_len, state_inc, v, on_path, out_of_reach, dist, hk, hs, hl)
         rho = np.empty(K)
         for j in range(K):
             x = idx[j]
@@ -413,7 +414,7 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite) = M
+     opposite, out_of_reach) = M
     if not weighted:
         return True
     steps = W[0]
@@ -519,7 +520,7 @@ def _walk_table(M, W, target):
     for y in range(n):
         for d in range(D):
             w = nb[y, d]
-            enter[y, d] = -((tw * state_flat[w]) * move_len[d]) if w >= 0 else -math.inf
+            enter[y, d] = -((tw * state_flat[w]) * move_len[d]) if w >= 0 and not M[32][w] else -math.inf
     opposite = M[31]
     for y in range(n):
         for d in range(D):
@@ -571,7 +572,7 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
             best_path[plen] = w
             C[BEST_LEN] = plen + 1
         on_path[w] = True
-        _reachable(nb, w, on_path, steps, queue)
+        _reachable(nb, w, on_path, M[32], steps, queue)
         # The reference computes the bound, then the Dinkelbach test; the child is pruned
         # when either says so, and its bound is kept only when it is not. So the cheap test
         # goes first here (with the straight extensions and the table it needs), and the
@@ -642,7 +643,7 @@ def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
     path[0] = s
     on_path[s] = True
     C[PATH_LEN] = 1
-    _reachable(M[0], s, on_path, W[0], W[5])
+    _reachable(M[0], s, on_path, M[32], W[0], W[5])
     root_ub, _, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s], -1.0)
     _children(M, T, F, W, path, on_path, best_path, C, best_u, 0, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0,
               rewards[s])
