@@ -21,10 +21,12 @@ itself):
 
 The utility bound is the maximum over k of the ratio. Only vertices that the current
 end can still reach without crossing the path count as "off the path"; that set is
-recomputed per node by a flood fill on the neighbour table.
+recomputed per node by a flood fill on the neighbour table. Cells farther from the
+tether's anchor than its maximum length are never reachable (the taut tether is at least
+that straight distance, and a longer tether refuses the move).
 
 The paired bound (``bound="paired"``, the default) is the basic one made tighter in
-three ways, each an upper bound on every extension's utility on its own:
+four ways, each an upper bound on every extension's utility on its own:
 
 1. **Straight or turning.** When the model counts turns (the built-in ``turns``
    element), an extension either repeats the last move at every step (any one direction
@@ -58,10 +60,31 @@ three ways, each an upper bound on every extension's utility on its own:
    r_state(w) over distinct vertices (a vertex is collected once, and gamma^j <= 1);
    and its fixed risk takes the extra turn for k >= 1 when the straight extensions
    (evaluated by the same node's bound) do not already beat lambda.
+4. **Walks from the end** (weighted, in the Dinkelbach test). The k new cells of an
+   extension are a walk w_1..w_k, w_1 a neighbour of the end off the path, each w_i
+   entered by a move a_i. Their part of reward - lambda * risk is at most
+   sum_i gamma^(k-i) q(w_i) - lambda * w_state * r_state(w_i) * |a_i| (the state term is
+   exactly that, the others are in the fixed risk), and the most of that sum over *all*
+   walks of k cells from that neighbour (revisits and the path's own cells allowed: a
+   relaxation; walks never step straight back, as a simple path never does) is the
+   table ``E[k-1, w_1, a_1]`` minus w_1's entering cost, by dynamic programming from the
+   walk's end: E[0, y, d] = q(y), E[p, y, d] = gamma^p q(y) + max over moves e != -d,
+   y -> y' of E[p-1, y', e] - lambda w_state r_state(y') |e|. The table depends on
+   lambda (the incumbent) only, not on the node: it is made again when the incumbent
+   improves (layers p < 256, and at most 4e6 cells; past that the term is not used). It
+   pairs each reward with the risk of the cells that lead to it, which the other terms
+   cannot: a far reward costs the state risk of the way there.
 
 Anytime: with ``time_limit`` (seconds), ``node_limit`` or a ``stop`` event the search
 returns its incumbent, the proven upper bound over everything not yet explored, and the
 relative optimality gap ``(upper_bound - utility) / upper_bound`` (0 when proven).
+
+Two engines run this search: ``"python"`` (:meth:`BranchAndBound.solve`'s loop and
+:class:`_Bounder`, the readable reference) and ``"compiled"`` (:mod:`planner.bnb_kernels`,
+the same operations in the same order: the same plan, bound, node counts and proof,
+bitwise; for the models :func:`planner.fast.fast_path_available` accepts). The compiled
+search runs in slices of nodes, so the clock, the ``stop`` flag and the progress callback
+are looked at between slices (every ~20 ms) rather than at every node.
 """
 
 from __future__ import annotations
@@ -89,11 +112,6 @@ class _Bounder:
     """Precomputed arrays for the utility bound of one problem."""
 
     def __init__(self, problem: Problem, paired: bool = True, buckets: int = 12):
-        # scipy.signal takes a third of a second to import; ``import planner`` (which
-        # registers this planner) should not pay it, so it is imported at first use.
-        from scipy.signal import lfilter
-
-        self._lfilter = lfilter
         model = problem.risk_model
         self.model = model
         self.gamma = problem.gamma
@@ -117,11 +135,23 @@ class _Bounder:
             self.length_index = -1  # an element of another meaning under the same name: kept at its level
         self.paired = paired
         self._straight = (None, 0.0)
+        self._walk = None
         self._adjacency = None  # per vertex: (neighbour, state increment of the move), built at first use
         # paired: every extension but the straight ones turns at least once
         self.turn_step = 1.0 if paired and self.turns_index >= 0 else 0.0
         self.buckets = buckets
         self.move_len = np.asarray(problem.grid.move_lengths, dtype=np.float64)
+        # cells no feasible path visits: the taut tether is at least the straight distance from
+        # its anchor (a polyline from it), so where that is over the maximum the move is refused
+        self.out_of_reach = np.zeros(n, dtype=bool)
+        if model.tether_model is not None:
+            tm = model.tether_model
+            cells = np.array(np.unravel_index(np.arange(n), problem.grid.shape), dtype=np.float64).T
+            anchor = np.array(tm.cell(tm.anchor_id), dtype=np.float64)
+            straight = np.sqrt(((cells - anchor) ** 2).sum(axis=1)) * model.resolution
+            self.out_of_reach = straight > float(model.tether.max_length) + 2e-9  # rounding of the sums: 1e-14 m
+        # the move back along each move (a simple path never makes it next)
+        self.opposite = np.array([problem.grid.move_index(-m) for m in problem.grid.moves], dtype=np.int64)
         p = model.params
         self.params = p
         self.res = model.resolution
@@ -132,7 +162,7 @@ class _Bounder:
     def reachable(self, v: int, on_path: np.ndarray) -> np.ndarray:
         """Steps from ``v`` to every vertex reachable without touching the path (-1 where
         unreachable, and at ``v`` itself), by breadth-first flood fill."""
-        seen = on_path.copy()
+        seen = on_path | self.out_of_reach
         frontier = np.array([v])
         steps = np.full(len(on_path), -1, dtype=np.int64)
         nb = self.nb
@@ -183,7 +213,9 @@ class _Bounder:
         if self.weighted:
             r_path = sum(w * x for w, x in zip(self.weights, lv)) / self.wsum if self.wsum > 0 else 0.0
             return p.w_state * (lab.state_acc + d_state) + p.w_path * r_path + p.risk_floor
-        survival = (1.0 - p.risk_floor) * np.exp(lab.state_acc - d_state)
+        # libm's exp, the evaluator's and the compiled kernels' (numpy's vectorised exp can
+        # differ in the last bit, and the compiled search is tested equal to this one)
+        survival = (1.0 - p.risk_floor) * _exp(lab.state_acc - d_state)
         for w, x in zip(self.weights, lv):
             share = w / self.wsum if self.wsum > 0 else 0.0
             survival = survival * (1.0 - p.path_hazard * share * x)
@@ -234,8 +266,13 @@ class _Bounder:
         by_level = np.zeros((B, K + 1))
         np.maximum.at(by_level, (bucket, np.minimum(s, K)), r)
         within = np.maximum.accumulate(np.maximum.accumulate(by_level, axis=0), axis=1)
+        # scipy.signal takes a third of a second to import (more on a loaded machine):
+        # ``import planner`` and the compiled engine, which fills its arrays from this
+        # class, should not pay it, so only the Python bound imports it, at first use
+        from scipy.signal import lfilter
+
         near_sum = np.concatenate(
-            (np.zeros((B, 1)), self._lfilter([1.0], [1.0, -self.gamma], within[:, 1:], axis=1)), axis=1)
+            (np.zeros((B, 1)), lfilter([1.0], [1.0, -self.gamma], within[:, 1:], axis=1)), axis=1)
         reward_ub = gp[None, :] * reward + np.minimum(best_sum, near_sum)
         inc_sorted = np.sort(np.where(member, inc, np.inf), axis=1)
         inc_sorted[~np.isfinite(inc_sorted)] = 0.0
@@ -289,7 +326,7 @@ class _Bounder:
             cost = np.where(ok, self.state_inc[np.where(ok, nb, 0)] * self.move_len[None, :], 0.0)
             self._adjacency = [list(zip(nb[u][ok[u]].tolist(), cost[u][ok[u]].tolist())) for u in range(n)]
         adjacency = self._adjacency
-        blocked = on_path.tolist()
+        blocked = (on_path | self.out_of_reach).tolist()
         dist = [math.inf] * n
         dist[v] = 0.0
         heap = [(0.0, v)]
@@ -348,10 +385,68 @@ class _Bounder:
                     return True
                 turn = self.turn_step
             fixed_risk = self.risk_lb(lab, 0.0, k, np.where(k >= 1, turn, 0.0))
+            # and each extension is a walk of cells from a neighbour of the end (4. above)
+            gain = np.minimum(gain, self.walk_gain(lab.vertex, steps, target, K))
         else:
             fixed_risk = self.risk_lb(lab, 0.0, k)
         margin = self.gamma_pow[: K + 1] * reward - target * fixed_risk + gain
         return bool(np.max(margin) > -1e-9 * max(1.0, target * float(np.max(fixed_risk))))
+
+
+    def walk_table(self, target: float):
+        """``E[p, y, d]``: the most ``sum_j gamma^j q(w_j) - target * w_state * inc(w_j)`` of a
+        walk of p + 1 cells starting at ``y``, entered by move ``d`` (position p from the
+        end; its own entering cost not counted), that never steps straight back, each cell
+        entered at its move's exact state increment, path or not; and ``enter[y, d]``,
+        minus the cost of entering ``nb[y, d]`` (-inf where there is none). Layers
+        p < :func:`walk_horizon`, recomputed when ``target`` changes (the incumbent improved)."""
+        if self._walk is not None and self._walk[0] == target:
+            return self._walk[1], self._walk[2]
+        nb = self.nb
+        n, D = nb.shape
+        nbz = np.where(nb >= 0, nb, 0)
+        ok = (nb >= 0) & ~self.out_of_reach[nbz]
+        c = target * self.params.w_state * self.state_flat
+        enter = np.where(ok, -(c[nbz] * self.move_len[None, :]), -np.inf)
+        # allowed[d, e]: move e may follow move d (not its reverse)
+        allowed = np.ones((D, D), dtype=bool)
+        allowed[np.arange(D), self.opposite] = False
+        E = np.empty((walk_horizon(n, D), n, D))
+        E[0] = self.rewards[:, None]
+        for p in range(1, len(E)):
+            follow = E[p - 1][nbz, np.arange(D)[None, :]] + enter  # (y, e): continue by move e
+            best = np.max(np.where(allowed[None, :, :], follow[:, None, :], -np.inf), axis=2)
+            E[p] = self.gamma_pow[p] * self.rewards[:, None] + best
+        self._walk = (target, E, enter)
+        return E, enter
+
+    def walk_gain(self, v: int, steps: np.ndarray, target: float, K: int) -> np.ndarray:
+        """Per k = 0..K, an upper bound on ``sum_j gamma^j q(w_j) - target * w_state * inc(w_j)``
+        over the k new cells of any extension from ``v`` (+inf past the table's layers): the
+        extension is a walk from a neighbour of ``v`` off the path (``steps == 1``)."""
+        E, enter = self.walk_table(target)
+        h = min(K, len(E))
+        out = np.full(K + 1, -np.inf)
+        out[0] = 0.0
+        for d in range(self.nb.shape[1]):
+            w = int(self.nb[v, d])
+            if w < 0 or steps[w] != 1:
+                continue
+            out[1: h + 1] = np.maximum(out[1: h + 1], E[:h, w, d] + enter[v, d])
+        out[h + 1:] = np.inf
+        return out
+
+
+#: Layers of the walk table (:meth:`_Bounder.walk_table`) at most, and its entries at most
+#: (layers x vertices x moves): past them the walk term is not used (a longer extension
+#: keeps the other terms of the test), so memory stays within 32 MB on any map.
+WALK_HORIZON = 256
+WALK_CELLS = 4_000_000
+
+
+def walk_horizon(n: int, moves: int) -> int:
+    """Layers of the walk table for ``n`` vertices and ``moves`` moves."""
+    return max(1, min(n, WALK_HORIZON, WALK_CELLS // max(1, n * moves)))
 
 
 class BranchAndBound(Planner):
@@ -373,47 +468,111 @@ class BranchAndBound(Planner):
     bound : str
         ``"paired"`` (default): rewards grouped by the least risk that can reach them;
         ``"basic"``: the earlier bound without that pairing (kept for comparison).
+    engine : str
+        ``"auto"`` (default): ``"compiled"`` when the model allows it
+        (:func:`planner.fast.fast_path_available`) unless the kernels are not compiled
+        yet and the search is small or time-limited (:meth:`python_first`); else ``"python"``.
+        ``"compiled"`` on a model it does not implement runs the Python reference (and
+        says why in ``stats.engine_reason``).
     """
 
     name = "exact"
     summary = "exact branch and bound over simple paths, seeded with approx, anytime"
     options = {"time_limit": None, "node_limit": None, "seed": "approx", "progress": None,
-               "progress_every": 0.5, "stop": None, "bound": "paired"}
+               "progress_every": 0.5, "stop": None, "bound": "paired", "engine": "auto"}
+
+    #: ``engine="auto"``: a search of at most this many labels (cells x (moves + 1)) runs
+    #: in Python while the compiled kernels are not in the cache: compiling them takes
+    #: 20-40 s, more than such a search usually needs in Python (approx's rule, the same
+    #: threshold); a larger one compiles, once per machine.
+    AUTO_PYTHON_LABELS = 5000
+
+    #: Combinations the compiled search implements (its bounds and risk): another one, even
+    #: one the compiled approx search knows, runs the Python reference.
+    COMPILED_COMBINATIONS = ("weighted", "probabilistic")
+
+    def compiled_supported(self, problem: Problem) -> bool:
+        """Whether the compiled search computes exactly what the reference does on this
+        problem's model: built-in elements only (:func:`planner.fast.fast_path_available`)
+        and a combination of :data:`COMPILED_COMBINATIONS`."""
+        from .fast import fast_path_available
+
+        model = problem.risk_model
+        return model.combination in self.COMPILED_COMBINATIONS and fast_path_available(model)
+
+    def python_first(self, problem: Problem) -> bool:
+        """Whether ``engine="auto"`` runs this problem in Python because the kernels are
+        not compiled yet and the search is small, or has a time limit (an anytime search,
+        the service's: compiling would spend its budget, and a worker stopped at the limit
+        would lose the compile)."""
+        from .cachedir import kernels_cached
+
+        if self.config["engine"] != "auto" or not self.compiled_supported(problem):
+            return False
+        if kernels_cached("bnb_kernels", "resume"):
+            return False
+        n, moves = problem.neighbours.shape
+        return n * (moves + 1) <= self.AUTO_PYTHON_LABELS or self.config["time_limit"] is not None
+
+    def _engine(self, problem: Problem) -> tuple[str, str | None]:
+        """The engine this problem runs in, and why when it is not the one asked for."""
+        engine = self.config["engine"]
+        if engine not in ("auto", "compiled", "python"):
+            raise PlanningError(f"exact: engine must be 'auto', 'compiled' or 'python', got {engine!r}")
+        if engine == "python":
+            return "python", None
+        if not self.compiled_supported(problem):
+            return "python", ("the compiled search implements only the built-in risk elements and the "
+                              f"combinations {', '.join(self.COMPILED_COMBINATIONS)}")
+        if engine == "auto" and self.python_first(problem):
+            return "python", "compiled kernel not built yet (vantage warmup)"
+        return "compiled", None
+
+    def _seed(self, problem: Problem):
+        """The incumbent to start from: the unit path, or the seed planner's plan when better;
+        and the seed's statistics."""
+        from .base import get_planner
+
+        model, start = problem.risk_model, problem.start
+        best_u = float(problem.rewards[start]) / model.risk(model.start(start))
+        best_path = [start]
+        seed_stats = {}
+        if self.config["seed"]:
+            seed_plan = get_planner(self.config["seed"]).solve(problem)
+            seed_stats = {"seed": self.config["seed"], "seed_utility": seed_plan.utility}
+            if seed_plan.utility > best_u:
+                best_u = seed_plan.utility
+                best_path = [problem.grid.index(c) for c in seed_plan.cells]
+        return best_u, best_path, seed_stats
 
     def solve(self, problem: Problem):
         """The depth-first branch and bound (docs/planners.md, "exact").
 
         One loop on purpose: the search state (the stack of labels, the incumbent, the
         counters) lives in locals of this frame, which is what keeps a Python search at
-        about a millisecond a node; the bound itself is :class:`_Bounder`."""
-        from .base import get_planner
-
+        about a millisecond a node; the bound itself is :class:`_Bounder`. The compiled
+        engine (:meth:`_solve_compiled`) repeats it."""
         t0 = time.perf_counter()
         cfg = self.config
+        if cfg["bound"] not in ("paired", "basic"):
+            raise PlanningError(f"exact: bound must be 'paired' or 'basic', got {cfg['bound']!r}")
+        if problem.risk_model.combination not in MONOTONE_COMBINATIONS:
+            raise PlanningError(f"exact: the bound needs a risk monotone in every term, which the combination "
+                                f"{problem.risk_model.combination!r} is not known to be (exact plans "
+                                f"{', '.join(MONOTONE_COMBINATIONS)}); use bruteforce or approx")
+        engine, why = self._engine(problem)
+        if engine == "compiled":
+            return self._solve_compiled(problem, t0)
         model = problem.risk_model
         nb = problem.neighbours
         rewards = problem.rewards
         gamma = problem.gamma
         start = problem.start
         n, D = nb.shape
-        if cfg["bound"] not in ("paired", "basic"):
-            raise PlanningError(f"exact: bound must be 'paired' or 'basic', got {cfg['bound']!r}")
-        if model.combination not in MONOTONE_COMBINATIONS:
-            raise PlanningError(f"exact: the bound needs a risk monotone in every term, which the combination "
-                                f"{model.combination!r} is not known to be (exact plans "
-                                f"{', '.join(MONOTONE_COMBINATIONS)}); use bruteforce or approx")
         bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
 
         root = model.start(start)
-        best_u = float(rewards[start]) / model.risk(root)
-        best_path = [start]
-        seed_stats = {}
-        if cfg["seed"]:
-            seed_plan = get_planner(cfg["seed"]).solve(problem)
-            seed_stats = {"seed": cfg["seed"], "seed_utility": seed_plan.utility}
-            if seed_plan.utility > best_u:
-                best_u = seed_plan.utility
-                best_path = [problem.grid.index(c) for c in seed_plan.cells]
+        best_u, best_path, seed_stats = self._seed(problem)
 
         on_path = np.zeros(n, dtype=bool)
         on_path[start] = True
@@ -506,9 +665,133 @@ class BranchAndBound(Planner):
             "proven": stopped is None,
             "stopped": stopped,
             "time_s": time.perf_counter() - t0,
+            "engine": "python",
             **seed_stats,
         }
+        if why is not None:
+            stats["engine_reason"] = why
         return problem.plan_from_vertices(best_path, self.name, stats)
+
+    def _solve_compiled(self, problem: Problem, t0: float):
+        """:meth:`solve` in :mod:`planner.bnb_kernels`, slice by slice: between slices the
+        driver looks at the clock, the ``stop`` flag and the progress callback, and sizes
+        the next slice to take about 20 ms."""
+        from . import bnb_kernels as bk
+        from . import fast_kernels as fk
+
+        cfg = self.config
+        bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
+        M, init_stack = _compiled_model(problem, bounder)
+        n, D = problem.neighbours.shape
+        best_u, best_path, seed_stats = self._seed(problem)
+        has_tether = problem.risk_model.tether_model is not None
+        # the 2-D taut string sweeps the occupancy with a ring of blocked cells (fast_kernels)
+        padded = fk.tether_padded(M[22], M[23]) if has_tether and len(problem.grid.shape) == 2 else np.ones(
+            (1, 1), np.uint8)
+        state = bk.new_state(n, D, len(init_stack), has_tether,
+                             walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded)
+        ints, bytes_, floats, pairs, padded, F, W, path, on_path, best_arr, C, best_box = state
+        T = (ints, bytes_, floats, pairs, padded)
+        best_box[0] = best_u
+        best_arr[: len(best_path)] = best_path
+        C[bk.BEST_LEN] = len(best_path)
+        args = (M, T, F, W, path, on_path, best_arr, C, best_box)
+        root_ub = float(bk.start(*args, init_stack, int(problem.start)))
+
+        deadline = t0 + cfg["time_limit"] if cfg["time_limit"] is not None else math.inf
+        node_limit = int(cfg["node_limit"]) if cfg["node_limit"] is not None else np.iinfo(np.int64).max
+        stop, progress = cfg["stop"], cfg["progress"]
+        next_report = t0 + cfg["progress_every"]
+        stopped = None
+        chunk = 1  # grows to ~20 ms of nodes: a node can take tens of milliseconds on a big tethered map
+        while True:
+            pause_at = int(min(node_limit, int(C[bk.NODES]) + chunk))
+            ts = time.perf_counter()
+            status = bk.resume(*args, node_limit, pause_at)
+            now = time.perf_counter()
+            if status == bk.FINISHED:
+                break
+            if status == bk.NODE_LIMIT:
+                stopped = "node_limit"
+                break
+            # a slice of about 20 ms: the stop flag is seen that soon, the calls cost nothing
+            spent = now - ts
+            chunk = int(min(1 << 20, max(1, chunk * 2 if spent < 0.01 else chunk // 2 if spent > 0.04 else chunk)))
+            if now >= deadline:
+                stopped = "time_limit"
+            elif stop is not None and stop.is_set():
+                stopped = "interrupted"
+            if stopped:
+                break
+            if progress is not None and now >= next_report:
+                next_report = now + cfg["progress_every"]
+                upper = max(float(best_box[0]), bk.pending_bound(F, C))
+                progress(dict(nodes=int(C[bk.NODES]), pruned=int(C[bk.PRUNED]), utility=float(best_box[0]),
+                              upper_bound=upper, gap=_gap(float(best_box[0]), upper), elapsed=now - t0))
+        best_u = float(best_box[0])
+        upper = best_u if not stopped else max(best_u, bk.pending_bound(F, C))
+        stats = {
+            "nodes": int(C[bk.NODES]),
+            "pruned": int(C[bk.PRUNED]),
+            "upper_bound": upper,
+            "root_bound": root_ub,
+            "gap": _gap(best_u, upper),
+            "proven": stopped is None,
+            "stopped": stopped,
+            "time_s": time.perf_counter() - t0,
+            "engine": "compiled",
+            **seed_stats,
+        }
+        vertices = [int(v) for v in best_arr[: int(C[bk.BEST_LEN])]]
+        return problem.plan_from_vertices(vertices, self.name, stats)
+
+
+def _compiled_model(problem: Problem, bounder: _Bounder):
+    """The ``M`` tuple of :mod:`planner.bnb_kernels` (its module docstring) and the start's
+    tether stack (:func:`planner.fast.tether_stack_rows`' rows, anchor first; one row of
+    zeros without a tether)."""
+    from .fast import FAST_ELEMENTS, tether_stack_rows
+
+    model = problem.risk_model
+    p = model.params
+    grid = problem.grid
+    f64 = np.float64
+    weighted = model.combination == "weighted"
+    has_tether = model.tether_model is not None
+    if has_tether:
+        init_stack = tether_stack_rows(model.tether_model, model.start(problem.start).stack)
+        max_length = float(model.tether.max_length)
+    else:
+        init_stack = np.zeros((1, 5), dtype=np.int64)
+        max_length = 1.0
+    shape = np.array(grid.shape, dtype=np.int64)
+    strides = np.array([int(np.prod(grid.shape[k + 1:])) for k in range(len(grid.shape))], dtype=np.int64)
+    coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
+    M = (np.ascontiguousarray(problem.neighbours, dtype=np.int64),
+         np.ascontiguousarray(model.move_lengths, dtype=f64),
+         np.ascontiguousarray(model.state_risk_flat if weighted else model.log_survival_flat, dtype=f64),
+         np.ascontiguousarray(bounder.state_inc, dtype=f64),
+         np.ascontiguousarray(model.state_risk_flat, dtype=f64),
+         np.ascontiguousarray(problem.rewards, dtype=f64),
+         np.ascontiguousarray(bounder.gamma_pow, dtype=f64),
+         float(problem.gamma), weighted,
+         np.array([FAST_ELEMENTS[type(e)] for e in model.path_elements], dtype=np.int64),
+         np.array([float(w) for w in model.path_weights], dtype=f64), float(model.path_weight_sum),
+         float(p.w_state), float(p.w_path), float(p.risk_floor), float(p.path_hazard), float(p.turns_ref),
+         float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
+         np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), shape, strides, coords,
+         int(bounder.length_index), int(bounder.turns_index), bool(bounder.paired), float(bounder.turn_step),
+         int(bounder.buckets), np.ascontiguousarray(bounder.opposite, dtype=np.int64),
+         np.ascontiguousarray(bounder.out_of_reach, dtype=np.bool_))
+    return M, init_stack
+
+
+def _exp(x):
+    """``math.exp`` elementwise (scalars and arrays)."""
+    if np.ndim(x) == 0:
+        return math.exp(float(x))
+    x = np.asarray(x, dtype=np.float64)
+    return np.fromiter((math.exp(t) for t in x.ravel()), dtype=np.float64, count=x.size).reshape(x.shape)
 
 
 def _pending_bound(frames) -> float:
