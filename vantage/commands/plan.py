@@ -30,8 +30,8 @@ def register(sub) -> None:
     p.add_argument("--node-limit", type=int, metavar="N",
                    help="exact: stop after N nodes and return the incumbent with its optimality gap")
     p.add_argument("--engine", choices=("auto", "compiled", "python"), default=None,
-                   help="approx: the compiled kernels, the Python engine (the same plan, bit for bit), or auto "
-                   "(default: Python for a small search while the compiled kernel is not loaded)")
+                   help="approx and exact: the compiled kernels, the Python engine (the same plan, bit for bit), or "
+                   "auto (default: Python for a small search while the compiled kernel is not built or loaded)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the map")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override a field of the scene's risk or reward settings (docs/risk-model.md), e.g. "
@@ -79,10 +79,10 @@ def _plan_options(args, stop) -> dict:
     options = {}
     if args.all_labels:
         options["all_labels"] = True
-    if args.algorithm == "approx":
+    if args.algorithm in ("approx", "exact"):
         options["engine"] = args.engine or "auto"  # a small first plan does not wait for the compiler
     elif args.engine is not None:
-        raise PlanningError(f"--engine applies to --algorithm approx only, not {args.algorithm}")
+        raise PlanningError(f"--engine applies to --algorithm approx or exact only, not {args.algorithm}")
     limits = {"time_limit": args.time_limit, "node_limit": args.node_limit}
     if args.algorithm == "exact":
         options.update({k: v for k, v in limits.items() if v is not None})
@@ -146,10 +146,11 @@ def _plan(args) -> int:
             print(file=sys.stderr)
     if cold is not None:
         print(f"vantage plan: compiled and planned in {time.monotonic() - cold:.1f} s", file=sys.stderr)
-    if plan.stats.get("engine") == "python" and plan.stats.get("engine_reason") == getattr(planner, "COLD", None):
+    if plan.stats.get("engine") == "python" and str(plan.stats.get("engine_reason")).startswith(
+            "compiled kernel not built yet"):
         print("vantage plan: planned with the Python engine (the same plan, bit for bit): the compiled kernels "
-              "are not built yet on this machine; `vantage warmup` builds them, once (about 10-20 s)",
-              file=sys.stderr)
+              "are not built yet on this machine; `vantage warmup` builds them, once (about 10-20 s for approx, "
+              "about a minute with exact's)", file=sys.stderr)
     if args.json:
         out = plan.to_dict()
         out["scene"] = scene.name
