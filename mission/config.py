@@ -200,9 +200,6 @@ class ServiceConfig:
         if not self.planner.improve_seconds <= 3600:
             raise ConfigError(f"planner.improve_seconds: must be >= 0 and <= 3600 seconds, got "
                               f"{self.planner.improve_seconds!r}")
-        if not self.planner.improve_max_cells >= 1:
-            raise ConfigError(f"planner.improve_max_cells: must be a number of cells >= 1, got "
-                              f"{self.planner.improve_max_cells!r}")
         if not self.planner.improve_margin <= 1:
             raise ConfigError(f"planner.improve_margin: must be a fraction in [0, 1], got "
                               f"{self.planner.improve_margin!r}")
@@ -241,6 +238,7 @@ _RANGES = (
     ("planner.max_cells", 1, False, "cells"),
     ("planner.time_limit", 0, True, "seconds"),
     ("planner.max_labels", 1, False, "labels"),
+    ("planner.improve_max_cells", 1, False, "cells"),
     ("planner.improve_seconds", 0, False, "seconds"),
     ("planner.improve_margin", 0, False, "(a fraction)"),
     ("mission.hold_seconds", 0, False, "seconds"),
