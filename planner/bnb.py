@@ -656,18 +656,7 @@ class BranchAndBound(Planner):
             frames.append([children(lab, reward), 0])
 
         upper = best_u if not stopped else max(best_u, _pending_bound(frames))
-        stats = {
-            "nodes": nodes,
-            "pruned": pruned,
-            "upper_bound": upper,
-            "root_bound": root_ub,
-            "gap": _gap(best_u, upper),
-            "proven": stopped is None,
-            "stopped": stopped,
-            "time_s": time.perf_counter() - t0,
-            "engine": "python",
-            **seed_stats,
-        }
+        stats = _stats(nodes, pruned, best_u, upper, root_ub, stopped, t0, "python", seed_stats)
         if why is not None:
             stats["engine_reason"] = why
         return problem.plan_from_vertices(best_path, self.name, stats)
@@ -730,18 +719,8 @@ class BranchAndBound(Planner):
                               upper_bound=upper, gap=_gap(float(best_box[0]), upper), elapsed=now - t0))
         best_u = float(best_box[0])
         upper = best_u if not stopped else max(best_u, bk.pending_bound(F, C))
-        stats = {
-            "nodes": int(C[bk.NODES]),
-            "pruned": int(C[bk.PRUNED]),
-            "upper_bound": upper,
-            "root_bound": root_ub,
-            "gap": _gap(best_u, upper),
-            "proven": stopped is None,
-            "stopped": stopped,
-            "time_s": time.perf_counter() - t0,
-            "engine": "compiled",
-            **seed_stats,
-        }
+        stats = _stats(int(C[bk.NODES]), int(C[bk.PRUNED]), best_u, upper, root_ub, stopped, t0, "compiled",
+                       seed_stats)
         vertices = [int(v) for v in best_arr[: int(C[bk.BEST_LEN])]]
         return problem.plan_from_vertices(vertices, self.name, stats)
 
@@ -800,6 +779,13 @@ def _pending_bound(frames) -> float:
         for ub, *_ in kids[i:]:
             best = max(best, ub)
     return best
+
+
+def _stats(nodes, pruned, best_u, upper, root_ub, stopped, t0, engine, seed_stats) -> dict:
+    """A search's statistics, the same keys from both engines."""
+    return {"nodes": nodes, "pruned": pruned, "upper_bound": upper, "root_bound": root_ub,
+            "gap": _gap(best_u, upper), "proven": stopped is None, "stopped": stopped,
+            "time_s": time.perf_counter() - t0, "engine": engine, **seed_stats}
 
 
 def _gap(utility: float, upper: float) -> float:
