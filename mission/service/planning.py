@@ -289,7 +289,9 @@ class PlanningWorker:
         # The anytime improvement runs in a worker of its own (the same kind), so that a new
         # map never waits for it: it is told to stop and, if it has not within
         # _STOP_GRACE_S, its worker is killed and replaced (a process; a thread finishes
-        # its node). Started after the planning worker, warmed up in the background.
+        # its node). Started by the first improvement, after the first plan: at the
+        # service's start it would compete with the planning worker's warm-up (a cold
+        # cache compiles there) for the CPU.
         self._improver = None
         self._improver_warming = None
 
@@ -311,8 +313,6 @@ class PlanningWorker:
         self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
         self.stop_dir = tempfile.mkdtemp(prefix="vantage-stop-")
         self._closers.append(lambda: shutil.rmtree(self.stop_dir, ignore_errors=True))
-        if cfg.improve_seconds > 0:
-            self._start_improver()
 
     def _start_improver(self) -> None:
         new = _new_executor(self.config.planner.worker == "process", nice=_IMPROVER_NICE)
@@ -548,9 +548,11 @@ class PlanningMixin:
                                                         f"({limit})"})
             return
         stop = StopFlag(self.worker.stop_dir)
-        self._improving = (plan_id, ProgressFile(self.worker.stop_dir), time.monotonic(), float(plan.utility))
+        progress = ProgressFile(self.worker.stop_dir)
+        self._improving = (plan_id, progress, time.monotonic(), float(plan.utility))
         self._improvement = (stop, asyncio.create_task(
-            self._improve(plan_id, plan, revision, greedy, scene_data, stop, self._plan_seq), name="improvement"))
+            self._improve(plan_id, plan, revision, greedy, scene_data, stop, progress, self._plan_seq),
+            name="improvement"))
 
     def improving_payload(self) -> dict | None:
         """The improvement running, for the state message (``improving``): the proposal it
@@ -586,14 +588,13 @@ class PlanningMixin:
             self.worker.replace_improver(f"the improvement did not stop within {_STOP_GRACE_S:g} s of being told")
 
     async def _improve(self, plan_id: str, old, revision: str, greedy, scene_data: dict, stop: StopFlag,
-                       seq: int) -> None:
+                       progress: ProgressFile, seq: int) -> None:
         """Run ``exact`` on the proposal's scene (``planner.improve_seconds``); its plan
         replaces the proposal, still pending on the same scene, when it is better and
         proven optimal or better by ``planner.improve_margin`` (relative utility).
         Journaled as ``plan_improvement`` whatever the outcome."""
         t0 = time.perf_counter()
         entry = {"plan_id": plan_id, "scene_revision": revision}
-        progress = self._improving[1] if self._improving is not None else None
         try:
             plan = await self.worker.improve(scene_data, stop, progress)
         except asyncio.CancelledError:
@@ -610,9 +611,9 @@ class PlanningMixin:
         finally:
             stopped = stop.is_set()
             stop.discard()
-            if progress is not None:
-                progress.discard()
-            self._improving = None
+            progress.discard()
+            if self._improving is not None and self._improving[1] is progress:
+                self._improving = None  # (a newer improvement may have started meanwhile: its own)
             if not self._stopping:
                 self._publish_state()  # the console stops showing the search at once
         entry["improve_s"] = time.perf_counter() - t0
