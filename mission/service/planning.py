@@ -89,15 +89,17 @@ class StopFlag:
         os.close(fd)
         os.unlink(self.path)
         self.why: str | None = None  # who stopped it (the service's side only)
+        self._set = False  # seen by a worker thread (the same object) even once the file is gone
 
     def set(self, why: str | None = None) -> None:
         if why is not None:
             self.why = why
+        self._set = True
         with open(self.path, "w"):
             pass
 
     def is_set(self) -> bool:
-        return os.path.exists(self.path)
+        return self._set or os.path.exists(self.path)
 
     def discard(self) -> None:
         with contextlib.suppress(OSError):
@@ -317,7 +319,7 @@ class PlanningWorker:
     def _start_improver(self) -> None:
         new = _new_executor(self.config.planner.worker == "process", nice=_IMPROVER_NICE)
         self._improver = new
-        self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
+        self._closers.append(lambda: _kill(new))  # a job still running at the end is not waited for
         self._improver_warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, "exact")
         self._improver_warming.add_done_callback(_retrieved)
 
