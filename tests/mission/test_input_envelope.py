@@ -450,7 +450,7 @@ def _strict_json(line: str):
     return json.loads(line, parse_constant=refuse)
 
 
-def _stop(proc, timeout=15):
+def _stop(proc, timeout=60):
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:

@@ -224,9 +224,36 @@ def _fly(args) -> int:
     plan = plan_scene(scene, algorithm=args.algorithm)
     print(f"plan: {len(plan.cells)} cells, utility {plan.utility:.4g} (reward {plan.reward:.4g}, "
           f"risk {plan.risk:.4g}), {plan.algorithm}", flush=True)
-    return asyncio.run(fly_scene(scene, plan, args.url, hold=args.hold, speed=args.speed,
-                                 acceptance=args.acceptance, timeout=args.timeout, home=args.home,
-                                 signing_key=key))
+    try:
+        return asyncio.run(_interruptible(fly_scene(scene, plan, args.url, hold=args.hold, speed=args.speed,
+                                                    acceptance=args.acceptance, timeout=args.timeout,
+                                                    home=args.home, signing_key=key)))
+    except asyncio.CancelledError:  # our Ctrl-C (below): the CLI's exit 130
+        raise KeyboardInterrupt from None
+
+
+async def _interruptible(coro):
+    """Run ``coro`` with Ctrl-C cancelling it, and cancelling it again every 0.2 s until it
+    ends: on Python 3.11 a cancellation that lands as an awaited call completes can be
+    lost (asyncio.wait_for), and the flight would go on as if nothing was pressed."""
+    import asyncio
+    import signal
+
+    loop = asyncio.get_running_loop()
+    inner = asyncio.ensure_future(coro)
+
+    from .common import INTERRUPT
+
+    def cancel_until_done() -> None:
+        if not inner.done() and not INTERRUPT.get("seen"):
+            inner.cancel()
+            loop.call_later(0.2, cancel_until_done)
+
+    loop.add_signal_handler(signal.SIGINT, cancel_until_done)
+    try:
+        return await inner
+    finally:
+        loop.remove_signal_handler(signal.SIGINT)
 
 
 async def _left_in(link, url: str) -> str:
@@ -280,9 +307,10 @@ async def fly_scene(scene, plan, url: str, *, hold: float = 5.0, speed: float = 
             return await _fly_connected(link, scene, path, url, home=home, hold=hold, speed=speed,
                                         radius=radius, timeout=timeout, out=out)
         except asyncio.CancelledError:  # Ctrl-C: say what the vehicle is left doing
-            print(f"vantage fly: interrupted; {await _left_in(link, url)}", file=sys.stderr, flush=True)
             from .common import INTERRUPT
 
+            INTERRUPT["seen"] = True  # (_interruptible stops cancelling: let this be said)
+            print(f"vantage fly: interrupted; {await _left_in(link, url)}", file=sys.stderr, flush=True)
             INTERRUPT["said"] = True
             raise
 
