@@ -164,7 +164,15 @@ def _serve(args) -> int:
             notify.close()
 
     asyncio.run(main())
-    return 0
+    # The service has shut down (journal closed, sessions gone). A planning job still running
+    # in a worker thread cannot be stopped, and the interpreter would wait for it at exit
+    # (up to its budget: a SIGTERM under load waited over a minute): leave now.
+    import os
+
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 # -- demo ---------------------------------------------------------------------------------------
