@@ -26,7 +26,7 @@ tether's anchor than its maximum length are never reachable (the taut tether is 
 that straight distance, and a longer tether refuses the move).
 
 The paired bound (``bound="paired"``, the default) is the basic one made tighter in
-four ways, each an upper bound on every extension's utility on its own:
+five ways, each an upper bound on every extension's utility on its own:
 
 1. **Straight or turning.** When the model counts turns (the built-in ``turns``
    element), an extension either repeats the last move at every step (any one direction
@@ -74,6 +74,25 @@ four ways, each an upper bound on every extension's utility on its own:
    improves (layers p < 256, and at most 4e6 cells; past that the term is not used). It
    pairs each reward with the risk of the cells that lead to it, which the other terms
    cannot: a far reward costs the state risk of the way there.
+5. **Walks that count their turns and the tether's reach** (weighted, in the Dinkelbach
+   test, when the model has the built-in turns or tether length element). Term 4's table
+   again, ``F[p, y, d, t]``, split by the number t of turns the walk makes (a turn at a
+   cell: the move out is not the move in; t counted up to ``TURN_CAP``, past it as that
+   many), the walk's last cell paying ``target * tlen_coef * reach(y)``, reach(y) =
+   min(1, |y - anchor| / max_length). An extension's turn level is
+   min(1, (T + t') / turns_ref) with t' >= t + [first move turns]: its risk is at least the
+   risk with no new turn plus ``turn_coef * (that level - min(1, T / turns_ref))``, the
+   walk's turns charged exactly up to the cap and never more than the truth. Its tether
+   level is max(L, the level at every new cell) >= reach(last cell), since the taut tether
+   is at least the straight distance from its anchor: so its tether term adds at least
+   ``tlen_coef * (reach(last) - L)``, which the table charges as ``reach(last)`` and the
+   query credits back as ``L`` (max(0, x - L) >= x - L). With the straight extensions
+   evaluated (term 1), only walks with at least one turn count. Past the table's layers
+   (``TURN_WALK_HORIZON``) a walk of k cells is its last h cells, a walk of the last layer
+   from anywhere (turns charged for those only), after k - h cells that pay at least
+   nothing and collect at most ``q_max * sum_{j=h}^{k-1} gamma^j``. The test takes, per k,
+   the smaller of this margin and terms 3-4's: both are upper bounds. Circling among a few
+   cells of high reward, which fooled term 4, costs a turn at nearly every step here.
 
 Anytime: with ``time_limit`` (seconds), ``node_limit`` or a ``stop`` event the search
 returns its incumbent, the proven upper bound over everything not yet explored, and the
@@ -98,7 +117,7 @@ import numpy as np
 from . import fuzzy
 from .base import Planner, Problem
 from .errors import PlanningError
-from .risk import Length, Turns
+from .risk import Length, TetherLength, Turns
 
 __all__ = ["BranchAndBound", "MONOTONE_COMBINATIONS"]
 
@@ -158,6 +177,20 @@ class _Bounder:
         self.weights = np.array(model.path_weights, dtype=np.float64)
         self.wsum = model.path_weight_sum
         self.nb = problem.neighbours
+        # 5. turns and the tether's reach in the walks (weighted): each element's share of the
+        # risk per unit of its level, the level the straight distance from the anchor gives a
+        # cell (the taut tether is at least that long there), and the turns the table counts
+        # (past ``turn_cap`` turns it charges ``turn_cap``: less than the truth, so admissible)
+        self.tlen_index = next((i for i, e in enumerate(model.path_elements) if type(e) is TetherLength), -1)
+        self.reach_level = np.zeros(n)
+        if model.tether_model is not None:
+            self.reach_level = np.minimum(1.0, straight / float(model.tether.max_length))
+        share = p.w_path / self.wsum if self.wsum > 0 else 0.0
+        self.turn_coef = share * self.weights[self.turns_index] if self.turns_index >= 0 else 0.0
+        self.tlen_coef = share * self.weights[self.tlen_index] if self.tlen_index >= 0 else 0.0
+        self.turn_cap = min(TURN_CAP, math.ceil(p.turns_ref)) if self.turns_index >= 0 else 0
+        self.turn_walk = paired and self.weighted and (self.turns_index >= 0 or self.tlen_index >= 0)
+        self._turn_walk = None
 
     def reachable(self, v: int, on_path: np.ndarray) -> np.ndarray:
         """Steps from ``v`` to every vertex reachable without touching the path (-1 where
@@ -390,6 +423,11 @@ class _Bounder:
         else:
             fixed_risk = self.risk_lb(lab, 0.0, k)
         margin = self.gamma_pow[: K + 1] * reward - target * fixed_risk + gain
+        if self.turn_walk:
+            # the walks again, their turns and the tether's reach at their end counted (5. above)
+            walks = self.turn_walk_gain(lab, steps, target, K, 1 if turn > 0 else 0)
+            margin = np.minimum(margin, self.gamma_pow[: K + 1] * reward - target * self.risk_lb(lab, 0.0, k, 0.0)
+                                + walks)
         return bool(np.max(margin) > -1e-9 * max(1.0, target * float(np.max(fixed_risk))))
 
 
@@ -436,6 +474,80 @@ class _Bounder:
         out[h + 1:] = np.inf
         return out
 
+    def turn_walk_table(self, target: float) -> np.ndarray:
+        """``F[p, y, d, t]``: :meth:`walk_table`'s ``E[p, y, d]`` restricted to the walks that
+        turn ``t`` times (a turn at a cell: the move out of it is not the move into it; ``t``
+        capped at ``turn_cap``, where it means at least that many), the walk's last cell
+        paying ``target`` times the tether level its straight distance from the anchor gives
+        (``tlen_coef * reach_level``). Layers p < :func:`turn_walk_horizon`; the same
+        entering costs as :meth:`walk_table`; made again when ``target`` changes."""
+        if self._turn_walk is not None and self._turn_walk[0] == target:
+            return self._turn_walk[1]
+        _, enter = self.walk_table(target)
+        nb = self.nb
+        n, D = nb.shape
+        cap = self.turn_cap
+        nbz = np.where(nb >= 0, nb, 0)
+        moves = np.arange(D)
+        # turning[d, e]: move e after move d is a turn that a walk may make (not straight back)
+        turning = np.ones((D, D), dtype=bool)
+        turning[moves, moves] = False
+        turning[moves, self.opposite] = False
+        F = np.full((turn_walk_horizon(n, D, cap), n, D, cap + 1), -np.inf)
+        F[0, :, :, 0] = (self.rewards - target * self.tlen_coef * self.reach_level)[:, None]
+        for p in range(1, len(F)):
+            follow = F[p - 1][nbz, moves[None, :], :] + enter[:, :, None]  # (y, e, t): on by move e
+            turned = np.full_like(follow, -np.inf)  # the same, one more turn made at y
+            turned[:, :, 1:] = follow[:, :, :-1]
+            turned[:, :, cap] = np.maximum(turned[:, :, cap], follow[:, :, cap])
+            best = np.max(np.where(turning[None, :, :, None], turned[:, None, :, :], -np.inf), axis=2)
+            best = np.maximum(best, follow)  # straight on: move e == d, no turn
+            F[p] = self.gamma_pow[p] * self.rewards[:, None, None] + best
+        # the best last layer anywhere, per turn count (the tail of a longer walk)
+        self._turn_walk = (target, F, np.max(F[-1], axis=(0, 1)))
+        return F
+
+    def turn_walk_gain(self, lab, steps: np.ndarray, target: float, K: int, min_turns: int) -> np.ndarray:
+        """Per k = 0..K, an upper bound on the k new cells' part of ``reward - target * risk``
+        over the extensions of the path ending in ``lab`` that turn at least ``min_turns``
+        times, beyond the risk with no more turns and the tether at its current level:
+        :meth:`turn_walk_table`'s walks, each charged the turn level its turns add and
+        credited the tether level the path already has (+inf at k = 0); past the table's
+        layers the best last layer anywhere plus the most the earlier cells can collect."""
+        F = self.turn_walk_table(target)
+        _, enter = self.walk_table(target)
+        cap = self.turn_cap
+        h = min(K, len(F))
+        tl = np.arange(cap + 1)
+        extra = np.zeros(cap + 1)
+        if self.turns_index >= 0:
+            T0 = lab.elements[self.turns_index][0]
+            ref = self.params.turns_ref
+            extra = target * self.turn_coef * (np.minimum(1.0, (T0 + tl) / ref) - min(1.0, T0 / ref))
+        credit = 0.0
+        if self.tlen_index >= 0:
+            credit = target * self.tlen_coef * self.model.path_levels(lab)[self.tlen_index]
+        best = np.full(h, -np.inf)
+        v = lab.vertex
+        for d in range(self.nb.shape[1]):
+            w = int(self.nb[v, d])
+            if w < 0 or steps[w] != 1:
+                continue
+            turns = np.minimum(cap, tl + (1 if 0 <= lab.direction != d else 0))
+            val = F[:h, w, d, :] + enter[v, d] - extra[turns][None, :]
+            val[:, turns < min_turns] = -np.inf
+            best = np.maximum(best, np.max(val, axis=1))
+        out = np.full(K + 1, np.inf)
+        out[1: h + 1] = best + credit
+        if h < K:
+            # a longer walk: its last h cells are a walk of the table's last layer from
+            # anywhere, with at most their turns; the cells before pay no less than nothing
+            # and collect at most the largest reward, discounted from gamma^h on
+            end = np.max(self._turn_walk[2] - extra)
+            geo = np.cumsum(self.gamma_pow[h:K])
+            out[h + 1:] = self.rewards_desc[0] * geo + end + credit
+        return out
+
 
 #: Layers of the walk table (:meth:`_Bounder.walk_table`) at most, and its entries at most
 #: (layers x vertices x moves): past them the walk term is not used (a longer extension
@@ -447,6 +559,19 @@ WALK_CELLS = 4_000_000
 def walk_horizon(n: int, moves: int) -> int:
     """Layers of the walk table for ``n`` vertices and ``moves`` moves."""
     return max(1, min(n, WALK_HORIZON, WALK_CELLS // max(1, n * moves)))
+
+
+#: Turns the turn-counting walk table tells apart at most (:meth:`_Bounder.turn_walk_table`),
+#: and its layers at most: with the tail bound past them (:meth:`_Bounder.turn_walk_gain`),
+#: 48 layers lose little (gamma^48 < 0.01 at 0.9) and cost a third of the walk table's time.
+TURN_CAP = 16
+TURN_WALK_HORIZON = 48
+
+
+def turn_walk_horizon(n: int, moves: int, cap: int) -> int:
+    """Layers of the turn-counting walk table (``cap + 1`` turn counts), the same entries
+    at most as the walk table."""
+    return max(1, min(n, TURN_WALK_HORIZON, WALK_CELLS // max(1, n * moves * (cap + 1))))
 
 
 class BranchAndBound(Planner):
@@ -677,8 +802,12 @@ class BranchAndBound(Planner):
         # the 2-D taut string sweeps the occupancy with a ring of blocked cells (fast_kernels)
         padded = fk.tether_padded(M[22], M[23]) if has_tether and len(problem.grid.shape) == 2 else np.ones(
             (1, 1), np.uint8)
+        turn_walk = None
+        if bounder.turn_walk:
+            turn_walk = (turn_walk_horizon(n, D, bounder.turn_cap), bounder.turn_cap, bounder.turn_coef,
+                         bounder.tlen_coef, bounder.reach_level, float(bounder.rewards_desc[0]))
         state = bk.new_state(n, D, len(init_stack), has_tether,
-                             walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded)
+                             walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded, turn_walk)
         ints, bytes_, floats, pairs, padded, F, W, path, on_path, best_arr, C, best_box = state
         T = (ints, bytes_, floats, pairs, padded)
         best_box[0] = best_u

@@ -54,7 +54,7 @@ FINISHED, NODE_LIMIT, PAUSED = 0, 1, 2
 _NO_FUZZY = np.zeros(20)
 
 
-def new_state(n, D, init_stack_len, has_tether, walk_layers, padded):
+def new_state(n, D, init_stack_len, has_tether, walk_layers, padded, turn_walk=None):
     """The search's arrays for ``n`` vertices and ``D`` moves (plain numpy; the kernels
     fill them), with ``walk_layers`` layers of the walk table; ``padded`` is the 2-D
     occupancy the taut string sweeps (:func:`planner.fast_kernels.tether_padded`; one cell
@@ -72,9 +72,18 @@ def new_state(n, D, init_stack_len, has_tether, walk_layers, padded):
                                   "cmax", "reward"))
     # work arrays of the bound: BFS steps, Dijkstra distances, heap (room for every push),
     # BFS queue; the walk table, its entering costs and the target it was made for
+    # and the turn-counting walk table (_Bounder.turn_walk_table; ``turn_walk``: its layers, the
+    # turn cap, turn_coef, tlen_coef, reach_level and the largest reward, or None when the bound
+    # does not use it), its parameters [used, cap, turn_coef, tlen_coef, largest reward],
+    # reach_level, the target it was made for and its last layer's best per turn count
+    layers, cap, turn_coef, tlen_coef, reach, q_max = (turn_walk if turn_walk is not None
+                                                       else (1, 0, 0.0, 0.0, np.zeros(n), 0.0))
     W = (np.zeros(n, np.int64), np.zeros(n), np.zeros(n * D + 2), np.zeros(n * D + 2, np.int64),
          np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64), np.zeros((walk_layers, n, D)), np.zeros((n, D)),
-         np.full(1, np.nan))
+         np.full(1, np.nan), np.zeros((n, D, layers, cap + 1)),
+         np.array([1.0 if turn_walk is not None else 0.0, float(cap), float(turn_coef), float(tlen_coef),
+                   float(q_max)]),
+         np.ascontiguousarray(reach, dtype=np.float64), np.full(1, np.nan), np.zeros(cap + 1))
     path = np.zeros(n + 1, np.int64)
     on_path = np.zeros(n, np.bool_)
     best_path = np.zeros(n + 1, np.int64)
@@ -509,7 +518,7 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
                     gw = val
             if gw < gain[k]:
                 gain[k] = gw
-    best = -math.inf
+    margins = np.empty(K + 1)
     fr_max = -math.inf
     for k in range(K + 1):
         if k == 0:
@@ -520,10 +529,136 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
             fr = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, float(k), turn)
         if fr > fr_max:
             fr_max = fr
-        margin = gamma_pow[k] * reward - target * fr + gain[k]
-        if margin > best:
-            best = margin
-    return best > -1e-9 * max(1.0, target * fr_max)
+        margins[k] = gamma_pow[k] * reward - target * fr + gain[k]
+    threshold = -1e-9 * max(1.0, target * fr_max)
+    if W[10][0] == 0.0:
+        return np.max(margins) > threshold
+    # the walks again, their turns and the tether's reach counted (_Bounder.turn_walk_gain),
+    # looked at only for the k that the margin so far lets through: the same answer
+    F2 = _turn_walk_table(M, W, target)
+    for k in range(K + 1):
+        if not margins[k] > threshold:
+            continue
+        if k == 0:
+            return True
+        fr0 = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, float(k), 0.0)
+        if k <= F2.shape[2]:
+            walks = _turn_walk_gain(M, W, F2, v, last, turns, tmax, k, target, 1 if turn > 0.0 else 0)
+        else:
+            walks = _turn_walk_tail(M, W, turns, tmax, k, target)
+        m2 = gamma_pow[k] * reward - target * fr0 + walks
+        if m2 > threshold:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _turn_walk_tail(M, W, turns, tmax, k, target):
+    """_Bounder.turn_walk_gain past the table's layers (``k`` > h): the best last layer
+    anywhere (``W[13]``, per turn count) plus the largest reward from gamma^h on."""
+    gamma_pow, turns_ref, max_length, turns_index = M[6], M[16], M[21], M[27]
+    par, end_t = W[10], W[13]
+    h = W[9].shape[2]
+    cap = int(par[1])
+    tc = target * par[2]
+    base = min(1.0, turns / turns_ref)
+    end = -math.inf
+    for t in range(cap + 1):
+        extra = tc * (min(1.0, (turns + t) / turns_ref) - base) if turns_index >= 0 else 0.0
+        val = end_t[t] - extra
+        if val > end:
+            end = val
+    geo = 0.0
+    for j in range(h, k):
+        geo = geo + gamma_pow[j]
+    credit = 0.0
+    if par[3] != 0.0:
+        credit = target * par[3] * min(1.0, tmax / max_length)
+    return par[4] * geo + end + credit
+
+
+@njit(cache=True)
+def _turn_walk_table(M, W, target):
+    """_Bounder.turn_walk_table into ``W[9]`` (laid out ``[y, d, p, t]``: a query reads one
+    end's layers together), made again only when ``target`` is not the one ``W[12]`` holds
+    (after :func:`_walk_table` for the same target: its entering costs)."""
+    nb, rewards, gamma_pow, opposite = M[0], M[5], M[6], M[31]
+    F2, par, reach, made_for = W[9], W[10], W[11], W[12]
+    enter = W[7]
+    if made_for[0] == target:
+        return F2
+    n, D = nb.shape
+    cap = int(par[1])
+    tc = target * par[3]
+    for y in range(n):
+        e0 = rewards[y] - tc * reach[y]
+        for d in range(D):
+            F2[y, d, 0, 0] = e0
+            for t in range(1, cap + 1):
+                F2[y, d, 0, t] = -math.inf
+    follow = np.empty((D, cap + 1))
+    turned = np.empty((D, cap + 1))
+    for p in range(1, F2.shape[2]):
+        for y in range(n):
+            for e in range(D):  # on by move e
+                w = nb[y, e]
+                for t in range(cap + 1):
+                    follow[e, t] = F2[w, e, p - 1, t] + enter[y, e] if w >= 0 else -math.inf
+                turned[e, 0] = -math.inf  # the same, one more turn made at y
+                for t in range(1, cap + 1):
+                    turned[e, t] = follow[e, t - 1]
+                if follow[e, cap] > turned[e, cap]:
+                    turned[e, cap] = follow[e, cap]
+            for d in range(D):
+                for t in range(cap + 1):
+                    best = follow[d, t]  # straight on, no turn
+                    for e in range(D):
+                        if e != d and e != opposite[d] and turned[e, t] > best:
+                            best = turned[e, t]
+                    F2[y, d, p, t] = gamma_pow[p] * rewards[y] + best
+    end_t = W[13]  # the best last layer anywhere, per turn count
+    last = F2.shape[2] - 1
+    for t in range(cap + 1):
+        end_t[t] = -math.inf
+        for y in range(n):
+            for d in range(D):
+                if F2[y, d, last, t] > end_t[t]:
+                    end_t[t] = F2[y, d, last, t]
+    made_for[0] = target
+    return F2
+
+
+@njit(cache=True)
+def _turn_walk_gain(M, W, F2, v, last, turns, tmax, k, target, min_turns):
+    """_Bounder.turn_walk_gain at ``k`` (1 <= k <= the table's layers) for the path ending at
+    ``v`` (entered by ``last``) with ``turns`` turns and the longest tether ``tmax`` so far."""
+    nb, turns_ref, max_length, turns_index = M[0], M[16], M[21], M[27]
+    par = W[10]
+    enter = W[7]
+    steps = W[0]
+    cap = int(par[1])
+    tc = target * par[2]
+    base = min(1.0, turns / turns_ref)
+    best = -math.inf
+    for d in range(nb.shape[1]):
+        w = nb[v, d]
+        if w < 0 or steps[w] != 1:
+            continue
+        turn0 = 1 if (last >= 0 and last != d) else 0
+        for t in range(cap + 1):
+            tt = t + turn0
+            if tt > cap:
+                tt = cap
+            if tt < min_turns:
+                continue
+            extra = tc * (min(1.0, (turns + tt) / turns_ref) - base) if turns_index >= 0 else 0.0
+            val = F2[w, d, k - 1, t] + enter[v, d] - extra
+            if val > best:
+                best = val
+    credit = 0.0
+    if par[3] != 0.0:
+        credit = target * par[3] * min(1.0, tmax / max_length)
+    return best + credit
 
 
 @njit(cache=True)
