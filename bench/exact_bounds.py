@@ -4,7 +4,11 @@ bound) back to back (the same load on the machine), ``--repeats`` times, the med
 time kept; the Python engine with the paired bound is the baseline.
 
     python -m bench.exact_bounds [--cases 8x8-g1,12x12-8c,12x12-8c-tether,demo-2d,32x32-8c]
-        [--engines python,compiled] [--bounds paired] [--seeds 10] [--time-limit S] [--repeats 1]
+        [--engines python,compiled] [--bounds paired] [--aspiration on] [--seeds 10] [--time-limit S]
+        [--repeats 1]
+
+``--aspiration on,off`` runs each instance with and without the restarts against raised
+targets (planner.bnb, "Aspiration") in the same run: the baseline of that change.
 
 Without ``--time-limit`` every case has its own (:data:`TIME_LIMITS`: the issue's
 targets, so a missed target shows as unproven).
@@ -56,7 +60,8 @@ def _cases(names, seeds):
     return out
 
 
-def run(names, time_limit, repeats, seeds, engines=("python", "compiled"), bounds=("paired",), log=print):
+def run(names, time_limit, repeats, seeds, engines=("python", "compiled"), bounds=("paired",), aspiration=("on",),
+        log=print):
     rows = []
     for case, scenes in _cases(names, seeds).items():
         limit = time_limit if time_limit is not None else TIME_LIMITS[case]
@@ -67,29 +72,35 @@ def run(names, time_limit, repeats, seeds, engines=("python", "compiled"), bound
                 if engine == "compiled":  # load the kernels (the cache): not part of a search's time
                     get_planner("exact", engine="compiled", node_limit=1).solve(problem)
                 for bound in bounds:
-                    times, plan = [], None
-                    for _ in range(repeats):
-                        t0 = time.perf_counter()
-                        plan = get_planner("exact", engine=engine, bound=bound, time_limit=limit).solve(problem)
-                        times.append(time.perf_counter() - t0)
-                    st = plan.stats
-                    row = dict(case=case, instance=i, engine=engine, bound=bound, time_limit=limit,
-                               time_s=statistics.median(times), nodes=st["nodes"], proven=st["proven"], gap=st["gap"],
-                               utility=plan.utility, upper_bound=st["upper_bound"], root_bound=st["root_bound"])
-                    rows.append(row)
-                    log(f"{case:15s} #{i} {engine:8s} {bound:6s} {row['time_s']:8.3f} s {row['nodes']:9d} nodes "
-                        f"proven={row['proven']!s:5s} gap={row['gap']:.4f} utility={row['utility']:.6f} "
-                        f"upper={row['upper_bound']:.4f} root_bound={row['root_bound']:.4f}")
+                    for asp in aspiration:
+                        times, plan = [], None
+                        for _ in range(repeats):
+                            t0 = time.perf_counter()
+                            plan = get_planner("exact", engine=engine, bound=bound, time_limit=limit,
+                                               aspiration=asp == "on").solve(problem)
+                            times.append(time.perf_counter() - t0)
+                        st = plan.stats
+                        row = dict(case=case, instance=i, engine=engine, bound=bound, aspiration=asp, time_limit=limit,
+                                   time_s=statistics.median(times), nodes=st["nodes"], proven=st["proven"],
+                                   gap=st["gap"], utility=plan.utility, upper_bound=st["upper_bound"],
+                                   root_bound=st["root_bound"])
+                        rows.append(row)
+                        log(f"{case:15s} #{i} {engine:8s} {bound:6s} asp={asp:3s} {row['time_s']:8.3f} s "
+                            f"{row['nodes']:9d} nodes proven={row['proven']!s:5s} gap={row['gap']:.4f} "
+                            f"utility={row['utility']:.6f} upper={row['upper_bound']:.4f} "
+                            f"root_bound={row['root_bound']:.4f}")
     return rows
 
 
 def summary(rows):
-    lines = ["| case | engine | bound | limit s | proven | mean s | median s | max s | mean nodes | nodes/s "
-             "| mean gap | target | holds |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | engine | bound | aspiration | limit s | proven | mean s | median s | max s | mean nodes "
+             "| nodes/s | mean gap | target | holds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in dict.fromkeys(r["case"] for r in rows):
-        for engine, bound in dict.fromkeys((r["engine"], r["bound"]) for r in rows if r["case"] == case):
-            rs = [r for r in rows if r["case"] == case and r["engine"] == engine and r["bound"] == bound]
+        for engine, bound, asp in dict.fromkeys((r["engine"], r["bound"], r["aspiration"]) for r in rows
+                                                if r["case"] == case):
+            rs = [r for r in rows if r["case"] == case and r["engine"] == engine and r["bound"] == bound
+                  and r["aspiration"] == asp]
             ts = [r["time_s"] for r in rs]
             mean = statistics.fmean(ts)
             nodes = statistics.fmean(r["nodes"] for r in rs)
@@ -102,7 +113,8 @@ def summary(rows):
             else:
                 want = f"mean < {target[0]:g} s, all proven"
                 holds = "yes" if proven == len(rs) and mean < target[0] else "NO"
-            lines.append(f"| {case} | {engine} | {bound} | {rs[0]['time_limit']:g} | {proven}/{len(rs)} | {mean:.3f} "
+            lines.append(f"| {case} | {engine} | {bound} | {asp} | {rs[0]['time_limit']:g} | {proven}/{len(rs)} "
+                         f"| {mean:.3f} "
                          f"| {statistics.median(ts):.3f} | {max(ts):.3f} | {nodes:.0f} | {rate:.0f} | {gap:.4f} "
                          f"| {want} | {holds} |")
     return "\n".join(lines)
@@ -113,12 +125,14 @@ def main(argv=None):
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--engines", default="python,compiled")
     ap.add_argument("--bounds", default="paired")
+    ap.add_argument("--aspiration", default="on", help="on, off, or on,off (both in the same run)")
     ap.add_argument("--time-limit", type=float, default=None, help="seconds per search (default: per case)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seeds", type=int, default=10)
     args = ap.parse_args(argv)
     rows = run(args.cases.split(","), args.time_limit, args.repeats, range(args.seeds),
-               engines=tuple(args.engines.split(",")), bounds=tuple(args.bounds.split(",")))
+               engines=tuple(args.engines.split(",")), bounds=tuple(args.bounds.split(",")),
+               aspiration=tuple(args.aspiration.split(",")))
     print(summary(rows))
 
 

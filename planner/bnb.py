@@ -93,6 +93,25 @@ five ways, each an upper bound on every extension's utility on its own:
    nothing and collect at most ``q_max * sum_{j=h}^{k-1} gamma^j``. The test takes, per k,
    the smaller of this margin and terms 3-4's: both are upper bounds. Circling among a few
    cells of high reward, which fooled term 4, costs a turn at nearly every step here.
+   The end cost also charges the contacts a cell forces: when the straight segment from
+   the anchor to y leaves the free space, the tether at y has a contact (the model's
+   stack without contacts is that segment), so the contact level is at least
+   min(1, 1 / contacts_ref) there (credited back as the path's own level, as above); and
+   reach(y) uses the geodesic distance from the anchor (:mod:`planner.reach`: the
+   shortest curve in the free space, which every taut tether is at least as long as),
+   which also takes the cells farther than the tether's maximum out of every bound.
+
+Aspiration: a search that has not finished after ``ASPIRE_AFTER`` nodes starts again
+with the prune test against a *floor* above the incumbent, ``u * (1 + s)`` for s in
+``ASPIRATION_STEPS`` (16 % down to 1 %), and last against the incumbent itself. A
+search against floor f that finishes having found a path above f has proven that path
+optimal: every branch it cut could not beat the threshold it was cut against, which
+was at most the final incumbent. One that finishes without such a path has proven the
+optimum <= f (the certified upper bound from then on), and the next, lower floor is
+tried. A high floor prunes much more, so the optimum is reached sooner when approx's
+plan is a few percent short of it, and the certified gap falls with each floor
+(demo-2d: proven in about 2 s; with the optimum as incumbent the proof alone takes
+3 412 nodes, while the search from approx's plan did not find the optimum in 50 s).
 
 Anytime: with ``time_limit`` (seconds), ``node_limit`` or a ``stop`` event the search
 returns its incumbent, the proven upper bound over everything not yet explored, and the
@@ -117,7 +136,8 @@ import numpy as np
 from . import fuzzy
 from .base import Planner, Problem
 from .errors import PlanningError
-from .risk import Length, TetherLength, Turns
+from .reach import tether_reach
+from .risk import Length, TetherContacts, TetherLength, Turns
 
 __all__ = ["BranchAndBound", "MONOTONE_COMBINATIONS"]
 
@@ -162,13 +182,18 @@ class _Bounder:
         self.move_len = np.asarray(problem.grid.move_lengths, dtype=np.float64)
         # cells no feasible path visits: the taut tether is at least the straight distance from
         # its anchor (a polyline from it), so where that is over the maximum the move is refused
+        # (planner.reach: the geodesic from the anchor, at least the straight distance), and
+        # cells the anchor does not see have at least one contact wherever the vehicle went
         self.out_of_reach = np.zeros(n, dtype=bool)
+        self.reach_level = np.zeros(n)
+        self.hidden = np.zeros(n, dtype=bool)
         if model.tether_model is not None:
             tm = model.tether_model
-            cells = np.array(np.unravel_index(np.arange(n), problem.grid.shape), dtype=np.float64).T
-            anchor = np.array(tm.cell(tm.anchor_id), dtype=np.float64)
-            straight = np.sqrt(((cells - anchor) ** 2).sum(axis=1)) * model.resolution
-            self.out_of_reach = straight > float(model.tether.max_length) + 2e-9  # rounding of the sums: 1e-14 m
+            geodesic, self.hidden = tether_reach(problem.grid.blocked, tm.cell(tm.anchor_id))
+            least = geodesic * model.resolution
+            max_length = float(model.tether.max_length)
+            self.out_of_reach = least > max_length + 2e-9  # rounding of the sums: 1e-14 m
+            self.reach_level = np.minimum(1.0, np.where(np.isfinite(least), least, max_length) / max_length)
         # the move back along each move (a simple path never makes it next)
         self.opposite = np.array([problem.grid.move_index(-m) for m in problem.grid.moves], dtype=np.int64)
         p = model.params
@@ -182,14 +207,17 @@ class _Bounder:
         # cell (the taut tether is at least that long there), and the turns the table counts
         # (past ``turn_cap`` turns it charges ``turn_cap``: less than the truth, so admissible)
         self.tlen_index = next((i for i, e in enumerate(model.path_elements) if type(e) is TetherLength), -1)
-        self.reach_level = np.zeros(n)
-        if model.tether_model is not None:
-            self.reach_level = np.minimum(1.0, straight / float(model.tether.max_length))
+        self.tcp_index = next((i for i, e in enumerate(model.path_elements) if type(e) is TetherContacts), -1)
         share = p.w_path / self.wsum if self.wsum > 0 else 0.0
         self.turn_coef = share * self.weights[self.turns_index] if self.turns_index >= 0 else 0.0
         self.tlen_coef = share * self.weights[self.tlen_index] if self.tlen_index >= 0 else 0.0
+        self.tcp_coef = share * self.weights[self.tcp_index] if self.tcp_index >= 0 else 0.0
+        # what a walk's last cell y pays per unit of target: the tether's levels it forces
+        self.end_cost = (self.tlen_coef * self.reach_level
+                         + self.tcp_coef * np.where(self.hidden, min(1.0, 1.0 / p.contacts_ref), 0.0))
         self.turn_cap = min(TURN_CAP, math.ceil(p.turns_ref)) if self.turns_index >= 0 else 0
-        self.turn_walk = paired and self.weighted and (self.turns_index >= 0 or self.tlen_index >= 0)
+        self.turn_walk = paired and self.weighted and (self.turns_index >= 0 or self.tlen_index >= 0
+                                                       or self.tcp_index >= 0)
         self._turn_walk = None
 
     def reachable(self, v: int, on_path: np.ndarray) -> np.ndarray:
@@ -494,7 +522,7 @@ class _Bounder:
         turning[moves, moves] = False
         turning[moves, self.opposite] = False
         F = np.full((turn_walk_horizon(n, D, cap), n, D, cap + 1), -np.inf)
-        F[0, :, :, 0] = (self.rewards - target * self.tlen_coef * self.reach_level)[:, None]
+        F[0, :, :, 0] = (self.rewards - target * self.end_cost)[:, None]
         for p in range(1, len(F)):
             follow = F[p - 1][nbz, moves[None, :], :] + enter[:, :, None]  # (y, e, t): on by move e
             turned = np.full_like(follow, -np.inf)  # the same, one more turn made at y
@@ -524,9 +552,12 @@ class _Bounder:
             T0 = lab.elements[self.turns_index][0]
             ref = self.params.turns_ref
             extra = target * self.turn_coef * (np.minimum(1.0, (T0 + tl) / ref) - min(1.0, T0 / ref))
-        credit = 0.0
-        if self.tlen_index >= 0:
-            credit = target * self.tlen_coef * self.model.path_levels(lab)[self.tlen_index]
+        # the tether levels the path has already, which the table's end cost charges again
+        tethered = self.model.tether_model is not None
+        levels = self.model.path_levels(lab) if tethered else ()
+        length_level = levels[self.tlen_index] if tethered and self.tlen_index >= 0 else 0.0
+        contact_level = levels[self.tcp_index] if tethered and self.tcp_index >= 0 else 0.0
+        credit = target * (self.tlen_coef * length_level + self.tcp_coef * contact_level)
         best = np.full(h, -np.inf)
         v = lab.vertex
         for d in range(self.nb.shape[1]):
@@ -567,6 +598,11 @@ def walk_horizon(n: int, moves: int) -> int:
 TURN_CAP = 16
 TURN_WALK_HORIZON = 48
 
+#: Aspiration (:meth:`BranchAndBound.solve`): nodes of the first search before it starts
+#: again against raised targets, and the targets, relative steps above the incumbent.
+ASPIRE_AFTER = 1000
+ASPIRATION_STEPS = (0.16, 0.08, 0.04, 0.02, 0.01)
+
 
 def turn_walk_horizon(n: int, moves: int, cap: int) -> int:
     """Layers of the turn-counting walk table (``cap + 1`` turn counts), the same entries
@@ -604,7 +640,7 @@ class BranchAndBound(Planner):
     name = "exact"
     summary = "exact branch and bound over simple paths, seeded with approx, anytime"
     options = {"time_limit": None, "node_limit": None, "seed": "approx", "progress": None,
-               "progress_every": 0.5, "stop": None, "bound": "paired", "engine": "auto"}
+               "progress_every": 0.5, "stop": None, "bound": "paired", "engine": "auto", "aspiration": True}
 
     #: ``engine="auto"``: a search of at most this many labels (cells x (moves + 1)) runs
     #: in Python while the compiled kernels are not in the cache: compiling them takes
@@ -671,12 +707,9 @@ class BranchAndBound(Planner):
         return best_u, best_path, seed_stats
 
     def solve(self, problem: Problem):
-        """The depth-first branch and bound (docs/planners.md, "exact").
-
-        One loop on purpose: the search state (the stack of labels, the incumbent, the
-        counters) lives in locals of this frame, which is what keeps a Python search at
-        about a millisecond a node; the bound itself is :class:`_Bounder`. The compiled
-        engine (:meth:`_solve_compiled`) repeats it."""
+        """The depth-first branch and bound (docs/planners.md, "exact"), with aspiration:
+        a search that has not finished after :data:`ASPIRE_AFTER` nodes starts again
+        against raised targets (module docstring, "Aspiration")."""
         t0 = time.perf_counter()
         cfg = self.config
         if cfg["bound"] not in ("paired", "basic"):
@@ -686,29 +719,66 @@ class BranchAndBound(Planner):
                                 f"{problem.risk_model.combination!r} is not known to be (exact plans "
                                 f"{', '.join(MONOTONE_COMBINATIONS)}); use bruteforce or approx")
         engine, why = self._engine(problem)
-        if engine == "compiled":
-            return self._solve_compiled(problem, t0)
+        search = self._search_compiled if engine == "compiled" else self._search_python
+        bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
+        best_u, best_path, seed_stats = self._seed(problem)
+        run = _Run(t0, cfg)
+        aspire = bool(cfg["aspiration"]) and best_u > 0
+        first = search(problem, bounder, best_u, best_path, run, -math.inf,
+                       min(run.user_nodes, ASPIRE_AFTER) if aspire else run.user_nodes)
+        root_ub = first.root_ub
+        best_u, best_path, stopped = first.best_u, first.best_path, first.stopped
+        upper = best_u if stopped is None else max(best_u, first.pending)
+        floors = 0
+        if stopped == "budget":
+            # opt <= known: every search against a floor that ended without a path above it
+            known = math.inf
+            for step in (*ASPIRATION_STEPS, None):
+                floor = best_u * (1.0 + step) if step is not None else -math.inf
+                floors += 1
+                res = search(problem, bounder, best_u, best_path, run, floor, run.user_nodes, known)
+                best_u, best_path, stopped = res.best_u, res.best_path, res.stopped
+                if stopped is not None:
+                    upper = min(known, max(best_u, floor, res.pending))
+                    break
+                if res.found or step is None:
+                    upper = best_u
+                    break
+                known = floor
+        stats = _stats(run.nodes, run.pruned, best_u, upper, root_ub, stopped, t0, engine, seed_stats)
+        stats["floors"] = floors
+        if why is not None:
+            stats["engine_reason"] = why
+        return problem.plan_from_vertices(best_path, self.name, stats)
+
+    def _search_python(self, problem: Problem, bounder: _Bounder, start_u: float, start_path: list, run: _Run,
+                       floor: float, budget, known: float = math.inf) -> _Result:
+        """One search (the Python reference), pruning against the incumbent ``start_u`` or
+        ``floor`` if higher; a path is recorded only above both. ``budget``: nodes it may
+        expand; ``known``: an upper bound already proven (for the progress reports).
+
+        One loop on purpose: the search state (the stack of labels, the incumbent, the
+        counters) lives in locals of this frame, which is what keeps a Python search at
+        about a millisecond a node; the bound itself is :class:`_Bounder`. The compiled
+        engine (:meth:`_search_compiled`) repeats it."""
+        cfg = self.config
         model = problem.risk_model
         nb = problem.neighbours
         rewards = problem.rewards
         gamma = problem.gamma
         start = problem.start
         n, D = nb.shape
-        bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
-
         root = model.start(start)
-        best_u, best_path, seed_stats = self._seed(problem)
+        best_u, best_path = max(start_u, floor), start_path
 
         on_path = np.zeros(n, dtype=bool)
         on_path[start] = True
         path = [start]
         nodes = pruned = 0
         stopped = None
-        deadline = t0 + cfg["time_limit"] if cfg["time_limit"] is not None else math.inf
-        node_limit = cfg["node_limit"] if cfg["node_limit"] is not None else math.inf
+        deadline = run.deadline
         stop = cfg["stop"]
         progress = cfg["progress"]
-        next_report = t0 + cfg["progress_every"]
 
         def children(lab, reward):
             """Feasible children, best bound first, with their bounds; updates the incumbent."""
@@ -756,18 +826,16 @@ class BranchAndBound(Planner):
             if ub * (1 + 1e-9) <= best_u:  # the incumbent improved since this child was made
                 pruned += 1
                 continue
-            now = time.perf_counter() if (nodes & 63) == 0 else 0.0
+            now = time.perf_counter() if (nodes & 15) == 0 else 0.0
             if now:
                 if now >= deadline:
                     stopped = "time_limit"
-                elif progress is not None and now >= next_report:
-                    next_report = now + cfg["progress_every"]
-                    upper = max(best_u, _pending_bound(frames))
-                    progress(dict(nodes=nodes, pruned=pruned, utility=best_u, upper_bound=upper,
-                                  gap=_gap(best_u, upper), elapsed=now - t0))
-            if nodes >= node_limit:
-                stopped = "node_limit"
-            # at every node, not every 64: a node can take milliseconds on a field-sized scene,
+                elif progress is not None and now >= run.next_report:
+                    run.report(now, nodes, pruned, best_u if best_u > max(start_u, floor) else start_u,
+                               min(known, max(best_u, _pending_bound(frames))))
+            if nodes >= budget:
+                stopped = "node_limit" if budget >= run.user_nodes else "budget"
+            # at every node, not every 16: a node can take milliseconds on a field-sized scene,
             # and the service waits for this stop before it plans a new scene
             if not stopped and stop is not None and stop.is_set():
                 stopped = "interrupted"
@@ -779,25 +847,23 @@ class BranchAndBound(Planner):
             on_path[w] = True
             nodes += 1
             frames.append([children(lab, reward), 0])
+        run.add(nodes, pruned)
+        found = best_u > max(start_u, floor)
+        if not found:
+            best_u, best_path = start_u, start_path
+        return _Result(best_u, best_path, found, stopped, _pending_bound(frames) if stopped else best_u, root_ub)
 
-        upper = best_u if not stopped else max(best_u, _pending_bound(frames))
-        stats = _stats(nodes, pruned, best_u, upper, root_ub, stopped, t0, "python", seed_stats)
-        if why is not None:
-            stats["engine_reason"] = why
-        return problem.plan_from_vertices(best_path, self.name, stats)
-
-    def _solve_compiled(self, problem: Problem, t0: float):
-        """:meth:`solve` in :mod:`planner.bnb_kernels`, slice by slice: between slices the
-        driver looks at the clock, the ``stop`` flag and the progress callback, and sizes
-        the next slice to take about 20 ms."""
+    def _search_compiled(self, problem: Problem, bounder: _Bounder, start_u: float, start_path: list, run: _Run,
+                         floor: float, budget, known: float = math.inf) -> _Result:
+        """:meth:`_search_python` in :mod:`planner.bnb_kernels`, slice by slice: between
+        slices the driver looks at the clock, the ``stop`` flag and the progress callback,
+        and sizes the next slice to take about 20 ms."""
         from . import bnb_kernels as bk
         from . import fast_kernels as fk
 
         cfg = self.config
-        bounder = _Bounder(problem, paired=cfg["bound"] == "paired")
         M, init_stack = _compiled_model(problem, bounder)
         n, D = problem.neighbours.shape
-        best_u, best_path, seed_stats = self._seed(problem)
         has_tether = problem.risk_model.tether_model is not None
         # the 2-D taut string sweeps the occupancy with a ring of blocked cells (fast_kernels)
         padded = fk.tether_padded(M[22], M[23]) if has_tether and len(problem.grid.shape) == 2 else np.ones(
@@ -805,21 +871,20 @@ class BranchAndBound(Planner):
         turn_walk = None
         if bounder.turn_walk:
             turn_walk = (turn_walk_horizon(n, D, bounder.turn_cap), bounder.turn_cap, bounder.turn_coef,
-                         bounder.tlen_coef, bounder.reach_level, float(bounder.rewards_desc[0]))
+                         bounder.tlen_coef, bounder.end_cost, float(bounder.rewards_desc[0]), bounder.tcp_coef)
         state = bk.new_state(n, D, len(init_stack), has_tether,
                              walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded, turn_walk)
         ints, bytes_, floats, pairs, padded, F, W, path, on_path, best_arr, C, best_box = state
         T = (ints, bytes_, floats, pairs, padded)
-        best_box[0] = best_u
-        best_arr[: len(best_path)] = best_path
-        C[bk.BEST_LEN] = len(best_path)
+        best_box[0] = max(start_u, floor)
+        best_arr[: len(start_path)] = start_path
+        C[bk.BEST_LEN] = len(start_path)
         args = (M, T, F, W, path, on_path, best_arr, C, best_box)
         root_ub = float(bk.start(*args, init_stack, int(problem.start)))
 
-        deadline = t0 + cfg["time_limit"] if cfg["time_limit"] is not None else math.inf
-        node_limit = int(cfg["node_limit"]) if cfg["node_limit"] is not None else np.iinfo(np.int64).max
+        deadline = run.deadline
+        node_limit = int(min(budget, np.iinfo(np.int64).max))
         stop, progress = cfg["stop"], cfg["progress"]
-        next_report = t0 + cfg["progress_every"]
         stopped = None
         chunk = 1  # grows to ~20 ms of nodes: a node can take tens of milliseconds on a big tethered map
         while True:
@@ -830,7 +895,7 @@ class BranchAndBound(Planner):
             if status == bk.FINISHED:
                 break
             if status == bk.NODE_LIMIT:
-                stopped = "node_limit"
+                stopped = "node_limit" if budget >= run.user_nodes else "budget"
                 break
             # a slice of about 20 ms: the stop flag is seen that soon, the calls cost nothing
             spent = now - ts
@@ -841,17 +906,56 @@ class BranchAndBound(Planner):
                 stopped = "interrupted"
             if stopped:
                 break
-            if progress is not None and now >= next_report:
-                next_report = now + cfg["progress_every"]
-                upper = max(float(best_box[0]), bk.pending_bound(F, C))
-                progress(dict(nodes=int(C[bk.NODES]), pruned=int(C[bk.PRUNED]), utility=float(best_box[0]),
-                              upper_bound=upper, gap=_gap(float(best_box[0]), upper), elapsed=now - t0))
+            if progress is not None and now >= run.next_report:
+                best = float(best_box[0])
+                run.report(now, int(C[bk.NODES]), int(C[bk.PRUNED]), best if best > max(start_u, floor) else start_u,
+                           min(known, max(best, bk.pending_bound(F, C))))
+        run.add(int(C[bk.NODES]), int(C[bk.PRUNED]))
         best_u = float(best_box[0])
-        upper = best_u if not stopped else max(best_u, bk.pending_bound(F, C))
-        stats = _stats(int(C[bk.NODES]), int(C[bk.PRUNED]), best_u, upper, root_ub, stopped, t0, "compiled",
-                       seed_stats)
         vertices = [int(v) for v in best_arr[: int(C[bk.BEST_LEN])]]
-        return problem.plan_from_vertices(vertices, self.name, stats)
+        found = best_u > max(start_u, floor)
+        if not found:
+            best_u, vertices = start_u, list(start_path)
+        return _Result(best_u, vertices, found, stopped, bk.pending_bound(F, C) if stopped else best_u, root_ub)
+
+
+class _Run:
+    """The limits and counters of one :meth:`BranchAndBound.solve` across its searches."""
+
+    def __init__(self, t0: float, cfg: dict):
+        self.t0 = t0
+        self.deadline = t0 + cfg["time_limit"] if cfg["time_limit"] is not None else math.inf
+        self.node_limit = cfg["node_limit"] if cfg["node_limit"] is not None else math.inf
+        self.progress = cfg["progress"]
+        self.every = cfg["progress_every"]
+        self.next_report = t0 + self.every
+        self.nodes = self.pruned = 0
+
+    @property
+    def user_nodes(self):
+        """Nodes the caller's node limit leaves."""
+        return self.node_limit - self.nodes
+
+    def add(self, nodes: int, pruned: int) -> None:
+        self.nodes += nodes
+        self.pruned += pruned
+
+    def report(self, now: float, nodes: int, pruned: int, utility: float, upper: float) -> None:
+        self.next_report = now + self.every
+        upper = max(upper, utility)
+        self.progress(dict(nodes=self.nodes + nodes, pruned=self.pruned + pruned, utility=utility,
+                           upper_bound=upper, gap=_gap(utility, upper), elapsed=now - self.t0))
+
+
+class _Result:
+    """One search's answer: the incumbent, whether it is a new path (above the floor),
+    why it stopped (None: finished), the bound on what it left unexplored, the root's bound."""
+
+    __slots__ = ("best_u", "best_path", "found", "stopped", "pending", "root_ub")
+
+    def __init__(self, best_u, best_path, found, stopped, pending, root_ub):
+        self.best_u, self.best_path, self.found = best_u, best_path, found
+        self.stopped, self.pending, self.root_ub = stopped, pending, root_ub
 
 
 def _compiled_model(problem: Problem, bounder: _Bounder):

@@ -73,17 +73,18 @@ def new_state(n, D, init_stack_len, has_tether, walk_layers, padded, turn_walk=N
     # work arrays of the bound: BFS steps, Dijkstra distances, heap (room for every push),
     # BFS queue; the walk table, its entering costs and the target it was made for
     # and the turn-counting walk table (_Bounder.turn_walk_table; ``turn_walk``: its layers, the
-    # turn cap, turn_coef, tlen_coef, reach_level and the largest reward, or None when the bound
-    # does not use it), its parameters [used, cap, turn_coef, tlen_coef, largest reward],
-    # reach_level, the target it was made for and its last layer's best per turn count
-    layers, cap, turn_coef, tlen_coef, reach, q_max = (turn_walk if turn_walk is not None
-                                                       else (1, 0, 0.0, 0.0, np.zeros(n), 0.0))
+    # turn cap, turn_coef, tlen_coef, end_cost, the largest reward and tcp_coef, or None when
+    # the bound does not use it), its parameters [used, cap, turn_coef, tlen_coef, largest
+    # reward, tcp_coef], end_cost, the target it was made for and its last layer's best per
+    # turn count
+    layers, cap, turn_coef, tlen_coef, end_cost, q_max, tcp_coef = (
+        turn_walk if turn_walk is not None else (1, 0, 0.0, 0.0, np.zeros(n), 0.0, 0.0))
     W = (np.zeros(n, np.int64), np.zeros(n), np.zeros(n * D + 2), np.zeros(n * D + 2, np.int64),
          np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64), np.zeros((walk_layers, n, D)), np.zeros((n, D)),
          np.full(1, np.nan), np.zeros((n, D, layers, cap + 1)),
          np.array([1.0 if turn_walk is not None else 0.0, float(cap), float(turn_coef), float(tlen_coef),
-                   float(q_max)]),
-         np.ascontiguousarray(reach, dtype=np.float64), np.full(1, np.nan), np.zeros(cap + 1))
+                   float(q_max), float(tcp_coef)]),
+         np.ascontiguousarray(end_cost, dtype=np.float64), np.full(1, np.nan), np.zeros(cap + 1))
     path = np.zeros(n + 1, np.int64)
     on_path = np.zeros(n, np.bool_)
     best_path = np.zeros(n + 1, np.int64)
@@ -543,9 +544,9 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
             return True
         fr0 = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, float(k), 0.0)
         if k <= F2.shape[2]:
-            walks = _turn_walk_gain(M, W, F2, v, last, turns, tmax, k, target, 1 if turn > 0.0 else 0)
+            walks = _turn_walk_gain(M, W, F2, v, last, turns, tmax, cmax, k, target, 1 if turn > 0.0 else 0)
         else:
-            walks = _turn_walk_tail(M, W, turns, tmax, k, target)
+            walks = _turn_walk_tail(M, W, turns, tmax, cmax, k, target)
         m2 = gamma_pow[k] * reward - target * fr0 + walks
         if m2 > threshold:
             return True
@@ -553,10 +554,10 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
 
 
 @njit(cache=True)
-def _turn_walk_tail(M, W, turns, tmax, k, target):
+def _turn_walk_tail(M, W, turns, tmax, cmax, k, target):
     """_Bounder.turn_walk_gain past the table's layers (``k`` > h): the best last layer
     anywhere (``W[13]``, per turn count) plus the largest reward from gamma^h on."""
-    gamma_pow, turns_ref, max_length, turns_index = M[6], M[16], M[21], M[27]
+    gamma_pow, turns_ref, turns_index = M[6], M[16], M[27]
     par, end_t = W[10], W[13]
     h = W[9].shape[2]
     cap = int(par[1])
@@ -571,10 +572,7 @@ def _turn_walk_tail(M, W, turns, tmax, k, target):
     geo = 0.0
     for j in range(h, k):
         geo = geo + gamma_pow[j]
-    credit = 0.0
-    if par[3] != 0.0:
-        credit = target * par[3] * min(1.0, tmax / max_length)
-    return par[4] * geo + end + credit
+    return par[4] * geo + end + _credit(M, W, tmax, cmax, target)
 
 
 @njit(cache=True)
@@ -583,15 +581,14 @@ def _turn_walk_table(M, W, target):
     end's layers together), made again only when ``target`` is not the one ``W[12]`` holds
     (after :func:`_walk_table` for the same target: its entering costs)."""
     nb, rewards, gamma_pow, opposite = M[0], M[5], M[6], M[31]
-    F2, par, reach, made_for = W[9], W[10], W[11], W[12]
+    F2, par, end_cost, made_for = W[9], W[10], W[11], W[12]
     enter = W[7]
     if made_for[0] == target:
         return F2
     n, D = nb.shape
     cap = int(par[1])
-    tc = target * par[3]
     for y in range(n):
-        e0 = rewards[y] - tc * reach[y]
+        e0 = rewards[y] - target * end_cost[y]
         for d in range(D):
             F2[y, d, 0, 0] = e0
             for t in range(1, cap + 1):
@@ -629,10 +626,10 @@ def _turn_walk_table(M, W, target):
 
 
 @njit(cache=True)
-def _turn_walk_gain(M, W, F2, v, last, turns, tmax, k, target, min_turns):
+def _turn_walk_gain(M, W, F2, v, last, turns, tmax, cmax, k, target, min_turns):
     """_Bounder.turn_walk_gain at ``k`` (1 <= k <= the table's layers) for the path ending at
     ``v`` (entered by ``last``) with ``turns`` turns and the longest tether ``tmax`` so far."""
-    nb, turns_ref, max_length, turns_index = M[0], M[16], M[21], M[27]
+    nb, turns_ref, turns_index = M[0], M[16], M[27]
     par = W[10]
     enter = W[7]
     steps = W[0]
@@ -655,10 +652,17 @@ def _turn_walk_gain(M, W, F2, v, last, turns, tmax, k, target, min_turns):
             val = F2[w, d, k - 1, t] + enter[v, d] - extra
             if val > best:
                 best = val
-    credit = 0.0
-    if par[3] != 0.0:
-        credit = target * par[3] * min(1.0, tmax / max_length)
-    return best + credit
+    return best + _credit(M, W, tmax, cmax, target)
+
+
+@njit(cache=True)
+def _credit(M, W, tmax, cmax, target):
+    """The tether levels the path has already, which the walk table's end cost charged again
+    (_Bounder.turn_walk_gain's ``credit``)."""
+    par = W[10]
+    length_level = min(1.0, tmax / M[21]) if M[20] else 0.0
+    contact_level = min(1.0, cmax / M[19]) if M[20] else 0.0
+    return target * (par[3] * length_level + par[5] * contact_level)
 
 
 @njit(cache=True)

@@ -76,9 +76,14 @@ def test_cli_exact_json_stats_and_limits():
 
 
 @pytest.mark.slow
-def test_ctrl_c_stops_an_exact_run_with_the_incumbent():
-    proc = subprocess.Popen([sys.executable, "-m", "vantage", "plan", "demo-2d", "-a", "exact", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+def test_ctrl_c_stops_an_exact_run_with_the_incumbent(tmp_path):
+    # a search of minutes (demo-2d is now proven in seconds): 48x48 8-connected, the Python engine
+    from planner.scene import scene_to_dict
+
+    scene = tmp_path / "big.json"
+    scene.write_text(json.dumps(scene_to_dict(random_scene(1, (48, 48), 8, obstacles=0.1, gamma=0.95))))
+    proc = subprocess.Popen([sys.executable, "-m", "vantage", "plan", str(scene), "-a", "exact", "--engine", "python",
+                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         time.sleep(4.0)
         proc.send_signal(signal.SIGINT)
@@ -204,3 +209,41 @@ def test_unknown_bound_is_refused():
 
     with pytest.raises(PlanningError, match="bound"):
         get_planner("exact", bound="tight").solve(Problem(random_scene(0, (3, 3), 4)))
+
+
+# -- aspiration (restarts against raised targets) and the tether's reach ---------------------
+
+@pytest.mark.slow
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]),
+       combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]), after=st.sampled_from([0, 1, 5]))
+def test_aspiration_keeps_exact_equal_to_bruteforce(seed, case, gamma, combination, after):
+    """With the restarts forced early (after 0-5 nodes instead of 1000), every floor's search
+    either proves its path or proves nothing better than its floor: still the optimum."""
+    import planner.bnb as bnb
+
+    shape, conn, tether = case
+    problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))
+    brute = get_planner("bruteforce").solve(problem)
+    saved = bnb.ASPIRE_AFTER
+    bnb.ASPIRE_AFTER = after
+    try:
+        exact = get_planner("exact", seed="approx").solve(problem)
+    finally:
+        bnb.ASPIRE_AFTER = saved
+    assert exact.utility == pytest.approx(brute.utility, rel=1e-9)
+    assert exact.stats["proven"] and exact.stats["gap"] == 0.0
+
+
+def test_aspiration_proves_demo_2d_where_the_plain_search_does_not():
+    """The issue's case: approx's plan is 4.4 % short of the optimum; with aspiration the
+    optimum is found and proven in a few thousand nodes, the plain search has not found it
+    after 20 000 (node limits, not times: the same on any machine)."""
+    from mission.scenes import load_scene
+
+    problem = Problem(load_scene("demo-2d"))
+    plain = get_planner("exact", aspiration=False, node_limit=20_000).solve(problem)
+    aspired = get_planner("exact", node_limit=20_000).solve(problem)
+    assert aspired.stats["proven"] and aspired.stats["floors"] >= 1
+    assert not plain.stats["proven"] and plain.utility < aspired.utility * (1 - 0.02)
+    assert aspired.utility == pytest.approx(0.5058949947879634, rel=1e-12)

@@ -233,10 +233,20 @@ def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monk
         app = pilot.app
         await until(pilot, lambda: app.model.scene is not None and app.model.plan is not None
                     and app.model.plan["state"] == "proposed", 30, "the demo's scene and plan")
-        seen["plan"] = app.model.plan["id"]
-        await pilot.press("a", "y")
-        await until(pilot, lambda: (app.model.state or {}).get("state") == "executing"
-                    and (app.model.state or {}).get("plan_id") == seen["plan"], 10, "the flight")
+        # approve what the card shows; the exact planner may replace the proposal with the
+        # proven optimum meanwhile (demo-2d: within seconds), and then the approval of the
+        # superseded one is refused: the operator approves the new one
+        approved = []
+        deadline = time.monotonic() + 40
+        while (app.model.state or {}).get("state") != "executing":
+            plan = app.model.plan
+            if plan is not None and plan["state"] == "proposed" and plan["id"] not in approved:
+                approved.append(plan["id"])
+                await pilot.press("a", "y")
+            assert time.monotonic() < deadline, f"timed out waiting for the flight (approved {approved})"
+            await pilot.pause(0.05)
+        seen["plan"] = app.model.state["plan_id"]
+        assert seen["plan"] in approved
         await until(pilot, lambda: (app.model.state or {}).get("progress", [0])[0] >= 2, 20, "a waypoint")
         seen["progress"] = app.model.state["progress"]
         await pilot.press("q")
