@@ -327,13 +327,13 @@ class _Bounder:
         by_level = np.zeros((B, K + 1))
         np.maximum.at(by_level, (bucket, np.minimum(s, K)), r)
         within = np.maximum.accumulate(np.maximum.accumulate(by_level, axis=0), axis=1)
-        # scipy.signal takes a third of a second to import (more on a loaded machine):
-        # ``import planner`` and the compiled engine, which fills its arrays from this
-        # class, should not pay it, so only the Python bound imports it, at first use
-        from scipy.signal import lfilter
-
-        near_sum = np.concatenate(
-            (np.zeros((B, 1)), lfilter([1.0], [1.0, -self.gamma], within[:, 1:], axis=1)), axis=1)
+        # near_sum[:, k] = within[:, k] + gamma * near_sum[:, k - 1]: the filter
+        # scipy.signal.lfilter([1], [1, -gamma]) computes, in the same operations (that
+        # module takes 0.3-2 s to import, a stop unheeded that long in a fresh worker)
+        near_sum = np.zeros((B, K + 1))
+        gamma = self.gamma
+        for j in range(1, K + 1):
+            near_sum[:, j] = within[:, j] + gamma * near_sum[:, j - 1]
         reward_ub = gp[None, :] * reward + np.minimum(best_sum, near_sum)
         inc_sorted = np.sort(np.where(member, inc, np.inf), axis=1)
         inc_sorted[~np.isfinite(inc_sorted)] = 0.0
