@@ -228,6 +228,9 @@ def _warm_up(algorithm: str) -> bool:
     from planner.reward import load_line_of_sight
 
     plan_job(tiny, algorithm, 100)
+    # and with a tether: the tethered searches are kernels of their own (loading one takes
+    # a few tenths of a second, which a first tethered job would spend with its stop unheeded)
+    plan_job({**tiny, "tether": {"max_length": 5.0}}, algorithm, 100)
     # the line-of-sight kernel is compiled on the first POI otherwise (seconds, in a job's budget)
     load_line_of_sight()
     return True
@@ -371,10 +374,19 @@ class PlanningWorker:
         cfg = self.config.planner
         if self._improver is None:
             self._start_improver()
-        if self._improver_warming is not None:
+        warming = self._improver_warming
+        if warming is not None:
+            # a stop while the new worker warms up (seconds: imports, the kernels) ends this
+            # improvement at once, and the warm-up goes on for the next one: waiting it out
+            # would have the worker killed for not stopping, and every later one with it
+            while not warming.done():
+                if stop.is_set():
+                    return None
+                await asyncio.wait({warming}, timeout=0.05)
             with contextlib.suppress(Exception):  # a failed warm-up shows in the job itself
-                await self._improver_warming
-            self._improver_warming = None
+                warming.result()
+            if self._improver_warming is warming:
+                self._improver_warming = None
         if stop.is_set():
             return None
         job = functools.partial(plan_job, scene_data, "exact", cfg.max_cells, greedy=False,
@@ -602,6 +614,8 @@ class PlanningMixin:
         except asyncio.CancelledError:
             raise
         except Exception as e:
+            if self._stopping:  # the service is shutting down: it killed the worker (and closes the journal)
+                return
             if stop.is_set():  # its worker was replaced after the stop (_reap)
                 why = stop.why or "stopped"
                 self._record("plan_improvement", {**entry, "outcome": "dropped", "improve_s": time.perf_counter() - t0,
@@ -619,6 +633,8 @@ class PlanningMixin:
             if not self._stopping:
                 self._publish_state()  # the console stops showing the search at once
         entry["improve_s"] = time.perf_counter() - t0
+        if self._stopping:
+            return
         if plan is None and stopped:
             why = stop.why or "stopped"
             self._record("plan_improvement", {**entry, "outcome": "dropped", "reason": f"{why}: before it started"})

@@ -233,17 +233,3 @@ def test_aspiration_keeps_exact_equal_to_bruteforce(seed, case, gamma, combinati
         bnb.ASPIRE_AFTER = saved
     assert exact.utility == pytest.approx(brute.utility, rel=1e-9)
     assert exact.stats["proven"] and exact.stats["gap"] == 0.0
-
-
-def test_aspiration_proves_demo_2d_where_the_plain_search_does_not():
-    """The issue's case: approx's plan is 4.4 % short of the optimum; with aspiration the
-    optimum is found and proven in a few thousand nodes, the plain search has not found it
-    after 20 000 (node limits, not times: the same on any machine)."""
-    from mission.scenes import load_scene
-
-    problem = Problem(load_scene("demo-2d"))
-    plain = get_planner("exact", aspiration=False, node_limit=20_000).solve(problem)
-    aspired = get_planner("exact", node_limit=20_000).solve(problem)
-    assert aspired.stats["proven"] and aspired.stats["floors"] >= 1
-    assert not plain.stats["proven"] and plain.utility < aspired.utility * (1 - 0.02)
-    assert aspired.utility == pytest.approx(0.5058949947879634, rel=1e-12)

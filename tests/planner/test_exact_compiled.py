@@ -53,6 +53,25 @@ def test_compiled_equals_python(seed, case, gamma, combination, bound, seed_with
     _same_search(*_both(Problem(scene), bound=bound, seed=seed_with))
 
 
+@SETTINGS
+@given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.3, 0.9, 1.0]),
+       combination=st.sampled_from(["weighted", "probabilistic"]), after=st.sampled_from([0, 2, 10]))
+def test_compiled_equals_python_with_aspiration(seed, case, gamma, combination, after):
+    """The restarts against raised floors (forced early) run the same searches in both engines."""
+    import planner.bnb as bnb
+
+    shape, conn, tether = case
+    problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))
+    saved = bnb.ASPIRE_AFTER
+    bnb.ASPIRE_AFTER = after
+    try:
+        python, compiled = _both(problem)
+    finally:
+        bnb.ASPIRE_AFTER = saved
+    _same_search(python, compiled)
+    assert python.stats["floors"] == compiled.stats["floors"]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("shape, conn, tether, gamma, combination", [
     ((8, 8), 4, None, 1.0, "weighted"), ((7, 7), 8, None, 0.9, "probabilistic"), ((7, 7), 8, 5.0, 0.9, "weighted"),
@@ -212,3 +231,18 @@ def test_stale_kernels_are_dropped_when_a_file_they_inline_changes(tmp_path):
     assert not drop_stale(cache, "bnb_kernels", [dep]) and all(f.exists() for f in files)
     dep.write_text("x = 2\n")  # the other file changed
     assert drop_stale(cache, "bnb_kernels", [dep]) and not any(f.exists() for f in files)
+
+
+@pytest.mark.slow
+def test_aspiration_proves_demo_2d_where_the_plain_search_does_not():
+    """The issue's case: approx's plan is 4.4 % short of the optimum; with aspiration the
+    optimum is found and proven in a few thousand nodes, the plain search has not found it
+    after 20 000 (node limits, not times: the same on any machine)."""
+    from mission.scenes import load_scene
+
+    problem = Problem(load_scene("demo-2d"))
+    plain = get_planner("exact", engine="compiled", aspiration=False, node_limit=20_000).solve(problem)
+    aspired = get_planner("exact", engine="compiled", node_limit=20_000).solve(problem)
+    assert aspired.stats["proven"] and aspired.stats["floors"] >= 1
+    assert not plain.stats["proven"] and plain.utility < aspired.utility * (1 - 0.02)
+    assert aspired.utility == pytest.approx(0.5058949947879634, rel=1e-12)
