@@ -245,6 +245,8 @@ def _to_optimum(args, budget: float = 60.0, runs: int = 3) -> int:
                 reports = [s["improving"] for s in c.states if s.get("improving") and s["_received"] - t0 <= 10.0
                            and s["improving"].get("gap") is not None]
                 gap_10 = reports[-1]["gap"] if reports else None
+                if better is not None and better["stats"].get("proven") and better["_received"] - t0 <= 10.0:
+                    gap_10 = 0.0  # proven by then (the search reports no progress once it is done)
                 rows.append((t_first, better["_received"] - t0 if better else None,
                              better["utility"] / first["utility"] - 1 if better else None,
                              bool(better and better["stats"].get("proven")), gap_10))

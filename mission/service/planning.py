@@ -238,7 +238,7 @@ def _warm_up(algorithm: str) -> bool:
 
 #: The improvement's worker process runs at this niceness: it is background work, and on a
 #: loaded machine the planning worker and the service come first (a thread cannot be niced).
-_IMPROVER_NICE = 10
+_IMPROVER_NICE = 19
 
 
 def _lower_priority(nice: int) -> None:
