@@ -101,6 +101,17 @@ five ways, each an upper bound on every extension's utility on its own:
    shortest curve in the free space, which every taut tether is at least as long as),
    which also takes the cells farther than the tether's maximum out of every bound.
 
+Multipliers (term 5): a walk may still circle among a few cells of high reward once its
+turns are past turns_ref (the turn level stops growing there). For a search that has not
+finished after ``ASPIRE_AFTER`` nodes, :meth:`_Bounder.lagrange` gives each cell y a
+multiplier mu(y) >= 0 of the constraint "at most one visit": the table's walks pay mu(y)
+at every visit, and the query gives back the sum of mu over the cells the extension may
+visit (those ``reachable`` marks). An extension visits each such cell at most once, so
+it pays at most what it is given back: its value in the relaxation is at least its own,
+for any mu >= 0. The multipliers are subgradient steps at the root against the
+incumbent (made once; any are admissible, these are tight near the root); both engines
+use the same ones (the compiled engine makes the tables with its kernel, bitwise the same).
+
 Aspiration: a search that has not finished after ``ASPIRE_AFTER`` nodes starts again
 with the prune test against a *floor* above the incumbent, ``u * (1 + s)`` for s in
 ``ASPIRATION_STEPS`` (16 % down to 1 %), and last against the incumbent itself. A
@@ -110,8 +121,9 @@ was at most the final incumbent. One that finishes without such a path has prove
 optimum <= f (the certified upper bound from then on), and the next, lower floor is
 tried. A high floor prunes much more, so the optimum is reached sooner when approx's
 plan is a few percent short of it, and the certified gap falls with each floor
-(demo-2d: proven in about 2 s; with the optimum as incumbent the proof alone takes
-3 412 nodes, while the search from approx's plan did not find the optimum in 50 s).
+(demo-2d: with the optimum as incumbent the proof alone took 3 412 nodes before the
+multipliers, while the search from approx's plan did not find the optimum in 50 s; with
+both, the whole search is 1 220 nodes).
 
 Anytime: with ``time_limit`` (seconds), ``node_limit`` or a ``stop`` event the search
 returns its incumbent, the proven upper bound over everything not yet explored, and the
@@ -219,6 +231,10 @@ class _Bounder:
         self.turn_walk = paired and self.weighted and (self.turns_index >= 0 or self.tlen_index >= 0
                                                        or self.tcp_index >= 0)
         self._turn_walk = None
+        # per-cell Lagrange multipliers of "each cell at most once" in that table (0: none;
+        # :meth:`lagrange` makes them), and another maker of the table (the compiled one)
+        self.mu = np.zeros(n)
+        self.table_builder = None
 
     def reachable(self, v: int, on_path: np.ndarray) -> np.ndarray:
         """Steps from ``v`` to every vertex reachable without touching the path (-1 where
@@ -511,6 +527,10 @@ class _Bounder:
         entering costs as :meth:`walk_table`; made again when ``target`` changes."""
         if self._turn_walk is not None and self._turn_walk[0] == target:
             return self._turn_walk[1]
+        if self.table_builder is not None:  # the compiled engine's kernel: the same table, bitwise
+            F = self.table_builder(target, self.mu)
+            self._turn_walk = (target, F, np.max(F[-1], axis=(0, 1)))
+            return F
         _, enter = self.walk_table(target)
         nb = self.nb
         n, D = nb.shape
@@ -522,7 +542,8 @@ class _Bounder:
         turning[moves, moves] = False
         turning[moves, self.opposite] = False
         F = np.full((turn_walk_horizon(n, D, cap), n, D, cap + 1), -np.inf)
-        F[0, :, :, 0] = (self.rewards - target * self.end_cost)[:, None]
+        mu = self.mu
+        F[0, :, :, 0] = (self.rewards - target * self.end_cost - mu)[:, None]
         for p in range(1, len(F)):
             follow = F[p - 1][nbz, moves[None, :], :] + enter[:, :, None]  # (y, e, t): on by move e
             turned = np.full_like(follow, -np.inf)  # the same, one more turn made at y
@@ -530,10 +551,108 @@ class _Bounder:
             turned[:, :, cap] = np.maximum(turned[:, :, cap], follow[:, :, cap])
             best = np.max(np.where(turning[None, :, :, None], turned[:, None, :, :], -np.inf), axis=2)
             best = np.maximum(best, follow)  # straight on: move e == d, no turn
-            F[p] = self.gamma_pow[p] * self.rewards[:, None, None] + best
+            F[p] = (self.gamma_pow[p] * self.rewards - mu)[:, None, None] + best
         # the best last layer anywhere, per turn count (the tail of a longer walk)
         self._turn_walk = (target, F, np.max(F[-1], axis=(0, 1)))
         return F
+
+    def lagrange(self, problem: Problem, target: float, iterations: int | None = None) -> np.ndarray:
+        """Multipliers for :meth:`turn_walk_table` that tighten the root's Dinkelbach test
+        against ``target``: subgradient steps on the dual of "each cell at most once". At
+        each step the root's best walk is traced; a cell it visits c times moves its
+        multiplier by (c - 1) times the step (Polyak's, from the root's margin), clipped
+        at 0. Returns the multipliers of the smallest root margin seen (any multipliers
+        >= 0 keep the bound admissible; these make it tighter at the root and near it)."""
+        iterations = LAGRANGE_ITERATIONS if iterations is None else iterations
+        start = problem.start
+        n = len(self.rewards)
+        on_path = np.zeros(n, dtype=bool)
+        on_path[start] = True
+        lab = problem.risk_model.start(start)
+        reward = float(self.rewards[start])
+        steps = self.reachable(start, on_path)
+        K = int((steps > 0).sum())
+        saved = self.mu
+        if K == 0 or not self.turn_walk:
+            return saved
+        self.bound(lab, reward, steps, on_path)
+        min_turns = 1 if (self.turns_index >= 0 and self._straight[1] * (1 + 1e-9) <= target) else 0
+        k = np.arange(K + 1)
+        base = self.gamma_pow[: K + 1] * reward - target * self.risk_lb(lab, 0.0, k, 0.0)
+        best_mu, best_margin = saved, math.inf
+        mu = saved.copy()
+        for _ in range(iterations):
+            self.mu, self._turn_walk = mu, None
+            margin = base + self.turn_walk_gain(lab, steps, target, K, min_turns)
+            margin[0] = -math.inf
+            h = len(self._turn_walk[1])
+            top = float(np.max(margin[: h + 1]))
+            if top < best_margin:
+                best_mu, best_margin = mu.copy(), top
+            if top <= 0:
+                break
+            visits = self._trace(lab, steps, target, int(np.argmax(margin[: h + 1])), min_turns)
+            g = np.where(steps > 0, -1.0, 0.0)
+            for y, c in visits.items():
+                if steps[y] > 0:
+                    g[y] = c - 1.0
+            g[(mu <= 0) & (g < 0)] = 0.0
+            norm = float(g @ g)
+            if norm == 0:
+                break
+            mu = np.maximum(0.0, mu + (top / norm) * g)
+        self.mu, self._turn_walk = saved, None
+        return best_mu
+
+    def _trace(self, lab, steps, target, k, min_turns) -> dict:
+        """Cells (with their visit counts) of a best walk of ``k`` cells in
+        :meth:`turn_walk_gain`'s maximum for the path ending in ``lab``."""
+        F = self._turn_walk[1]
+        _, enter = self.walk_table(target)
+        nb, cap = self.nb, self.turn_cap
+        extra = np.zeros(cap + 1)
+        if self.turns_index >= 0:
+            T0 = lab.elements[self.turns_index][0]
+            ref = self.params.turns_ref
+            extra = target * self.turn_coef * (np.minimum(1.0, (T0 + np.arange(cap + 1)) / ref) - min(1.0, T0 / ref))
+        best = None
+        v = lab.vertex
+        for d in range(nb.shape[1]):
+            w = int(nb[v, d])
+            if w < 0 or steps[w] != 1:
+                continue
+            for t in range(cap + 1):
+                tt = min(cap, t + (1 if 0 <= lab.direction != d else 0))
+                if tt < min_turns:
+                    continue
+                val = F[k - 1, w, d, t] + enter[v, d] - extra[tt]
+                if best is None or val > best[0]:
+                    best = (val, w, d, t)
+        visits: dict = {}
+        if best is None:
+            return visits
+        _, y, d, t = best
+        for p in range(k - 1, -1, -1):
+            visits[y] = visits.get(y, 0) + 1
+            if p == 0:
+                break
+            want = F[p, y, d, t] - (self.gamma_pow[p] * self.rewards[y] - self.mu[y])
+            nxt = None
+            for e in range(nb.shape[1]):
+                w = int(nb[y, e])
+                if w < 0 or e == self.opposite[d]:
+                    continue
+                options = (t,) if e == d else ((t - 1, cap) if t == cap else (t - 1,))
+                for tq in options:
+                    if tq < 0:
+                        continue
+                    val = F[p - 1, w, e, tq] + enter[y, e]
+                    if nxt is None or val > nxt[0]:
+                        nxt = (val, w, e, tq)
+            if nxt is None or not np.isfinite(nxt[0]) or abs(nxt[0] - want) > 1e-9 * max(1.0, abs(want)):
+                break  # rounding: the trace stops (the multipliers are a heuristic: any are valid)
+            _, y, d, t = nxt
+        return visits
 
     def turn_walk_gain(self, lab, steps: np.ndarray, target: float, K: int, min_turns: int) -> np.ndarray:
         """Per k = 0..K, an upper bound on the k new cells' part of ``reward - target * risk``
@@ -558,6 +677,10 @@ class _Bounder:
         length_level = levels[self.tlen_index] if tethered and self.tlen_index >= 0 else 0.0
         contact_level = levels[self.tcp_index] if tethered and self.tcp_index >= 0 else 0.0
         credit = target * (self.tlen_coef * length_level + self.tcp_coef * contact_level)
+        # every cell the extension may visit, at most once, gives its multiplier back (summed in
+        # cell order, as the compiled engine does)
+        back = self.mu[steps > 0]
+        credit = credit + (float(np.cumsum(back)[-1]) if len(back) else 0.0)
         best = np.full(h, -np.inf)
         v = lab.vertex
         for d in range(self.nb.shape[1]):
@@ -602,6 +725,9 @@ TURN_WALK_HORIZON = 48
 #: again against raised targets, and the targets, relative steps above the incumbent.
 ASPIRE_AFTER = 1000
 ASPIRATION_STEPS = (0.16, 0.08, 0.04, 0.02, 0.01)
+
+#: Subgradient steps :meth:`_Bounder.lagrange` takes at most.
+LAGRANGE_ITERATIONS = 12
 
 
 def turn_walk_horizon(n: int, moves: int, cap: int) -> int:
@@ -731,6 +857,14 @@ class BranchAndBound(Planner):
         upper = best_u if stopped is None else max(best_u, first.pending)
         floors = 0
         if stopped == "budget":
+            if bounder.turn_walk:
+                # a hard search: multipliers for the walks' revisits, made once, at the root
+                # against the incumbent (planner.bnb module docstring, term 5)
+                if engine == "compiled":
+                    bounder.table_builder = _compiled_table_builder(problem, bounder)
+                bounder.mu = bounder.lagrange(problem, best_u)
+                bounder.table_builder = None
+                bounder._turn_walk = None
             # opt <= known: every search against a floor that ended without a path above it
             known = math.inf
             for step in (*ASPIRATION_STEPS, None):
@@ -868,12 +1002,7 @@ class BranchAndBound(Planner):
         # the 2-D taut string sweeps the occupancy with a ring of blocked cells (fast_kernels)
         padded = fk.tether_padded(M[22], M[23]) if has_tether and len(problem.grid.shape) == 2 else np.ones(
             (1, 1), np.uint8)
-        turn_walk = None
-        if bounder.turn_walk:
-            turn_walk = (turn_walk_horizon(n, D, bounder.turn_cap), bounder.turn_cap, bounder.turn_coef,
-                         bounder.tlen_coef, bounder.end_cost, float(bounder.rewards_desc[0]), bounder.tcp_coef)
-        state = bk.new_state(n, D, len(init_stack), has_tether,
-                             walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded, turn_walk)
+        state = _compiled_state(problem, bounder, M, init_stack, padded)
         ints, bytes_, floats, pairs, padded, F, W, path, on_path, best_arr, C, best_box = state
         T = (ints, bytes_, floats, pairs, padded)
         best_box[0] = max(start_u, floor)
@@ -917,6 +1046,35 @@ class BranchAndBound(Planner):
         if not found:
             best_u, vertices = start_u, list(start_path)
         return _Result(best_u, vertices, found, stopped, bk.pending_bound(F, C) if stopped else best_u, root_ub)
+
+
+def _compiled_state(problem: Problem, bounder: _Bounder, M, init_stack, padded):
+    """:func:`planner.bnb_kernels.new_state` for this problem and bounder."""
+    from . import bnb_kernels as bk
+
+    n, D = problem.neighbours.shape
+    turn_walk = None
+    if bounder.turn_walk:
+        turn_walk = (turn_walk_horizon(n, D, bounder.turn_cap), bounder.turn_cap, bounder.turn_coef,
+                     bounder.tlen_coef, bounder.end_cost, float(bounder.rewards_desc[0]), bounder.tcp_coef, bounder.mu)
+    return bk.new_state(n, D, len(init_stack), problem.risk_model.tether_model is not None,
+                        walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded, turn_walk)
+
+
+def _compiled_table_builder(problem: Problem, bounder: _Bounder):
+    """``builder(target, mu) -> F[p, y, d, t]``: :meth:`_Bounder.turn_walk_table` made by
+    the compiled kernel (bitwise the same numbers, 5-10x sooner), for :meth:`_Bounder.lagrange`."""
+    from . import bnb_kernels as bk
+
+    M, init_stack = _compiled_model(problem, bounder)
+    state = _compiled_state(problem, bounder, M, init_stack, np.ones((1, 1), np.uint8))
+    W = state[6]
+
+    def build(target: float, mu: np.ndarray) -> np.ndarray:
+        W[14][:] = mu
+        return np.transpose(bk.turn_walk_table(M, W, float(target)), (2, 0, 1, 3)).copy()
+
+    return build
 
 
 class _Run:

@@ -75,16 +75,17 @@ def new_state(n, D, init_stack_len, has_tether, walk_layers, padded, turn_walk=N
     # and the turn-counting walk table (_Bounder.turn_walk_table; ``turn_walk``: its layers, the
     # turn cap, turn_coef, tlen_coef, end_cost, the largest reward and tcp_coef, or None when
     # the bound does not use it), its parameters [used, cap, turn_coef, tlen_coef, largest
-    # reward, tcp_coef], end_cost, the target it was made for and its last layer's best per
-    # turn count
-    layers, cap, turn_coef, tlen_coef, end_cost, q_max, tcp_coef = (
-        turn_walk if turn_walk is not None else (1, 0, 0.0, 0.0, np.zeros(n), 0.0, 0.0))
+    # reward, tcp_coef], end_cost, the target it was made for, its last layer's best per
+    # turn count and the multipliers of its revisits (_Bounder.mu)
+    layers, cap, turn_coef, tlen_coef, end_cost, q_max, tcp_coef, mu = (
+        turn_walk if turn_walk is not None else (1, 0, 0.0, 0.0, np.zeros(n), 0.0, 0.0, np.zeros(n)))
     W = (np.zeros(n, np.int64), np.zeros(n), np.zeros(n * D + 2), np.zeros(n * D + 2, np.int64),
          np.zeros(n * D + 2, np.int64), np.zeros(n, np.int64), np.zeros((walk_layers, n, D)), np.zeros((n, D)),
          np.full(1, np.nan), np.zeros((n, D, layers, cap + 1)),
          np.array([1.0 if turn_walk is not None else 0.0, float(cap), float(turn_coef), float(tlen_coef),
                    float(q_max), float(tcp_coef)]),
-         np.ascontiguousarray(end_cost, dtype=np.float64), np.full(1, np.nan), np.zeros(cap + 1))
+         np.ascontiguousarray(end_cost, dtype=np.float64), np.full(1, np.nan), np.zeros(cap + 1),
+         np.array(mu, dtype=np.float64))
     path = np.zeros(n + 1, np.int64)
     on_path = np.zeros(n, np.bool_)
     best_path = np.zeros(n + 1, np.int64)
@@ -537,6 +538,11 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
     # the walks again, their turns and the tether's reach counted (_Bounder.turn_walk_gain),
     # looked at only for the k that the margin so far lets through: the same answer
     F2 = _turn_walk_table(M, W, target)
+    back = 0.0  # the multipliers of the cells the extension may visit (in cell order)
+    mu = W[14]
+    for x in range(n):
+        if steps[x] > 0:
+            back = back + mu[x]
     for k in range(K + 1):
         if not margins[k] > threshold:
             continue
@@ -544,9 +550,9 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
             return True
         fr0 = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, float(k), 0.0)
         if k <= F2.shape[2]:
-            walks = _turn_walk_gain(M, W, F2, v, last, turns, tmax, cmax, k, target, 1 if turn > 0.0 else 0)
+            walks = _turn_walk_gain(M, W, F2, v, last, turns, tmax, cmax, k, target, 1 if turn > 0.0 else 0, back)
         else:
-            walks = _turn_walk_tail(M, W, turns, tmax, cmax, k, target)
+            walks = _turn_walk_tail(M, W, turns, tmax, cmax, k, target, back)
         m2 = gamma_pow[k] * reward - target * fr0 + walks
         if m2 > threshold:
             return True
@@ -554,7 +560,7 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
 
 
 @njit(cache=True)
-def _turn_walk_tail(M, W, turns, tmax, cmax, k, target):
+def _turn_walk_tail(M, W, turns, tmax, cmax, k, target, back):
     """_Bounder.turn_walk_gain past the table's layers (``k`` > h): the best last layer
     anywhere (``W[13]``, per turn count) plus the largest reward from gamma^h on."""
     gamma_pow, turns_ref, turns_index = M[6], M[16], M[27]
@@ -572,7 +578,17 @@ def _turn_walk_tail(M, W, turns, tmax, cmax, k, target):
     geo = 0.0
     for j in range(h, k):
         geo = geo + gamma_pow[j]
-    return par[4] * geo + end + _credit(M, W, tmax, cmax, target)
+    return par[4] * geo + end + (_credit(M, W, tmax, cmax, target) + back)
+
+
+@njit(cache=True)
+def turn_walk_table(M, W, target):
+    """The turn-counting walk table for ``target`` with the multipliers in ``W[14]``, made
+    afresh (for planner.bnb's _Bounder.lagrange), laid out ``[y, d, p, t]``."""
+    W[8][0] = math.nan
+    W[12][0] = math.nan
+    _walk_table(M, W, target)
+    return _turn_walk_table(M, W, target)
 
 
 @njit(cache=True)
@@ -587,8 +603,9 @@ def _turn_walk_table(M, W, target):
         return F2
     n, D = nb.shape
     cap = int(par[1])
+    mu = W[14]
     for y in range(n):
-        e0 = rewards[y] - target * end_cost[y]
+        e0 = rewards[y] - target * end_cost[y] - mu[y]
         for d in range(D):
             F2[y, d, 0, 0] = e0
             for t in range(1, cap + 1):
@@ -612,7 +629,7 @@ def _turn_walk_table(M, W, target):
                     for e in range(D):
                         if e != d and e != opposite[d] and turned[e, t] > best:
                             best = turned[e, t]
-                    F2[y, d, p, t] = gamma_pow[p] * rewards[y] + best
+                    F2[y, d, p, t] = (gamma_pow[p] * rewards[y] - mu[y]) + best
     end_t = W[13]  # the best last layer anywhere, per turn count
     last = F2.shape[2] - 1
     for t in range(cap + 1):
@@ -626,7 +643,7 @@ def _turn_walk_table(M, W, target):
 
 
 @njit(cache=True)
-def _turn_walk_gain(M, W, F2, v, last, turns, tmax, cmax, k, target, min_turns):
+def _turn_walk_gain(M, W, F2, v, last, turns, tmax, cmax, k, target, min_turns, back):
     """_Bounder.turn_walk_gain at ``k`` (1 <= k <= the table's layers) for the path ending at
     ``v`` (entered by ``last``) with ``turns`` turns and the longest tether ``tmax`` so far."""
     nb, turns_ref, turns_index = M[0], M[16], M[27]
@@ -652,7 +669,7 @@ def _turn_walk_gain(M, W, F2, v, last, turns, tmax, cmax, k, target, min_turns):
             val = F2[w, d, k - 1, t] + enter[v, d] - extra
             if val > best:
                 best = val
-    return best + _credit(M, W, tmax, cmax, target)
+    return best + (_credit(M, W, tmax, cmax, target) + back)
 
 
 @njit(cache=True)
