@@ -556,7 +556,8 @@ class _Bounder:
         self._turn_walk = (target, F, np.max(F[-1], axis=(0, 1)))
         return F
 
-    def lagrange(self, problem: Problem, target: float, iterations: int | None = None) -> np.ndarray:
+    def lagrange(self, problem: Problem, target: float, iterations: int | None = None, deadline: float = math.inf,
+                 stop=None) -> np.ndarray:
         """Multipliers for :meth:`turn_walk_table` that tighten the root's Dinkelbach test
         against ``target``: subgradient steps on the dual of "each cell at most once". At
         each step the root's best walk is traced; a cell it visits c times moves its
@@ -582,6 +583,8 @@ class _Bounder:
         best_mu, best_margin = saved, math.inf
         mu = saved.copy()
         for _ in range(iterations):
+            if time.perf_counter() >= deadline or (stop is not None and stop.is_set()):
+                break  # the search's limits: the multipliers so far are as admissible
             self.mu, self._turn_walk = mu, None
             margin = base + self.turn_walk_gain(lab, steps, target, K, min_turns)
             margin[0] = -math.inf
@@ -862,7 +865,7 @@ class BranchAndBound(Planner):
                 # against the incumbent (planner.bnb module docstring, term 5)
                 if engine == "compiled":
                     bounder.table_builder = _compiled_table_builder(problem, bounder)
-                bounder.mu = bounder.lagrange(problem, best_u)
+                bounder.mu = bounder.lagrange(problem, best_u, deadline=run.deadline, stop=cfg["stop"])
                 bounder.table_builder = None
                 bounder._turn_walk = None
             # opt <= known: every search against a floor that ended without a path above it
