@@ -39,3 +39,17 @@ def test_bench_tiny_writes_json(tmp_path, capsys):
         assert 0 < r["worst_ratio"] <= r["mean_ratio"] <= 1 + 1e-9
     count = data["count"]
     assert count["agree"] and count["paths"] == count["networkx_paths"] > 0
+
+
+@pytest.mark.slow
+def test_exact_bounds_rows_compare_aspiration_in_the_same_run():
+    from bench import exact_bounds
+
+    rows = exact_bounds.run(["12x12-8c"], 5.0, 1, range(2), engines=("compiled",), aspiration=("on", "off"),
+                            log=lambda msg: None)
+    assert [(r["instance"], r["aspiration"]) for r in rows] == [(0, "on"), (0, "off"), (1, "on"), (1, "off")]
+    for on, off in zip(rows[::2], rows[1::2]):  # the same optimum either way, when both prove it
+        if on["proven"] and off["proven"]:
+            assert on["utility"] == pytest.approx(off["utility"], rel=1e-12)
+    table = exact_bounds.summary(rows)
+    assert "| 12x12-8c | compiled | paired | on |" in table and "| 12x12-8c | compiled | paired | off |" in table

@@ -20,6 +20,10 @@ def register(subparsers) -> None:
     size.add_argument("--tiny", action="store_true", help="toy sizes that only exercise the suite (for tests)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON to FILE")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--exact", action="store_true",
+                   help="also the exact planner on issue 14's cases (python -m bench.exact_bounds: 8x8 gamma 1, "
+                        "12x12 8-conn with and without a tether, demo-2d, 32x32), both engines, with and without "
+                        "aspiration, in the same run (several minutes; with --quick or --tiny: 3 seeds, 1 s limits)")
     p.set_defaults(func=run)
 
 
@@ -39,6 +43,15 @@ def run(args) -> int:
 
     results = run_suite(mode, log)
     print(format_table(results))
+    if args.exact:
+        from bench import exact_bounds
+
+        short = mode != "full"
+        rows = exact_bounds.run(exact_bounds.CASES, 1.0 if short else None, 1, range(3 if short else 10),
+                                aspiration=("on", "off"), log=log)
+        results["exact_bounds"] = rows
+        print()
+        print(exact_bounds.summary(rows))
     if args.json:
         try:
             dump(results, args.json)
