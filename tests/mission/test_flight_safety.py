@@ -37,6 +37,10 @@ FAKE_POSE = (1.0, 3.25, 1.5)
 #: What the service must never do: errors that mean a task died or the table was broken.
 ERROR_KINDS = {"flight_error", "monitor_error"}
 
+#: The anytime improvement off: these tests approve the first proposal, which the improvement
+#: could replace meanwhile (approving the old one is then refused as stale)
+NO_IMPROVEMENT = "planner.improve_seconds=0"
+
 
 @pytest.fixture(scope="module")
 def demo():
@@ -210,7 +214,7 @@ def test_a_route_whose_first_leg_crosses_a_blocked_cell_is_refused_and_never_flo
     # check is off in effect); the route check before the take-off must still refuse it.
     demo = untethered
     with MissionStack(demo, journal=str(tmp_path / "j.sqlite"),
-                      settings=["vehicle.pose_tolerance=100", "vehicle.max_speed=1000"]) as st:
+                      settings=["vehicle.pose_tolerance=100", "vehicle.max_speed=1000", NO_IMPROVEMENT]) as st:
         c = st.client
         stop = threading.Event()
         feeder = _feed_pose(c, (FAKE_POSE[0], FAKE_POSE[1], 0.0), stop)
@@ -246,7 +250,7 @@ def _fly_to_viewpoint(st, *, approve=True):
 
 
 def test_land_then_return_ends_landed_and_done(tmp_path, demo):
-    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speed=0.5) as st:
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speed=0.5, settings=[NO_IMPROVEMENT]) as st:
         c = st.client
         _fly_to_viewpoint(st)
         c.wait_event("progress", timeout=60, predicate=lambda e: e["data"]["index"] >= 2)
@@ -269,7 +273,7 @@ def test_with_no_map_in_force_land_still_lands_and_return_is_refused_with_its_re
     """A restart that could not read the journaled scene back leaves an airborne vehicle
     with no map: `land` must still land it; `return` cannot check its way back, so it is
     refused with the reason and the vehicle holds."""
-    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speed=0.5) as st:
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speed=0.5, settings=[NO_IMPROVEMENT]) as st:
         c = st.client
         _fly_to_viewpoint(st)
         c.wait("state", lambda s: s["state"] == "holding" and s["reason"] == "at the viewpoint", 60)
@@ -357,7 +361,8 @@ STORM = ("land", "return", "abort", "hold", "replan", "approve", "approve-stale"
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_a_random_command_storm_always_ends_sane(tmp_path, demo, seed):
     rng = random.Random(seed)
-    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speedup=6.0) as st:
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"), speedup=6.0,
+                      settings=[NO_IMPROVEMENT]) as st:
         c = st.client
         _fly_to_viewpoint(st)
         c.wait_event("progress", timeout=60, predicate=lambda e: e["data"]["index"] >= 1)

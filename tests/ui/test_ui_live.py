@@ -45,7 +45,9 @@ def console(stack):
 
 @sync
 async def test_approve_fly_hold_then_service_gone(tmp_path):
-    with MissionStack(load_scene("demo-2d"), journal=str(tmp_path / "j.sqlite")) as st:
+    # the improvement off: it would replace the proposal with the proven optimum as it is approved
+    with MissionStack(load_scene("demo-2d"), journal=str(tmp_path / "j.sqlite"),
+                      settings=["planner.improve_seconds=0"]) as st:
         app = console(st)
         async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
@@ -87,7 +89,7 @@ async def test_approve_fly_hold_then_service_gone(tmp_path):
 @sync
 async def test_reject_and_stale_approval_refused(tmp_path):
     scene = load_scene("demo-2d")
-    with MissionStack(scene, journal=str(tmp_path / "j.sqlite")) as st:
+    with MissionStack(scene, journal=str(tmp_path / "j.sqlite"), settings=["planner.improve_seconds=0"]) as st:
         # the console attaches late: the scene and the plan were published before it existed
         st.publish_scene()
         waiting = st.client.wait_plan("proposed", timeout=30)
@@ -124,7 +126,7 @@ async def test_a_secured_console_shows_who_it_is_and_hears_only_the_service(tmp_
     site = tmp_path / "site"
     init_security(site, {"tablet": ["observer"], "feed": ["feeder", "observer"]})
     with MissionStack(load_scene("demo-2d"), journal=str(tmp_path / "j.sqlite"), security=str(site),
-                      identity="feed") as st:
+                      identity="feed", settings=["planner.improve_seconds=0"]) as st:
         sec = load_config(site / "tablet" / "vantage.toml").security
         source = ZenohSource(st.config.prefix, st.config.zenoh.listen, console_id="ignored", security=sec)
         assert source.console_id == "tablet" and source.connected_as == "tablet (authenticated)"
@@ -161,10 +163,12 @@ async def test_the_plan_card_shows_the_improving_search_and_its_gap_shrinking(tm
     """demo-2d, where exact needs long to prove the optimum: while the proposal awaits
     approval the card shows the exact search under it, its gap never growing; approving
     stops it and the line goes."""
+    from planner.scene import scene_from_dict, scene_to_dict
     from ui.panels import improving_line
 
-    with MissionStack(load_scene("demo-2d"), journal=str(tmp_path / "j.sqlite"),
-                      settings=["planner.improve_seconds=60"]) as st:
+    # demo-2d itself is proven in about a second now; with gamma 0.97 the search takes minutes
+    scene = scene_from_dict({**scene_to_dict(load_scene("demo-2d")), "gamma": 0.97})
+    with MissionStack(scene, journal=str(tmp_path / "j.sqlite"), settings=["planner.improve_seconds=60"]) as st:
         app = console(st)
         async with app.run_test(size=(100, 40)) as pilot:
             await until(pilot, lambda: app.model.service_alive, 10, "the service's liveliness")
