@@ -1,0 +1,662 @@
+"""An independent oracle for the taut tether in 3-D: pull the whole laid curve tight.
+
+Nothing here calls :mod:`planner.tether`; the only import from the project is the
+closed-box raster :func:`planner.geometry.segment_cells`, used to check that the input is
+a legal laid curve.
+
+**Definition.** The blocked set ``B`` is the union of the closed unit boxes of the blocked
+cells (cell ``(i, j, k)`` is ``[i-1/2, i+1/2] x [j-1/2, j+1/2] x [k-1/2, k+1/2]``, centres at
+integer points); cells outside the grid are blocked. The laid curve is the polyline through
+the cell centres ``anchor -> contacts -> route[0] -> ... -> route[-1]``; each of its straight
+pieces must touch no blocked closed box (the planner's legal move), so the laid curve lies
+in the open free space ``O``. The taut tether is the curve obtained by pulling the laid curve
+tight with its ends fixed, never through an obstacle: a *locally shortest* curve in the
+closure of ``O`` reached from the laid curve by a length-decreasing homotopy (through the
+zero-width gap of two diagonal cells, a *pinch*, it never passes). In 3-D such a curve is in
+general not the shortest of its homotopy class (a string over a floating box stays on its
+side), which is why the answer is defined by the shortening and not by a global search.
+A taut string bends only on convex obstacle edges (an edge line with one blocked cell of
+the four around it) and at box corners; on a face it runs straight.
+
+**Method.** A different computation from an event-driven wrap/unwind stack: the whole
+laid polyline is shortened at once, then the bends are solved exactly and verified.
+
+(a) *Homotopy-preserving shortening.* Two moves, each replacing a piece of the polyline by
+a homotopic piece that is no longer:
+
+* *Triangle move* at a vertex ``b`` with neighbours ``a, c``: ``a -> b -> c`` is replaced by
+  the shortest path from ``a`` to ``c`` inside the closed triangle ``abc`` that keeps every
+  obstacle section of the triangle on the far side from ``b``: the convex-hull chain of
+  ``{a, c}`` and the sections (each section = triangle clipped by one blocked box, kept only
+  when it meets the box's interior, so a triangle lying on a face or touching an edge sees no
+  obstacle). The region between the old and new piece contains no blocked interior point,
+  so the two are homotopic. The chain's vertices are box-edge points (exact coordinates:
+  the clipping sets the clipped coordinate to the box's bound).
+* *Edge slide* of a vertex ``x`` lying on a convex edge run (a maximal stretch of a lattice
+  line with the same single blocked quadrant): ``x`` moves along the run to the exact
+  minimiser of ``|a - x| + |x - c|`` (1-D unfolding: rotate ``c`` about the line into the plane
+  of ``a``), clamped to the run; ``a -> x -> c`` becomes ``chain(a, x, x') + x' + chain(x', x, c)``
+  (homotopic: ``a -> x -> x' -> x -> c`` retracts to the old piece), accepted only if shorter
+  (else the step is halved, a few times). A clamped slide ends on a box corner, from which
+  slides along the other axes are tried.
+
+The triangle move alone stalls on edges (the plane through a bend always contains the bend),
+the slides alone cannot leave an edge; together every vertex can move in every first-order
+descent direction of the string, lengths decrease monotonically and are bounded below, so
+the sweeps converge (stop when a sweep changes no vertex by more than ~1e-12 and the length
+by less than ~1e-14 relative).
+
+(b) *Exact solve and verification.* With the sequence of contacts identified (each bend on
+an edge run, parameter ``t`` on the line, or a fixed box corner), the length is a convex
+function of the ``t``; Gauss-Seidel sweeps of the exact 1-D unfolding (clamped to the runs)
+and a Newton polish on the free ``t`` solve it to ~1e-14. Bends that are straight (turning
+angle < 1e-10) are dropped. The result is then verified independently of how it was found:
+
+* every segment is free: at every point where it crosses a lattice plane, and on every
+  piece in between, there is one *sector* of free cells (free cells containing the point,
+  connected through shared faces: the two free cells of a pinch are two sectors) whose
+  tangent cones contain both directions of the segment;
+* every bend ``x`` is locally shortest: its two directions ``u = (p - x)/|p - x|`` and
+  ``v = (n - x)/|n - x|`` lie in one sector and their distance in the space of directions of
+  that sector (geodesic distance on the unit sphere inside the union of the sector's cells'
+  cones, Dijkstra over u, v and the axis directions) is at least pi (the Alexandrov
+  criterion for geodesics in polyhedral spaces). On an edge at equilibrium it equals pi
+  (sliding along the edge is neutral), so the tolerance is 1e-7 rad.
+
+If the verification fails (a bend that does not press on its edge, a corner the string
+should leave), (a) and (b) are repeated from the current polyline.
+
+**Tolerances.** A coordinate within 1e-9 of a half-integer is on that lattice plane. Lengths
+are stationary in the bend positions, so the length is exact to far better than 1e-9
+relative once the ``t`` are solved to ~1e-12 (they are to ~1e-14).
+
+**Not handled.** 2-D grids (use :mod:`tests.tether_oracle`); exactly degenerate laid curves
+for which the pulled string has two equally good sides (a saddle: the string laid exactly
+over the middle of a ridge), where the local minimum reached depends on the method; laid
+pieces that graze blocked boxes (rejected as input).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+
+import numpy as np
+
+from planner.geometry import segment_cells
+
+__all__ = ["taut_length_3d", "TautString3D"]
+
+ON_PLANE = 1e-9  # a coordinate this close to a half-integer is on that lattice plane
+DIR_TOL = 1e-11  # a direction component this small counts as zero
+ANGLE_TOL = 1e-7  # link distance at least pi - this is taut
+STRAIGHT = 1e-10  # turning angle below this is no bend
+
+
+def _half(v: float):
+    """The half-integer ``v`` lies on (within ON_PLANE), else None."""
+    h = math.floor(v) + 0.5
+    return h if abs(v - h) < ON_PLANE else None
+
+
+def _norm(v) -> float:
+    return math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+
+
+class TautString3D:
+    """The oracle for one occupancy grid (caches its blocked boxes)."""
+
+    def __init__(self, blocked: np.ndarray):
+        blocked = np.asarray(blocked, dtype=bool)
+        if blocked.ndim != 3:
+            raise ValueError(f"blocked: expected a 3-D array, got shape {blocked.shape}")
+        self.blocked = blocked
+        self.shape = blocked.shape
+        self.boxes = np.argwhere(blocked).astype(np.float64)  # centres of blocked cells
+
+    # -- cells ----------------------------------------------------------------------------
+    def is_blocked(self, c) -> bool:
+        i, j, k = c
+        nx, ny, nz = self.shape
+        return not (0 <= i < nx and 0 <= j < ny and 0 <= k < nz) or bool(self.blocked[i, j, k])
+
+    def _cells_at(self, x):
+        """Cells whose closed box contains ``x``: list of (cell, sides) where ``sides[i]``
+        is +1/-1 when x lies on the cell's lower/upper face in axis i, 0 when inside."""
+        choices = []
+        for v in x:
+            h = _half(v)
+            if h is None:
+                choices.append(((int(round(v)), 0),))
+            else:
+                choices.append(((int(h - 0.5), -1), (int(h + 0.5), 1)))
+        out = []
+        for combo in itertools.product(*choices):
+            out.append((tuple(c for c, _ in combo), tuple(s for _, s in combo)))
+        return out
+
+    def sectors(self, x):
+        """The free sectors at ``x``: lists of cone sign vectors of free cells containing x,
+        connected through shared faces."""
+        free = [(c, s) for c, s in self._cells_at(x) if not self.is_blocked(c)]
+        n = len(free)
+        parent = list(range(n))
+
+        def find(i):
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        for i in range(n):
+            for j in range(i + 1, n):
+                if sum(a != b for a, b in zip(free[i][0], free[j][0])) == 1:
+                    parent[find(i)] = find(j)
+        groups: dict = {}
+        for i in range(n):
+            groups.setdefault(find(i), []).append(free[i][1])
+        return list(groups.values())
+
+    @staticmethod
+    def _in_cone(s, d) -> bool:
+        return all(si * di >= -DIR_TOL for si, di in zip(s, d))
+
+    @classmethod
+    def _in_sector(cls, sector, d) -> bool:
+        return any(cls._in_cone(s, d) for s in sector)
+
+    @classmethod
+    def _arc_in_sector(cls, sector, p, q) -> bool:
+        """Whether the minor great-circle arc p -> q lies in the union of the cones."""
+        ts = {0.0, 1.0}
+        for i in range(3):
+            den = p[i] - q[i]
+            if abs(den) > 1e-15:
+                t = p[i] / den
+                if 0.0 < t < 1.0:
+                    ts.add(t)
+        ts = sorted(ts)
+        probes = list(ts) + [(a + b) / 2 for a, b in zip(ts[:-1], ts[1:])]
+        for t in probes:
+            d = (1 - t) * p + t * q
+            nd = _norm(d)
+            if nd < 1e-12:
+                return False
+            if not cls._in_sector(sector, d / nd):
+                return False
+        return True
+
+    @classmethod
+    def link_distance(cls, sector, u, v) -> float:
+        """Geodesic distance between unit vectors u and v on the sphere inside the union of
+        the sector's cones (inf if not connected)."""
+        nodes = [u, v] + [np.array(e, dtype=float) * s for e in np.eye(3) for s in (1, -1)]
+        nodes = [w for w in nodes[:2]] + [w for w in nodes[2:] if cls._in_sector(sector, w)]
+        dist = [math.inf] * len(nodes)
+        dist[0] = 0.0
+        heap = [(0.0, 0)]
+        while heap:
+            d, i = heapq.heappop(heap)
+            if d > dist[i]:
+                continue
+            if i == 1:
+                return d
+            for j in range(len(nodes)):
+                if j == i:
+                    continue
+                c = float(np.clip(nodes[i] @ nodes[j], -1.0, 1.0))
+                if c < -1 + 1e-14:
+                    continue  # antipodal: no unique arc
+                if not cls._arc_in_sector(sector, nodes[i], nodes[j]):
+                    continue
+                nd = d + math.acos(c)
+                if nd < dist[j]:
+                    dist[j] = nd
+                    heapq.heappush(heap, (nd, j))
+        return math.inf
+
+    # -- verification -------------------------------------------------------------------------
+    def point_passes(self, x, d_in, d_out) -> bool:
+        """Whether a string through x with directions -d_in (back) and d_out (on) stays in
+        one free sector there."""
+        back = -np.asarray(d_in, dtype=float)
+        on = np.asarray(d_out, dtype=float)
+        return any(self._in_sector(sec, back) and self._in_sector(sec, on) for sec in self.sectors(x))
+
+    def segment_free(self, P, Q) -> bool:
+        """Whether the closed segment P -> Q stays in the closure of the free space without
+        passing through a pinch (see the module docstring)."""
+        P = np.asarray(P, dtype=float)
+        Q = np.asarray(Q, dtype=float)
+        d = Q - P
+        L = _norm(d)
+        if L < 1e-15:
+            return True
+        w = d / L
+        ts = {0.0, 1.0}
+        for i in range(3):
+            if abs(d[i]) < 1e-15:
+                continue
+            lo, hi = sorted((P[i], Q[i]))
+            h = math.floor(lo) + 0.5
+            if h < lo - ON_PLANE:
+                h += 1
+            while h <= hi + ON_PLANE:
+                t = (h - P[i]) / d[i]
+                if -1e-12 <= t <= 1 + 1e-12:
+                    ts.add(min(1.0, max(0.0, t)))
+                h += 1
+        ts = sorted(ts)
+        probes = [(a + b) / 2 for a, b in zip(ts[:-1], ts[1:]) if b - a > 1e-13] + ts[1:-1]
+        for t in probes:
+            if not self.point_passes(P + t * d, w, w):
+                return False
+        # the ends: the segment must leave into a free cell
+        return all(any(self._in_sector(sec, s) for sec in self.sectors(x)) for x, s in ((P, w), (Q, -w)))
+
+    def bend_ok(self, p, x, n) -> bool:
+        """Whether the polyline ``p -> x -> n`` is locally shortest at x."""
+        u = p - x
+        v = n - x
+        u = u / _norm(u)
+        v = v / _norm(v)
+        for sec in self.sectors(x):
+            if self._in_sector(sec, u) and self._in_sector(sec, v):
+                return self.link_distance(sec, u, v) >= math.pi - ANGLE_TOL
+        return False
+
+    def verify(self, pts) -> tuple[bool, str]:
+        for a, b in zip(pts[:-1], pts[1:]):
+            if not self.segment_free(a, b):
+                return False, f"segment {a} -> {b} is not free"
+        for i in range(1, len(pts) - 1):
+            if not self.bend_ok(pts[i - 1], pts[i], pts[i + 1]):
+                return False, f"bend {i} at {pts[i]} is not taut"
+        return True, ""
+
+    # -- the triangle move ----------------------------------------------------------------------
+    def _sections(self, a, b, c):
+        """Vertices of the triangle abc clipped by every blocked box whose interior it meets."""
+        tri = np.array([a, b, c])
+        lo = tri.min(axis=0)
+        hi = tri.max(axis=0)
+        if len(self.boxes) == 0:
+            return []
+        sel = np.all((self.boxes - 0.5 < hi - 1e-12) & (self.boxes + 0.5 > lo + 1e-12), axis=1)
+        out = []
+        for centre in self.boxes[sel]:
+            poly = [a, b, c]
+            for axis in range(3):
+                for bound, sign in ((centre[axis] - 0.5, 1.0), (centre[axis] + 0.5, -1.0)):
+                    poly = _clip(poly, axis, bound, sign)
+                    if len(poly) < 3:
+                        break
+                if len(poly) < 3:
+                    break
+            if len(poly) < 3:
+                continue
+            arr = np.array(poly)
+            # meets the interior: not all on one face plane, and of positive area
+            on_face = any(
+                np.all(np.abs(arr[:, ax] - (centre[ax] + s * 0.5)) < 1e-12) for ax in range(3) for s in (-1, 1)
+            )
+            if on_face:
+                continue
+            area = 0.0
+            for q, r in zip(arr[1:-1], arr[2:]):
+                area += _norm(np.cross(q - arr[0], r - arr[0]))
+            if area < 1e-20:
+                continue
+            out.extend(poly)
+        return out
+
+    def chain(self, a, b, c):
+        """Interior vertices of the shortest path a -> c in the triangle abc homotopic to
+        a -> b -> c (obstacle sections kept on the far side from b)."""
+        ab = b - a
+        cb = b - c
+        if _norm(ab) < 1e-13 or _norm(cb) < 1e-13:
+            return []
+        ac = c - a
+        Lac = _norm(ac)
+        nrm = np.cross(ab, ac)
+        if _norm(nrm) <= 1e-14 * max(1.0, _norm(ab) * max(Lac, 1e-300)):
+            return []  # collinear: the string retracts along its own segment
+        pts = self._sections(a, b, c)
+        if not pts:
+            return []
+        if Lac < 1e-13:
+            ex = ab / _norm(ab)
+            ey = np.cross(nrm / _norm(nrm), ex)
+        else:
+            ex = ac / Lac
+            ey = ab - (ab @ ex) * ex
+            ey = ey / _norm(ey)
+        cand = [a, c] + [p for p in pts if _norm(p - a) > 1e-12 and _norm(p - c) > 1e-12]
+        xy = [((p - a) @ ex, (p - a) @ ey) for p in cand]
+        hull = _hull(xy)  # CCW indices, strictly convex
+        if 0 not in hull or 1 not in hull:
+            # a or c is not extreme (numerical): fall back to keeping b
+            return [b]
+        # CCW from a: a -> c along y = 0 is the lower edge; the chain is c -> ... -> a
+        k = hull.index(1)
+        out = []
+        while True:
+            k = (k + 1) % len(hull)
+            if hull[k] == 0:
+                break
+            out.append(cand[hull[k]])
+        out.reverse()
+        return out
+
+    # -- edge runs ----------------------------------------------------------------------------------
+    def _quadrant(self, axis, fixed, layer):
+        """The single blocked quadrant (s1, s2) around the lattice line along ``axis`` with
+        the other coordinates ``fixed`` (half-integers), at cell index ``layer``; None when
+        the configuration is not exactly one blocked cell of four."""
+        others = [i for i in range(3) if i != axis]
+        hits = []
+        for s1 in (-1, 1):
+            for s2 in (-1, 1):
+                c = [0, 0, 0]
+                c[axis] = layer
+                c[others[0]] = int(fixed[0] + 0.5 * s1)
+                c[others[1]] = int(fixed[1] + 0.5 * s2)
+                if self.is_blocked(c):
+                    hits.append((s1, s2))
+        return hits[0] if len(hits) == 1 else None
+
+    def runs_at(self, x):
+        """Convex edge runs through or ending at x: list of (axis, lo, hi), the run of the
+        line along ``axis`` through x with one blocked quadrant, clipped to x's side when
+        x is at a layer boundary with different quadrants."""
+        halves = [_half(v) for v in x]
+        out = []
+        for axis in range(3):
+            others = [i for i in range(3) if i != axis]
+            if halves[others[0]] is None or halves[others[1]] is None:
+                continue
+            fixed = (halves[others[0]], halves[others[1]])
+            h = halves[axis]
+            if h is None:
+                starts = [(int(round(x[axis])), int(round(x[axis])))]
+            else:
+                starts = [(int(h + 0.5), int(h + 0.5)), (int(h - 0.5), int(h - 0.5))]
+            for lo_l, hi_l in starts:
+                q = self._quadrant(axis, fixed, lo_l)
+                if q is None:
+                    continue
+                while self._quadrant(axis, fixed, lo_l - 1) == q:
+                    lo_l -= 1
+                while self._quadrant(axis, fixed, hi_l + 1) == q:
+                    hi_l += 1
+                run = (axis, fixed, lo_l - 0.5, hi_l + 0.5)
+                if run not in out:
+                    out.append(run)
+        return out
+
+    # -- the shortening ------------------------------------------------------------------------------
+    def _slide(self, a, x, c):
+        """Best slide of x along a convex edge run: (new interior points, gain) or None."""
+        best = None
+        base = _norm(x - a) + _norm(c - x)
+        for axis, _fixed, lo, hi in self.runs_at(x):
+            t = _unfold(a, c, axis, x)
+            t = min(hi, max(lo, t))
+            step = t - x[axis]
+            for _ in range(6):
+                if abs(step) < 1e-13:
+                    break
+                x2 = x.copy()
+                x2[axis] = x[axis] + step
+                if abs(x2[axis] - lo) < 1e-13:
+                    x2[axis] = lo
+                if abs(x2[axis] - hi) < 1e-13:
+                    x2[axis] = hi
+                new = [*self.chain(a, x, x2), x2, *self.chain(x2, x, c)]
+                L = _polylen([a, *new, c])
+                if base - L > 1e-15 * max(1.0, base):
+                    if best is None or base - L > best[1]:
+                        best = (new, base - L)
+                    break
+                step /= 2
+        return best
+
+    def shorten(self, pts, max_sweeps=5000):
+        pts = _dedupe(pts)
+        for _ in range(max_sweeps):
+            before = _polylen(pts)
+            moved = 0.0
+            i = 1
+            while i < len(pts) - 1:
+                a, b, c = pts[i - 1], pts[i], pts[i + 1]
+                new = self.chain(a, b, c)
+                if len(new) == 1 and _norm(new[0] - b) == 0.0:
+                    i += 1
+                    continue
+                moved = max(moved, 1.0)
+                pts[i : i + 1] = new
+                if not new:
+                    i = max(1, i - 1)
+                else:
+                    i += len(new)
+            i = 1
+            while i < len(pts) - 1:
+                s = self._slide(pts[i - 1], pts[i], pts[i + 1])
+                if s is not None:
+                    new, gain = s
+                    moved = max(moved, _norm(new[-1] - pts[i]) if len(new) == 1 else 1.0)
+                    pts[i : i + 1] = new
+                    i += len(new)
+                else:
+                    i += 1
+            pts = _dedupe(pts)
+            after = _polylen(pts)
+            if moved < 1e-12 and before - after <= 1e-14 * max(1.0, after):
+                return pts
+        raise AssertionError("the shortening did not converge")
+
+    # -- the exact solve -------------------------------------------------------------------------------
+    def solve(self, pts):
+        """Put every edge contact at the exact optimum on its run; returns new points."""
+        pts = [p.copy() for p in pts]
+        vars_ = []  # (index, axis, lo, hi)
+        for i in range(1, len(pts) - 1):
+            runs = self.runs_at(pts[i])
+            if len(runs) == 1 and _half(pts[i][runs[0][0]]) is None:
+                axis, fixed, lo, hi = runs[0]
+                vars_.append((i, axis, lo, hi))
+            elif len(runs) >= 1:
+                # on a corner or a run end: free only along a run it lies inside
+                inside = [r for r in runs if r[2] < pts[i][r[0]] < r[3]]
+                if len(inside) == 1:
+                    axis, fixed, lo, hi = inside[0]
+                    vars_.append((i, axis, lo, hi))
+            # snap the fixed coordinates to the lattice exactly
+            for ax in range(3):
+                h = _half(pts[i][ax])
+                if h is not None:
+                    pts[i][ax] = h
+        if not vars_:
+            return pts
+        for _ in range(20000):
+            delta = 0.0
+            for i, axis, lo, hi in vars_:
+                t = min(hi, max(lo, _unfold(pts[i - 1], pts[i + 1], axis, pts[i])))
+                delta = max(delta, abs(t - pts[i][axis]))
+                pts[i][axis] = t
+            if delta < 1e-15:
+                break
+            if delta < 1e-9 and self._newton(pts, vars_):
+                break
+        return pts
+
+    @staticmethod
+    def _newton(pts, vars_) -> bool:
+        """Newton steps on the unclamped contacts; True when converged to ~1e-15."""
+        free = [(i, ax) for i, ax, lo, hi in vars_ if lo + 1e-12 < pts[i][ax] < hi - 1e-12]
+        if not free:
+            return True
+        index = {i: k for k, (i, _) in enumerate(free)}
+        for _ in range(8):
+            n = len(free)
+            g = np.zeros(n)
+            H = np.zeros((n, n))
+            for s in range(len(pts) - 1):
+                d = pts[s + 1] - pts[s]
+                L = _norm(d)
+                u = d / L
+                M = (np.eye(3) - np.outer(u, u)) / L
+                ends = [(s, -1.0), (s + 1, 1.0)]
+                for p, sp in ends:
+                    if p not in index:
+                        continue
+                    kp, ap = index[p], free[index[p]][1]
+                    g[kp] += sp * u[ap]
+                    for q, sq in ends:
+                        if q not in index:
+                            continue
+                        kq, aq = index[q], free[index[q]][1]
+                        H[kp, kq] += sp * sq * M[ap, aq]
+            try:
+                step = np.linalg.solve(H + 1e-300 * np.eye(n), -g)
+            except np.linalg.LinAlgError:
+                return False
+            if not np.all(np.isfinite(step)) or np.max(np.abs(step)) > 1e-3:
+                return False
+            for k, (i, ax) in enumerate(free):
+                pts[i][ax] += step[k]
+            if np.max(np.abs(step)) < 1e-15:
+                return True
+        return True
+
+    def drop_straight(self, pts):
+        out = [pts[0]]
+        for i in range(1, len(pts) - 1):
+            u = pts[i] - out[-1]
+            v = pts[i + 1] - pts[i]
+            nu, nv = _norm(u), _norm(v)
+            if nu < 1e-13:
+                continue
+            cosang = float(u @ v) / (nu * nv) if nv > 1e-13 else 1.0
+            if cosang > math.cos(STRAIGHT) and self.segment_free(out[-1], pts[i + 1]):
+                continue
+            out.append(pts[i])
+        out.append(pts[-1])
+        return out
+
+    def taut(self, laid):
+        pts = [np.asarray(p, dtype=np.float64).copy() for p in laid]
+        for _ in range(20):
+            pts = self.shorten(pts)
+            pts = self.solve(pts)
+            pts = self.drop_straight(pts)
+            ok, why = self.verify(pts)
+            if ok:
+                return pts
+        raise AssertionError(f"the taut string does not verify: {why}")
+
+
+def _clip(poly, axis, bound, sign):
+    """Keep the part of the polygon with sign * (x[axis] - bound) >= 0."""
+    out = []
+    n = len(poly)
+    for k in range(n):
+        p, q = poly[k], poly[(k + 1) % n]
+        fp, fq = sign * (p[axis] - bound), sign * (q[axis] - bound)
+        if fp >= 0:
+            out.append(p)
+        if (fp >= 0) != (fq >= 0) and fp != fq:
+            t = fp / (fp - fq)
+            r = p + t * (q - p)
+            r = r.copy()
+            r[axis] = bound
+            out.append(r)
+    return out
+
+
+def _hull(xy):
+    """Indices of the strictly convex hull of 2-D points, counter-clockwise."""
+    order = sorted(range(len(xy)), key=lambda i: xy[i])
+    scale = max(1.0, max(abs(v) for p in xy for v in p))
+
+    def cross(o, a, b):
+        return (xy[a][0] - xy[o][0]) * (xy[b][1] - xy[o][1]) - (xy[a][1] - xy[o][1]) * (xy[b][0] - xy[o][0])
+
+    eps = 1e-13 * scale * scale
+    lower: list = []
+    for i in order:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], i) <= eps:
+            lower.pop()
+        lower.append(i)
+    upper: list = []
+    for i in reversed(order):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], i) <= eps:
+            upper.pop()
+        upper.append(i)
+    return lower[:-1] + upper[:-1]
+
+
+def _unfold(a, c, axis, x) -> float:
+    """The coordinate along ``axis`` of the point of the line through ``x`` parallel to
+    ``axis`` that minimises ``|a - y| + |y - c|``: rotate ``c`` about the line into the plane
+    of ``a``, on the other side; the straight line a -> c' crosses the line there."""
+    ra = math.hypot(*[a[i] - x[i] for i in range(3) if i != axis])
+    rc = math.hypot(*[c[i] - x[i] for i in range(3) if i != axis])
+    if ra + rc < 1e-300:
+        return 0.5 * (a[axis] + c[axis])
+    return (a[axis] * rc + c[axis] * ra) / (ra + rc)
+
+
+def _polylen(pts) -> float:
+    return sum(_norm(b - a) for a, b in zip(pts[:-1], pts[1:]))
+
+
+def _dedupe(pts):
+    out = [pts[0]]
+    for p in pts[1:]:
+        if _norm(p - out[-1]) > 1e-13:
+            out.append(p)
+    if len(out) == 1 and len(pts) > 1:
+        out.append(pts[-1])
+    return out
+
+
+def _check_laid(oracle: TautString3D, laid) -> None:
+    for k, c in enumerate(laid):
+        if oracle.is_blocked(c):
+            raise ValueError(f"laid curve: cell {k} {tuple(c)} is blocked or outside the grid {oracle.shape}")
+    for k, (a, b) in enumerate(zip(laid[:-1], laid[1:])):
+        for cell in segment_cells(a, b):
+            if oracle.is_blocked(tuple(int(v) for v in cell)):
+                raise ValueError(f"laid curve: piece {k} {tuple(a)} -> {tuple(b)} touches blocked cell {tuple(cell)}")
+
+
+def taut_length_3d(blocked, anchor, route, contacts=()):
+    """The taut tether laid ``anchor -> contacts -> route[0] -> ... -> route[-1]``.
+
+    Parameters
+    ----------
+    blocked : bool ndarray, shape (nx, ny, nz)
+    anchor : int triple
+    route : sequence of int triples (at least one)
+    contacts : sequence of int triples, optional
+
+    Returns
+    -------
+    (length, contact_points)
+        The length in cell units and the bend points, an (m, 3) float array in order from
+        the anchor (edge points have two half-integer coordinates, corners three).
+    """
+    oracle = blocked if isinstance(blocked, TautString3D) else TautString3D(blocked)
+    if len(route) == 0:
+        raise ValueError("route: empty")
+    laid = [tuple(int(v) for v in c) for c in (anchor, *contacts, *route)]
+    for c in laid:
+        if len(c) != 3:
+            raise ValueError(f"laid curve: expected 3-D cells, got {c}")
+    _check_laid(oracle, laid)
+    pts = oracle.taut(laid)
+    contacts_out = np.array(pts[1:-1], dtype=np.float64).reshape(-1, 3)
+    return _polylen(pts), contacts_out
