@@ -58,9 +58,9 @@ def test_the_pillar_world_cross_check_on_random_scenes():
     rng = np.random.default_rng(7)
     checked = bent = 0
     for _ in range(40):
-        m2 = rng.random((7, 7)) < 0.3
+        m2 = rng.random((8, 8)) < 0.35
         b = np.repeat(m2[:, :, None], 4, axis=2)
-        cells = _walk(b, rng, 25)
+        cells = _walk(b, rng, 40)
         if len(cells) < 3:
             continue
         length, contacts = taut_length_3d(b, cells[0], cells[1:])
