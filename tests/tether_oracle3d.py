@@ -114,6 +114,36 @@ class TautString3D:
         self.blocked = blocked
         self.shape = blocked.shape
         self.boxes = np.argwhere(blocked).astype(np.float64)  # centres of blocked cells
+        self._pinches()
+
+    def _pinches(self):
+        """The zero-width gaps: unit edge segments with two diagonal blocked cells of the
+        four around them (the other two free), and lattice vertices whose free cells fall
+        into several face-connected groups."""
+        nx, ny, nz = self.shape
+        segs = []
+        for axis in range(3):
+            o1, o2 = [i for i in range(3) if i != axis]
+            n = self.shape
+            for h1 in range(-1, n[o1]):
+                for h2 in range(-1, n[o2]):
+                    for layer in range(n[axis]):
+                        q = self._config(axis, (h1 + 0.5, h2 + 0.5), layer)
+                        if q is not None and q[0] == "pinch":
+                            p = [0.0, 0.0, 0.0]
+                            p[o1], p[o2], p[axis] = h1 + 0.5, h2 + 0.5, layer - 0.5
+                            r = list(p)
+                            r[axis] = layer + 0.5
+                            segs.append((p, r))
+        self.pinch_segs = np.array(segs, dtype=np.float64).reshape(-1, 2, 3)
+        verts = []
+        for i in range(-1, nx):
+            for j in range(-1, ny):
+                for k in range(-1, nz):
+                    x = (i + 0.5, j + 0.5, k + 0.5)
+                    if len(self.sectors(x)) > 1:
+                        verts.append(x)
+        self.pinch_verts = np.array(verts, dtype=np.float64).reshape(-1, 3)
 
     # -- cells ----------------------------------------------------------------------------
     def is_blocked(self, c) -> bool:
@@ -166,54 +196,110 @@ class TautString3D:
     def _in_sector(cls, sector, d) -> bool:
         return any(cls._in_cone(s, d) for s in sector)
 
+    @staticmethod
+    def _adjacent(s, t) -> bool:
+        """Two cells at a point (given by their side vectors) share a face there."""
+        return sum(a != b for a, b in zip(s, t)) == 1
+
     @classmethod
-    def _arc_in_sector(cls, sector, p, q) -> bool:
-        """Whether the minor great-circle arc p -> q lies in the union of the cones."""
-        ts = {0.0, 1.0}
+    def _components(cls, sector, idx):
+        """Components (frozensets of indices into ``sector``) of the cells ``idx`` under
+        face adjacency."""
+        idx = list(idx)
+        comps: list = []
+        seen: set = set()
+        for i in idx:
+            if i in seen:
+                continue
+            comp, stack = {i}, [i]
+            seen.add(i)
+            while stack:
+                k = stack.pop()
+                for m in idx:
+                    if m not in seen and cls._adjacent(sector[k], sector[m]):
+                        seen.add(m)
+                        comp.add(m)
+                        stack.append(m)
+            comps.append(frozenset(comp))
+        return comps
+
+    @classmethod
+    def _cells_dir(cls, sector, d):
+        return [i for i, s in enumerate(sector) if cls._in_cone(s, d)]
+
+    @classmethod
+    def _arc(cls, sector, p, comp_p, q):
+        """Follow the minor great-circle arc p -> q through the cones of the sector,
+        starting in component ``comp_p`` of the cones at p; the component of the cones at q
+        it arrives in, or None when the arc leaves the sector or passes a pinch of the
+        space of directions (two cones meeting only in a point of the arc)."""
+        ts = []
         for i in range(3):
             den = p[i] - q[i]
             if abs(den) > 1e-15:
                 t = p[i] / den
-                if 0.0 < t < 1.0:
-                    ts.add(t)
-        ts = sorted(ts)
-        probes = list(ts) + [(a + b) / 2 for a, b in zip(ts[:-1], ts[1:])]
-        for t in probes:
+                if 1e-12 < t < 1.0 - 1e-12:
+                    ts.append(t)
+        merged: list = []
+        for t in sorted(ts):  # axes crossing together: one breakpoint (a corner of cones)
+            if not merged or t - merged[-1] > 1e-12:
+                merged.append(t)
+        ts = merged
+        bounds = [0.0, *ts, 1.0]
+        pieces = []
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            m = (1 - (a + b) / 2) * p + (a + b) / 2 * q
+            cells = set(cls._cells_dir(sector, m / _norm(m)))
+            if not cells:
+                return None
+            pieces.append(cells)
+        if not (pieces[0] & comp_p):
+            return None
+        for k, t in enumerate(ts):
             d = (1 - t) * p + t * q
-            nd = _norm(d)
-            if nd < 1e-12:
-                return False
-            if not cls._in_sector(sector, d / nd):
-                return False
-        return True
+            d = d / _norm(d)
+            comps = cls._components(sector, cls._cells_dir(sector, d))
+            if not any(pieces[k] & c and pieces[k + 1] & c for c in comps):
+                return None
+        for c in cls._components(sector, cls._cells_dir(sector, q)):
+            if pieces[-1] & c:
+                return c
+        return None
 
     @classmethod
     def link_distance(cls, sector, u, v) -> float:
         """Geodesic distance between unit vectors u and v on the sphere inside the union of
-        the sector's cones (inf if not connected)."""
+        the sector's cones, never through a point where two cones meet only in that point
+        (inf if not connected). Dijkstra over (direction, component of the cones there):
+        u, v and the axis directions, where the geodesics of such a region bend."""
         nodes = [u, v] + [np.array(e, dtype=float) * s for e in np.eye(3) for s in (1, -1)]
-        nodes = [w for w in nodes[:2]] + [w for w in nodes[2:] if cls._in_sector(sector, w)]
-        dist = [math.inf] * len(nodes)
-        dist[0] = 0.0
-        heap = [(0.0, 0)]
+        nodes = nodes[:2] + [w for w in nodes[2:] if cls._cells_dir(sector, w)]
+        comps = [cls._components(sector, cls._cells_dir(sector, w)) for w in nodes]
+        dist: dict = {}
+        heap: list = []
+        for c in comps[0]:
+            dist[(0, c)] = 0.0
+            heap.append((0.0, 0, sorted(c), c))
+        heapq.heapify(heap)
         while heap:
-            d, i = heapq.heappop(heap)
-            if d > dist[i]:
+            d, i, _, c = heapq.heappop(heap)
+            if d > dist.get((i, c), math.inf):
                 continue
             if i == 1:
                 return d
-            for j in range(len(nodes)):
+            for j in range(1, len(nodes)):
                 if j == i:
                     continue
-                c = float(np.clip(nodes[i] @ nodes[j], -1.0, 1.0))
-                if c < -1 + 1e-14:
+                cosang = float(np.clip(nodes[i] @ nodes[j], -1.0, 1.0))
+                if cosang < -1 + 1e-14:
                     continue  # antipodal: no unique arc
-                if not cls._arc_in_sector(sector, nodes[i], nodes[j]):
+                cj = cls._arc(sector, nodes[i], c, nodes[j])
+                if cj is None:
                     continue
-                nd = d + math.acos(c)
-                if nd < dist[j]:
-                    dist[j] = nd
-                    heapq.heappush(heap, (nd, j))
+                nd = d + math.acos(cosang)
+                if nd < dist.get((j, cj), math.inf):
+                    dist[(j, cj)] = nd
+                    heapq.heappush(heap, (nd, j, sorted(cj), cj))
         return math.inf
 
     # -- verification -------------------------------------------------------------------------
@@ -309,6 +395,68 @@ class TautString3D:
             if area < 1e-20:
                 continue
             out.extend(poly)
+        out.extend(self._double_faces(a, b, c, lo, hi))
+        return out
+
+    def _double_faces(self, a, b, c, lo, hi):
+        """A triangle lying in a lattice plane meets the blocked interior where the cells
+        on both sides of the plane are blocked (their shared face is inside the union):
+        the triangle clipped by each such face."""
+        out = []
+        for axis in range(3):
+            h = _half(a[axis])
+            if h is None or not all(abs(p[axis] - h) < 1e-12 for p in (a, b, c)):
+                continue
+            o1, o2 = [k for k in range(3) if k != axis]
+            for i in range(int(math.floor(lo[o1] + 0.5)), int(math.ceil(hi[o1] - 0.5)) + 1):
+                for j in range(int(math.floor(lo[o2] + 0.5)), int(math.ceil(hi[o2] - 0.5)) + 1):
+                    c1 = [0, 0, 0]
+                    c1[o1], c1[o2], c1[axis] = i, j, int(h - 0.5)
+                    c2 = list(c1)
+                    c2[axis] = int(h + 0.5)
+                    if not (self.is_blocked(c1) and self.is_blocked(c2)):
+                        continue
+                    poly = [np.array([a[0], a[1], a[2]]), b.copy(), c.copy()]
+                    for ax, centre in ((o1, i), (o2, j)):
+                        for bound, sign in ((centre - 0.5, 1.0), (centre + 0.5, -1.0)):
+                            if len(poly) >= 3:
+                                poly = _clip(poly, ax, bound, sign)
+                    if len(poly) < 3:
+                        continue
+                    arr = np.array(poly)
+                    area = sum(_norm(np.cross(q - arr[0], r - arr[0])) for q, r in zip(arr[1:-1], arr[2:]))
+                    if area > 1e-20:
+                        out.extend(poly)
+        return out
+
+    def _pinch_points(self, a, b, c):
+        """Points of the pinches (:meth:`_pinches`) in the closed triangle abc that the
+        sweep from a -> b -> c towards a -> c would cross: every piece of a pinch in the
+        triangle, unless it lies on the old path a -> b -> c."""
+        tri = np.array([a, b, c])
+        lo = tri.min(axis=0) - 1e-9
+        hi = tri.max(axis=0) + 1e-9
+        n = np.cross(b - a, c - a)
+        n = n / _norm(n)
+        pieces = []
+        if len(self.pinch_segs):
+            segs = self.pinch_segs
+            sel = np.all((segs.min(axis=1) <= hi) & (segs.max(axis=1) >= lo), axis=1)
+            for p, q in segs[sel]:
+                piece = _segment_in_triangle(p, q, a, b, c, n)
+                if piece is not None:
+                    pieces.append(piece)
+        if len(self.pinch_verts):
+            vs = self.pinch_verts
+            sel = np.all((vs <= hi) & (vs >= lo), axis=1)
+            for v in vs[sel]:
+                if abs((v - a) @ n) < 1e-12 and _in_triangle(v, a, b, c, n):
+                    pieces.append((v, v))
+        out = []
+        for r1, r2 in pieces:
+            if (_on_segment(r1, a, b) and _on_segment(r2, a, b)) or (_on_segment(r1, b, c) and _on_segment(r2, b, c)):
+                continue
+            out.extend([r1, r2])
         return out
 
     def chain(self, a, b, c):
@@ -323,7 +471,7 @@ class TautString3D:
         nrm = np.cross(ab, ac)
         if _norm(nrm) <= 1e-14 * max(1.0, _norm(ab) * max(Lac, 1e-300)):
             return []  # collinear: the string retracts along its own segment
-        pts = self._sections(a, b, c)
+        pts = self._sections(a, b, c) + self._pinch_points(a, b, c)
         if not pts:
             return []
         if Lac < 1e-13:
@@ -331,8 +479,9 @@ class TautString3D:
             ey = np.cross(nrm / _norm(nrm), ex)
         else:
             ex = ac / Lac
-            ey = ab - (ab @ ex) * ex
-            ey = ey / _norm(ey)
+            ey = np.cross(nrm / _norm(nrm), ex)  # orthogonal to ex to rounding, even for a sliver
+            if ey @ ab < 0:
+                ey = -ey
         cand = [a, c] + [p for p in pts if _norm(p - a) > 1e-12 and _norm(p - c) > 1e-12]
         xy = [((p - a) @ ex, (p - a) @ ey) for p in cand]
         hull = _hull(xy)  # CCW indices, strictly convex
@@ -351,10 +500,11 @@ class TautString3D:
         return out
 
     # -- edge runs ----------------------------------------------------------------------------------
-    def _quadrant(self, axis, fixed, layer):
-        """The single blocked quadrant (s1, s2) around the lattice line along ``axis`` with
-        the other coordinates ``fixed`` (half-integers), at cell index ``layer``; None when
-        the configuration is not exactly one blocked cell of four."""
+    def _config(self, axis, fixed, layer):
+        """The blocked pattern around the lattice line along ``axis`` with the other two
+        coordinates ``fixed`` (half-integers), at cell index ``layer``: ("edge", s1, s2) for
+        one blocked cell of the four (a convex edge, the blocked cell on sides s1, s2),
+        ("pinch", s) for two diagonal ones (s = s1 * s2 of the blocked pair), else None."""
         others = [i for i in range(3) if i != axis]
         hits = []
         for s1 in (-1, 1):
@@ -365,12 +515,18 @@ class TautString3D:
                 c[others[1]] = int(fixed[1] + 0.5 * s2)
                 if self.is_blocked(c):
                     hits.append((s1, s2))
-        return hits[0] if len(hits) == 1 else None
+        if len(hits) == 1:
+            return ("edge", *hits[0])
+        if len(hits) == 2 and hits[0][0] != hits[1][0] and hits[0][1] != hits[1][1]:
+            return ("pinch", hits[0][0] * hits[0][1])
+        return None
 
     def runs_at(self, x):
-        """Convex edge runs through or ending at x: list of (axis, lo, hi), the run of the
-        line along ``axis`` through x with one blocked quadrant, clipped to x's side when
-        x is at a layer boundary with different quadrants."""
+        """Convex edge runs through or ending at x: list of (axis, fixed, lo, hi), a maximal
+        stretch of the lattice line along ``axis`` through x with the same single blocked
+        cell of four (:meth:`_config`); at a layer boundary, the runs on either side. (No
+        runs along pinches: a taut string never bends inside a pinch, each of whose two
+        free sides is a convex wedge, and a triangle move never puts a vertex there.)"""
         halves = [_half(v) for v in x]
         out = []
         for axis in range(3):
@@ -384,12 +540,12 @@ class TautString3D:
             else:
                 starts = [(int(h + 0.5), int(h + 0.5)), (int(h - 0.5), int(h - 0.5))]
             for lo_l, hi_l in starts:
-                q = self._quadrant(axis, fixed, lo_l)
-                if q is None:
+                q = self._config(axis, fixed, lo_l)
+                if q is None or q[0] != "edge":
                     continue
-                while self._quadrant(axis, fixed, lo_l - 1) == q:
+                while self._config(axis, fixed, lo_l - 1) == q:
                     lo_l -= 1
-                while self._quadrant(axis, fixed, hi_l + 1) == q:
+                while self._config(axis, fixed, hi_l + 1) == q:
                     hi_l += 1
                 run = (axis, fixed, lo_l - 0.5, hi_l + 0.5)
                 if run not in out:
@@ -423,35 +579,76 @@ class TautString3D:
                 step /= 2
         return best
 
-    def shorten(self, pts, max_sweeps=5000):
+    def sweep(self, pts):
+        """One sweep of triangle moves then slides over the whole polyline; returns the
+        new polyline and the largest vertex displacement (1 for a structural change)."""
         pts = _dedupe(pts)
+        moved = 0.0
+        i = 1
+        while i < len(pts) - 1:
+            a, b, c = pts[i - 1], pts[i], pts[i + 1]
+            new = self.chain(a, b, c)
+            if len(new) == 1 and _norm(new[0] - b) == 0.0:
+                i += 1
+                continue
+            moved = 1.0
+            pts[i : i + 1] = new
+            i = max(1, i - 1) if not new else i + len(new)
+        i = 1
+        while i < len(pts) - 1:
+            s = self._slide(pts[i - 1], pts[i], pts[i + 1])
+            if s is None:
+                i += 1
+                continue
+            new, _ = s
+            moved = max(moved, _norm(new[0] - pts[i]) if len(new) == 1 else 1.0)
+            pts[i : i + 1] = new
+            i += len(new)
+        i = 1
+        while i < len(pts) - 2:
+            new = self._merge(pts[i - 1], pts[i], pts[i + 1], pts[i + 2])
+            if new is None:
+                i += 1
+                continue
+            moved = 1.0
+            pts[i : i + 2] = new
+            i += len(new)
+        return _dedupe(pts), moved
+
+    def _run_ends(self, x):
+        out = []
+        for axis, fixed, lo, hi in self.runs_at(x):
+            others = [k for k in range(3) if k != axis]
+            for t in (lo, hi):
+                q = np.zeros(3)
+                q[others[0]], q[others[1]], q[axis] = fixed[0], fixed[1], t
+                out.append(q)
+        return out
+
+    def _merge(self, p, v, w, n):
+        """Two consecutive contacts v, w on edge runs that end at a common box corner Q
+        (the string closing in on the corner from two edges, which the slides approach
+        only geometrically): replace them by Q when that is shorter. Homotopic: the small
+        triangle v, w, Q must meet no blocked interior and no pinch, then p -> v -> Q and
+        Q -> w -> n become their triangle chains."""
+        ends_w = self._run_ends(w)
+        base = _norm(v - p) + _norm(w - v) + _norm(n - w)
+        best = None
+        for q in self._run_ends(v):
+            if not any(_norm(q - e) == 0.0 for e in ends_w):
+                continue
+            if _norm(np.cross(w - v, q - v)) > 1e-14 and (self._sections(v, w, q) or self._pinch_points(v, w, q)):
+                continue
+            new = [*self.chain(p, v, q), q, *self.chain(q, w, n)]
+            total = _polylen([p, *new, n])
+            if base - total > 1e-15 * max(1.0, base) and (best is None or total < best[1]):
+                best = (new, total)
+        return None if best is None else best[0]
+
+    def shorten(self, pts, max_sweeps=5000):
         for _ in range(max_sweeps):
             before = _polylen(pts)
-            moved = 0.0
-            i = 1
-            while i < len(pts) - 1:
-                a, b, c = pts[i - 1], pts[i], pts[i + 1]
-                new = self.chain(a, b, c)
-                if len(new) == 1 and _norm(new[0] - b) == 0.0:
-                    i += 1
-                    continue
-                moved = max(moved, 1.0)
-                pts[i : i + 1] = new
-                if not new:
-                    i = max(1, i - 1)
-                else:
-                    i += len(new)
-            i = 1
-            while i < len(pts) - 1:
-                s = self._slide(pts[i - 1], pts[i], pts[i + 1])
-                if s is not None:
-                    new, gain = s
-                    moved = max(moved, _norm(new[-1] - pts[i]) if len(new) == 1 else 1.0)
-                    pts[i : i + 1] = new
-                    i += len(new)
-                else:
-                    i += 1
-            pts = _dedupe(pts)
+            pts, moved = self.sweep(pts)
             after = _polylen(pts)
             if moved < 1e-12 and before - after <= 1e-14 * max(1.0, after):
                 return pts
@@ -576,23 +773,75 @@ def _clip(poly, axis, bound, sign):
     return out
 
 
+def _on_segment(r, p, q, tol=1e-10) -> bool:
+    d = q - p
+    L2 = float(d @ d)
+    t = 0.0 if L2 == 0 else min(1.0, max(0.0, float((r - p) @ d) / L2))
+    return _norm(p + t * d - r) < tol
+
+
+def _in_triangle(r, a, b, c, n, tol=1e-12) -> bool:
+    """r (in the plane of abc, unit normal n) inside the closed triangle."""
+    for v0, v1 in ((a, b), (b, c), (c, a)):
+        if float(np.cross(v1 - v0, r - v0) @ n) < -tol * max(1.0, _norm(v1 - v0)):
+            return False
+    return True
+
+
+def _segment_in_triangle(p, q, a, b, c, n):
+    """The part of segment pq in the closed triangle abc (unit normal n): (r1, r2), equal
+    for a single point, or None."""
+    dp, dq = float((p - a) @ n), float((q - a) @ n)
+    d = q - p
+    if abs(dp) < 1e-12 and abs(dq) < 1e-12:
+        s0, s1 = 0.0, 1.0
+        for v0, v1 in ((a, b), (b, c), (c, a)):
+            m = np.cross(n, v1 - v0)  # inward normal of the edge (counter-clockwise about n)
+            f0 = float((p - v0) @ m)
+            f1 = float((q - v0) @ m)
+            tol = 1e-12 * max(1.0, _norm(m))
+            if f0 < -tol and f1 < -tol:
+                return None
+            if f0 < -tol:
+                s0 = max(s0, f0 / (f0 - f1))
+            elif f1 < -tol:
+                s1 = min(s1, f0 / (f0 - f1))
+        if s0 > s1 + 1e-12:
+            return None
+        return p + s0 * d, p + s1 * d
+    if (dp > 1e-12 and dq > 1e-12) or (dp < -1e-12 and dq < -1e-12):
+        return None
+    t = dp / (dp - dq) if dp != dq else 0.0
+    r = p + t * d
+    if not _in_triangle(r, a, b, c, n):
+        return None
+    return r, r
+
+
 def _hull(xy):
-    """Indices of the strictly convex hull of 2-D points, counter-clockwise."""
-    order = sorted(range(len(xy)), key=lambda i: xy[i])
-    scale = max(1.0, max(abs(v) for p in xy for v in p))
+    """Indices of the strictly convex hull of 2-D points, counter-clockwise. A turn counts
+    when its sine exceeds 1e-12 (relative to the two sides, so that tiny slivers of a
+    triangle near a corner keep their shape); points within 1e-13 of an earlier one are
+    skipped."""
+    keep: list = []
+    for i, p in enumerate(xy):
+        if all(math.hypot(p[0] - xy[k][0], p[1] - xy[k][1]) > 1e-13 for k in keep):
+            keep.append(i)
+    order = sorted(keep, key=lambda i: xy[i])
 
-    def cross(o, a, b):
-        return (xy[a][0] - xy[o][0]) * (xy[b][1] - xy[o][1]) - (xy[a][1] - xy[o][1]) * (xy[b][0] - xy[o][0])
+    def turns_left(o, a, b):
+        ax, ay = xy[a][0] - xy[o][0], xy[a][1] - xy[o][1]
+        bx, by = xy[b][0] - xy[o][0], xy[b][1] - xy[o][1]
+        return ax * by - ay * bx > 1e-12 * math.hypot(ax, ay) * math.hypot(bx, by)
 
-    eps = 1e-13 * scale * scale
     lower: list = []
     for i in order:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], i) <= eps:
+        while len(lower) >= 2 and not turns_left(lower[-2], lower[-1], i):
             lower.pop()
         lower.append(i)
     upper: list = []
     for i in reversed(order):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], i) <= eps:
+        while len(upper) >= 2 and not turns_left(upper[-2], upper[-1], i):
             upper.pop()
         upper.append(i)
     return lower[:-1] + upper[:-1]
