@@ -92,6 +92,7 @@ ON_PLANE = 1e-9  # a coordinate this close to a half-integer is on that lattice 
 DIR_TOL = 1e-11  # a direction component this small counts as zero
 ANGLE_TOL = 1e-7  # link distance at least pi - this is taut
 STRAIGHT = 1e-10  # turning angle below this is no bend
+SNAP = 1e-7  # a chain vertex this close to a lattice plane is put on it
 
 
 def _half(v: float):
@@ -166,9 +167,9 @@ class TautString3D:
             out.append((tuple(c for c, _ in combo), tuple(s for _, s in combo)))
         return out
 
-    def sectors(self, x):
-        """The free sectors at ``x``: lists of cone sign vectors of free cells containing x,
-        connected through shared faces."""
+    def sector_cells(self, x):
+        """The free sectors at ``x``: lists of (cell, sides) of the free cells containing x
+        (``sides`` as in :meth:`_cells_at`), grouped by connection through shared faces."""
         free = [(c, s) for c, s in self._cells_at(x) if not self.is_blocked(c)]
         n = len(free)
         parent = list(range(n))
@@ -185,8 +186,12 @@ class TautString3D:
                     parent[find(i)] = find(j)
         groups: dict = {}
         for i in range(n):
-            groups.setdefault(find(i), []).append(free[i][1])
+            groups.setdefault(find(i), []).append(free[i])
         return list(groups.values())
+
+    def sectors(self, x):
+        """The free sectors at ``x`` as lists of the cones' side vectors."""
+        return [[s for _, s in sec] for sec in self.sector_cells(x)]
 
     @staticmethod
     def _in_cone(s, d) -> bool:
@@ -270,23 +275,38 @@ class TautString3D:
     def link_distance(cls, sector, u, v) -> float:
         """Geodesic distance between unit vectors u and v on the sphere inside the union of
         the sector's cones, never through a point where two cones meet only in that point
-        (inf if not connected). Dijkstra over (direction, component of the cones there):
-        u, v and the axis directions, where the geodesics of such a region bend."""
+        (inf if not connected)."""
+        return cls.link_path(sector, u, v)[0]
+
+    @classmethod
+    def link_path(cls, sector, u, v, start=None, end=None):
+        """(distance, the axis directions the geodesic bends at) for :meth:`link_distance`:
+        Dijkstra over (direction, component of the cones there) with u, v and the six axis
+        directions, the only places where a geodesic of such a region can bend. ``start``
+        and ``end`` (sets of indices into ``sector``): leave u, reach v, in a component of
+        the cones there that meets them."""
         nodes = [u, v] + [np.array(e, dtype=float) * s for e in np.eye(3) for s in (1, -1)]
         nodes = nodes[:2] + [w for w in nodes[2:] if cls._cells_dir(sector, w)]
         comps = [cls._components(sector, cls._cells_dir(sector, w)) for w in nodes]
         dist: dict = {}
+        prev: dict = {}
         heap: list = []
         for c in comps[0]:
-            dist[(0, c)] = 0.0
-            heap.append((0.0, 0, sorted(c), c))
+            if start is None or c & start:
+                dist[(0, c)] = 0.0
+                heap.append((0.0, 0, sorted(c), c))
         heapq.heapify(heap)
         while heap:
             d, i, _, c = heapq.heappop(heap)
             if d > dist.get((i, c), math.inf):
                 continue
-            if i == 1:
-                return d
+            if i == 1 and (end is None or c & end):
+                bends = []
+                state = prev.get((i, c))
+                while state is not None and state[0] != 0:
+                    bends.append(nodes[state[0]])
+                    state = prev.get(state)
+                return d, bends[::-1]
             for j in range(1, len(nodes)):
                 if j == i:
                     continue
@@ -299,27 +319,14 @@ class TautString3D:
                 nd = d + math.acos(cosang)
                 if nd < dist.get((j, cj), math.inf):
                     dist[(j, cj)] = nd
+                    prev[(j, cj)] = (i, c)
                     heapq.heappush(heap, (nd, j, sorted(cj), cj))
-        return math.inf
+        return math.inf, []
 
     # -- verification -------------------------------------------------------------------------
-    def point_passes(self, x, d_in, d_out) -> bool:
-        """Whether a string through x with directions -d_in (back) and d_out (on) stays in
-        one free sector there."""
-        back = -np.asarray(d_in, dtype=float)
-        on = np.asarray(d_out, dtype=float)
-        return any(self._in_sector(sec, back) and self._in_sector(sec, on) for sec in self.sectors(x))
-
-    def segment_free(self, P, Q) -> bool:
-        """Whether the closed segment P -> Q stays in the closure of the free space without
-        passing through a pinch (see the module docstring)."""
-        P = np.asarray(P, dtype=float)
-        Q = np.asarray(Q, dtype=float)
+    def _breaks(self, P, Q):
+        """Parameters in [0, 1] where the segment P -> Q crosses lattice planes, with 0, 1."""
         d = Q - P
-        L = _norm(d)
-        if L < 1e-15:
-            return True
-        w = d / L
         ts = {0.0, 1.0}
         for i in range(3):
             if abs(d[i]) < 1e-15:
@@ -333,31 +340,90 @@ class TautString3D:
                 if -1e-12 <= t <= 1 + 1e-12:
                     ts.add(min(1.0, max(0.0, t)))
                 h += 1
-        ts = sorted(ts)
-        probes = [(a + b) / 2 for a, b in zip(ts[:-1], ts[1:]) if b - a > 1e-13] + ts[1:-1]
-        for t in probes:
-            if not self.point_passes(P + t * d, w, w):
-                return False
-        # the ends: the segment must leave into a free cell
-        return all(any(self._in_sector(sec, s) for sec in self.sectors(x)) for x, s in ((P, w), (Q, -w)))
+        merged: list = []
+        for t in sorted(ts):
+            if not merged or t - merged[-1] > 1e-13:
+                merged.append(t)
+        merged[-1] = 1.0
+        return merged
 
-    def bend_ok(self, p, x, n) -> bool:
-        """Whether the polyline ``p -> x -> n`` is locally shortest at x."""
+    def walk(self, pts):
+        """Follow the string through the free cells: for every vertex, (the sectors of the
+        vertex it is in, as lists of (cell, sides); the free cells holding the piece that
+        arrives; those holding the piece that leaves), or None where the string is not in
+        the closed free space or changes sides of a pinch.
+
+        The string is tracked as the set of free cells containing its current piece
+        (pieces: the parts of the segments between lattice-plane crossings). At every
+        crossing and vertex y, the next piece's cells must lie in a sector of y that holds
+        the current cells; a piece along a pinch line keeps the side it came from."""
+        state = {c for c, _ in self._cells_at(pts[0]) if not self.is_blocked(c)}
+        if not state:
+            return None
+        out = []
+        for k in range(len(pts) - 1):
+            P, Q = pts[k], pts[k + 1]
+            d = Q - P
+            if _norm(d) < 1e-13:  # a point: the string stays where it is
+                out.append(([sec for sec in self.sector_cells(P) if any(c in state for c, _ in sec)], state, state))
+                continue
+            ts = self._breaks(P, Q)
+            for m, (t0, t1) in enumerate(zip(ts[:-1], ts[1:])):
+                y = P + t0 * d
+                secs = [sec for sec in self.sector_cells(y) if any(c in state for c, _ in sec)]
+                allowed = {c for sec in secs for c, _ in sec}
+                mid = P + 0.5 * (t0 + t1) * d
+                cells = {c for c, _ in self._cells_at(mid) if not self.is_blocked(c)} & allowed
+                if not cells:
+                    return None
+                if m == 0:
+                    out.append((secs, state, cells))
+                state = cells
+        out.append(([sec for sec in self.sector_cells(pts[-1]) if any(c in state for c, _ in sec)], state, state))
+        return out
+
+    def segment_free(self, P, Q) -> bool:
+        """Whether the closed segment P -> Q stays in the closure of the free space without
+        passing through a pinch (see :meth:`walk`)."""
+        return self.walk([np.asarray(P, dtype=float), np.asarray(Q, dtype=float)]) is not None
+
+    def point_passes(self, x, d_in, d_out) -> bool:
+        """Whether a string through x with directions -d_in (back) and d_out (on) stays in
+        one free sector there."""
+        back = -np.asarray(d_in, dtype=float)
+        on = np.asarray(d_out, dtype=float)
+        return any(self._in_sector(sec, back) and self._in_sector(sec, on) for sec in self.sectors(x))
+
+    def bend_ok(self, p, x, n, where=None) -> bool:
+        """Whether the polyline ``p -> x -> n`` is locally shortest at x. ``where`` is the
+        vertex's entry of :meth:`walk` (sectors, cells in, cells out): the geodesic in the
+        space of directions must leave u on the side the string arrives from and reach v
+        on the side it leaves to (it matters along a pinch, which has two)."""
         u = p - x
         v = n - x
         u = u / _norm(u)
         v = v / _norm(v)
-        for sec in self.sectors(x):
-            if self._in_sector(sec, u) and self._in_sector(sec, v):
-                return self.link_distance(sec, u, v) >= math.pi - ANGLE_TOL
+        if where is None:
+            where = self.walk([p, x, n])[1]
+        secs, cells_in, cells_out = where
+        for sec in secs:
+            names = [c for c, _ in sec]
+            if not (set(names) & cells_in and set(names) & cells_out):
+                continue
+            sides = [sd for _, sd in sec]
+            start = {i for i, c in enumerate(names) if c in cells_in}
+            end = {i for i, c in enumerate(names) if c in cells_out}
+            return self.link_path(sides, u, v, start, end)[0] >= math.pi - ANGLE_TOL
         return False
 
     def verify(self, pts) -> tuple[bool, str]:
-        for a, b in zip(pts[:-1], pts[1:]):
-            if not self.segment_free(a, b):
-                return False, f"segment {a} -> {b} is not free"
+        """(True, "") when the polyline is in the closed free space, never changes sides of
+        a pinch, and is locally shortest at every vertex; else (False, the reason)."""
+        secs = self.walk(pts)
+        if secs is None:
+            return False, "the string leaves the free space or passes a pinch"
         for i in range(1, len(pts) - 1):
-            if not self.bend_ok(pts[i - 1], pts[i], pts[i + 1]):
+            if not self.bend_ok(pts[i - 1], pts[i], pts[i + 1], secs[i]):
                 return False, f"bend {i} at {pts[i]} is not taut"
         return True, ""
 
@@ -495,7 +561,7 @@ class TautString3D:
             k = (k + 1) % len(hull)
             if hull[k] == 0:
                 break
-            out.append(cand[hull[k]])
+            out.append(_snap(cand[hull[k]]))
         out.reverse()
         return out
 
@@ -579,40 +645,44 @@ class TautString3D:
                 step /= 2
         return best
 
+    def _junctions_ok(self, pts, i, k, new) -> bool:
+        """Whether the polyline with pts[i:i+k] replaced by ``new`` is still a string in the
+        free space that keeps its side of every pinch (:meth:`walk`)."""
+        return self.walk([*pts[:i], *new, *pts[i + k :]]) is not None
+
     def sweep(self, pts):
-        """One sweep of triangle moves then slides over the whole polyline; returns the
-        new polyline and the largest vertex displacement (1 for a structural change)."""
+        """One sweep over the whole polyline: triangle moves, then slides, corner splits and
+        corner merges; returns the new polyline and the largest vertex displacement (1 for
+        a structural change). A move is kept only if the string stays in one free sector
+        where it joins the rest (:meth:`_junctions_ok`)."""
         pts = _dedupe(pts)
         moved = 0.0
         i = 1
         while i < len(pts) - 1:
             a, b, c = pts[i - 1], pts[i], pts[i + 1]
             new = self.chain(a, b, c)
-            if len(new) == 1 and _norm(new[0] - b) == 0.0:
+            if (len(new) == 1 and _norm(new[0] - b) == 0.0) or not self._junctions_ok(pts, i, 1, new):
                 i += 1
                 continue
             moved = 1.0
             pts[i : i + 1] = new
             i = max(1, i - 1) if not new else i + len(new)
-        i = 1
-        while i < len(pts) - 1:
-            s = self._slide(pts[i - 1], pts[i], pts[i + 1])
-            if s is None:
-                i += 1
-                continue
-            new, _ = s
-            moved = max(moved, _norm(new[0] - pts[i]) if len(new) == 1 else 1.0)
-            pts[i : i + 1] = new
-            i += len(new)
-        i = 1
-        while i < len(pts) - 2:
-            new = self._merge(pts[i - 1], pts[i], pts[i + 1], pts[i + 2])
-            if new is None:
-                i += 1
-                continue
-            moved = 1.0
-            pts[i : i + 2] = new
-            i += len(new)
+        for kind in ("slide", "split", "merge"):
+            i = 1
+            while i < len(pts) - (2 if kind == "merge" else 1):
+                if kind == "slide":
+                    s = self._slide(pts[i - 1], pts[i], pts[i + 1])
+                    new, k = (None, 1) if s is None else (s[0], 1)
+                elif kind == "split":
+                    new, k = self._split(pts[i - 1], pts[i], pts[i + 1]), 1
+                else:
+                    new, k = self._merge(pts[i - 1], pts[i], pts[i + 1], pts[i + 2]), 2
+                if new is None or not self._junctions_ok(pts, i, k, new):
+                    i += 1
+                    continue
+                moved = max(moved, _norm(new[0] - pts[i]) if (kind == "slide" and len(new) == 1) else 1.0)
+                pts[i : i + k] = new
+                i += len(new)
         return _dedupe(pts), moved
 
     def _run_ends(self, x):
@@ -624,6 +694,65 @@ class TautString3D:
                 q[others[0]], q[others[1]], q[axis] = fixed[0], fixed[1], t
                 out.append(q)
         return out
+
+    def _split(self, p, x, n):
+        """A contact on a box corner x that the string would leave by sliding onto two or
+        more of the corner's edges (it slips across the faces between them): when the
+        geodesic from u = (p - x)/|p - x| to v = (n - x)/|n - x| in the space of directions
+        at x is shorter than pi and bends at axis directions w1..wk (edges of the corner),
+        put contacts q_i = x + r_i w_i where the chord of the unfolded fan of directions
+        crosses them (the first-order shortest split), scaled to fit the edge runs; keep
+        the shortest of a few scales if shorter. Homotopic: p -> x -> n retracts from
+        p -> x -> q1 -> x -> ... -> qk -> x -> n, whose triangles become their chains."""
+        if any(_half(v) is None for v in x):
+            return None
+        u = (p - x) / _norm(p - x)
+        v = (n - x) / _norm(n - x)
+        walked = self.walk([p, x, n])
+        if walked is None:
+            return None
+        secs, cells_in, cells_out = walked[1]
+        total, bends = math.inf, []
+        for sec in secs:
+            names = [c for c, _ in sec]
+            start = {i for i, c in enumerate(names) if c in cells_in}
+            end = {i for i, c in enumerate(names) if c in cells_out}
+            if start and end:
+                total, bends = self.link_path([sd for _, sd in sec], u, v, start, end)
+                break
+        if not bends or total >= math.pi - ANGLE_TOL:
+            return None
+        dirs = [u, *bends, v]
+        phis = np.cumsum([0.0] + [math.acos(float(np.clip(a @ b, -1, 1))) for a, b in zip(dirs[:-1], dirs[1:])])
+        half = phis[-1] / 2
+        ratio = [math.cos(half) / math.cos(phi - half) for phi in phis[1:-1]]  # r_i / R
+        runs = self.runs_at(x)
+        scale = min(_norm(p - x), _norm(n - x))
+        for w, r in zip(bends, ratio):
+            axis = int(np.argmax(np.abs(w)))
+            sign = float(np.sign(w[axis]))
+            spans = [sign * (end - x[axis]) for ax, _f, lo, hi in runs if ax == axis for end in (lo, hi)]
+            spans = [sp for sp in spans if sp > 1e-12]
+            if not spans:
+                return None
+            scale = min(scale, max(spans) / r)
+        base = _norm(x - p) + _norm(n - x)
+        best = None
+        for frac in (1.0, 0.5, 0.1, 1e-2, 1e-4):
+            qs = []
+            for w, r in zip(bends, ratio):
+                q = x + (scale * frac * r) * w
+                axis = int(np.argmax(np.abs(w)))
+                q[[k for k in range(3) if k != axis]] = x[[k for k in range(3) if k != axis]]
+                qs.append(q)
+            new = list(self.chain(p, x, qs[0]))
+            for q1, q2 in zip(qs[:-1], qs[1:]):
+                new += [q1, *self.chain(q1, x, q2)]
+            new += [qs[-1], *self.chain(qs[-1], x, n)]
+            total_len = _polylen([p, *new, n])
+            if base - total_len > 1e-15 * max(1.0, base) and (best is None or total_len < best[1]):
+                best = (new, total_len)
+        return None if best is None else best[0]
 
     def _merge(self, p, v, w, n):
         """Two consecutive contacts v, w on edge runs that end at a common box corner Q
@@ -660,6 +789,7 @@ class TautString3D:
         pts = [p.copy() for p in pts]
         vars_ = []  # (index, axis, lo, hi)
         for i in range(1, len(pts) - 1):
+            pts[i] = _snap(pts[i])  # the fixed coordinates exactly on the lattice
             runs = self.runs_at(pts[i])
             if len(runs) == 1 and _half(pts[i][runs[0][0]]) is None:
                 axis, fixed, lo, hi = runs[0]
@@ -670,11 +800,6 @@ class TautString3D:
                 if len(inside) == 1:
                     axis, fixed, lo, hi = inside[0]
                     vars_.append((i, axis, lo, hi))
-            # snap the fixed coordinates to the lattice exactly
-            for ax in range(3):
-                h = _half(pts[i][ax])
-                if h is not None:
-                    pts[i][ax] = h
         if not vars_:
             return pts
         for _ in range(20000):
@@ -737,7 +862,7 @@ class TautString3D:
             if nu < 1e-13:
                 continue
             cosang = float(u @ v) / (nu * nv) if nv > 1e-13 else 1.0
-            if cosang > math.cos(STRAIGHT) and self.segment_free(out[-1], pts[i + 1]):
+            if cosang > math.cos(STRAIGHT) and self.walk([*out[-1:], pts[i + 1]]) is not None:
                 continue
             out.append(pts[i])
         out.append(pts[-1])
@@ -771,6 +896,18 @@ def _clip(poly, axis, bound, sign):
             r[axis] = bound
             out.append(r)
     return out
+
+
+def _snap(p):
+    """The point with every coordinate within SNAP of a half-integer put on it: a chain
+    vertex on a box edge has two clipped (exact) coordinates, the third interpolated; near
+    a box corner it is the corner, up to rounding in a thin triangle."""
+    q = p.copy()
+    for k in range(3):
+        h = math.floor(q[k]) + 0.5
+        if abs(q[k] - h) < SNAP:
+            q[k] = h
+    return q
 
 
 def _on_segment(r, p, q, tol=1e-10) -> bool:
