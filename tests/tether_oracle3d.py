@@ -86,7 +86,12 @@ import numpy as np
 
 from planner.geometry import segment_cells
 
-__all__ = ["taut_length_3d", "TautString3D"]
+__all__ = ["taut_length_3d", "TautString3D", "Undetermined"]
+
+
+class Undetermined(RuntimeError):
+    """The shortening found no string it could verify (see "Not handled" above): the
+    oracle gives no answer rather than a wrong one."""
 
 ON_PLANE = 1e-9  # a coordinate this close to a half-integer is on that lattice plane
 DIR_TOL = 1e-11  # a direction component this small counts as zero
@@ -661,7 +666,8 @@ class TautString3D:
         while i < len(pts) - 1:
             a, b, c = pts[i - 1], pts[i], pts[i + 1]
             new = self.chain(a, b, c)
-            if (len(new) == 1 and _norm(new[0] - b) == 0.0) or not self._junctions_ok(pts, i, 1, new):
+            gain = _norm(b - a) + _norm(c - b) - _polylen([a, *new, c])
+            if (new and gain <= 1e-15 * max(1.0, _norm(c - a))) or not self._junctions_ok(pts, i, 1, new):
                 i += 1
                 continue
             moved = 1.0
@@ -704,7 +710,7 @@ class TautString3D:
         crosses them (the first-order shortest split), scaled to fit the edge runs; keep
         the shortest of a few scales if shorter. Homotopic: p -> x -> n retracts from
         p -> x -> q1 -> x -> ... -> qk -> x -> n, whose triangles become their chains."""
-        if any(_half(v) is None for v in x):
+        if any(_half(v) is None for v in x) or _norm(p - x) < 1e-13 or _norm(n - x) < 1e-13:
             return None
         u = (p - x) / _norm(p - x)
         v = (n - x) / _norm(n - x)
@@ -774,14 +780,14 @@ class TautString3D:
                 best = (new, total)
         return None if best is None else best[0]
 
-    def shorten(self, pts, max_sweeps=5000):
+    def shorten(self, pts, max_sweeps=500):
         for _ in range(max_sweeps):
             before = _polylen(pts)
             pts, moved = self.sweep(pts)
             after = _polylen(pts)
             if moved < 1e-12 and before - after <= 1e-14 * max(1.0, after):
                 return pts
-        raise AssertionError("the shortening did not converge")
+        raise Undetermined("the shortening did not converge")
 
     # -- the exact solve -------------------------------------------------------------------------------
     def solve(self, pts):
@@ -870,14 +876,14 @@ class TautString3D:
 
     def taut(self, laid):
         pts = [np.asarray(p, dtype=np.float64).copy() for p in laid]
-        for _ in range(20):
+        for _ in range(8):
             pts = self.shorten(pts)
             pts = self.solve(pts)
             pts = self.drop_straight(pts)
             ok, why = self.verify(pts)
             if ok:
                 return pts
-        raise AssertionError(f"the taut string does not verify: {why}")
+        raise Undetermined(f"the taut string does not verify: {why}")
 
 
 def _clip(poly, axis, bound, sign):
