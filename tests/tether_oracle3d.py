@@ -1,79 +1,89 @@
 """An independent oracle for the taut tether in 3-D: pull the whole laid curve tight.
 
 Nothing here calls :mod:`planner.tether`; the only import from the project is the
-closed-box raster :func:`planner.geometry.segment_cells`, used to check that the input is
-a legal laid curve.
+closed-box raster :func:`planner.geometry.segment_cells`, used to check that the input is a
+legal laid curve. Entry point: :func:`taut_length_3d`.
 
 **Definition.** The blocked set ``B`` is the union of the closed unit boxes of the blocked
 cells (cell ``(i, j, k)`` is ``[i-1/2, i+1/2] x [j-1/2, j+1/2] x [k-1/2, k+1/2]``, centres at
 integer points); cells outside the grid are blocked. The laid curve is the polyline through
-the cell centres ``anchor -> contacts -> route[0] -> ... -> route[-1]``; each of its straight
-pieces must touch no blocked closed box (the planner's legal move), so the laid curve lies
-in the open free space ``O``. The taut tether is the curve obtained by pulling the laid curve
-tight with its ends fixed, never through an obstacle: a *locally shortest* curve in the
-closure of ``O`` reached from the laid curve by a length-decreasing homotopy (through the
-zero-width gap of two diagonal cells, a *pinch*, it never passes). In 3-D such a curve is in
+the cell centres ``anchor -> contacts -> route[0] -> ... -> route[-1]``; each of its pieces
+must touch no blocked closed box (the planner's legal move, ``segment_cells``), so it lies
+in the open free space ``O``. The taut tether is the curve obtained by pulling the laid
+curve tight with its ends fixed, never through an obstacle: a *locally shortest* curve in
+the closure of ``O``, reached from the laid curve by a length-decreasing homotopy, that
+never passes through the zero-width gap between two cells that share only an edge or a
+corner (a *pinch*: it may lie along a pinch line, on one side). In 3-D such a curve is in
 general not the shortest of its homotopy class (a string over a floating box stays on its
-side), which is why the answer is defined by the shortening and not by a global search.
-A taut string bends only on convex obstacle edges (an edge line with one blocked cell of
-the four around it) and at box corners; on a face it runs straight.
+side), so the answer is defined by the pulling, not by a global search. A taut string bends
+only on convex obstacle edges (a lattice line with one blocked cell of the four around it)
+and at lattice vertices (box corners, ends of pinch lines); on a face it runs straight.
 
-**Method.** A different computation from an event-driven wrap/unwind stack: the whole
-laid polyline is shortened at once, then the bends are solved exactly and verified.
+**Method** (not an event-driven wrap/unwind stack: the whole laid polyline is shortened at
+once, then the bends are solved exactly and the result is verified).
 
-(a) *Homotopy-preserving shortening.* Two moves, each replacing a piece of the polyline by
-a homotopic piece that is no longer:
+(a) *Homotopy-preserving shortening.* Sweeps of four moves, each replacing a piece of the
+polyline by a homotopic piece that is strictly shorter (so lengths decrease monotonically
+and the sweeps converge; they stop when a sweep changes nothing):
 
-* *Triangle move* at a vertex ``b`` with neighbours ``a, c``: ``a -> b -> c`` is replaced by
-  the shortest path from ``a`` to ``c`` inside the closed triangle ``abc`` that keeps every
-  obstacle section of the triangle on the far side from ``b``: the convex-hull chain of
-  ``{a, c}`` and the sections (each section = triangle clipped by one blocked box, kept only
-  when it meets the box's interior, so a triangle lying on a face or touching an edge sees no
-  obstacle). The region between the old and new piece contains no blocked interior point,
-  so the two are homotopic. The chain's vertices are box-edge points (exact coordinates:
-  the clipping sets the clipped coordinate to the box's bound).
-* *Edge slide* of a vertex ``x`` lying on a convex edge run (a maximal stretch of a lattice
-  line with the same single blocked quadrant): ``x`` moves along the run to the exact
-  minimiser of ``|a - x| + |x - c|`` (1-D unfolding: rotate ``c`` about the line into the plane
-  of ``a``), clamped to the run; ``a -> x -> c`` becomes ``chain(a, x, x') + x' + chain(x', x, c)``
-  (homotopic: ``a -> x -> x' -> x -> c`` retracts to the old piece), accepted only if shorter
-  (else the step is halved, a few times). A clamped slide ends on a box corner, from which
-  slides along the other axes are tried.
+* *Triangle move* at a vertex ``b`` with neighbours ``a, c``: ``a -> b -> c`` becomes the
+  shortest path from ``a`` to ``c`` in the closed triangle ``abc`` that keeps every obstacle
+  of the triangle on the far side from ``b``: the convex-hull chain of ``{a, c}`` and the
+  obstacle points, i.e. the triangle clipped by each blocked box whose *interior* it meets
+  (a triangle lying on a face or touching an edge sees nothing), by each face shared by two
+  blocked cells when the triangle lies in that lattice plane (inside the union), and the
+  pieces of pinch lines and pinch vertices in the triangle (off the old path). The region
+  swept holds no blocked interior point and crosses no pinch: the pieces are homotopic.
+  Chain vertices are box-edge points (clipping sets the clipped coordinates exactly;
+  coordinates within ``SNAP`` of a lattice plane are put on it).
+* *Edge slide* of a vertex ``x`` on a convex edge run (a maximal stretch of a lattice line
+  with the same single blocked cell): ``x`` moves along the run to the exact minimiser of
+  ``|a - x| + |x - c|`` (1-D unfolding: rotate ``c`` about the line into the plane of ``a``),
+  clamped to the run; ``a -> x -> c`` becomes ``chain(a, x, x') + x' + chain(x', x, c)``
+  (homotopic: ``a -> x -> x' -> x -> c`` retracts onto the old piece); the step is halved
+  until shorter, a few times. The triangle move alone stalls on edges (the plane through
+  a bend contains it), the slides alone cannot leave an edge.
+* *Corner split* of a vertex on a lattice vertex whose geodesic in the space of
+  directions (below) is shorter than pi and bends at axis directions ``w1..wk``: contacts
+  ``x + r_i w_i`` on those edges where the chord of the unfolded fan of directions crosses
+  them (the first-order best split), at a few scales.
+* *Corner merge* of two consecutive contacts on edge runs ending at a common corner into
+  that corner (slides alone approach it only geometrically).
 
-The triangle move alone stalls on edges (the plane through a bend always contains the bend),
-the slides alone cannot leave an edge; together every vertex can move in every first-order
-descent direction of the string, lengths decrease monotonically and are bounded below, so
-the sweeps converge (stop when a sweep changes no vertex by more than ~1e-12 and the length
-by less than ~1e-14 relative).
+A move is kept only if the new polyline still passes :meth:`TautString3D.walk`.
 
-(b) *Exact solve and verification.* With the sequence of contacts identified (each bend on
-an edge run, parameter ``t`` on the line, or a fixed box corner), the length is a convex
-function of the ``t``; Gauss-Seidel sweeps of the exact 1-D unfolding (clamped to the runs)
-and a Newton polish on the free ``t`` solve it to ~1e-14. Bends that are straight (turning
-angle < 1e-10) are dropped. The result is then verified independently of how it was found:
+(b) *Exact solve and verification.* With the contacts identified (each on an edge run,
+parameter ``t`` along the line, or fixed on a lattice vertex), the length is a convex
+function of the ``t``: Gauss-Seidel sweeps of the exact 1-D unfolding (clamped to the runs)
+and a Newton polish solve it to ~1e-15. Bends that turn by less than 1e-10 rad are dropped.
+The result is then verified independently of how it was found:
 
-* every segment is free: at every point where it crosses a lattice plane, and on every
-  piece in between, there is one *sector* of free cells (free cells containing the point,
-  connected through shared faces: the two free cells of a pinch are two sectors) whose
-  tangent cones contain both directions of the segment;
-* every bend ``x`` is locally shortest: its two directions ``u = (p - x)/|p - x|`` and
-  ``v = (n - x)/|n - x|`` lie in one sector and their distance in the space of directions of
-  that sector (geodesic distance on the unit sphere inside the union of the sector's cells'
-  cones, Dijkstra over u, v and the axis directions) is at least pi (the Alexandrov
-  criterion for geodesics in polyhedral spaces). On an edge at equilibrium it equals pi
-  (sliding along the edge is neutral), so the tolerance is 1e-7 rad.
+* :meth:`TautString3D.walk` follows the string through the free cells: the set of free
+  cells holding its current piece (pieces: the parts of segments between lattice-plane
+  crossings); at every crossing and vertex the next piece's cells must lie in a *sector*
+  of that point (free cells containing it, connected through shared faces; the two free
+  cells of a pinch are two sectors) that holds the current ones. So the string stays in the
+  closed free space and keeps its side of every pinch, also along a pinch line.
+* Every bend ``x`` is locally shortest: the geodesic distance from ``u = (p - x)/|p - x|``
+  to ``v = (n - x)/|n - x|`` on the unit sphere inside the union of the sector's cones
+  (Dijkstra over u, v and the six axis directions, leaving u and reaching v on the sides
+  the string arrives and leaves by, never through a point where two cones meet only in
+  that point) is at least pi - 1e-7: the Alexandrov criterion for geodesics in polyhedral
+  spaces. On an edge at equilibrium it is exactly pi (sliding along the edge is neutral).
 
-If the verification fails (a bend that does not press on its edge, a corner the string
-should leave), (a) and (b) are repeated from the current polyline.
+If the verification fails, (a) and (b) are repeated from the current polyline, up to 8
+times; then :class:`Undetermined` is raised (no answer rather than a wrong one).
 
-**Tolerances.** A coordinate within 1e-9 of a half-integer is on that lattice plane. Lengths
-are stationary in the bend positions, so the length is exact to far better than 1e-9
-relative once the ``t`` are solved to ~1e-12 (they are to ~1e-14).
+**Tolerances.** A coordinate within 1e-9 of a half-integer is on that lattice plane.
+Lengths are stationary in the bend positions and the positions are solved to ~1e-15, so
+lengths are exact to rounding (the pillar-world cross-check agrees to ~1e-16 relative).
 
-**Not handled.** 2-D grids (use :mod:`tests.tether_oracle`); exactly degenerate laid curves
-for which the pulled string has two equally good sides (a saddle: the string laid exactly
-over the middle of a ridge), where the local minimum reached depends on the method; laid
-pieces that graze blocked boxes (rejected as input).
+**Not handled.** 2-D grids (use :mod:`tests.tether_oracle`). Degenerate laid curves for
+which the pulled string has two equally good sides (a saddle: laid exactly over the middle
+of a ridge), where the local minimum reached depends on the method. Laid pieces that touch
+blocked boxes (rejected as input). Some strings pressed into clusters of pinches in dense
+random worlds (about 1% of 25-move walks in 25 % blocked 10x10x6 worlds) end in
+:class:`Undetermined`.
 """
 
 from __future__ import annotations
