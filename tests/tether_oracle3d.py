@@ -110,6 +110,34 @@ STRAIGHT = 1e-10  # turning angle below this is no bend
 SNAP = 1e-7  # a chain vertex this close to a lattice plane is put on it
 
 
+def _split_patterns() -> np.ndarray:
+    """For each pattern of a lattice vertex's eight cells (bit k blocked, k over
+    itertools.product((0, 1), repeat=3)), whether its free cells form several groups
+    connected through shared faces."""
+    offs = list(itertools.product((0, 1), repeat=3))
+    out = np.zeros(256, dtype=bool)
+    for code in range(256):
+        free = [k for k in range(8) if not code >> k & 1]
+        seen, groups = set(), 0
+        for k in free:
+            if k in seen:
+                continue
+            groups += 1
+            stack = [k]
+            seen.add(k)
+            while stack:
+                m = stack.pop()
+                for n in free:
+                    if n not in seen and sum(a != b for a, b in zip(offs[m], offs[n])) == 1:
+                        seen.add(n)
+                        stack.append(n)
+        out[code] = groups > 1
+    return out
+
+
+_SPLIT_PATTERNS = _split_patterns()
+
+
 def _half(v: float):
     """The half-integer ``v`` lies on (within ON_PLANE), else None."""
     h = math.floor(v) + 0.5
@@ -130,36 +158,35 @@ class TautString3D:
         self.blocked = blocked
         self.shape = blocked.shape
         self.boxes = np.argwhere(blocked).astype(np.float64)  # centres of blocked cells
+        self._sector_cache: dict = {}
+        self._config_cache: dict = {}
         self._pinches()
 
     def _pinches(self):
         """The zero-width gaps: unit edge segments with two diagonal blocked cells of the
         four around them (the other two free), and lattice vertices whose free cells fall
-        into several face-connected groups."""
-        nx, ny, nz = self.shape
+        into several face-connected groups (a table of the 256 patterns of a vertex's
+        eight cells)."""
+        pad = np.pad(self.blocked, 1, constant_values=True)
         segs = []
         for axis in range(3):
-            o1, o2 = [i for i in range(3) if i != axis]
-            n = self.shape
-            for h1 in range(-1, n[o1]):
-                for h2 in range(-1, n[o2]):
-                    for layer in range(n[axis]):
-                        q = self._config(axis, (h1 + 0.5, h2 + 0.5), layer)
-                        if q is not None and q[0] == "pinch":
-                            p = [0.0, 0.0, 0.0]
-                            p[o1], p[o2], p[axis] = h1 + 0.5, h2 + 0.5, layer - 0.5
-                            r = list(p)
-                            r[axis] = layer + 0.5
-                            segs.append((p, r))
+            o1, o2 = [k for k in range(3) if k != axis]
+            q = np.moveaxis(pad, (o1, o2, axis), (0, 1, 2))[:, :, 1:-1]
+            b00, b10, b01, b11 = q[:-1, :-1], q[1:, :-1], q[:-1, 1:], q[1:, 1:]
+            mask = (b00 & b11 & ~b10 & ~b01) | (b10 & b01 & ~b00 & ~b11)
+            for h1, h2, layer in np.argwhere(mask):
+                p = [0.0, 0.0, 0.0]
+                p[o1], p[o2], p[axis] = h1 - 0.5, h2 - 0.5, layer - 0.5
+                r = list(p)
+                r[axis] = layer + 0.5
+                segs.append((p, r))
         self.pinch_segs = np.array(segs, dtype=np.float64).reshape(-1, 2, 3)
-        verts = []
-        for i in range(-1, nx):
-            for j in range(-1, ny):
-                for k in range(-1, nz):
-                    x = (i + 0.5, j + 0.5, k + 0.5)
-                    if len(self.sectors(x)) > 1:
-                        verts.append(x)
-        self.pinch_verts = np.array(verts, dtype=np.float64).reshape(-1, 3)
+        code = np.zeros(tuple(n + 1 for n in self.shape), dtype=np.int64)
+        for bit, (di, dj, dk) in enumerate(itertools.product((0, 1), repeat=3)):
+            sl = pad[di : di + self.shape[0] + 1, dj : dj + self.shape[1] + 1, dk : dk + self.shape[2] + 1]
+            code |= sl.astype(np.int64) << bit
+        verts = np.argwhere(_SPLIT_PATTERNS[code]) - 0.5
+        self.pinch_verts = verts.astype(np.float64).reshape(-1, 3)
 
     # -- cells ----------------------------------------------------------------------------
     def is_blocked(self, c) -> bool:
@@ -184,7 +211,16 @@ class TautString3D:
 
     def sector_cells(self, x):
         """The free sectors at ``x``: lists of (cell, sides) of the free cells containing x
-        (``sides`` as in :meth:`_cells_at`), grouped by connection through shared faces."""
+        (``sides`` as in :meth:`_cells_at`), grouped by connection through shared faces.
+        They depend only on which lattice planes x lies on and the cell it is in."""
+        key = tuple(h if (h := _half(v)) is not None else int(round(v)) + 0.25 for v in x)
+        hit = self._sector_cache.get(key)
+        if hit is None:
+            hit = self._sector_cells(x)
+            self._sector_cache[key] = hit
+        return hit
+
+    def _sector_cells(self, x):
         free = [(c, s) for c, s in self._cells_at(x) if not self.is_blocked(c)]
         n = len(free)
         parent = list(range(n))
@@ -472,7 +508,7 @@ class TautString3D:
                 continue
             area = 0.0
             for q, r in zip(arr[1:-1], arr[2:]):
-                area += _norm(np.cross(q - arr[0], r - arr[0]))
+                area += _norm(_cross(q - arr[0], r - arr[0]))
             if area < 1e-20:
                 continue
             out.extend(poly)
@@ -505,7 +541,7 @@ class TautString3D:
                     if len(poly) < 3:
                         continue
                     arr = np.array(poly)
-                    area = sum(_norm(np.cross(q - arr[0], r - arr[0])) for q, r in zip(arr[1:-1], arr[2:]))
+                    area = sum(_norm(_cross(q - arr[0], r - arr[0])) for q, r in zip(arr[1:-1], arr[2:]))
                     if area > 1e-20:
                         out.extend(poly)
         return out
@@ -517,7 +553,7 @@ class TautString3D:
         tri = np.array([a, b, c])
         lo = tri.min(axis=0) - 1e-9
         hi = tri.max(axis=0) + 1e-9
-        n = np.cross(b - a, c - a)
+        n = _cross(b - a, c - a)
         n = n / _norm(n)
         pieces = []
         if len(self.pinch_segs):
@@ -549,20 +585,16 @@ class TautString3D:
             return []
         ac = c - a
         Lac = _norm(ac)
-        nrm = np.cross(ab, ac)
+        nrm = _cross(ab, ac)
         if _norm(nrm) <= 1e-14 * max(1.0, _norm(ab) * max(Lac, 1e-300)):
             return []  # collinear: the string retracts along its own segment
         pts = self._sections(a, b, c) + self._pinch_points(a, b, c)
         if not pts:
             return []
-        if Lac < 1e-13:
-            ex = ab / _norm(ab)
-            ey = np.cross(nrm / _norm(nrm), ex)
-        else:
-            ex = ac / Lac
-            ey = np.cross(nrm / _norm(nrm), ex)  # orthogonal to ex to rounding, even for a sliver
-            if ey @ ab < 0:
-                ey = -ey
+        ex = ac / Lac  # a != c: a == c is collinear
+        ey = _cross(nrm / _norm(nrm), ex)  # orthogonal to ex to rounding, even for a sliver
+        if ey @ ab < 0:
+            ey = -ey
         cand = [a, c] + [p for p in pts if _norm(p - a) > 1e-12 and _norm(p - c) > 1e-12]
         xy = [((p - a) @ ex, (p - a) @ ey) for p in cand]
         hull = _hull(xy)  # CCW indices, strictly convex
@@ -586,6 +618,13 @@ class TautString3D:
         coordinates ``fixed`` (half-integers), at cell index ``layer``: ("edge", s1, s2) for
         one blocked cell of the four (a convex edge, the blocked cell on sides s1, s2),
         ("pinch", s) for two diagonal ones (s = s1 * s2 of the blocked pair), else None."""
+        key = (axis, fixed[0], fixed[1], layer)
+        hit = self._config_cache.get(key, False)
+        if hit is False:
+            hit = self._config_cache[key] = self._config_uncached(axis, fixed, layer)
+        return hit
+
+    def _config_uncached(self, axis, fixed, layer):
         others = [i for i in range(3) if i != axis]
         hits = []
         for s1 in (-1, 1):
@@ -663,7 +702,15 @@ class TautString3D:
     def _junctions_ok(self, pts, i, k, new) -> bool:
         """Whether the polyline with pts[i:i+k] replaced by ``new`` is still a string in the
         free space that keeps its side of every pinch (:meth:`walk`)."""
-        return self.walk([*pts[:i], *new, *pts[i + k :]]) is not None
+        piece = np.array([pts[i - 1], *new, pts[min(i + k, len(pts) - 1)]])
+        lo = piece.min(axis=0) - 1e-9
+        hi = piece.max(axis=0) + 1e-9
+        segs, verts = self.pinch_segs, self.pinch_verts
+        near = bool(np.any(np.all((segs.min(axis=1) <= hi) & (segs.max(axis=1) >= lo), axis=1))) or bool(
+            np.any(np.all((verts <= hi) & (verts >= lo), axis=1))
+        )
+        # away from every pinch the string has one side everywhere: the moves keep it free
+        return not near or self.walk([*pts[:i], *new, *pts[i + k :]]) is not None
 
     def sweep(self, pts):
         """One sweep over the whole polyline: triangle moves, then slides, corner splits and
@@ -782,7 +829,7 @@ class TautString3D:
         for q in self._run_ends(v):
             if not any(_norm(q - e) == 0.0 for e in ends_w):
                 continue
-            if _norm(np.cross(w - v, q - v)) > 1e-14 and (self._sections(v, w, q) or self._pinch_points(v, w, q)):
+            if _norm(_cross(w - v, q - v)) > 1e-14 and (self._sections(v, w, q) or self._pinch_points(v, w, q)):
                 continue
             new = [*self.chain(p, v, q), q, *self.chain(q, w, n)]
             total = _polylen([p, *new, n])
@@ -914,6 +961,10 @@ def _clip(poly, axis, bound, sign):
     return out
 
 
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _snap(p):
     """The point with every coordinate within SNAP of a half-integer put on it: a chain
     vertex on a box edge has two clipped (exact) coordinates, the third interpolated; near
@@ -936,7 +987,7 @@ def _on_segment(r, p, q, tol=1e-10) -> bool:
 def _in_triangle(r, a, b, c, n, tol=1e-12) -> bool:
     """r (in the plane of abc, unit normal n) inside the closed triangle."""
     for v0, v1 in ((a, b), (b, c), (c, a)):
-        if float(np.cross(v1 - v0, r - v0) @ n) < -tol * max(1.0, _norm(v1 - v0)):
+        if float(_cross(v1 - v0, r - v0) @ n) < -tol * max(1.0, _norm(v1 - v0)):
             return False
     return True
 
@@ -949,7 +1000,7 @@ def _segment_in_triangle(p, q, a, b, c, n):
     if abs(dp) < 1e-12 and abs(dq) < 1e-12:
         s0, s1 = 0.0, 1.0
         for v0, v1 in ((a, b), (b, c), (c, a)):
-            m = np.cross(n, v1 - v0)  # inward normal of the edge (counter-clockwise about n)
+            m = _cross(n, v1 - v0)  # inward normal of the edge (counter-clockwise about n)
             f0 = float((p - v0) @ m)
             f1 = float((q - v0) @ m)
             tol = 1e-12 * max(1.0, _norm(m))
