@@ -400,37 +400,60 @@ class TautString3D:
 
     def walk(self, pts):
         """Follow the string through the free cells: for every vertex, (the sectors of the
-        vertex it is in, as lists of (cell, sides); the free cells holding the piece that
-        arrives; those holding the piece that leaves), or None where the string is not in
-        the closed free space or changes sides of a pinch.
+        vertex it is in, as lists of (cell, sides); the free cells that can hold the piece
+        that arrives; those that can hold the piece that leaves), or None where the string
+        is not in the closed free space or changes sides of a pinch.
 
-        The string is tracked as the set of free cells containing its current piece
-        (pieces: the parts of the segments between lattice-plane crossings). At every
-        crossing and vertex y, the next piece's cells must lie in a sector of y that holds
-        the current cells; a piece along a pinch line keeps the side it came from."""
-        state = {c for c, _ in self._cells_at(pts[0]) if not self.is_blocked(c)}
-        if not state:
+        Pieces are the parts of the segments between lattice-plane crossings; a piece can
+        lie in the free cells containing it. Going forwards, the next piece's cells must lie
+        in a sector of the point between (crossing or vertex) that holds the current ones;
+        the same backwards from the far end; a piece keeps the cells both passes allow
+        (along a pinch line the string is on one side, which may be fixed only further on)."""
+        points, vertex_at = [], []  # the points between pieces; vertex k -> its point
+        for k, p in enumerate(pts):
+            if k and _norm(p - pts[k - 1]) < 1e-13:
+                vertex_at.append(len(points) - 1)
+                continue
+            if k:
+                P, Q = pts[k - 1], p
+                for t in self._breaks(P, Q)[1:-1]:
+                    points.append(P + t * (Q - P))
+            vertex_at.append(len(points))
+            points.append(p)
+        cells = []
+        for y0, y1 in zip(points[:-1], points[1:]):
+            mid = 0.5 * (y0 + y1)
+            cells.append({c for c, _ in self._cells_at(mid) if not self.is_blocked(c)})
+        n = len(cells)
+        if n == 0:  # the string is a point
+            free = self.sector_cells(pts[0])
+            return None if not free else [(free, set(), set()) for _ in pts]
+
+        def sweep(order, point_before):
+            state = {c for c, _ in self._cells_at(points[point_before(order[0])]) if not self.is_blocked(c)}
+            out = [None] * n
+            for j in order:
+                y = points[point_before(j)]
+                allowed = {c for sec in self.sector_cells(y) if any(c in state for c, _ in sec) for c, _ in sec}
+                state = cells[j] & allowed
+                if not state:
+                    return None
+                out[j] = state
+            return out
+
+        fwd = sweep(list(range(n)), lambda j: j)
+        bwd = sweep(list(range(n - 1, -1, -1)), lambda j: j + 1) if fwd is not None else None
+        if fwd is None or bwd is None:
+            return None
+        both = [f & b for f, b in zip(fwd, bwd)]
+        if not all(both):
             return None
         out = []
-        for k in range(len(pts) - 1):
-            P, Q = pts[k], pts[k + 1]
-            d = Q - P
-            if _norm(d) < 1e-13:  # a point: the string stays where it is
-                out.append(([sec for sec in self.sector_cells(P) if any(c in state for c, _ in sec)], state, state))
-                continue
-            ts = self._breaks(P, Q)
-            for m, (t0, t1) in enumerate(zip(ts[:-1], ts[1:])):
-                y = P + t0 * d
-                secs = [sec for sec in self.sector_cells(y) if any(c in state for c, _ in sec)]
-                allowed = {c for sec in secs for c, _ in sec}
-                mid = P + 0.5 * (t0 + t1) * d
-                cells = {c for c, _ in self._cells_at(mid) if not self.is_blocked(c)} & allowed
-                if not cells:
-                    return None
-                if m == 0:
-                    out.append((secs, state, cells))
-                state = cells
-        out.append(([sec for sec in self.sector_cells(pts[-1]) if any(c in state for c, _ in sec)], state, state))
+        for k in vertex_at:
+            cin = both[k - 1] if k > 0 else both[0]
+            cout = both[k] if k < n else both[-1]
+            secs = [sec for sec in self.sector_cells(points[k]) if any(c in cin for c, _ in sec)]
+            out.append((secs, cin, cout))
         return out
 
     def segment_free(self, P, Q) -> bool:
