@@ -771,16 +771,6 @@ class TautString3D:
                 i += len(new)
         return _dedupe(pts), moved
 
-    def _run_ends(self, x):
-        out = []
-        for axis, fixed, lo, hi in self.runs_at(x):
-            others = [k for k in range(3) if k != axis]
-            for t in (lo, hi):
-                q = np.zeros(3)
-                q[others[0]], q[others[1]], q[axis] = fixed[0], fixed[1], t
-                out.append(q)
-        return out
-
     def _split(self, p, x, n):
         """A contact on a box corner x that the string would leave by sliding onto two or
         more of the corner's edges (it slips across the faces between them): when the
@@ -840,18 +830,37 @@ class TautString3D:
                 best = (new, total_len)
         return None if best is None else best[0]
 
+    def _meeting_points(self, v, w):
+        """Lattice vertices where an edge run through v meets an edge run through w (both
+        runs containing the point, ends included)."""
+        out = []
+        for a1, f1, lo1, hi1 in self.runs_at(v):
+            line1 = {k: f for k, f in zip([k for k in range(3) if k != a1], f1)}
+            for a2, f2, lo2, hi2 in self.runs_at(w):
+                if a1 == a2:
+                    continue
+                line2 = {k: f for k, f in zip([k for k in range(3) if k != a2], f2)}
+                q = np.zeros(3)
+                ok = True
+                for k in range(3):
+                    vals = [line[k] for line in (line1, line2) if k in line]
+                    if len(set(vals)) != 1:
+                        ok = False
+                        break
+                    q[k] = vals[0]
+                if ok and lo1 <= q[a1] <= hi1 and lo2 <= q[a2] <= hi2 and not any(_norm(q - e) == 0 for e in out):
+                    out.append(q)
+        return out
+
     def _merge(self, p, v, w, n):
-        """Two consecutive contacts v, w on edge runs that end at a common box corner Q
-        (the string closing in on the corner from two edges, which the slides approach
-        only geometrically): replace them by Q when that is shorter. Homotopic: the small
+        """Two consecutive contacts v, w on edge runs that meet at a box corner Q (the
+        string closing in on the corner from two edges, which the slides approach only
+        geometrically): replace them by Q when that is shorter. Homotopic: the small
         triangle v, w, Q must meet no blocked interior and no pinch, then p -> v -> Q and
         Q -> w -> n become their triangle chains."""
-        ends_w = self._run_ends(w)
         base = _norm(v - p) + _norm(w - v) + _norm(n - w)
         best = None
-        for q in self._run_ends(v):
-            if not any(_norm(q - e) == 0.0 for e in ends_w):
-                continue
+        for q in self._meeting_points(v, w):
             if _norm(_cross(w - v, q - v)) > 1e-14 and (self._sections(v, w, q) or self._pinch_points(v, w, q)):
                 continue
             new = [*self.chain(p, v, q), q, *self.chain(q, w, n)]
@@ -861,13 +870,35 @@ class TautString3D:
         return None if best is None else best[0]
 
     def shorten(self, pts, max_sweeps=500):
-        for _ in range(max_sweeps):
+        """Sweeps until nothing moves. Every 100 sweeps without that, contacts closing in
+        on a corner together with their neighbours (a slow, sublinear approach) are tried
+        merged with the rest of the string solved exactly (:meth:`_solved_merges`)."""
+        for k in range(1, max_sweeps + 1):
             before = _polylen(pts)
             pts, moved = self.sweep(pts)
             after = _polylen(pts)
             if moved < 1e-12 and before - after <= 1e-14 * max(1.0, after):
                 return pts
+            if k % 100 == 0:
+                pts = self._solved_merges(pts)
         raise Undetermined("the shortening did not converge")
+
+    def _solved_merges(self, pts, near=1e-2):
+        """The polyline, or a shorter one with two consecutive contacts within ``near`` of
+        the corner where their runs meet replaced by that corner, both with every contact
+        solved exactly on its run (:meth:`solve`); kept only if it passes :meth:`walk`."""
+        best = self.solve(pts)
+        best_len = _polylen(best)
+        if self.walk(best) is None:
+            best, best_len = pts, _polylen(pts)
+        for i in range(1, len(pts) - 2):
+            for q in self._meeting_points(pts[i], pts[i + 1]):
+                if max(_norm(pts[i] - q), _norm(pts[i + 1] - q)) > near:
+                    continue
+                cand = self.solve([*pts[:i], q, *pts[i + 2 :]])
+                if _polylen(cand) < best_len - 1e-15 * best_len and self.walk(cand) is not None:
+                    best, best_len = cand, _polylen(cand)
+        return best
 
     # -- the exact solve -------------------------------------------------------------------------------
     def solve(self, pts):
