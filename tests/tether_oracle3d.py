@@ -47,8 +47,10 @@ and the sweeps converge; they stop when a sweep changes nothing):
   directions (below) is shorter than pi and bends at axis directions ``w1..wk``: contacts
   ``x + r_i w_i`` on those edges where the chord of the unfolded fan of directions crosses
   them (the first-order best split), at a few scales.
-* *Corner merge* of two consecutive contacts on edge runs ending at a common corner into
-  that corner (slides alone approach it only geometrically).
+* *Corner merge* of two consecutive contacts on edge runs meeting at a corner into that
+  corner, when shorter (slides alone approach it only geometrically). Every 100 sweeps
+  without convergence the merge is also tried with the other contacts solved exactly as
+  in (b) (the approach to a corner shared by a chain of contacts can be sublinear).
 
 A move is kept only if the new polyline still passes :meth:`TautString3D.walk`.
 
@@ -81,9 +83,13 @@ lengths are exact to rounding (the pillar-world cross-check agrees to ~1e-16 rel
 **Not handled.** 2-D grids (use :mod:`tests.tether_oracle`). Degenerate laid curves for
 which the pulled string has two equally good sides (a saddle: laid exactly over the middle
 of a ridge), where the local minimum reached depends on the method. Laid pieces that touch
-blocked boxes (rejected as input). Some strings pressed into clusters of pinches in dense
-random worlds (about 1% of 25-move walks in 25 % blocked 10x10x6 worlds) end in
-:class:`Undetermined`.
+blocked boxes (rejected as input). A string the method cannot verify raises
+:class:`Undetermined`; none did in 1,300 random walks of 20-30 moves in 10x10x6, 6x6x6 and
+8x8x8 worlds 20-40 % blocked (dense clusters of pinches are where it could).
+
+**Speed.** A 20-move walk in a 20 % blocked 10x10x6 world takes ~30 ms (median; the
+slowest of 100 took 0.5 s); a 25-move walk in a 25 % blocked one ~50 ms (the slowest of
+400, which needed the solved merges, 3 s).
 """
 
 from __future__ import annotations

@@ -106,6 +106,35 @@ def test_an_oblique_string_over_a_box_edge_is_the_unfolded_straight_line():
     _check_string(b, (1, 1, 2), route, contacts, length)
 
 
+def test_a_string_stays_on_the_side_of_a_floating_plate_it_was_laid_over():
+    """In 3-D the taut string is locally, not globally, shortest: laid over the top of a
+    floating plate it stays there, though round its side is shorter."""
+    b = np.zeros((5, 6, 7), dtype=bool)
+    b[2, 1:4, 1:5] = True  # the plate x in [1.5, 2.5], y in [0.5, 3.5], z in [0.5, 4.5]
+    over = [(0, 2, 5), (2, 2, 5), (4, 2, 5), (4, 2, 2)]
+    side = [(0, 4, 2), (2, 4, 2), (4, 4, 2), (4, 2, 2)]
+    length_over, contacts_over = taut_length_3d(b, (0, 2, 2), over)
+    length_side, contacts_side = taut_length_3d(b, (0, 2, 2), side)
+    assert length_over == pytest.approx(2 * math.hypot(1.5, 2.5) + 1, rel=1e-12)
+    assert length_side == pytest.approx(2 * math.hypot(1.5, 1.5) + 1, rel=1e-12)
+    assert contacts_over[:, 2].tolist() == [4.5, 4.5] and contacts_side[:, 1].tolist() == [3.5, 3.5]
+
+
+def test_the_verification_rejects_slack_strings_and_pinch_crossings():
+    b = _world((5, 6, 6), (2, 2, 2), (2, 3, 3))  # two boxes sharing the edge y = z = 2.5
+    o = TautString3D(b)
+    laid = [np.array(c, dtype=float) for c in [(1, 1, 4), (3, 1, 4), (3, 4, 1), (1, 4, 1)]]
+    assert not o.verify(laid)[0]  # free but slack
+    taut = [laid[0], np.array([2.5, 2.5, 2.5]), laid[-1]]
+    assert o.verify(taut)[0]
+    # straight through the shared edge, from one free side of it to the other
+    through = [np.array([2.0, 1.5, 3.5]), np.array([2.0, 3.5, 1.5])]
+    assert o.walk(through) is None and not o.verify(through)[0]
+    # along the shared edge is fine (it lies in the closed free space, on one side)
+    along = [np.array([0.0, 2.5, 2.5]), np.array([4.0, 2.5, 2.5])]
+    assert o.walk(along) is not None
+
+
 def test_a_string_around_the_end_of_two_boxes_meeting_on_an_edge_bends_at_the_corner():
     """Two boxes sharing only an edge (a pinch: the string cannot pass between them).
     Laid around the edge's end at x = 2.5 it stays there, on the corner."""
@@ -238,10 +267,10 @@ def _random_properties(seed, cases, shape, density, moves):
 
 def test_random_3d_worlds_give_free_taut_strings():
     done, undetermined = _random_properties(3, 40, (10, 10, 6), 0.2, 20)
-    assert done >= 35 and undetermined <= 1
+    assert done >= 35 and undetermined == 0
 
 
 @pytest.mark.slow
 def test_random_dense_3d_worlds_give_free_taut_strings():
     done, undetermined = _random_properties(5, 150, (8, 8, 8), 0.3, 30)
-    assert done >= 140 and undetermined <= 0.02 * (done + undetermined)
+    assert done >= 140 and undetermined <= 0.01 * (done + undetermined)
