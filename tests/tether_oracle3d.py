@@ -759,6 +759,18 @@ class TautString3D:
             moved = 1.0
             pts[i : i + 1] = new
             i = max(1, i - 1) if not new else i + len(new)
+        i = 1
+        while i < len(pts) - 1:
+            new = self._to_pinch_end(pts[i - 1], pts[i], pts[i + 1])
+            if new is None or not self._junctions_ok(pts, i, 1, new):
+                rev = self._to_pinch_end(pts[i + 1], pts[i], pts[i - 1])
+                new = None if rev is None else rev[::-1]
+                if new is None or not self._junctions_ok(pts, i, 1, new):
+                    i += 1
+                    continue
+            moved = 1.0
+            pts[i : i + 1] = new
+            i += len(new)
         for kind in ("slide", "split", "merge"):
             i = 1
             while i < len(pts) - (2 if kind == "merge" else 1):
@@ -835,6 +847,34 @@ class TautString3D:
             if base - total_len > 1e-15 * max(1.0, base) and (best is None or total_len < best[1]):
                 best = (new, total_len)
         return None if best is None else best[0]
+
+    def _to_pinch_end(self, a, b, c):
+        """When b -> c runs along a lattice line that holds pinch segments, the string along
+        them may be held on one side while it is free to leave the line before them: the
+        triangle move of b towards the first end of such a segment q between b and c,
+        ``a -> b -> q`` -> its chain, keeping q; None unless shorter."""
+        d = c - b
+        axis = int(np.argmax(np.abs(d)))
+        if _norm(d) < 1e-13 or any(abs(d[k]) > 0 for k in range(3) if k != axis):
+            return None
+        others = [k for k in range(3) if k != axis]
+        if any(_half(b[k]) is None for k in others) or not len(self.pinch_segs):
+            return None
+        segs = self.pinch_segs
+        on = np.all(np.abs(segs[:, 0, others] - b[others]) < 1e-12, axis=1) & (segs[:, 0, axis] != segs[:, 1, axis])
+        if not on.any():
+            return None
+        sign = 1.0 if d[axis] > 0 else -1.0
+        ends = sorted({float(t) for t in segs[on][:, :, axis].ravel()}, key=lambda t: sign * t)
+        ends = [t for t in ends if 1e-12 < sign * (t - b[axis]) < abs(d[axis]) - 1e-12]
+        if not ends:
+            return None
+        q = b.copy()
+        q[axis] = ends[0]
+        new = [*self.chain(a, b, q), q]
+        if _norm(b - a) + _norm(q - b) - _polylen([a, *new]) <= 1e-15 * max(1.0, _norm(q - a)):
+            return None
+        return new
 
     def _meeting_points(self, v, w):
         """Lattice vertices where an edge run through v meets an edge run through w (both
