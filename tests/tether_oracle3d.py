@@ -343,7 +343,11 @@ class TautString3D:
         and ``end`` (sets of indices into ``sector``): leave u, reach v, in a component of
         the cones there that meets them."""
         nodes = [u, v] + [np.array(e, dtype=float) * s for e in np.eye(3) for s in (1, -1)]
-        nodes = nodes[:2] + [w for w in nodes[2:] if cls._cells_dir(sector, w)]
+        # (an axis direction equal to u or v is u or v: a zero-length arc between two
+        # copies could jump between the sides of a pinch)
+        nodes = nodes[:2] + [
+            w for w in nodes[2:] if cls._cells_dir(sector, w) and min(_norm(w - u), _norm(w - v)) > 1e-12
+        ]
         comps = [cls._components(sector, cls._cells_dir(sector, w)) for w in nodes]
         dist: dict = {}
         prev: dict = {}
