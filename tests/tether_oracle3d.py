@@ -52,7 +52,12 @@ and the sweeps converge; they stop when a sweep changes nothing):
   without convergence the merge is also tried with the other contacts solved exactly as
   in (b) (the approach to a corner shared by a chain of contacts can be sublinear).
 
-A move is kept only if the new polyline still passes :meth:`TautString3D.walk`.
+* *Pinch-end move*: a string running along a lattice line that holds pinch segments may be
+  held on one side of them while free to leave the line before them: the triangle move of
+  the vertex before towards the first pinch end on that line.
+
+A move is kept only if the new polyline still passes :meth:`TautString3D.walk` (checked
+for moves near a pinch; elsewhere the string has one side everywhere).
 
 (b) *Exact solve and verification.* With the contacts identified (each on an edge run,
 parameter ``t`` along the line, or fixed on a lattice vertex), the length is a convex
@@ -84,12 +89,12 @@ lengths are exact to rounding (the pillar-world cross-check agrees to ~1e-16 rel
 which the pulled string has two equally good sides (a saddle: laid exactly over the middle
 of a ridge), where the local minimum reached depends on the method. Laid pieces that touch
 blocked boxes (rejected as input). A string the method cannot verify raises
-:class:`Undetermined`; none did in 1,300 random walks of 20-30 moves in 10x10x6, 6x6x6 and
-8x8x8 worlds 20-40 % blocked (dense clusters of pinches are where it could).
+:class:`Undetermined`; none did in about 2,400 random walks of 20-40 moves in worlds from
+6x6x6 to 12x12x4, 20-45 % blocked (dense clusters of pinches are where it could).
 
-**Speed.** A 20-move walk in a 20 % blocked 10x10x6 world takes ~30 ms (median; the
-slowest of 100 took 0.5 s); a 25-move walk in a 25 % blocked one ~50 ms (the slowest of
-400, which needed the solved merges, 3 s).
+**Speed.** A 20-move walk in a 20 % blocked 10x10x6 world: ~12 ms median, 80 ms at the
+90th percentile, 0.44 s the slowest of 100 (CPU time); a 25-move walk, 25 % blocked: 25 ms
+median, the slowest of 400 (it needed the solved merges) 2.7 s.
 """
 
 from __future__ import annotations
