@@ -274,3 +274,31 @@ def test_random_3d_worlds_give_free_taut_strings():
 def test_random_dense_3d_worlds_give_free_taut_strings():
     done, undetermined = _random_properties(5, 150, (8, 8, 8), 0.3, 30)
     assert done >= 140 and undetermined <= 0.01 * (done + undetermined)
+
+
+def test_the_answer_does_not_depend_on_how_the_grid_is_turned():
+    """Permuting and mirroring the axes of world and route permutes and mirrors the taut
+    string: the same length, the contacts mapped (a check on every axis-specific branch)."""
+    rng = np.random.default_rng(21)
+    checked = 0
+    for _ in range(12):
+        b = rng.random((7, 6, 5)) < 0.25
+        cells = _walk(b, rng, 25)
+        if len(cells) < 3:
+            continue
+        length, contacts = taut_length_3d(b, cells[0], cells[1:])
+        perm = rng.permutation(3)
+        flip = rng.random(3) < 0.5
+        shape = np.array(b.shape)
+
+        def turn(p, perm=perm, flip=flip, shape=shape):
+            p = np.where(flip, shape - 1 - np.asarray(p, dtype=float), np.asarray(p, dtype=float))
+            return p[perm]
+
+        tb = np.transpose(b[tuple(slice(None, None, -1) if f else slice(None) for f in flip)], perm)
+        tcells = [tuple(int(v) for v in turn(c)) for c in cells]
+        tlength, tcontacts = taut_length_3d(tb, tcells[0], tcells[1:])
+        assert tlength == pytest.approx(length, rel=1e-12)
+        assert np.allclose(tcontacts, np.array([turn(c) for c in contacts]).reshape(-1, 3), atol=1e-9)
+        checked += 1
+    assert checked >= 10
