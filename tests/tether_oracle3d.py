@@ -81,6 +81,18 @@ The result is then verified independently of how it was found:
 If the verification fails, (a) and (b) are repeated from the current polyline, up to 8
 times; then :class:`Undetermined` is raised (no answer rather than a wrong one).
 
+**Whole or stepwise.** ``taut_length_3d(..., stepwise=0)`` pulls the whole laid curve
+tight at once (the definition above). A real tether is kept taut all the time: with
+``stepwise=n`` the string is pulled tight after every 1/n of every move. In 2-D both are the
+one taut string of the homotopy class. In 3-D they can differ, because a slack laid curve
+can be pulled onto a wrap that a string kept taut never makes, and a string kept taut can
+slip off where the slack one catches: in 80 random 20-25-move walks (10x10x6 20 %, 8x8x8
+30 % blocked) 11 differed, while ``stepwise=1`` and ``stepwise=4`` agreed on all 80. The
+whole pull of a slack curve reaches one of its local minima, the one these moves find (any
+locally shortest string it returns is verified, but another shortening could stop at
+another); a string kept taut has little slack to choose with. An event-driven model of a
+tether that is taut at every moment compares with ``stepwise``.
+
 **Tolerances.** A coordinate within 1e-9 of a half-integer is on that lattice plane.
 Lengths are stationary in the bend positions and the positions are solved to ~1e-15, so
 lengths are exact to rounding (the pillar-world cross-check agrees to ~1e-16 relative).
@@ -1041,7 +1053,10 @@ class TautString3D:
         return out
 
     def taut(self, laid):
-        pts = [np.asarray(p, dtype=np.float64).copy() for p in laid]
+        """The laid polyline pulled tight (see the module docstring); a list of points."""
+        pts = _dedupe([np.asarray(p, dtype=np.float64).copy() for p in laid])
+        if len(pts) == 2 and _norm(pts[1] - pts[0]) < 1e-13:
+            return pts
         for _ in range(8):
             pts = self.shorten(pts)
             pts = self.solve(pts)
@@ -1195,15 +1210,22 @@ def _check_laid(oracle: TautString3D, laid) -> None:
                 raise ValueError(f"laid curve: piece {k} {tuple(a)} -> {tuple(b)} touches blocked cell {tuple(cell)}")
 
 
-def taut_length_3d(blocked, anchor, route, contacts=()):
+def taut_length_3d(blocked, anchor, route, contacts=(), *, stepwise=0):
     """The taut tether laid ``anchor -> contacts -> route[0] -> ... -> route[-1]``.
 
     Parameters
     ----------
-    blocked : bool ndarray, shape (nx, ny, nz)
+    blocked : bool ndarray, shape (nx, ny, nz), or a :class:`TautString3D`
     anchor : int triple
     route : sequence of int triples (at least one)
     contacts : sequence of int triples, optional
+    stepwise : int, optional
+        0 (default): pull the whole laid curve tight at once. n > 0: the tether is taut
+        at all times, as a real one reeled in is: pull ``anchor -> contacts -> route[0]``
+        tight, then for every move add its straight piece in ``n`` equal parts and pull
+        the string tight after each. In 2-D both give the same string (one per homotopy
+        class); in 3-D a slack curve can be pulled onto a wrap that a string kept taut
+        never makes (see the module docstring, "Whole or stepwise").
 
     Returns
     -------
@@ -1214,11 +1236,21 @@ def taut_length_3d(blocked, anchor, route, contacts=()):
     oracle = blocked if isinstance(blocked, TautString3D) else TautString3D(blocked)
     if len(route) == 0:
         raise ValueError("route: empty")
+    if int(stepwise) < 0:
+        raise ValueError(f"stepwise: expected a count >= 0, got {stepwise}")
     laid = [tuple(int(v) for v in c) for c in (anchor, *contacts, *route)]
     for c in laid:
         if len(c) != 3:
             raise ValueError(f"laid curve: expected 3-D cells, got {c}")
     _check_laid(oracle, laid)
-    pts = oracle.taut(laid)
+    if not stepwise:
+        pts = oracle.taut(laid)
+    else:
+        pts = oracle.taut(laid[: len(contacts) + 2])
+        for a, b in zip(route[:-1], route[1:]):
+            a = np.array(a, dtype=np.float64)
+            b = np.array(b, dtype=np.float64)
+            for k in range(1, int(stepwise) + 1):
+                pts = oracle.taut([*pts, a + (b - a) * (k / int(stepwise))])
     contacts_out = np.array(pts[1:-1], dtype=np.float64).reshape(-1, 3)
     return _polylen(pts), contacts_out

@@ -302,3 +302,37 @@ def test_the_answer_does_not_depend_on_how_the_grid_is_turned():
         assert np.allclose(tcontacts, np.array([turn(c) for c in contacts]).reshape(-1, 3), atol=1e-9)
         checked += 1
     assert checked >= 10
+
+
+def test_stepwise_pulling_agrees_with_the_2d_oracle_on_pillar_worlds():
+    """Kept taut after every move, the string in a pillar world is still the unfolded 2-D
+    taut string: there is one locally shortest string per homotopy class there."""
+    rng = np.random.default_rng(13)
+    checked = bent = 0
+    for _ in range(12):
+        b, cells, expected = _pillar_case(rng, moves=25)
+        if len(cells) < 3:
+            continue
+        length, contacts = taut_length_3d(b, cells[0], cells[1:], stepwise=1)
+        assert length == pytest.approx(expected, rel=1e-9)
+        checked += 1
+        bent += len(contacts) > 0
+    assert checked >= 10 and bent >= 3
+
+
+def test_stepwise_and_whole_pulling_can_differ_in_3d():
+    """A seeded walk where the slack laid curve, pulled tight at once, catches on a wrap
+    that the string kept taut along the way never makes: both are verified taut strings,
+    the whole pull is longer."""
+    rng = np.random.default_rng(500)
+    for _ in range(14):
+        b = rng.random((10, 10, 6)) < 0.2
+        cells = _walk(b, rng, 20)
+    whole, whole_contacts = taut_length_3d(b, cells[0], cells[1:])
+    kept, kept_contacts = taut_length_3d(b, cells[0], cells[1:], stepwise=1)
+    assert len(kept_contacts) == 0 and kept == pytest.approx(math.dist(cells[0], cells[-1]), rel=1e-12)
+    assert len(whole_contacts) > 0 and whole > kept + 1.0
+    _check_string(b, cells[0], cells[1:], whole_contacts, whole)
+    assert taut_length_3d(b, cells[0], cells[1:], stepwise=3)[0] == pytest.approx(kept, rel=1e-12)
+    with pytest.raises(ValueError, match="stepwise"):
+        taut_length_3d(b, cells[0], cells[1:], stepwise=-1)
