@@ -247,7 +247,7 @@ def test_pillar_worlds_agree_with_the_2d_oracle_unfolded_at_length():
 
 
 # -- properties on random 3-D worlds ---------------------------------------------------------------------
-def _random_properties(seed, cases, shape, density, moves):
+def _random_properties(seed, cases, shape, density, moves, stepwise=0):
     rng = np.random.default_rng(seed)
     done = undetermined = 0
     for _ in range(cases):
@@ -256,7 +256,7 @@ def _random_properties(seed, cases, shape, density, moves):
         if len(cells) < 3:
             continue
         try:
-            length, contacts = taut_length_3d(b, cells[0], cells[1:])
+            length, contacts = taut_length_3d(b, cells[0], cells[1:], stepwise=stepwise)
         except Undetermined:
             undetermined += 1
             continue
@@ -268,6 +268,11 @@ def _random_properties(seed, cases, shape, density, moves):
 def test_random_3d_worlds_give_free_taut_strings():
     done, undetermined = _random_properties(3, 40, (10, 10, 6), 0.2, 20)
     assert done >= 35 and undetermined == 0
+
+
+def test_random_3d_worlds_kept_taut_give_free_taut_strings():
+    done, undetermined = _random_properties(4, 15, (10, 10, 6), 0.2, 20, stepwise=1)
+    assert done >= 12 and undetermined == 0
 
 
 @pytest.mark.slow
