@@ -53,6 +53,19 @@ _BUDGET_GRACE_S = 2.0
 #: How long a stopped improvement may take to notice before its worker is replaced (seconds).
 _STOP_GRACE_S = 0.25
 
+#: How long a proposal waits, unreplaced, before the improvement starts on it (seconds).
+_IMPROVE_SETTLE_S = 0.3
+
+
+async def _settle(stop: StopFlag, seconds: float) -> bool:
+    """Wait ``seconds`` unless ``stop`` is set first; whether it was not."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if stop.is_set():
+            return False
+        await asyncio.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+    return not stop.is_set()
+
 
 def _quality_key(scene) -> str | None:
     """What the POI-derived viewpoint quality depends on, hashed; None when the scene
@@ -610,7 +623,10 @@ class PlanningMixin:
         t0 = time.perf_counter()
         entry = {"plan_id": plan_id, "scene_revision": revision}
         try:
-            plan = await self.worker.improve(scene_data, stop, progress)
+            # a proposal that a new map replaces at once (maps streaming in) is not worth the
+            # CPU the next map's plan needs: the improvement starts once it has lasted a moment
+            settled = await _settle(stop, _IMPROVE_SETTLE_S)
+            plan = await self.worker.improve(scene_data, stop, progress) if settled else None
         except asyncio.CancelledError:
             raise
         except Exception as e:
