@@ -250,6 +250,7 @@ def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monk
             assert time.monotonic() < deadline, f"timed out waiting for the flight (approved {approved})"
             await pilot.pause(0.05)
         seen["plan"] = app.model.state["plan_id"]
+        seen["approved"] = approved
         assert seen["plan"] in approved
         await until(pilot, lambda: (app.model.state or {}).get("progress", [0])[0] >= 2, 20, "a waypoint")
         seen["progress"] = app.model.state["progress"]
@@ -263,7 +264,9 @@ def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monk
 
     monkeypatch.setattr(ConsoleApp, "run", headless_run)
     assert main(["demo", "--speedup", "4"]) == 0
-    assert seen["progress"][0] >= 2 and seen["app"].sent == [("approve", seen["plan"])]
+    # one approval per proposal shown (a superseded one's was refused), the flown one last
+    assert seen["progress"][0] >= 2 and seen["app"].sent == [("approve", p) for p in seen["approved"]]
+    assert seen["approved"][-1] == seen["plan"]
     out = capsys.readouterr().out
     assert "console closed, mission " in out and "collisions: none" in out
     # everything the demo started is gone
