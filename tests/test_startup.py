@@ -101,7 +101,7 @@ echo HELP-OK
 "{vantage}" plan demo-2d
 "{vantage}" serve --journal {journal} > {out}/serve.out 2>&1 &
 pid=$!
-for i in $(seq 1 300); do grep -q "listening on" {out}/serve.out 2>/dev/null && break; sleep 0.2; done
+for i in $(seq 1 900); do grep -q "listening on" {out}/serve.out 2>/dev/null && break; sleep 0.2; done
 cat {out}/serve.out
 kill $pid
 wait $pid || true

@@ -234,16 +234,19 @@ def _greedy_comparison(problem, plan):
     return comparison
 
 
-def _warm_up(algorithm: str) -> bool:
+def _warm_up(algorithm: str, tethered: bool = False) -> bool:
     """Plan a tiny scene once, so that compiled planners are compiled before the first map."""
     tiny = {"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", ".#.", "..."], "start": [0, 0],
             "connectivity": 8, "rewards": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]}
     from planner.reward import load_line_of_sight
 
     plan_job(tiny, algorithm, 100)
-    # and with a tether: the tethered searches are kernels of their own (loading one takes
-    # a few tenths of a second, which a first tethered job would spend with its stop unheeded)
-    plan_job({**tiny, "tether": {"max_length": 5.0}}, algorithm, 100)
+    if tethered:
+        # the improvement's worker: the tethered searches are kernels of their own (loading one
+        # takes a few tenths of a second, which a first tethered job would spend with its stop
+        # unheeded). Not the planning worker's: the service listens after its warm-up, and on a
+        # machine with no kernel cache this would compile them first (tens of seconds)
+        plan_job({**tiny, "tether": {"max_length": 5.0}}, algorithm, 100)
     # the line-of-sight kernel is compiled on the first POI otherwise (seconds, in a job's budget)
     load_line_of_sight()
     return True
@@ -336,7 +339,8 @@ class PlanningWorker:
         new = _new_executor(self.config.planner.worker == "process", nice=_IMPROVER_NICE)
         self._improver = new
         self._closers.append(lambda: _kill(new))  # a job still running at the end is not waited for
-        self._improver_warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, "exact")
+        self._improver_warming = asyncio.get_running_loop().run_in_executor(
+            new, functools.partial(_warm_up, "exact", tethered=True))
         self._improver_warming.add_done_callback(_retrieved)
 
     def replace_improver(self, why: str) -> None:

@@ -264,9 +264,11 @@ def test_demo_without_headless_runs_the_console_and_quitting_stops_the_demo(monk
 
     monkeypatch.setattr(ConsoleApp, "run", headless_run)
     assert main(["demo", "--speedup", "4"]) == 0
-    # one approval per proposal shown (a superseded one's was refused), the flown one last
-    assert seen["progress"][0] >= 2 and seen["app"].sent == [("approve", p) for p in seen["approved"]]
-    assert seen["approved"][-1] == seen["plan"]
+    # at most one approval per proposal shown (one superseded before the confirmation sends
+    # nothing, one superseded after it is refused), the flown one last
+    sent = seen["app"].sent
+    assert seen["progress"][0] >= 2 and sent and sent[-1] == ("approve", seen["plan"])
+    assert all(kind == "approve" and p in seen["approved"] for kind, p in sent) and len(set(sent)) == len(sent)
     out = capsys.readouterr().out
     assert "console closed, mission " in out and "collisions: none" in out
     # everything the demo started is gone
