@@ -215,9 +215,9 @@ class _Bounder:
         self.wsum = model.path_weight_sum
         self.nb = problem.neighbours
         # 5. turns and the tether's reach in the walks (weighted): each element's share of the
-        # risk per unit of its level, the level the straight distance from the anchor gives a
-        # cell (the taut tether is at least that long there), and the turns the table counts
-        # (past ``turn_cap`` turns it charges ``turn_cap``: less than the truth, so admissible)
+        # risk per unit of its level, what a walk's last cell forces on the tether (reach_level,
+        # hidden), and the turns the table counts (past ``turn_cap`` turns it charges
+        # ``turn_cap``: less than the truth, so admissible)
         self.tlen_index = next((i for i, e in enumerate(model.path_elements) if type(e) is TetherLength), -1)
         self.tcp_index = next((i for i, e in enumerate(model.path_elements) if type(e) is TetherContacts), -1)
         share = p.w_path / self.wsum if self.wsum > 0 else 0.0
@@ -522,9 +522,9 @@ class _Bounder:
         """``F[p, y, d, t]``: :meth:`walk_table`'s ``E[p, y, d]`` restricted to the walks that
         turn ``t`` times (a turn at a cell: the move out of it is not the move into it; ``t``
         capped at ``turn_cap``, where it means at least that many), the walk's last cell
-        paying ``target`` times the tether level its straight distance from the anchor gives
-        (``tlen_coef * reach_level``). Layers p < :func:`turn_walk_horizon`; the same
-        entering costs as :meth:`walk_table`; made again when ``target`` changes."""
+        paying ``target * end_cost`` (the tether length and contact levels it forces) and every
+        visit its multiplier ``mu``. Layers p < :func:`turn_walk_horizon`; the same entering
+        costs as :meth:`walk_table`; made again when ``target`` changes."""
         if self._turn_walk is not None and self._turn_walk[0] == target:
             return self._turn_walk[1]
         if self.table_builder is not None:  # the compiled engine's kernel: the same table, bitwise
@@ -613,11 +613,7 @@ class _Bounder:
         F = self._turn_walk[1]
         _, enter = self.walk_table(target)
         nb, cap = self.nb, self.turn_cap
-        extra = np.zeros(cap + 1)
-        if self.turns_index >= 0:
-            T0 = lab.elements[self.turns_index][0]
-            ref = self.params.turns_ref
-            extra = target * self.turn_coef * (np.minimum(1.0, (T0 + np.arange(cap + 1)) / ref) - min(1.0, T0 / ref))
+        extra = self._turn_charge(lab, target)
         best = None
         v = lab.vertex
         for d in range(nb.shape[1]):
@@ -657,6 +653,16 @@ class _Bounder:
             _, y, d, t = nxt
         return visits
 
+    def _turn_charge(self, lab, target: float) -> np.ndarray:
+        """Per t = 0..turn_cap: ``target`` times the risk that t more turns add to the path
+        ending in ``lab`` (0 without the built-in turns element)."""
+        cap = self.turn_cap
+        if self.turns_index < 0:
+            return np.zeros(cap + 1)
+        T0 = lab.elements[self.turns_index][0]
+        ref = self.params.turns_ref
+        return target * self.turn_coef * (np.minimum(1.0, (T0 + np.arange(cap + 1)) / ref) - min(1.0, T0 / ref))
+
     def turn_walk_gain(self, lab, steps: np.ndarray, target: float, K: int, min_turns: int) -> np.ndarray:
         """Per k = 0..K, an upper bound on the k new cells' part of ``reward - target * risk``
         over the extensions of the path ending in ``lab`` that turn at least ``min_turns``
@@ -669,11 +675,7 @@ class _Bounder:
         cap = self.turn_cap
         h = min(K, len(F))
         tl = np.arange(cap + 1)
-        extra = np.zeros(cap + 1)
-        if self.turns_index >= 0:
-            T0 = lab.elements[self.turns_index][0]
-            ref = self.params.turns_ref
-            extra = target * self.turn_coef * (np.minimum(1.0, (T0 + tl) / ref) - min(1.0, T0 / ref))
+        extra = self._turn_charge(lab, target)
         # the tether levels the path has already, which the table's end cost charges again
         tethered = self.model.tether_model is not None
         levels = self.model.path_levels(lab) if tethered else ()

@@ -57,14 +57,23 @@ _STOP_GRACE_S = 0.25
 _IMPROVE_SETTLE_S = 0.3
 
 
-async def _settle(stop: StopFlag, seconds: float) -> bool:
-    """Wait ``seconds`` unless ``stop`` is set first; whether it was not."""
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+async def _unless_stopped(stop: StopFlag, future) -> bool:
+    """Wait for ``future`` unless ``stop`` is set first (looked at every 50 ms: a worker
+    process sets it as a file); whether it was not."""
+    while not future.done():
         if stop.is_set():
             return False
-        await asyncio.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+        await asyncio.wait({future}, timeout=0.05)
     return not stop.is_set()
+
+
+async def _settle(stop: StopFlag, seconds: float) -> bool:
+    """Wait ``seconds`` unless ``stop`` is set first; whether it was not."""
+    sleep = asyncio.ensure_future(asyncio.sleep(seconds))
+    try:
+        return await _unless_stopped(stop, sleep)
+    finally:
+        sleep.cancel()
 
 
 def _quality_key(scene) -> str | None:
@@ -396,10 +405,8 @@ class PlanningWorker:
             # a stop while the new worker warms up (seconds: imports, the kernels) ends this
             # improvement at once, and the warm-up goes on for the next one: waiting it out
             # would have the worker killed for not stopping, and every later one with it
-            while not warming.done():
-                if stop.is_set():
-                    return None
-                await asyncio.wait({warming}, timeout=0.05)
+            if not await _unless_stopped(stop, warming):
+                return None
             with contextlib.suppress(Exception):  # a failed warm-up shows in the job itself
                 warming.result()
             if self._improver_warming is warming:
