@@ -14,7 +14,10 @@ import time
 from planner.errors import VantageError
 from vehicle.flight import Flight, FlightHooks
 
-from .link import _SETTLE_S
+from .link import _SETTLE_S, _above_home
+
+#: Longest a landing waits for the position to come down to the ground before ``done``, s.
+_LANDED_POSITION_S = 2.0
 
 log = logging.getLogger("mission.service")
 
@@ -195,6 +198,7 @@ class FlightMixin:
             if not await self._flight(link, ending).back(self.flown, self.home_enu, land_only=land_only):
                 return  # the return was refused: holding, asking for the next plan
             self.flown.clear()
+            await self._position_settled(link)
             self.machine.move("done", "landed")
         except asyncio.CancelledError:
             raise
@@ -204,6 +208,18 @@ class FlightMixin:
                 self.machine.move("failed", str(e))
             else:
                 self._to_safe_state(str(e))
+
+
+    async def _position_settled(self, link, timeout: float = _LANDED_POSITION_S) -> None:
+        """After a landing: wait (at most ``timeout`` s) until the reported position is within
+        the airborne height of home. The landed state and the position come in different
+        messages at their own rates; ``done`` published on the landed state alone, with a
+        position sample from the last tenths of a metre of the descent, let an ending command
+        sent at once take the vehicle for airborne (``_may_be_airborne``). A vehicle landed on
+        ground higher than home times out here and stays 'maybe airborne', the safe side."""
+        deadline = time.monotonic() + timeout
+        while _above_home(link.telemetry, self.home_enu) and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
 
 
 class _Outbound(FlightHooks):
