@@ -262,6 +262,10 @@ def _service(tmp_path, name="env"):
     # no vehicle on this URL: the service keeps trying, which these tests do not need
     cfg = service_config(str(tmp_path / f"{name}.sqlite"), f"udpout://127.0.0.1:{free_udp_port()}", worker="thread",
                          vehicle_id=name)
+    # the tests hold the first proposal as the one awaiting approval; the anytime improvement
+    # replaces demo's within seconds once the kernels are cached (tests/mission/test_anytime.py
+    # covers it)
+    cfg.planner.improve_seconds = 0.0
     with ServiceThread(cfg) as svc, MissionClient(cfg.prefix, cfg.zenoh.listen) as c:
         c.wait_service(20)
         yield svc, c
