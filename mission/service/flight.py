@@ -9,12 +9,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import time
 
 from planner.errors import VantageError
 from vehicle.flight import Flight, FlightHooks
 
-from .link import _SETTLE_S, _above_home
+from .link import _SETTLE_S, _above_home, _wait_until
 
 #: Longest a landing waits for the position to come down to the ground before ``done``, s.
 _LANDED_POSITION_S = 2.0
@@ -130,12 +129,11 @@ class FlightMixin:
     async def _link_for_flight(self, plan_id: str):
         """The vehicle link, waiting for it when the plan was approved while the first
         connection settles; None (and the plan refused) when none comes."""
-        deadline = time.monotonic() + self.config.vehicle.connect_timeout + _SETTLE_S
-        while self.link is None:  # approved while the first connection settles
-            if time.monotonic() > deadline:
-                self._refuse_route(plan_id, "no vehicle link")
-                return None
-            await asyncio.sleep(0.1)
+        # approved while the first connection settles
+        if not await _wait_until(lambda: self.link is not None, self.config.vehicle.connect_timeout + _SETTLE_S,
+                                 every=0.1):
+            self._refuse_route(plan_id, "no vehicle link")
+            return None
         return self.link
 
     def _route_may_be_flown(self, plan_id: str, link, scene, path) -> bool:
@@ -209,7 +207,6 @@ class FlightMixin:
             else:
                 self._to_safe_state(str(e))
 
-
     async def _position_settled(self, link, timeout: float = _LANDED_POSITION_S) -> None:
         """After a landing: wait (at most ``timeout`` s) until the reported position is within
         the airborne height of home. The landed state and the position come in different
@@ -217,9 +214,7 @@ class FlightMixin:
         position sample from the last tenths of a metre of the descent, let an ending command
         sent at once take the vehicle for airborne (``_may_be_airborne``). A vehicle landed on
         ground higher than home times out here and stays 'maybe airborne', the safe side."""
-        deadline = time.monotonic() + timeout
-        while _above_home(link.telemetry, self.home_enu) and time.monotonic() < deadline:
-            await asyncio.sleep(0.05)
+        await _wait_until(lambda: not _above_home(link.telemetry, self.home_enu), timeout)
 
 
 class _Outbound(FlightHooks):

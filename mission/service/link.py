@@ -22,6 +22,17 @@ def _above_home(t, home_enu) -> bool:
     return p is not None and home_enu is not None and p[2] - home_enu[2] > _AIRBORNE_HEIGHT
 
 
+async def _wait_until(condition, timeout: float, every: float = 0.05) -> bool:
+    """Look at ``condition()`` every ``every`` seconds until it holds (True) or ``timeout``
+    seconds have passed (False)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() >= deadline:
+            return False
+        await asyncio.sleep(every)
+    return True
+
+
 class LinkMixin:
     """The service's vehicle link (part of :class:`~mission.service.MissionService`)."""
 
@@ -102,12 +113,12 @@ class LinkMixin:
         """Wait (a few seconds at most) until the link's snapshot describes the vehicle:
         a heartbeat arrived (mode known, so armed too) and, if the altitude says it is
         off the ground, the vehicle confirms being armed and in the air."""
-        deadline = time.monotonic() + min(self.config.vehicle.connect_timeout, _SETTLE_S)
-        while time.monotonic() < deadline:
+        def described() -> bool:
             t = link.telemetry
-            if t.mode != "unknown" and (not _above_home(t, self.home_enu) or (t.in_air and t.armed)):
-                return
-            await asyncio.sleep(0.05)
+            return t.mode != "unknown" and (not _above_home(t, self.home_enu) or (t.in_air and t.armed))
+
+        if await _wait_until(described, min(self.config.vehicle.connect_timeout, _SETTLE_S)):
+            return
         t = link.telemetry
         self._record("vehicle_error", {"step": "telemetry", "error": (
             f"incomplete after {_SETTLE_S:g} s: mode {t.mode}, armed {t.armed}, in air {t.in_air}")})
