@@ -27,9 +27,11 @@ a plane domain the locally shortest path of a homotopy class is the shortest one
 (docs/risk-model.md, "The tether model", has the argument). Cells outside the grid count as
 blocked.
 
-**3-D (not yet exact).** The contact points are the vehicle's cells (the previous rule:
-unwind when the segment ``below -> vehicle`` and the triangle ``below, top, vehicle`` touch
-no blocked closed cell, wrap by pushing the previous cell), which overestimates the length.
+**3-D (not exact, and not a bound).** The contact points are the vehicle's cells (the
+previous rule: unwind when the segment ``below -> vehicle`` and the triangle ``below, top,
+vehicle`` touch no blocked closed cell, wrap by pushing the previous cell). It is usually
+longer than the string kept taut, but not always: a string wound round a floating obstacle
+stays wound, and the rule can lift it off (docs/risk-model.md has the measurements).
 
 Lengths are the sums of the straight pieces anchor -> contacts -> vehicle, in metres.
 

@@ -87,11 +87,23 @@ tight at once (the definition above). A real tether is kept taut all the time: w
 one taut string of the homotopy class. In 3-D they can differ, because a slack laid curve
 can be pulled onto a wrap that a string kept taut never makes, and a string kept taut can
 slip off where the slack one catches: in 80 random 20-25-move walks (10x10x6 20 %, 8x8x8
-30 % blocked) 11 differed, while ``stepwise=1`` and ``stepwise=4`` agreed on all 80. The
-whole pull of a slack curve reaches one of its local minima, the one these moves find (any
-locally shortest string it returns is verified, but another shortening could stop at
-another); a string kept taut has little slack to choose with. An event-driven model of a
-tether that is taut at every moment compares with ``stepwise``.
+30 % blocked) 11 differed. The whole pull of a slack curve reaches one of its local minima,
+the one these moves find (any locally shortest string it returns is verified, but another
+shortening could stop at another); a string kept taut has little slack to choose with. An
+event-driven model of a tether that is taut at every moment compares with ``stepwise``, and
+with a fine one: ``stepwise=1`` still has the slack of a whole move, which near a vertex
+can pull the string onto the other side of it. Seed 4, walk 10 of the voxel worlds of
+``python -m tests.tether3d_compare`` (8x8x6, 15 %), at cell 13: ``stepwise`` 1, 2 and 4
+give 2.2882 (one contact), 8, 16, 32 and 64 give 2.5156 (two contacts round the vertex).
+On the 10 walks of seeds 3 and 4 that still differed from the model, 16 and 64 agreed at
+every cell; :func:`taut_lengths_3d` with ``stepwise=16`` is the reference the tests use.
+
+At a vertex the string kept taut is still not always unique: two contacts on two edges of
+one corner, close to it, can either stay a pair or merge into the corner and leave it on a
+third edge; which happens depends on how the string gets there (here: on the order of this
+method's moves, whose merge is taken whenever it is shorter mid-pull; in a real tether: on
+friction and speed). Such a string bends the same way at every point and is locally
+shortest either way.
 
 **Tolerances.** A coordinate within 1e-9 of a half-integer is on that lattice plane.
 Lengths are stationary in the bend positions and the positions are solved to ~1e-15, so
@@ -119,7 +131,7 @@ import numpy as np
 
 from planner.geometry import segment_cells
 
-__all__ = ["taut_length_3d", "TautString3D", "Undetermined"]
+__all__ = ["taut_length_3d", "taut_lengths_3d", "TautString3D", "Undetermined"]
 
 
 class Undetermined(RuntimeError):
@@ -1254,3 +1266,28 @@ def taut_length_3d(blocked, anchor, route, contacts=(), *, stepwise=0):
                 pts = oracle.taut([*pts, a + (b - a) * (k / int(stepwise))])
     contacts_out = np.array(pts[1:-1], dtype=np.float64).reshape(-1, 3)
     return _polylen(pts), contacts_out
+
+
+def taut_lengths_3d(blocked, route, *, stepwise, anchor=None):
+    """The tether kept taut along ``route`` (``route[0]`` is the anchor's cell): its length at
+    every cell of the route, in one pass (``taut_length_3d(..., stepwise=n)`` of every prefix).
+    ``anchor``: the anchor's point when it is not the centre of ``route[0]`` (close to it).
+
+    Returns a list of ``len(route)`` lengths in cell units (0 at the anchor)."""
+    oracle = blocked if isinstance(blocked, TautString3D) else TautString3D(blocked)
+    n = int(stepwise)
+    if n < 1:
+        raise ValueError(f"stepwise: expected a count >= 1, got {stepwise}")
+    laid = [tuple(int(v) for v in c) for c in route]
+    if len(laid) < 2:
+        raise ValueError("route: expected the anchor and at least one cell")
+    _check_laid(oracle, laid)
+    pts = oracle.taut(laid[:2] if anchor is None else [np.asarray(anchor, dtype=np.float64), laid[1]])
+    lengths = [0.0, _polylen(pts)]
+    for a, b in zip(laid[1:-1], laid[2:]):
+        a = np.array(a, dtype=np.float64)
+        b = np.array(b, dtype=np.float64)
+        for k in range(1, n + 1):
+            pts = oracle.taut([*pts, a + (b - a) * (k / n)])
+        lengths.append(_polylen(pts))
+    return lengths

@@ -272,3 +272,30 @@ def test_a_7_m_tether_now_allows_the_wall_path():
     ev = Problem(scene).risk_model.evaluate(WALL_PATH)
     assert max(ev.tether_length) == pytest.approx(3 / math.sqrt(2) + 1 + math.sqrt(58) / 2)
     assert ev.contacts[-1] == 2
+
+
+# the route of `python -m tests.tether3d_compare boxes 5 100 40 16 1 simple`, walk 50, to the
+# cell where the 3-D rule is furthest below the string kept taut: it circles a floating bar
+# (two cells) under and round, and the string kept taut winds round the bar
+_BAR_ROUTE = [(0, 1, 3), (1, 2, 3), (1, 3, 2), (1, 4, 3), (0, 4, 3), (0, 4, 2), (0, 5, 1), (0, 5, 2), (1, 4, 2),
+              (0, 4, 1), (1, 4, 0), (0, 5, 0), (1, 4, 1), (2, 4, 0), (3, 4, 0), (4, 4, 0), (5, 4, 0), (5, 5, 1),
+              (4, 5, 2), (4, 4, 3), (3, 4, 3), (3, 3, 3), (4, 2, 3), (5, 3, 3), (4, 4, 2), (3, 4, 1), (3, 4, 2),
+              (3, 5, 1), (4, 5, 1), (4, 4, 1), (5, 3, 1), (5, 3, 0), (5, 2, 0), (4, 2, 0), (4, 3, 1), (3, 2, 1),
+              (2, 1, 2)]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 15: the 3-D rule (contacts at the vehicle's cells) is not an upper "
+                   "bound: it lifts the string off the bar across a free triangle through the cells' centres "
+                   "(2.24 m at the end, the string kept taut is 7.90 m)")
+def test_the_3d_tether_is_never_shorter_than_the_string_kept_taut_round_a_floating_bar():
+    # the safe side for tether.max_length: a modelled tether shorter than the real one passes
+    # paths the real tether cannot fly
+    from tests.tether_oracle3d import taut_lengths_3d
+
+    blocked = np.zeros((6, 6, 5), dtype=bool)
+    blocked[2:4, 3, 2] = True
+    kept = taut_lengths_3d(blocked, _BAR_ROUTE, stepwise=16)
+    assert kept[-1] == pytest.approx(7.9042898640, rel=1e-9)  # the oracle itself (64 steps a move agree)
+    got = TetherModel(blocked, 1.0, _BAR_ROUTE[0], 1e3).replay(_BAR_ROUTE).lengths
+    shorter = [(k, round(got[k], 4), round(kept[k], 4)) for k in range(len(got)) if got[k] < kept[k] * (1 - 1e-6)]
+    assert not shorter

@@ -16,17 +16,19 @@ from tests.tether_oracle3d import TautString3D, Undetermined, taut_length_3d
 MOVES = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)]
 
 
-def _walk(blocked, rng, n, start=None):
+def _walk(blocked, rng, n, start=None, revisit=True):
     """A random walk of legal 26-connected moves (the segment between centres touches no
-    blocked closed box), revisits allowed."""
+    blocked closed box), revisits allowed unless ``revisit`` is false (then a simple path,
+    as the planners', which stops when stuck)."""
     free = np.argwhere(~blocked)
     cur = tuple(int(v) for v in free[rng.integers(len(free))]) if start is None else start
     out = [cur]
+    seen = {cur}
     for _ in range(n):
         options = []
         for m in MOVES:
             nxt = tuple(cur[i] + m[i] for i in range(3))
-            if all(0 <= nxt[i] < blocked.shape[i] for i in range(3)) and not any(
+            if (revisit or nxt not in seen) and all(0 <= nxt[i] < blocked.shape[i] for i in range(3)) and not any(
                 blocked[tuple(c)] for c in segment_cells(cur, nxt)
             ):
                 options.append(nxt)
@@ -34,6 +36,7 @@ def _walk(blocked, rng, n, start=None):
             break
         cur = options[int(rng.integers(len(options)))]
         out.append(cur)
+        seen.add(cur)
     return out
 
 

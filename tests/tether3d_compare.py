@@ -1,0 +1,164 @@
+"""The 3-D tether model against the oracle (tests/tether_oracle3d.py) on random walks.
+
+``python -m tests.tether3d_compare WORLD SEED WALKS MOVES STEPWISE EVERY [simple]``: WORLD
+``boxes`` (6 x 6 x 5, 1-4 floating boxes) or ``voxel`` (8 x 8 x 6, 15 % blocked); every
+EVERY-th cell of each walk is compared with the oracle's tether kept taut (pulled tight after
+every 1/STEPWISE of a move; 0: the whole laid curve at once), and at every cell the model's
+string is checked to stay out of the blocked cells (sampled, 1e-6 inside). ``simple``: walks
+that never revisit a cell, like the paths the planners score (they stop when stuck).
+
+Prints one line of counts: walks, cells compared, cells where the model differs from the
+oracle by more than 1e-6 relative, cells and walks where it is *shorter* (the unsafe side:
+``tether.max_length`` would pass a tether that is really longer) and the worst such cell,
+and the model / oracle length ratio's median, 90th percentile and maximum; then the first
+finding of each walk (kind, walk, cell[, model, oracle]).
+
+The oracle is the slow part (seconds a walk of 40 moves at STEPWISE 16, more in voxel worlds): set
+VANTAGE_ORACLE_CACHE to a file to keep its lengths between runs. VANTAGE_ANCHOR_EPS moves the
+anchor off its cell centre by that much (cell units, a generic direction) in both the model
+and the oracle, which breaks the ties of integer geometry (a string exactly through a lattice
+vertex)."""
+import os
+import pickle
+import sys
+import time
+
+import numpy as np
+
+from planner.tether import TetherModel
+from tests.planner.test_tether_oracle3d import _inside_blocked, _walk
+from tests.tether_oracle3d import TautString3D, Undetermined, taut_length_3d, taut_lengths_3d
+
+# oracle lengths by (world, seed, walk, moves, stepwise[, simple][, eps])
+CACHE = {}
+EPS = float(os.environ.get("VANTAGE_ANCHOR_EPS", "0"))
+EPS_DIR = np.array([1.0, 2 ** 0.5 - 1, 3 ** 0.5 - 1])
+REL = 1e-6
+
+
+def _box_world(rng, shape, boxes):
+    """Floating boxes and overhangs: a few random boxes of 1-2 cells a side."""
+    b = np.zeros(shape, dtype=bool)
+    for _ in range(boxes):
+        lo = rng.integers(0, shape)
+        size = rng.integers(1, 3, 3)
+        b[lo[0] : lo[0] + size[0], lo[1] : lo[1] + size[1], lo[2] : lo[2] + size[2]] = True
+    return b
+
+
+def _points(tm, stack, vehicle):
+    """Anchor and contact points (the branch's string model needs the vehicle to place its
+    sliding contacts; the cell rule's points are fixed)."""
+    try:
+        return tm.points(stack, vehicle)
+    except TypeError:
+        return tm.points(stack)
+
+
+def free_string(blocked, pts, samples=257):
+    for a, b in zip(pts[:-1], pts[1:]):
+        for t in np.linspace(0, 1, samples):
+            if _inside_blocked(blocked, a + t * (b - a), margin=1e-6):
+                return False
+    return True
+
+
+def _oracle_lengths(oracle, cells, key, stepwise, moves):
+    if key not in CACHE:
+        try:
+            anchor = np.array(cells[0], float) + EPS_DIR * EPS if EPS else None
+            CACHE[key] = taut_lengths_3d(oracle, cells, stepwise=stepwise, anchor=anchor)
+        except Undetermined:
+            CACHE[key] = None
+    return CACHE[key]
+
+
+def run(kind, seed, cases, moves, stepwise, every, simple=False):
+    rng = np.random.default_rng(seed)
+    stats = dict(walks=0, compared=0, differ_walks=0, differ=0, shorter=0, shorter_walks=0, unfree_walks=0, undet=0)
+    ratios = []
+    worst = (0.0, None)
+    bad = []
+    for w in range(cases):
+        if kind == "boxes":
+            blocked = _box_world(rng, (6, 6, 5), int(rng.integers(1, 5)))
+        else:
+            blocked = rng.random((8, 8, 6)) < 0.15
+        cells = _walk(blocked, rng, moves, revisit=not simple)
+        if len(cells) < 3:
+            continue
+        stats["walks"] += 1
+        tm = TetherModel(blocked, 1.0, cells[0], 1e3)
+        if EPS:
+            if tm.exact or not hasattr(tm, "_anchor3"):
+                raise SystemExit("VANTAGE_ANCHOR_EPS: this model has no anchor point to move")
+            tm._anchor3 = tm._anchor3 + EPS_DIR * EPS
+        try:
+            r = tm.replay(cells)
+        except RuntimeError:
+            stats["error"] = stats.get("error", 0) + 1
+            bad.append(("error", w))
+            continue
+        stack = tm.initial(tm.index(cells[0]))
+        for k in range(1, len(cells)):
+            stack = tm.step(stack, tm.index(cells[k - 1]), tm.index(cells[k]))
+            pts = [np.array(p, float) for p in _points(tm, stack, tm.index(cells[k]))] + [np.array(cells[k], float)]
+            if not free_string(blocked, pts):
+                stats["unfree_walks"] += 1
+                bad.append(("unfree", w, k))
+                break
+        oracle = TautString3D(blocked)
+        refs = None
+        if stepwise:
+            key = (kind, seed, w, moves, stepwise) + (("simple",) if simple else ()) + ((("eps", EPS),) if EPS else ())
+            refs = _oracle_lengths(oracle, cells, key, stepwise, moves)
+            if refs is None:
+                stats["undet"] += 1
+                continue
+        dif = short = False
+        for k in range(every, len(cells), every):
+            if refs is not None:
+                ref = refs[k]
+            else:
+                try:
+                    ref, _ = taut_length_3d(oracle, cells[0], cells[1 : k + 1])
+                except Undetermined:
+                    stats["undet"] += 1
+                    continue
+            got = r.lengths[k]
+            stats["compared"] += 1
+            if ref > 0:
+                ratios.append(got / ref)
+            if abs(got - ref) > REL * ref:
+                stats["differ"] += 1
+                if not dif:
+                    bad.append(("differ", w, k, got, ref))
+                dif = True
+                if got < ref:
+                    stats["shorter"] += 1
+                    short = True
+                    if (ref - got) / ref > worst[0]:
+                        worst = ((ref - got) / ref, (w, k, round(got, 4), round(ref, 4)))
+        stats["differ_walks"] += dif
+        stats["shorter_walks"] += short
+    q = np.quantile(ratios, [0.5, 0.9, 1.0]) if ratios else [float("nan")] * 3
+    stats["worst_shorter"] = f"{100 * worst[0]:.0f}% {worst[1]}" if worst[1] else "none"
+    stats["ratio_median_p90_max"] = tuple(round(float(v), 3) for v in q)
+    return stats, bad
+
+
+if __name__ == "__main__":
+    kind = sys.argv[1]
+    seed, cases, moves, stepwise, every = (int(v) for v in sys.argv[2:7])
+    t = time.time()
+    path = os.environ.get("VANTAGE_ORACLE_CACHE")
+    if path and os.path.exists(path):
+        with open(path, "rb") as f:
+            CACHE.update(pickle.load(f))
+    s, bad = run(kind, seed, cases, moves, stepwise, every, simple=sys.argv[7:8] == ["simple"])
+    if path:
+        with open(path, "wb") as f:
+            pickle.dump(CACHE, f)
+    print(s, f"{time.time()-t:.0f}s")
+    for b in bad[:40]:
+        print(b)
