@@ -110,7 +110,8 @@ def format_plan(scene, plan) -> str:
     for row in plan.breakdown:
         value = row["value"]
         shown = f"{value:.3f} {row['unit']}" if row["kind"] != "floor" else ""
-        out.append(f"  {row['element']:<16} {row['contribution']:8.4f}   level {row['risk']:.3f}  {shown}")
+        note = f"  ({row['note']})" if row.get("note") else ""
+        out.append(f"  {row['element']:<16} {row['contribution']:8.4f}   level {row['risk']:.3f}  {shown}{note}")
     stats = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in plan.stats.items())
     out.append(f"stats      {stats}")
     return "\n".join(out)

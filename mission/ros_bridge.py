@@ -375,6 +375,8 @@ def diagnostic_values(state: dict, plan: dict | None) -> tuple[int, str, list[tu
             values.append((f"risk.{element}", f"{float(row.get('contribution', 0.0)):.6g}"))
             if "value" in row:
                 values.append((f"risk.{element}.measure", f"{float(row['value']):.6g} {row.get('unit', '')}".strip()))
+            if row.get("note"):
+                values.append((f"risk.{element}.note", str(row["note"])))
     if vehicle:
         values += [("link_alive", str(bool(vehicle.get("link_alive")))), ("armed", str(bool(vehicle.get("armed")))),
                    ("in_air", str(bool(vehicle.get("in_air")))), ("mode", str(vehicle.get("mode", "")))]

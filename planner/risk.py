@@ -339,6 +339,10 @@ _BUILTIN_PATH = (Turns, Length, TetherLength, TetherContacts)
 #: Elements active by default, in breakdown order.
 DEFAULT_STATE_ELEMENTS = ("proximity", "visibility", "altitude")
 DEFAULT_PATH_ELEMENTS = ("turns", "length", "tether_length", "tether_contacts")
+#: The breakdown rows of the tether elements carry this ``note`` in 3-D, where the tether is
+#: the rule with contacts at the vehicle's cells: usually longer than the real string, but
+#: not always (docs/risk-model.md, "3-D (not exact, and not a bound)").
+TETHER_3D_NOTE = "3-D tether: an estimate, not a bound"
 
 
 @dataclass(frozen=True)
@@ -579,6 +583,10 @@ class RiskModel:
                                  contribution=contribution))
         rows.append(dict(element="floor", kind="floor", value=p.risk_floor, unit="-",
                          risk=p.risk_floor, contribution=p.risk_floor))
+        if self.tether_model is not None and self.tether_model.ndim == 3:
+            for row in rows:
+                if row["element"] in ("tether_length", "tether_contacts"):
+                    row["note"] = TETHER_3D_NOTE
         return rows
 
     def cumulative_risk(self, path) -> list[float]:

@@ -69,6 +69,10 @@ class PlanCard(Static):
             t.append(f"{row.get('element', '?')[:15]:<15}{row.get('contribution', 0.0):6.3f} ")
             t.append(f"{bar:<8}", style="red" if share > 0.5 else "yellow")
             t.append(f"{value}\n", style="dim")
+        # the rows' notes (the 3-D tether's) each once, on a line of their own that the
+        # card's width does not cut
+        for note in sorted({str(row["note"]) for row in plan["risk_breakdown"] if row.get("note")}):
+            t.append(f"{note}\n", style="yellow")
         greedy = model.greedy()
         if greedy:
             d_reward = greedy["reward"] - plan["reward"]

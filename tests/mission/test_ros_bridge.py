@@ -174,13 +174,16 @@ def test_diagnostics_carry_state_plan_and_each_risk_element():
                                                   "mode": "hold", "battery": 0.9}, "rejected": {"map": {}}}
     plan = {"id": "abc", "state": "proposed", "utility": 0.5, "reward": 2.0, "risk": 4.0,
             "risk_breakdown": [{"element": "state", "value": 3.5, "unit": "risk-cells", "contribution": 3.5},
-                               {"element": "turns", "value": 2.0, "unit": "turns", "contribution": 0.5}]}
+                               {"element": "turns", "value": 2.0, "unit": "turns", "contribution": 0.5},
+                               {"element": "tether_length", "value": 2.5, "unit": "m", "contribution": 0.2,
+                                "note": "3-D tether: an estimate, not a bound"}]}
     level, message, values = R.diagnostic_values(state, plan)
     kv = dict(values)
     assert level == 0 and message == "awaiting_approval: plan ready"
     assert kv["pending_plan_id"] == "abc" and kv["utility"] == "0.5" and kv["risk"] == "4"
     assert kv["risk.state"] == "3.5" and kv["risk.turns"] == "0.5" and kv["battery"] == "0.900"
     assert kv["risk.turns.measure"] == "2 turns"
+    assert kv["risk.tether_length.note"] == "3-D tether: an estimate, not a bound" and "risk.turns.note" not in kv
     assert "rejected" not in kv
     assert R.diagnostic_values(dict(state, state="failed"), None)[0] == 2
     assert R.diagnostic_values(dict(state, vehicle=dict(state["vehicle"], link_alive=False)), None)[0] == 1

@@ -299,3 +299,19 @@ def test_the_3d_tether_is_never_shorter_than_the_string_kept_taut_round_a_floati
     got = TetherModel(blocked, 1.0, _BAR_ROUTE[0], 1e3).replay(_BAR_ROUTE).lengths
     shorter = [(k, round(got[k], 4), round(kept[k], 4)) for k in range(len(got)) if got[k] < kept[k] * (1 - 1e-6)]
     assert not shorter
+
+
+def test_the_3d_tether_rows_say_they_are_an_estimate():
+    # the operator is asked to accept the tether numbers: in 3-D the plan card says that
+    # they come from the cell rule (above), in 2-D (the taut string) it says nothing
+    from mission.render import format_plan
+    from planner import plan_scene
+    from planner.risk import TETHER_3D_NOTE
+
+    for name, noted in (("demo-3d", True), ("demo-2d", False)):
+        scene = load_scene(name)
+        result = plan_scene(scene, "approx")
+        notes = {r["element"]: r.get("note") for r in result.breakdown}
+        assert notes["tether_length"] == notes["tether_contacts"] == (TETHER_3D_NOTE if noted else None)
+        assert notes["state"] is None and notes["length"] is None
+        assert (f"({TETHER_3D_NOTE})" in format_plan(scene, result)) is noted

@@ -406,3 +406,34 @@ def test_the_keys_are_the_same_in_the_help_the_readme_and_docs():
             line = text.split(row, 1)[1].split("\n", 1)[0]
             # the help says "this help" where the docs say "help"
             assert line.rstrip(" |") == what or (keys == "?" and what == "this help"), (doc, keys, line)
+
+
+@sync
+async def test_the_card_says_a_3d_tether_is_an_estimate():
+    # a real plan of demo-3d through the protocol: its tether rows carry the planner's note
+    # (docs/risk-model.md: the 3-D tether is the cell rule, not an upper bound), once, on a
+    # line of its own that the card's width does not cut
+    from mission.scenes import load_scene
+    from mission.testing import scene_messages
+    from planner import plan_scene
+    from planner.risk import TETHER_3D_NOTE
+    from ui.app import ConsoleApp
+    from ui.model import ConsoleModel
+
+    scene = load_scene("demo-3d")
+    plan = plan_scene(scene, "approx")
+    model = ConsoleModel(clock=lambda: 100.0, console_id="test-console")
+    m, poi, rewards = scene_messages(scene)
+    for topic, msg in (("map", m), ("poi", poi), ("rewards", rewards)):
+        if msg is not None:
+            model.apply(topic, P.encode(msg))
+    msg = P.plan_to_payload(plan, plan_id="p0001", scene_revision=P.scene_revision(scene), state="proposed")
+    msg["stats"] = {}
+    model.apply("plan", P.encode(msg))
+    model.apply("state", P.encode(state_payload()))
+    model.set_alive(True)
+    app = ConsoleApp(model, tick=0, wall_clock=None)
+    async with app.run_test(size=(120, 40)) as pilot:
+        await pilot.pause()
+        text = screen_text(app)
+        assert TETHER_3D_NOTE in text and text.count(TETHER_3D_NOTE) == 1
