@@ -344,3 +344,17 @@ def test_stepwise_and_whole_pulling_can_differ_in_3d():
     assert taut_length_3d(b, cells[0], cells[1:], stepwise=3)[0] == pytest.approx(kept, rel=1e-12)
     with pytest.raises(ValueError, match="stepwise"):
         taut_length_3d(b, cells[0], cells[1:], stepwise=-1)
+
+
+def test_the_compare_tool_counts_every_cell_of_its_walks():
+    """``python -m tests.tether3d_compare`` (the command docs/risk-model.md's 3-D table comes
+    from) on two short simple walks: every cell compared, the unsafe side counted apart."""
+    from tests.tether3d_compare import run
+
+    stats, findings = run("boxes", 5, 2, 12, 16, 1, simple=True)
+    assert stats["walks"] == 2 and stats["undet"] == 0 and stats["unfree_walks"] == 0
+    assert stats["compared"] == 24  # 12 moves a walk, every cell after the anchor's
+    assert 0 <= stats["shorter"] <= stats["differ"] <= stats["compared"]
+    assert stats["shorter_walks"] <= stats["differ_walks"] == len([f for f in findings if f[0] == "differ"])
+    median, p90, worst = stats["ratio_median_p90_max"]
+    assert 0 < median <= p90 <= worst
