@@ -585,7 +585,7 @@ class RiskModel:
                          risk=p.risk_floor, contribution=p.risk_floor))
         if self.tether_model is not None and self.tether_model.ndim == 3:
             for row in rows:
-                if row["element"] in ("tether_length", "tether_contacts"):
+                if row["element"] in (TetherLength.name, TetherContacts.name):
                     row["note"] = TETHER_3D_NOTE
         return rows
 

@@ -14,10 +14,7 @@ and the model / oracle length ratio's median, 90th percentile and maximum; then 
 finding of each walk (kind, walk, cell[, model, oracle]).
 
 The oracle is the slow part (seconds a walk of 40 moves at STEPWISE 16, more in voxel worlds): set
-VANTAGE_ORACLE_CACHE to a file to keep its lengths between runs. VANTAGE_ANCHOR_EPS moves the
-anchor off its cell centre by that much (cell units, a generic direction) in both the model
-and the oracle, which breaks the ties of integer geometry (a string exactly through a lattice
-vertex)."""
+VANTAGE_ORACLE_CACHE to a file to keep its lengths between runs."""
 import os
 import pickle
 import sys
@@ -29,10 +26,8 @@ from planner.tether import TetherModel
 from tests.planner.test_tether_oracle3d import _inside_blocked, _walk
 from tests.tether_oracle3d import TautString3D, Undetermined, taut_length_3d, taut_lengths_3d
 
-# oracle lengths by (world, seed, walk, moves, stepwise[, simple][, eps])
+# oracle lengths by (world, seed, walk, moves, stepwise[, "simple"])
 CACHE = {}
-EPS = float(os.environ.get("VANTAGE_ANCHOR_EPS", "0"))
-EPS_DIR = np.array([1.0, 2 ** 0.5 - 1, 3 ** 0.5 - 1])
 REL = 1e-6
 
 
@@ -46,15 +41,6 @@ def _box_world(rng, shape, boxes):
     return b
 
 
-def _points(tm, stack, vehicle):
-    """Anchor and contact points (the branch's string model needs the vehicle to place its
-    sliding contacts; the cell rule's points are fixed)."""
-    try:
-        return tm.points(stack, vehicle)
-    except TypeError:
-        return tm.points(stack)
-
-
 def free_string(blocked, pts, samples=257):
     for a, b in zip(pts[:-1], pts[1:]):
         for t in np.linspace(0, 1, samples):
@@ -63,11 +49,10 @@ def free_string(blocked, pts, samples=257):
     return True
 
 
-def _oracle_lengths(oracle, cells, key, stepwise, moves):
+def _oracle_lengths(oracle, cells, key, stepwise):
     if key not in CACHE:
         try:
-            anchor = np.array(cells[0], float) + EPS_DIR * EPS if EPS else None
-            CACHE[key] = taut_lengths_3d(oracle, cells, stepwise=stepwise, anchor=anchor)
+            CACHE[key] = taut_lengths_3d(oracle, cells, stepwise=stepwise)
         except Undetermined:
             CACHE[key] = None
     return CACHE[key]
@@ -89,10 +74,6 @@ def run(kind, seed, cases, moves, stepwise, every, simple=False):
             continue
         stats["walks"] += 1
         tm = TetherModel(blocked, 1.0, cells[0], 1e3)
-        if EPS:
-            if tm.exact or not hasattr(tm, "_anchor3"):
-                raise SystemExit("VANTAGE_ANCHOR_EPS: this model has no anchor point to move")
-            tm._anchor3 = tm._anchor3 + EPS_DIR * EPS
         try:
             r = tm.replay(cells)
         except RuntimeError:
@@ -102,7 +83,7 @@ def run(kind, seed, cases, moves, stepwise, every, simple=False):
         stack = tm.initial(tm.index(cells[0]))
         for k in range(1, len(cells)):
             stack = tm.step(stack, tm.index(cells[k - 1]), tm.index(cells[k]))
-            pts = [np.array(p, float) for p in _points(tm, stack, tm.index(cells[k]))] + [np.array(cells[k], float)]
+            pts = [np.array(p, float) for p in tm.points(stack)] + [np.array(cells[k], float)]
             if not free_string(blocked, pts):
                 stats["unfree_walks"] += 1
                 bad.append(("unfree", w, k))
@@ -110,8 +91,8 @@ def run(kind, seed, cases, moves, stepwise, every, simple=False):
         oracle = TautString3D(blocked)
         refs = None
         if stepwise:
-            key = (kind, seed, w, moves, stepwise) + (("simple",) if simple else ()) + ((("eps", EPS),) if EPS else ())
-            refs = _oracle_lengths(oracle, cells, key, stepwise, moves)
+            key = (kind, seed, w, moves, stepwise) + (("simple",) if simple else ())
+            refs = _oracle_lengths(oracle, cells, key, stepwise)
             if refs is None:
                 stats["undet"] += 1
                 continue

@@ -414,19 +414,17 @@ async def test_the_card_says_a_3d_tether_is_an_estimate():
     # (docs/risk-model.md: the 3-D tether is the cell rule, not an upper bound), once, on a
     # line of its own that the card's width does not cut
     from mission.scenes import load_scene
-    from mission.testing import scene_messages
     from planner import plan_scene
     from planner.risk import TETHER_3D_NOTE
+    from tests.ui.test_ui_payloads import payloads_of
     from ui.app import ConsoleApp
     from ui.model import ConsoleModel
 
     scene = load_scene("demo-3d")
     plan = plan_scene(scene, "approx")
     model = ConsoleModel(clock=lambda: 100.0, console_id="test-console")
-    m, poi, rewards = scene_messages(scene)
-    for topic, msg in (("map", m), ("poi", poi), ("rewards", rewards)):
-        if msg is not None:
-            model.apply(topic, P.encode(msg))
+    for topic, msg in payloads_of(scene):
+        model.apply(topic, P.encode(msg))
     msg = P.plan_to_payload(plan, plan_id="p0001", scene_revision=P.scene_revision(scene), state="proposed")
     msg["stats"] = {}
     model.apply("plan", P.encode(msg))

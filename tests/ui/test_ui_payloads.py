@@ -32,7 +32,11 @@ def demo_greedy():
 
 
 def scene_payloads() -> list[tuple[str, dict]]:
-    scene, _ = demo()
+    return payloads_of(demo()[0])
+
+
+def payloads_of(scene) -> list[tuple[str, dict]]:
+    """The map, POI and rewards messages of ``scene`` (those it has), as the service sends them."""
     m, poi, rewards = scene_messages(scene)
     out = [("map", m)]
     if poi is not None:
