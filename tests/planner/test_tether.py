@@ -305,13 +305,22 @@ def test_the_3d_tether_rows_say_they_are_an_estimate():
     # the operator is asked to accept the tether numbers: in 3-D the plan card says that
     # they come from the cell rule (above), in 2-D (the taut string) it says nothing
     from mission.render import format_plan
-    from planner import plan_scene
     from planner.risk import TETHER_3D_NOTE
 
     for name, noted in (("demo-3d", True), ("demo-2d", False)):
         scene = load_scene(name)
-        result = plan_scene(scene, "approx")
+        result = _three_cells_on(scene)
         notes = {r["element"]: r.get("note") for r in result.breakdown}
         assert notes["tether_length"] == notes["tether_contacts"] == (TETHER_3D_NOTE if noted else None)
         assert notes["state"] is None and notes["length"] is None
         assert (f"({TETHER_3D_NOTE})" in format_plan(scene, result)) is noted
+
+
+def _three_cells_on(scene):
+    """A plan of three cells from the start along the first axis, evaluated (no search, so
+    nothing compiles: a cold 3-D kernel compile is half a minute of a loaded machine)."""
+    from planner import Problem
+
+    problem = Problem(scene)
+    cells = [(scene.start[0] + k, *scene.start[1:]) for k in range(3)]
+    return problem.plan_from_vertices([problem.grid.index(c) for c in cells], "approx")

@@ -410,18 +410,18 @@ def test_the_keys_are_the_same_in_the_help_the_readme_and_docs():
 
 @sync
 async def test_the_card_says_a_3d_tether_is_an_estimate():
-    # a real plan of demo-3d through the protocol: its tether rows carry the planner's note
+    # a plan of demo-3d through the protocol: its tether rows carry the planner's note
     # (docs/risk-model.md: the 3-D tether is the cell rule, not an upper bound), once, on a
     # line of its own that the card's width does not cut
     from mission.scenes import load_scene
-    from planner import plan_scene
     from planner.risk import TETHER_3D_NOTE
+    from tests.planner.test_tether import _three_cells_on
     from tests.ui.test_ui_payloads import payloads_of
     from ui.app import ConsoleApp
     from ui.model import ConsoleModel
 
     scene = load_scene("demo-3d")
-    plan = plan_scene(scene, "approx")
+    plan = _three_cells_on(scene)
     model = ConsoleModel(clock=lambda: 100.0, console_id="test-console")
     for topic, msg in payloads_of(scene):
         model.apply(topic, P.encode(msg))
