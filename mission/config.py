@@ -54,6 +54,8 @@ class VehicleConfig:
     speed: float = _f(0.5, "speed limit along a plan, metres per second")
     acceptance: float = _f(0.0, "waypoint acceptance radius, metres; 0: 0.3 cells, at most 0.1 m")
     connect_timeout: float = _f(10.0, "seconds to wait for the vehicle to answer and be ready")
+    link_timeout: float = _f(1.0, "seconds of telemetry silence (0 < s < 2: a lost link is always reported within 2 s) "
+                             "after which the link counts as lost and a flight in progress ends in a hold")
     deviation_limit: float = _f(0.0, "metres off the plan's path that count as leaving it (replan); 0: 2 cells")
     max_speed: float = _f(3.0, "fastest the vehicle can move, m/s: an external pose that jumps further than this "
                           "allows (plus 0.5 m) since the last accepted one is refused as implausible")
@@ -210,6 +212,8 @@ class ServiceConfig:
             raise ConfigError(f"journal.keep_scenes: must be 1 to 10000 scenes, got {self.journal.keep_scenes!r}")
         if not 1 <= self.journal.prune_every <= 100_000:
             raise ConfigError(f"journal.prune_every: must be 1 to 100000 blobs, got {self.journal.prune_every!r}")
+        if not self.vehicle.link_timeout < 2:
+            raise ConfigError(f"vehicle.link_timeout: must be > 0 and < 2 seconds, got {self.vehicle.link_timeout!r}")
         if not 0 <= self.mission.low_battery < 1:
             raise ConfigError(f"mission.low_battery: must be a fraction in [0, 1), got {self.mission.low_battery!r}")
         if self.vehicle.signing_key:
@@ -225,13 +229,14 @@ class ServiceConfig:
 
 #: Every numeric field's lower bound: ``(field, low, strict, unit)``; strict means
 #: ``> low``, else ``>= low``. Each must also be finite. Fields with an upper bound too
-#: (``planner.time_limit``, ``planner.improve_*``, ``mission.low_battery``, ``journal.*``) are checked in
-#: :meth:`ServiceConfig.validate`.
+#: (``vehicle.link_timeout``, ``planner.time_limit``, ``planner.improve_*``, ``mission.low_battery``,
+#: ``journal.*``) are checked in :meth:`ServiceConfig.validate`.
 _RANGES = (
     ("zenoh.lease_ms", 0, True, "ms"),
     ("vehicle.speed", 0, True, "m/s"),
     ("vehicle.acceptance", 0, False, "m"),
     ("vehicle.connect_timeout", 0, True, "seconds"),
+    ("vehicle.link_timeout", 0, True, "seconds"),
     ("vehicle.deviation_limit", 0, False, "m"),
     ("vehicle.max_speed", 0, True, "m/s"),
     ("vehicle.pose_tolerance", 0, False, "m"),

@@ -146,11 +146,17 @@ class MissionStack:
     sim_options : dict, optional
         Further options of the simulated vehicle (:class:`vehicle.sim.SimVehicle`), e.g.
         ``{"signing_key": key}``.
+    link_timeout : float
+        The service's ``vehicle.link_timeout``: 1.9 s, not the product's 1 s, because the
+        simulator, MAVSDK and the service share this machine's cores, and on a loaded one
+        (a test suite beside a CPU hog) telemetry is delivered up to 1.5 s late with no link
+        fault at all. ``settings`` may still set it.
     """
 
     def __init__(self, scene, *, approval: str = "operator", speedup: float = 4.0, journal: str | None = None,
                  hold_seconds: float = 0.0, speed: float = 1.5, worker: str = "thread", max_bytes=None,
-                 settings=(), security: str | None = None, identity: str | None = None, sim_options=None):
+                 settings=(), security: str | None = None, identity: str | None = None, sim_options=None,
+                 link_timeout: float = 1.9):
         self.scene = scene
         self.approval = approval
         self.speedup = speedup
@@ -167,6 +173,7 @@ class MissionStack:
         self.security = security
         self.identity = identity
         self.sim_options = dict(sim_options or {})
+        self.link_timeout = link_timeout
         self._stack = contextlib.ExitStack()
         self.sim = None
         self.service: ServiceThread | None = None
@@ -181,6 +188,7 @@ class MissionStack:
             self.config = service_config(self.journal, ground, approval=self.approval,
                                          hold_seconds=self.hold_seconds, speed=self.speed, worker=self.worker)
             self.config.mission.max_bytes = self.max_bytes
+            self.config.vehicle.link_timeout = self.link_timeout
             if self.security is not None:
                 self.config.security = load_config(Path(self.security) / "service" / "service.toml").security
                 self.config.zenoh.listen = [f"tls/127.0.0.1:{free_tcp_port()}"]

@@ -74,6 +74,8 @@ CASES = [
     ("lease-negative", ["serve", "--set", "zenoh.lease_ms=-5"], 2, "zenoh.lease_ms"),
     ("hold-negative", ["serve", "--set", "mission.hold_seconds=-3"], 2, "mission.hold_seconds"),
     ("connect-timeout-zero", ["serve", "--set", "vehicle.connect_timeout=0"], 2, "vehicle.connect_timeout"),
+    ("link-timeout-two", ["serve", "--set", "vehicle.link_timeout=2"], 2, "vehicle.link_timeout"),
+    ("link-timeout-zero", ["serve", "--set", "vehicle.link_timeout=0"], 2, "vehicle.link_timeout"),
     ("speed-infinite", ["serve", "--set", "vehicle.speed=inf"], 2, "vehicle.speed"),
     ("max-bytes-zero", ["serve", "--set", "mission.max_bytes={\"map\": 0}"], 2, "mission.max_bytes.map"),
     ("log-level-unknown", ["--log-level", "loud", "scenes"], 2, "'loud'"),

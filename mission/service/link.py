@@ -94,7 +94,8 @@ class LinkMixin:
                 from vehicle.signing import load_key
 
                 key = load_key(self.config.vehicle.signing_key) if self.config.vehicle.signing_key else None
-                link = VehicleLink(home_enu=self.home_enu, on_event=self._on_vehicle_event, signing_key=key)
+                link = VehicleLink(home_enu=self.home_enu, on_event=self._on_vehicle_event, signing_key=key,
+                                   link_timeout=self.config.vehicle.link_timeout)
             try:
                 await link.connect(self.config.vehicle.url, timeout=self.config.vehicle.connect_timeout)
                 return link

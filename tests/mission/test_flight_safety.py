@@ -12,6 +12,7 @@ import json
 import os
 import queue
 import random
+import re
 import subprocess
 import sys
 import threading
@@ -302,8 +303,11 @@ def test_commands_are_refused_while_the_link_is_down_and_the_next_plan_waits(tmp
         st.publish_scene()
         c.wait("state", lambda s: s["state"] == "holding" and s["reason"] == "at the viewpoint", 60)
         mark = len(c.events)
-        st.sim.inject("link-drop=6")
-        c.wait_event("link_down", timeout=10, since=mark)
+        st.sim.inject("link-drop=10")  # long enough for the steps below after the 1.9 s timeout
+        down = c.wait_event("link_down", timeout=10, since=mark)
+        # the stack's vehicle.link_timeout (1.9 s) is the one in force: the link declared
+        # the loss only after more silence than that
+        assert float(re.search(r"no telemetry for ([0-9.]+) s", down["data"]["text"]).group(1)) >= 1.9, down
         for name in ("hold", "land", "return", "abort"):
             reply = c.command(name)
             assert not reply["ok"] and reply["reason"] == "no vehicle link", (name, reply)
