@@ -11,6 +11,7 @@ import os
 import stat
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -217,6 +218,18 @@ def _barrier(client: MissionClient) -> None:
     list(client.session.get(client.prefix + "scene", timeout=5))
 
 
+def _wait_for(probe, done, timeout: float):
+    """``probe()`` once ``done`` of it holds (polled), or TimeoutError with the last value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = probe()
+        if done(value):
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"still {value!r} after {timeout} s")
+        time.sleep(0.05)
+
+
 @pytest.mark.slow
 def test_roles_over_a_real_flight(pki, mission_stack_factory):
     """A feeder feeds, an observer watches and cannot command or feed, an operator
@@ -248,10 +261,14 @@ def test_roles_over_a_real_flight(pki, mission_stack_factory):
             assert not reply["ok"] and f"is {role}; approve needs the operator role" in reply["reason"], reply
 
         # an observer's input never reaches the service: a garbage pose from the feeder is
-        # counted as rejected (the probe works), the observer's is not even delivered
+        # counted as rejected (the probe works), the observer's, sent first, is not even
+        # delivered. The query barrier does not order the service's handling of a put (on a
+        # loaded machine the count lagged it), so the feeder's count is waited for.
+        tablet.publish("pose", b"\xff not json")
+        _barrier(tablet)
         lidar.publish("pose", b"\xff not json")
         _barrier(lidar)
-        tablet.publish("pose", b"\xff not json")
+        _wait_for(lambda: stack.service.call(lambda s: dict(s.rejected["pose"])), lambda c: c, 10)
         _barrier(tablet)
         counted = stack.service.call(lambda s: dict(s.rejected["pose"]))
         assert counted == {"garbage": 1}, counted
