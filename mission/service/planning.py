@@ -24,6 +24,7 @@ import multiprocessing
 import os
 import shutil
 import tempfile
+import threading
 import time
 import uuid
 
@@ -266,16 +267,32 @@ def _warm_up(algorithm: str, tethered: bool = False) -> bool:
 _IMPROVER_NICE = 19
 
 
-def _lower_priority(nice: int) -> None:
-    with contextlib.suppress(OSError, AttributeError):
-        os.nice(nice)
+#: How often a worker process checks that the service that started it is still there (s).
+_PARENT_POLL_S = 0.5
+
+
+def _worker_init(nice: int, parent: int) -> None:
+    """A worker process's start: its niceness, and a watch that ends it once ``parent``
+    (the service) is gone. A pool worker holds both ends of its own job pipe, so it never
+    sees the service die: killed (``kill -9``, the OOM killer) or leaving by ``os._exit``
+    before the pool's thread told the worker to stop, the service would leave it idle
+    for ever, one more at every restart of a ground station's unit."""
+    if nice:
+        with contextlib.suppress(OSError, AttributeError):
+            os.nice(nice)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_PARENT_POLL_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="vantage-parent-watch", daemon=True).start()
 
 
 def _new_executor(process: bool, nice: int = 0):
     if process:
         return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                      initializer=_lower_priority if nice else None,
-                                                      initargs=(nice,) if nice else ())
+                                                      initializer=_worker_init, initargs=(nice, os.getpid()))
     return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vantage-planner")
 
 
@@ -340,7 +357,10 @@ class PlanningWorker:
         if cold:
             log.warning("planner kernels ready after %.1f s", time.monotonic() - t0)
         self._executor = executor
-        self._closers.append(lambda: executor.shutdown(wait=False, cancel_futures=True))
+        # at the service's end a job still running is not waited for, and the worker is
+        # killed, not asked: a shutdown request is sent by the pool's own thread, which
+        # `vantage serve`'s os._exit may end first
+        self._closers.append(lambda: _kill(executor))
         self.stop_dir = tempfile.mkdtemp(prefix="vantage-stop-")
         self._closers.append(lambda: shutil.rmtree(self.stop_dir, ignore_errors=True))
 
@@ -429,7 +449,7 @@ class PlanningWorker:
         _kill(old)
         new = _new_executor(isinstance(old, concurrent.futures.ProcessPoolExecutor))
         self._executor = new
-        self._closers.append(lambda: new.shutdown(wait=False, cancel_futures=True))
+        self._closers.append(lambda: _kill(new))
         self._warming = asyncio.get_running_loop().run_in_executor(new, _warm_up, self.config.planner.algorithm)
         self._warming.add_done_callback(_retrieved)
         self._record("planner_restarted", {"reason": "a planning job ran over its budget",
