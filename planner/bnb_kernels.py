@@ -581,7 +581,7 @@ def _turn_walk_tail(M, W, turns, tmax, cmax, k, target, back):
     return par[4] * geo + end + (_credit(M, W, tmax, cmax, target) + back)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def turn_walk_table(M, W, target):
     """The turn-counting walk table for ``target`` with the multipliers in ``W[14]``, made
     afresh (for planner.bnb's _Bounder.lagrange), laid out ``[y, d, p, t]``."""
@@ -799,7 +799,7 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
     nxt[f] = 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
     """Set up the search from the start vertex ``s`` (the incumbent already in
     ``best_path``/``best_u``): the root's bound (returned) and its children as frame 0."""
@@ -827,7 +827,7 @@ def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
     return root_ub
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def resume(M, T, F, W, path, on_path, best_path, C, best_u, node_limit, pause_at):
     """Run the depth-first loop until it finishes (FINISHED), reaches ``node_limit``
     nodes (NODE_LIMIT) or ``pause_at`` nodes (PAUSED: call again to go on); a stopped or

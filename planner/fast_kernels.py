@@ -650,7 +650,7 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, combinat
                             contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _search_free(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                  w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, all_labels):
     """The search without a tether: :func:`_search` with the tether switched off."""
@@ -660,7 +660,7 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, combination, e
                    all_labels)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                      w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                      contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels):

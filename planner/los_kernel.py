@@ -10,7 +10,7 @@ from .jit import njit
 __all__ = ["los_kernel"]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def los_kernel(blocked_flat, shape, strides, cells, target, target_cell, n, out):  # pragma: no cover (compiled)
     ndim = len(shape)
     step = 1.0 / (n - 1)  # sample k is at k * step, the last at 1: numpy.linspace(0, 1, n) exactly
