@@ -21,6 +21,10 @@ from tests.helpers import oracle_risk, oracle_utility, random_scene, random_walk
 EXACT = ["bruteforce", "exact"]
 ALL = ["bruteforce", "exact", "approx", "approx-reference"]
 SLOW = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+#: pytest-timeout is a hang guard: in a fresh clone the first of these tests in a worker
+#: compiles every exact-planner kernel variant cold (100-200 s on an idle 2-core machine), and
+#: beside a CPU hog it once ran over the suite's 300 s
+COLD = pytest.mark.timeout(900)
 
 
 class _Fig4Cost(PathElement):
@@ -124,6 +128,7 @@ def _all_simple_paths_best(scene):
     return best
 
 
+@COLD
 @SLOW
 @given(seed=st.integers(0, 10_000), case=st.sampled_from([((3, 4), 4, None), ((3, 3), 8, None),
                                                           ((4, 3), 4, 2.0), ((2, 2, 2), 6, None),
@@ -140,6 +145,7 @@ def test_exact_planners_reach_the_independent_optimum(seed, case, combination):
         assert plan.stats["proven"] is True
 
 
+@COLD
 @SLOW
 @given(seed=st.integers(0, 10_000), case=st.sampled_from([((4, 4), 4, None), ((3, 3), 8, 2.5),
                                                           ((2, 2, 2), 26, None), ((4, 3), 4, 2.0)]),

@@ -16,10 +16,12 @@ from ui.map_view import MapView, heading_arrow
 
 
 def sync(test):
-    """Run an async test in a fresh event loop (no asyncio plugin needed)."""
+    """Run an async test in a fresh event loop (no asyncio plugin needed). The limit only
+    guards against a hang: a test's first plan may compile the planner's kernels (a fresh
+    clone, a loaded machine: 20 s was too little once)."""
     @functools.wraps(test)
     def run(*args, **kwargs):
-        asyncio.run(asyncio.wait_for(test(*args, **kwargs), 20))
+        asyncio.run(asyncio.wait_for(test(*args, **kwargs), 120))
 
     return run
 

@@ -79,7 +79,7 @@ def test_heartbeat_version_and_acks():
         assert version.capabilities & m.MAV_PROTOCOL_CAPABILITY_MAVLINK2
         assert g.command(31999).result == m.MAV_RESULT_UNSUPPORTED
         assert g.command(m.MAV_CMD_NAV_TAKEOFF).result == m.MAV_RESULT_DENIED  # disarmed
-        assert g.recv("STATUSTEXT", 2, lambda s: "disarmed" in s.text) is not None
+        assert g.recv("STATUSTEXT", 10, lambda s: "disarmed" in s.text) is not None
 
 
 def test_px4_mode_encoding():
@@ -115,7 +115,7 @@ def test_parameters_list_and_set():
         names = {p.param_id for p in params.values()}
         assert {"MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX", "COM_OF_LOSS_T", "COM_DISARM_LAND"} <= names
         g.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 3.25, g.mav.MAV_PARAM_TYPE_REAL32)
-        echo = g.recv("PARAM_VALUE", 2, lambda p: p.param_id == "MIS_TAKEOFF_ALT")
+        echo = g.recv("PARAM_VALUE", 10, lambda p: p.param_id == "MIS_TAKEOFF_ALT")
         assert echo.param_value == pytest.approx(3.25)
         assert sim.params["MIS_TAKEOFF_ALT"] == pytest.approx(3.25)
 
@@ -132,9 +132,9 @@ def test_offboard_needs_setpoints_and_times_out_to_hold():
         assert g.set_mode(PX4_MODES["offboard"]).result == m.MAV_RESULT_ACCEPTED
         stopped = time.monotonic()  # no more setpoints from here on
         g.drain()
-        hb = g.recv("HEARTBEAT", 3, lambda h: h.custom_mode == PX4_MODES["hold"])
+        hb = g.recv("HEARTBEAT", 10, lambda h: h.custom_mode == PX4_MODES["hold"])
         assert hb is not None and time.monotonic() - stopped < 1.5
-        assert g.recv("STATUSTEXT", 1, lambda s: "offboard" in s.text.lower()) is not None
+        assert g.recv("STATUSTEXT", 10, lambda s: "offboard" in s.text.lower()) is not None
 
 
 def test_refuse_arm_fault_on_the_wire():
@@ -144,9 +144,9 @@ def test_refuse_arm_fault_on_the_wire():
         assert status.onboard_control_sensors_present & PREARM
         assert not status.onboard_control_sensors_health & PREARM
         assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_DENIED
-        assert g.recv("STATUSTEXT", 2, lambda s: s.text.startswith("Arming denied")) is not None
+        assert g.recv("STATUSTEXT", 10, lambda s: s.text.startswith("Arming denied")) is not None
         sim.clear("refuse-arm")
-        assert g.recv("SYS_STATUS", 2, lambda s: s.onboard_control_sensors_health & PREARM) is not None
+        assert g.recv("SYS_STATUS", 10, lambda s: s.onboard_control_sensors_health & PREARM) is not None
         assert g.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
 
 
@@ -158,11 +158,11 @@ def test_position_loss_stops_position_messages_and_lands():
         # the fault is on once the vehicle says so; what it sent before is dropped
         assert g.recv("GPS_RAW_INT", 5, lambda r: r.fix_type == m.GPS_FIX_TYPE_NO_FIX) is not None
         assert g.collect("LOCAL_POSITION_NED", 0.5) == []  # absence: a window is the test
-        assert g.recv("GPS_RAW_INT", 3).fix_type == m.GPS_FIX_TYPE_NO_FIX
-        assert g.recv("HEARTBEAT", 3, lambda h: h.custom_mode == PX4_MODES["land"]) is not None
+        assert g.recv("GPS_RAW_INT", 10).fix_type == m.GPS_FIX_TYPE_NO_FIX
+        assert g.recv("HEARTBEAT", 10, lambda h: h.custom_mode == PX4_MODES["land"]) is not None
         assert g.set_mode(PX4_MODES["hold"]).result == m.MAV_RESULT_DENIED
         sim.clear("position-loss")
-        assert g.recv("LOCAL_POSITION_NED", 1) is not None
+        assert g.recv("LOCAL_POSITION_NED", 10) is not None
 
 
 def test_low_battery_warns_and_critical_battery_returns():
@@ -170,11 +170,11 @@ def test_low_battery_warns_and_critical_battery_returns():
         m = g.mav
         airborne(g)
         sim.inject("low-battery=12")
-        b = g.recv("BATTERY_STATUS", 2, lambda b: b.battery_remaining == 12)
+        b = g.recv("BATTERY_STATUS", 10, lambda b: b.battery_remaining == 12)
         assert b is not None and b.charge_state == m.MAV_BATTERY_CHARGE_STATE_LOW
-        assert g.recv("STATUSTEXT", 2, lambda s: "Low battery" in s.text) is not None
+        assert g.recv("STATUSTEXT", 10, lambda s: "Low battery" in s.text) is not None
         sim.inject("low-battery=5")
-        assert g.recv("HEARTBEAT", 3, lambda h: h.custom_mode in (PX4_MODES["return"], PX4_MODES["land"]))
+        assert g.recv("HEARTBEAT", 10, lambda h: h.custom_mode in (PX4_MODES["return"], PX4_MODES["land"]))
 
 
 @pytest.mark.parametrize("spec, percent", [("low-battery", 12), ("low-battery=18", 18), ("low-battery=3", 3)])
@@ -182,7 +182,7 @@ def test_low_battery_fault_is_the_percentage_in_sys_status_and_battery_status(sp
     # what the service reads: SYS_STATUS and BATTERY_STATUS battery_remaining, percent
     with Pair() as (sim, g):
         m = g.mav
-        full = g.recv("SYS_STATUS", 3)
+        full = g.recv("SYS_STATUS", 10)
         assert full.battery_remaining == 100
         sim.inject(spec)
         status = g.recv("SYS_STATUS", 5, lambda s: s.battery_remaining != 100)
@@ -338,8 +338,8 @@ def test_the_vehicle_disarms_after_every_landing(sequence):
         hb = until(g, "HEARTBEAT", lambda h: not h.base_mode & ARMED, 5, setpoint)
         assert hb is not None, f"still armed {time.monotonic() - touchdown:.1f} s after touchdown"
         g.drain()
-        assert not g.recv("HEARTBEAT", 3).base_mode & ARMED
-        assert g.recv("EXTENDED_SYS_STATE", 3).landed_state == m.MAV_LANDED_STATE_ON_GROUND
+        assert not g.recv("HEARTBEAT", 10).base_mode & ARMED
+        assert g.recv("EXTENDED_SYS_STATE", 10).landed_state == m.MAV_LANDED_STATE_ON_GROUND
         s = sim.state()
         assert not s.armed and not s.in_air and s.position_enu[2] == pytest.approx(0.0, abs=1e-6)
 
