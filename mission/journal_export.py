@@ -76,7 +76,7 @@ def _command_entry_schema() -> dict:
 
 
 def _plan_entry_schema() -> dict:
-    """A ``plan`` entry: the ``vantage.plan/1`` message plus the seconds it took."""
+    """A ``plan`` entry: the ``vantage.plan/2`` message plus the seconds it took."""
     plan = SCHEMAS["plan"]
     return {**plan, "properties": {**plan["properties"], "planning_s": {"type": "number", "minimum": 0}}}
 

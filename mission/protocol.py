@@ -65,6 +65,9 @@ __all__ = [
     "rewards_to_payload",
     "plan_to_payload",
     "plan_from_payload",
+    "upgrade_plan",
+    "format_of",
+    "VERSIONS",
     "command_from_payload",
     "command_to_payload",
     "reply_to_payload",
@@ -78,6 +81,16 @@ __all__ = [
 ]
 
 VERSION = 1
+#: Each message kind's version (:data:`VERSION` unless named): ``plan/2`` says where its
+#: start came from (``start_source``, ``home_source``, ``home``), ``state/2`` where the
+#: vehicle's home is (``home``). docs/protocol.md has what changed.
+VERSIONS = {"plan": 2, "state": 2, "plans": 2}
+
+
+def format_of(kind: str) -> str:
+    """The ``format`` string of a message kind at this version: ``vantage.<kind>/<N>``."""
+    return f"vantage.{kind}/{VERSIONS.get(kind, VERSION)}"
+
 #: How the service is protected (docs/security.md): ``off`` on loopback only, ``insecure``
 #: open to the network by the operator's --insecure, else the identities' credentials.
 SECURITY_MODES = ("off", "insecure", "mtls", "mtls+password", "password")
@@ -135,7 +148,7 @@ _CELL = {"type": "array", "items": {"type": "integer", "minimum": 0}, "minItems"
 
 
 def _fmt(kind: str) -> dict:
-    return {"const": f"vantage.{kind}/{VERSION}"}
+    return {"const": format_of(kind)}
 
 
 SCHEMAS: dict[str, dict] = {
@@ -219,7 +232,7 @@ SCHEMAS: dict[str, dict] = {
         },
     },
     "plan": {
-        "title": "vantage.plan/1: a proposed plan and what became of it",
+        "title": "vantage.plan/2: a proposed plan and what became of it",
         "type": "object",
         "required": ["format", "id", "scene_revision", "state", "path", "points", "reward", "risk",
                      "risk_breakdown", "utility", "algorithm"],
@@ -240,6 +253,14 @@ SCHEMAS: dict[str, dict] = {
             "stats": {"type": "object"},
             "reason": {"type": "string"},
             "time": _NUM,
+            "start_source": {
+                "description": "where the plan's start came from: the vehicle's position (telemetry, pose) or its "
+                               "home's source (--start, vehicle.home, map, pose, gps, journal)",
+                "type": ["string", "null"]},
+            "home_source": {"description": "the source of the vehicle's home in force (docs/mission.md, The home)",
+                            "type": ["string", "null"]},
+            "home": {"description": "the vehicle's home in force, map ENU metres",
+                     "type": ["array", "null"], "items": _NUM, "minItems": 3, "maxItems": 3},
             "greedy": {
                 "type": "object",
                 "required": ["path", "reward", "risk", "utility", "risk_breakdown"],
@@ -255,7 +276,7 @@ SCHEMAS: dict[str, dict] = {
         },
     },
     "state": {
-        "title": "vantage.state/1: the mission state and a vehicle snapshot, at a steady rate",
+        "title": "vantage.state/2: the mission state and a vehicle snapshot, at a steady rate",
         "type": "object",
         "required": ["format", "seq", "time", "state", "plan_id", "pending_plan_id", "scene_revision",
                      "vehicle", "rejected"],
@@ -275,6 +296,24 @@ SCHEMAS: dict[str, dict] = {
             "vehicle": {"type": ["object", "null"]},
             "rejected": {"type": "object"},
             "security": {"type": "string", "enum": list(SECURITY_MODES)},
+            "home": {
+                "description": "where the vehicle's home is in the map and which source says so; while it is not "
+                               "located, why (problem); conflict: a source contradicts the home a flight uses",
+                "type": "object",
+                "required": ["enu", "cell", "source", "problem", "claims"],
+                "additionalProperties": False,
+                "properties": {
+                    "enu": {"type": ["array", "null"], "items": _NUM, "minItems": 3, "maxItems": 3},
+                    "cell": {"type": ["array", "null"], "items": {"type": "integer"}, "minItems": 2, "maxItems": 3},
+                    "source": {"type": ["string", "null"]},
+                    "problem": {"type": ["string", "null"]},
+                    "conflict": {"type": ["string", "null"]},
+                    "claims": {"type": "array", "items": {
+                        "type": "object", "required": ["source", "enu", "vertical"], "additionalProperties": False,
+                        "properties": {"source": {"type": "string"}, "vertical": {"type": "boolean"},
+                                       "enu": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}}}},
+                },
+            },
             "improving": {
                 "description": "the exact planner improving the pending proposal (planner.improve_seconds): "
                                "its last report; null when none runs",
@@ -311,7 +350,7 @@ SCHEMAS: dict[str, dict] = {
         },
     },
     "plans": {
-        "title": "vantage.plans/1: every plan still proposed or approved, for a console that attaches late",
+        "title": "vantage.plans/2: every plan still proposed or approved, for a console that attaches late",
         "type": "object",
         "required": ["format", "plans"],
         "additionalProperties": False,
@@ -422,7 +461,7 @@ def decode_input(kind: str, raw: bytes, max_bytes: int | None = None) -> dict:
     if not isinstance(msg, dict):
         raise ProtocolError("garbage", "$", f"must be a JSON object, got {_short(msg)}")
     fmt = msg.get("format")
-    want = f"vantage.{kind}/{VERSION}"
+    want = format_of(kind)
     if fmt != want:
         if isinstance(fmt, str) and fmt.startswith(f"vantage.{kind}/"):
             raise ProtocolError("wrong_version", "$.format", f"version {fmt!r} is not supported; expected {want!r}")
@@ -607,7 +646,7 @@ def _first_free(fields: dict) -> list[int]:
 def map_to_payload(fields: dict, *, binary: bool = False) -> dict:
     """Scene-format map fields as a ``vantage.map/1`` message; with ``binary`` the
     occupancy goes as base64 bytes (for large grids)."""
-    msg = {"format": f"vantage.map/{VERSION}"}
+    msg = {"format": format_of("map")}
     msg.update({k: fields[k] for k in _MAP_SCENE_FIELDS if k in fields})
     occ = fields["occupancy"]
     if binary:
@@ -646,7 +685,7 @@ def poi_from_payload(msg: dict) -> Poi:
 
 
 def poi_to_payload(poi: Poi) -> dict:
-    msg = {"format": f"vantage.poi/{VERSION}", "position": [float(v) for v in poi.position]}
+    msg = {"format": format_of("poi"), "position": [float(v) for v in poi.position]}
     if poi.facing is not None:
         msg["facing"] = [float(v) for v in poi.facing]
     return msg
@@ -659,7 +698,7 @@ def pose_from_payload(msg: dict) -> tuple[float, float, float]:
 
 
 def pose_to_payload(position, yaw: float | None = None, time: float | None = None) -> dict:
-    msg = {"format": f"vantage.pose/{VERSION}", "position": [float(v) for v in position]}
+    msg = {"format": format_of("pose"), "position": [float(v) for v in position]}
     if yaw is not None:
         msg["yaw"] = float(yaw)
     if time is not None:
@@ -706,7 +745,7 @@ def rewards_from_payload(msg: dict) -> np.ndarray:
 
 def rewards_to_payload(values, *, binary: bool = False) -> dict:
     values = np.asarray(values, dtype=np.float64)
-    msg = {"format": f"vantage.rewards/{VERSION}"}
+    msg = {"format": format_of("rewards")}
     if binary:
         msg["shape"] = list(values.shape)
         msg["values_b64"] = base64.b64encode(values.astype("<f4").tobytes()).decode()
@@ -779,7 +818,7 @@ def current_scene_to_payload(map_fields: dict | None, poi: Poi | None, rewards, 
     if m is not None:
         h = hashlib.sha256(encode({"map": m, "poi": p, "rewards": r}))
         revision = h.hexdigest()[:16]
-    msg = {"format": f"vantage.current_scene/{VERSION}", "seq": int(seq), "revision": revision, "map": m,
+    msg = {"format": format_of("current_scene"), "seq": int(seq), "revision": revision, "map": m,
            "poi": p, "rewards": r}
     if time is not None:
         msg["time"] = float(time)
@@ -811,12 +850,12 @@ def current_scene_from_payload(msg: dict) -> tuple[dict | None, Poi | None, np.n
 
 
 def plans_to_payload(plans) -> dict:
-    """Plan messages (``vantage.plan/1``) as one ``vantage.plans/1`` answer."""
-    return {"format": f"vantage.plans/{VERSION}", "plans": list(plans)}
+    """Plan messages (``vantage.plan/2``) as one ``vantage.plans/2`` answer."""
+    return {"format": format_of("plans"), "plans": list(plans)}
 
 
 def plans_from_payload(msg: dict) -> list[dict]:
-    """The plan messages of a checked ``vantage.plans/1`` answer, each checked."""
+    """The plan messages of a checked ``vantage.plans/2`` answer, each checked."""
     for k, plan in enumerate(msg["plans"]):
         validate(plan, SCHEMAS["plan"], f"$.plans[{k}]")
     return list(msg["plans"])
@@ -826,12 +865,15 @@ def plans_from_payload(msg: dict) -> list[dict]:
 
 
 def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "proposed", time: float | None = None,
-                    reason: str | None = None, greedy=None) -> dict:
-    """A :class:`planner.Plan` as a ``vantage.plan/1`` message; ``greedy`` (a Plan, from
-    :func:`planner.greedy_plan` on the same problem) goes in as the comparison."""
+                    reason: str | None = None, greedy=None, start_source: str | None = None,
+                    home_source: str | None = None, home=None) -> dict:
+    """A :class:`planner.Plan` as a ``vantage.plan/2`` message; ``greedy`` (a Plan, from
+    :func:`planner.greedy_plan` on the same problem) goes in as the comparison;
+    ``start_source``, ``home_source`` and ``home`` (map ENU metres) say where the
+    plan's start came from (docs/mission.md, "The home")."""
     d = plan.to_dict()
     msg = {
-        "format": f"vantage.plan/{VERSION}",
+        "format": format_of("plan"),
         "id": plan_id,
         "scene_revision": scene_revision,
         "state": state,
@@ -851,6 +893,9 @@ def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "pr
         msg["time"] = float(time)
     if reason:
         msg["reason"] = reason
+    msg["start_source"] = start_source
+    msg["home_source"] = home_source
+    msg["home"] = None if home is None else [float(v) for v in home]
     if greedy is not None and all(math.isfinite(v) for v in (greedy.reward, greedy.risk, greedy.utility)):
         g = greedy.to_dict()
         msg["greedy"] = {k: g[k] for k in ("path", "reward", "risk", "utility", "risk_breakdown")}
@@ -863,8 +908,18 @@ def _finite_or_none(value):
     return value
 
 
+def upgrade_plan(msg: dict) -> dict:
+    """A journaled plan of an earlier version as this version's message (a ``plan/1``
+    does not say where its start came from: ``start_source`` None)."""
+    if isinstance(msg, dict) and msg.get("format") == "vantage.plan/1":
+        msg = dict(msg, format=format_of("plan"))
+        for key in ("start_source", "home_source", "home"):
+            msg.setdefault(key, None)
+    return msg
+
+
 def plan_from_payload(msg: dict):
-    """A ``vantage.plan/1`` message back as a :class:`planner.Plan` (plus its id,
+    """A ``vantage.plan/2`` message back as a :class:`planner.Plan` (plus its id,
     revision and state as attributes of the returned tuple)."""
     from planner.base import Plan
 
@@ -887,7 +942,7 @@ def command_from_payload(name: str, raw: bytes | None, parameters: str = "") -> 
     the selector's parameters (``?plan_id=...``)."""
     if name not in COMMANDS:
         raise ProtocolError("invalid", "$.command", f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
-    msg = {"format": f"vantage.command/{VERSION}"}
+    msg = {"format": format_of("command")}
     if raw:
         msg = decode_input("command", raw)
     for part in (parameters or "").split(";"):
@@ -899,7 +954,7 @@ def command_from_payload(name: str, raw: bytes | None, parameters: str = "") -> 
 
 
 def command_to_payload(plan_id: str | None = None, console: str | None = None) -> dict:
-    msg = {"format": f"vantage.command/{VERSION}"}
+    msg = {"format": format_of("command")}
     if plan_id is not None:
         msg["plan_id"] = plan_id
     if console is not None:
@@ -908,7 +963,7 @@ def command_to_payload(plan_id: str | None = None, console: str | None = None) -
 
 
 def reply_to_payload(command: str, ok: bool, state: str, reason: str = "", plan_id: str | None = None) -> dict:
-    msg = {"format": f"vantage.reply/{VERSION}", "command": command, "ok": bool(ok), "state": state,
+    msg = {"format": format_of("reply"), "command": command, "ok": bool(ok), "state": state,
            "plan_id": plan_id}
     if reason:
         msg["reason"] = reason

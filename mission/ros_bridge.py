@@ -11,7 +11,7 @@ Two halves:
 * Pure conversions on plain data, in pairs (``*_from_ros`` / ``*_to_ros``), usable and
   tested without ROS installed: :class:`Grid` (an OccupancyGrid's fields) <-> ``vantage.map/1``
   and ``vantage.rewards/1``, points and poses <-> ``vantage.poi/1`` and ``vantage.pose/1``,
-  ``vantage.plan/1`` -> the poses of a ``nav_msgs/Path``, ``vantage.state/1`` -> the key/values
+  ``vantage.plan/2`` -> the poses of a ``nav_msgs/Path``, ``vantage.state/2`` -> the key/values
   of a ``diagnostic_msgs/DiagnosticStatus``.
 * :class:`RosBridge`, the rclpy node, and :func:`run`. This module is the only one that
   imports rclpy (tests/test_architecture.py), and only inside functions, so importing it
@@ -290,7 +290,7 @@ def poi_from_ros(frame: str, position, orientation=None, *, expected_frame: str 
     ``vantage.poi/1`` message; a pose's yaw is the POI's facing."""
     _check_frame("header.frame_id", frame, expected_frame)
     x, y, z = _finite("point", position)
-    msg = {"format": f"vantage.poi/{P.VERSION}", "position": [x, y]}
+    msg = {"format": P.format_of("poi"), "position": [x, y]}
     if orientation is not None:
         _, _, yaw = quaternion_to_rpy(orientation)
         msg["facing"] = [math.cos(yaw), math.sin(yaw)]
@@ -328,7 +328,7 @@ def pose_to_ros(msg: dict) -> tuple[tuple, tuple, float | None]:
 
 
 def path_from_plan(plan: dict, altitude: float = DEFAULT_ALTITUDE, poi=None) -> list[tuple]:
-    """The poses of a ``nav_msgs/Path`` for a ``vantage.plan/1`` message: one
+    """The poses of a ``nav_msgs/Path`` for a ``vantage.plan/2`` message: one
     ``(x, y, z, qx, qy, qz, qw)`` per waypoint, at the cell centres (map metres), a 2-D plan
     at ``altitude``; each facing the next waypoint, the last facing ``poi`` (x, y) when
     given (else as the one before)."""
@@ -354,7 +354,7 @@ def plan_points_from_path(poses, ndim: int = 2) -> list[list[float]]:
 
 def diagnostic_values(state: dict, plan: dict | None) -> tuple[int, str, list[tuple[str, str]]]:
     """``(level, message, [(key, value)])`` of a ``diagnostic_msgs/DiagnosticStatus`` for
-    a ``vantage.state/1`` message and the current plan: the state, the plan ids, utility,
+    a ``vantage.state/2`` message and the current plan: the state, the plan ids, utility,
     reward, risk and each risk element's contribution (``risk.<element>``; its raw measure
     as ``risk.<element>.measure``), the vehicle's
     link and battery. Level 0 OK, 1 WARN (holding, or no vehicle link), 2 ERROR (failed)."""

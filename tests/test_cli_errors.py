@@ -70,6 +70,8 @@ CASES = [
     ("journal-read-only-folder", _journal_in_read_only_folder, 2, "not writable"),
     ("bench-json-unwritable", ["bench", "--json", "/nonexistent/x.json"], 2, "/nonexistent/x.json"),
     ("serve-vehicle-url", ["serve", "--vehicle-url", "bogus://x"], 2, "'bogus://x'"),
+    ("serve-start-not-finite", ["serve", "--start", "nan,1"], 2, "--start: expected X,Y or X,Y,Z finite metres"),
+    ("serve-start-one-number", ["serve", "--start", "3"], 2, "'3'"),
     ("console-port-not-a-number", ["console", "--connect", "tcp/127.0.0.1:notaport"], 2, "notaport"),
     ("lease-negative", ["serve", "--set", "zenoh.lease_ms=-5"], 2, "zenoh.lease_ms"),
     ("hold-negative", ["serve", "--set", "mission.hold_seconds=-3"], 2, "mission.hold_seconds"),

@@ -78,7 +78,23 @@ class Telemetry:
     time : float
         ``time.monotonic()`` of the snapshot, seconds.
     position_enu, velocity_enu : tuple of float or None
-        Map ENU metres and metres per second; ``None`` until the vehicle reports them.
+        Map ENU metres and metres per second; ``None`` until the vehicle reports them
+        (``position_enu`` also while the link's frame is not placed in the map:
+        :meth:`VehicleLink.place`).
+    position_ned : tuple of float or None
+        The vehicle's own local NED position, metres from its local origin (its home),
+        whatever the link knows of the map.
+    global_position : tuple of float or None
+        Latitude and longitude (degrees) and altitude (metres above mean sea level) the
+        vehicle reports (GLOBAL_POSITION_INT); ``None`` until it does.
+    gps_ok : bool
+        The vehicle says its global position is valid (health ``is_global_position_ok``).
+    gps_uncertainty : float or None
+        Horizontal uncertainty of the GPS fix, metres (GPS_RAW_INT ``h_acc``); ``None``
+        when the vehicle does not report it.
+    gps_fix : int or None
+        The GPS fix type (MAVLink GPS_FIX_TYPE: 0 no GPS, 1 no fix, 2 2-D, 3 3-D, 4 DGPS,
+        5 RTK float, 6 RTK fixed); ``None`` until the vehicle reports one.
     position_ok : bool
         Whether the vehicle's local position estimate is valid and fresh (< 1 s old).
     yaw_enu : float or None
@@ -102,6 +118,11 @@ class Telemetry:
     time: float = 0.0
     position_enu: tuple[float, float, float] | None = None
     velocity_enu: tuple[float, float, float] | None = None
+    position_ned: tuple[float, float, float] | None = None
+    global_position: tuple[float, float, float] | None = None
+    gps_ok: bool = False
+    gps_uncertainty: float | None = None
+    gps_fix: int | None = None
     position_ok: bool = False
     yaw_enu: float | None = None
     mode: str = "unknown"
@@ -234,9 +255,12 @@ class VehicleLink:
 
     Parameters
     ----------
-    home_enu : tuple of float
+    home_enu : tuple of float or None
         Map ENU position (metres) of the vehicle's local NED origin (its home): the
-        map-origin-to-home offset. See :func:`vehicle.frames.scene_home_enu`.
+        map-origin-to-home offset. See :func:`vehicle.frames.scene_home_enu`. ``None``:
+        not known yet; the link connects and reports the vehicle's own (local and
+        global) positions, but nothing in the map frame until :meth:`place`, and refuses
+        to fly (``NotReady``).
     link_timeout : float
         Telemetry silence (s) after which the link counts as lost. Must stay below 2.
     command_timeout : float
@@ -264,7 +288,7 @@ class VehicleLink:
     ):
         if not 0 < link_timeout < 2:
             raise ValueError(f"link_timeout must be in (0, 2) s, got {link_timeout!r}")
-        self.frame = LocalFrame(tuple(float(v) for v in home_enu))
+        self.frame: LocalFrame | None = None if home_enu is None else LocalFrame(tuple(float(v) for v in home_enu))
         self.link_timeout = float(link_timeout)
         self.command_timeout = float(command_timeout)
         self._on_event = on_event
@@ -348,7 +372,7 @@ class VehicleLink:
                 await asyncio.wait_for(set_rate(5.0), 1.0)
         # first telemetry, so that a snapshot is meaningful when connect returns
         deadline = time.monotonic() + min(timeout, 5.0)
-        while self._t.position_enu is None and time.monotonic() < deadline:
+        while self._t.position_ned is None and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
 
     async def _add_connection(self, url: str):
@@ -382,6 +406,11 @@ class VehicleLink:
         except OSError as e:
             relay.close()
             raise ConnectError("connect", f"cannot open {url}: {e}") from None
+
+    @property
+    def health_known(self) -> bool:
+        """Whether a health report (readiness, GPS validity) has arrived since connecting."""
+        return "health" in self._heard
 
     @property
     def connected(self) -> bool:
@@ -537,6 +566,9 @@ class VehicleLink:
             (tel.subscribe_health, self._on_health),
             (tel.subscribe_status_text, self._on_status_text),
             (tel.subscribe_home, self._on_home),
+            (tel.subscribe_position, self._on_global_position),
+            (tel.subscribe_raw_gps, self._on_raw_gps),
+            (tel.subscribe_gps_info, lambda g: self._update(gps_fix=int(g.fix_type))),
             (lambda: self._direct.subscribe_message("NAMED_VALUE_FLOAT"), self._on_named_value),
         ]
         for subscribe, handler in streams:
@@ -579,13 +611,47 @@ class VehicleLink:
         if not np.all(np.isfinite(p)):
             return
         self._last_position_rx = time.monotonic()
-        enu = self.frame.to_enu(p)
         venu = np.array([v[1], v[0], -v[2]])
+        ned = tuple(float(c) for c in p)
         self._update(
-            position_enu=tuple(float(c) for c in enu),
+            position_ned=ned,
+            position_enu=self._enu(ned),
             velocity_enu=tuple(float(c) for c in venu),
             position_ok=self._health.local_position_ok,
         )
+
+    def _enu(self, ned) -> tuple[float, float, float] | None:
+        if ned is None or self.frame is None:
+            return None
+        return tuple(float(c) for c in self.frame.to_enu(np.asarray(ned, dtype=np.float64)))
+
+    def place(self, home_enu) -> None:
+        """Place the vehicle's local frame in the map: its origin (the vehicle's home) is
+        at ``home_enu`` (map ENU metres); ``None`` takes the placement back. Positions in
+        the map frame are reported from now on (the last one at once)."""
+        self.frame = None if home_enu is None else LocalFrame(tuple(float(v) for v in home_enu))
+        self._update(position_enu=self._enu(self._t.position_ned))
+
+    def _placed(self, step: str) -> LocalFrame:
+        """The frame, for a step that needs map positions.
+
+        Raises
+        ------
+        NotReady
+            The link's frame is not placed in the map (:meth:`place`).
+        """
+        if self.frame is None:
+            raise NotReady(step, "the vehicle's home is not placed in the map")
+        return self.frame
+
+    def _on_global_position(self, pos) -> None:
+        values = (pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m)
+        if all(math.isfinite(v) for v in values):
+            self._update(global_position=tuple(float(v) for v in values))
+
+    def _on_raw_gps(self, raw) -> None:
+        h = raw.horizontal_uncertainty_m
+        self._update(gps_uncertainty=float(h) if math.isfinite(h) and h > 0 else None)
 
     def _on_attitude(self, e) -> None:
         if math.isfinite(e.yaw_deg):
@@ -605,7 +671,10 @@ class VehicleLink:
             self._update(battery=r / 100.0)  # MAVSDK 4 reports 0..100 (1 % is 1.0, not full)
 
     def _on_health(self, h) -> None:
+        self._heard.add("health")
         self._health = Readiness(bool(h.is_armable), bool(h.is_local_position_ok), bool(h.is_home_position_ok))
+        if bool(h.is_global_position_ok) != self._t.gps_ok:
+            self._update(gps_ok=bool(h.is_global_position_ok))
         if not h.is_local_position_ok and self._t.position_ok:
             self._update(position_ok=False)
 
@@ -650,7 +719,7 @@ class VehicleLink:
         self._require_link("wait for readiness")
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if self._health.ready and self._t.position_enu is not None:
+            if self._health.ready and self._t.position_ned is not None:
                 return self._health
             await asyncio.sleep(0.05)
         reasons = self._health.problems() or ["no position received"]
@@ -764,15 +833,14 @@ class VehicleLink:
             raise NotReady(step, "the vehicle is not armed")
         await self._call(step, lambda: self._action.set_takeoff_altitude(float(altitude)))
         await self._call(step, self._action.takeoff)
-        target_z = self.frame.home_enu[2] + altitude
 
         def reached() -> bool:
-            p = self._t.position_enu
+            p = self._t.position_ned  # the altitude is above home, the local origin
             if not self._t.armed:
                 raise FlightAborted(step, "the vehicle disarmed during takeoff" + self._recent_status(5))
             v = self._t.velocity_enu
             climbing = v is not None and abs(v[2]) > 0.2
-            return p is not None and abs(p[2] - target_z) < 0.15 and self._t.in_air and not climbing
+            return p is not None and abs(-p[2] - altitude) < 0.15 and self._t.in_air and not climbing
 
         await self._wait_for(step, reached, timeout or self.command_timeout + altitude * 3, "at altitude")
 
@@ -820,8 +888,8 @@ class VehicleLink:
             raise
         if not wait:
             return
-        p = self._t.position_enu
-        height = (p[2] - self.frame.home_enu[2]) if p is not None else 5.0
+        p = self._t.position_ned
+        height = -p[2] if p is not None else 5.0
         await self._wait_for(step, lambda: not self._t.in_air, timeout or self.command_timeout + 3 * height, "landed")
 
     async def return_to_launch(self) -> None:
@@ -873,11 +941,12 @@ class VehicleLink:
         path = _flight_path(path_enu, speed, acceptance_radius, acceleration)
         step = label
         self._require_airborne(step)
+        frame = self._placed(step)
         t = self._t
-        here = self.frame.to_ned(t.position_enu)
-        route = np.vstack([here, self.frame.to_ned(path)])  # route[k + 1] is waypoint k
+        here = np.asarray(t.position_ned, dtype=np.float64)
+        route = np.vstack([here, frame.to_ned(path)])  # route[k + 1] is waypoint k
         follower = Follower(route, speed=speed, acceleration=acceleration, acceptance_radius=acceptance_radius)
-        aim = _Aim(None if poi_enu is None else self.frame.to_ned(np.asarray(poi_enu, dtype=np.float64)),
+        aim = _Aim(None if poi_enu is None else frame.to_ned(np.asarray(poi_enu, dtype=np.float64)),
                    self._yaw_ned_deg)  # fmt: skip
         collisions_before = len(self._collisions)
         tether_free = not t.tether_at_limit  # a limit counts once the tether was free
@@ -906,7 +975,7 @@ class VehicleLink:
         t = self._t
         if not (t.armed and t.in_air):
             raise NotReady(step, "the vehicle must be armed and in the air (take off first)")
-        if t.position_enu is None or not self._health.local_position_ok:
+        if t.position_ned is None or not self._health.local_position_ok:
             raise NotReady(step, "no valid local position")
 
     async def _setpoint(self, step: str, aim: _Aim, p: np.ndarray, v: np.ndarray) -> None:
@@ -956,7 +1025,7 @@ class VehicleLink:
             last_tick = now
             self._check_flight(step, follower.reached, n, started, collisions_before)
             tether_free = self._check_tether(step, follower.reached, n, tether_free)
-            vehicle = self.frame.to_ned(self._t.position_enu)
+            vehicle = np.asarray(self._t.position_ned, dtype=np.float64)
             for k in follower.reached_since(vehicle):
                 enu = tuple(float(c) for c in path[k - 1])
                 if record:
@@ -1016,9 +1085,8 @@ class VehicleLink:
     async def _freeze(self, step: str, PositionNedYaw, yaw: float, error: BaseException) -> None:
         """After an interrupted flight: stop at the vehicle's position, then hold
         (unless the vehicle is already landing after a collision)."""
-        p = self._t.position_enu
-        if p is not None:
-            ned = self.frame.to_ned(p)
+        ned = self._t.position_ned
+        if ned is not None:
             with contextlib.suppress(Exception):
                 await self._offboard.set_position_ned(PositionNedYaw(float(ned[0]), float(ned[1]), float(ned[2]), yaw))
         if isinstance(error, Collision):
@@ -1092,7 +1160,8 @@ class VehicleLink:
         self._require_link(step)
         geo = await self._geo(step)
         items = []
-        for k, p in enumerate(self.frame.to_ned(np.atleast_2d(np.asarray(path_enu, dtype=np.float64)))):
+        frame = self._placed(step)
+        for k, p in enumerate(frame.to_ned(np.atleast_2d(np.asarray(path_enu, dtype=np.float64)))):
             lat, lon, alt = ned_to_geodetic(p, geo)
             items.append(
                 MissionItem(
@@ -1118,6 +1187,7 @@ class VehicleLink:
         """The vehicle's mission as an ``(n, 3)`` map ENU array (positional items only)."""
         step = "download mission"
         self._require_link(step)
+        frame = self._placed(step)
         geo = await self._geo(step)
         from mavsdk.exceptions import MavsdkError
 
@@ -1136,7 +1206,7 @@ class VehicleLink:
                 ned = geodetic_to_ned(it.x / 1e7, it.y / 1e7, it.z, geo)
             else:
                 continue
-            out.append(self.frame.to_enu(ned))
+            out.append(frame.to_enu(ned))
         return np.array(out).reshape(-1, 3)
 
     async def mission_progress(self) -> tuple[int, int]:

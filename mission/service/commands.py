@@ -138,6 +138,8 @@ class CommandsMixin:
             return False, "no map yet"
         if state in ("returning", "landing") or self._ending:
             return False, f"the mission is {self._ending or state}"
+        if not self.home.located or self._home_conflict:
+            return False, f"no home: {self._home_conflict or self.home.problem}"
         self.request_plan("replan command")
         return True, ""
 
@@ -199,6 +201,10 @@ class CommandsMixin:
             return f"the mission is {self._ending or state}"
         if state != "executing" and not self.machine.can("executing"):
             return f"the mission is {state}; replan first"
+        if not self.home.located:
+            return f"no home: {self.home.problem}"
+        if self._home_conflict:
+            return f"home conflict: {self._home_conflict}"
         if self.link is None and not self._connecting:
             return "no vehicle link"
         if self.link is not None and not self.link.link_alive:

@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import time
 
 from .. import protocol as P
@@ -25,6 +26,7 @@ from ..machine import AIRBORNE_STATES, STATES, MissionMachine
 from ..security import access_control, check_exposure
 from .commands import CommandsMixin
 from .flight import FlightMixin
+from .home import Home, HomeClaim, HomeWatch
 from .link import LinkMixin
 from .planning import PlanningMixin, PlanningWorker
 from .resume import read_back
@@ -39,7 +41,20 @@ log = logging.getLogger("mission.service")
 #: ``journalctl -u vantage -p warning`` should see.
 WARNING_KINDS = frozenset({"rejected", "safety_hold", "vehicle_error", "planning_failed", "plan_refused",
                            "low_battery", "flight_error", "monitor_error", "resume_warning", "journal_empty",
-                           "planner_restarted", "approval_withheld", "plan_discarded", "link_down"})
+                           "planner_restarted", "approval_withheld", "plan_discarded", "link_down",
+                           "home_conflict"})
+
+
+def _home_moved(old, new, scene) -> str:
+    """Why the sources now contradict the home a flight uses ('' if they do not)."""
+    if not new.located:
+        return new.problem
+    tolerance = float(scene.resolution) if scene is not None else 0.0
+    d = float(math.dist(old.enu[:2], new.enu[:2]))
+    if d > tolerance + 1e-9:
+        return (f"{new.claim.describe()} is {d:.2f} m from the home in force {old.claim.describe()}, "
+                f"more than a cell ({tolerance:g} m)")
+    return ""
 
 
 def entry_line(entry: dict) -> str:
@@ -74,10 +89,13 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
     config : ServiceConfig
     link_factory : callable, optional
         ``link_factory(home_enu) -> VehicleLink``-like object (tests); default
-        :class:`vehicle.link.VehicleLink`.
+        :class:`vehicle.link.VehicleLink`. ``home_enu`` is None while the home is not
+        located; the link is placed later (``link.place``).
+    home_option : sequence of float, optional
+        ``vantage serve --start``: the vehicle's home, map ENU metres (:mod:`.home`).
     """
 
-    def __init__(self, config: ServiceConfig, *, link_factory=None, insecure: bool = False):
+    def __init__(self, config: ServiceConfig, *, link_factory=None, insecure: bool = False, home_option=None):
         self.config = config
         self.insecure = insecure  # --insecure: listening beyond loopback with no security accepted
         self.security_mode = "off"
@@ -96,7 +114,9 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self.flown: list[tuple[float, float, float]] = []
         self.require_operator = False
         self.link = None
-        self.home_enu = tuple(config.vehicle.home) if config.vehicle.home else None
+        self.homes = HomeWatch(config.vehicle.home, option=home_option)
+        self.home: Home = self.homes.home  # the home in force (located or why not)
+        self._home_conflict = ""  # a source that disagrees with the home a flight is using
         self._plan_seq = 0
         self._planning_task: asyncio.Task | None = None
         self._improvement = None  # (StopFlag, task): exact improving the proposal (planning.py)
@@ -125,6 +145,11 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self.started = asyncio.Event()
         #: Called with every journal entry after it is journaled and published (on the loop).
         self.observers: list = []
+
+    @property
+    def home_enu(self) -> tuple[float, float, float] | None:
+        """The vehicle's home in the map (ENU metres), None until it is located."""
+        return self.home.enu
 
     @property
     def map_fields(self) -> dict | None:
@@ -172,8 +197,8 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
             self._update_plans_answer()
         self._tasks.append(asyncio.create_task(self._state_loop(), name="state"))
         self._tasks.append(asyncio.create_task(self._monitor_loop(), name="monitor"))
-        if self.home_enu is not None:
-            self._tasks.append(asyncio.create_task(self._connect_link(), name="link"))
+        self._update_home()
+        self._tasks.append(asyncio.create_task(self._connect_link(), name="link"))
 
     def _open_zenoh(self) -> None:
         """The Zenoh session, its publishers, subscribers, queryables and liveliness token."""
@@ -307,12 +332,13 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
                 vehicle["tether_contacts_modelled"] = track.contact_points()
                 vehicle["tether_length_modelled"] = track.length(max(float(t.position_enu[2]), 0.0))
         return {
-            "format": "vantage.state/1", "seq": self._state_seq, "time": time.time(),
+            "format": P.format_of("state"), "seq": self._state_seq, "time": time.time(),
             "state": self.machine.state, "reason": self.machine.reason, "plan_id": self.current_plan_id,
             "pending_plan_id": self.pending_plan_id, "scene_revision": self.revision,
             "planning": self._planning_task is not None and not self._planning_task.done(), "periodic": periodic,
             "progress": list(self.progress), "vehicle": vehicle, "rejected": self.rejected,
             "security": self.security_mode, "improving": self.improving_payload(),
+            "home": dict(self.home.to_payload(), conflict=self._home_conflict or None),
         }
 
     def _publish_state(self, periodic: bool = False) -> None:
@@ -388,15 +414,78 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         if not changed:
             return
         self._publish_scene()
-        if self.home_enu is None and self.scene.map_fields is not None:
-            self._set_home_from_map()
+        if "map" in changed:
+            self._update_home(plan=False)  # the map may say where the vehicle is, or no longer
         self._scene_changed(", ".join(changed))
 
-    def _set_home_from_map(self) -> None:
-        from vehicle.frames import scene_home_enu
+    # -- the home ------------------------------------------------------------------------------
+    def _update_home(self, plan: bool = True) -> None:
+        """Ask the sources again where the vehicle's home is (:class:`~.home.HomeWatch`).
 
-        self.home_enu = scene_home_enu(self.scene.base)
-        self._tasks.append(asyncio.create_task(self._connect_link(), name="link"))
+        On the ground the home follows them: a new home places the link's frame, is
+        journaled (``home``) and, with ``plan``, replans; a home lost (sources that
+        disagree, or none left) stops planning with the reason in the state. In the air
+        the vehicle's frame stays the one it took off in: a source that now disagrees with
+        it by more than a cell is a ``home_conflict``, which holds a flight and stops
+        planning until it is resolved."""
+        base = self.scene.base if self.scene.map_fields is not None else None
+        telemetry = self.link.telemetry if self.link is not None else None
+        pose = (self.pose[0], time.monotonic() - self.pose[1]) if self.pose is not None else None
+        active = self._vehicle_active()  # a flight's frame stays put, from approval to landing
+        new = self.homes.observe(base, self.scene.map_fields, telemetry, pose, on_ground=not self._may_be_airborne())
+        old = self.home
+        if active and old.located:
+            if self.link is not None and self.link.frame is None:
+                self.link.place(old.enu)  # a link that connected while the flight waited for it
+            conflict = _home_moved(old, new, base)
+            if conflict and conflict != self._home_conflict:
+                self._home_conflict = conflict
+                self._record("home_conflict", {"home": old.to_payload(), "now": new.to_payload(), "reason": conflict})
+                if self.machine.state == "executing":
+                    self._safety_hold(f"home conflict: {conflict}")
+                else:
+                    self._publish_state()
+            elif not conflict and self._home_conflict:
+                self._home_conflict = ""
+                self._record("home", dict(old.to_payload(), reason="the sources agree with the home again"))
+            return
+        self._home_conflict = ""
+        self.home = new
+        self._place_link()
+        if new.enu == old.enu and new.problem == old.problem:
+            return  # (the same home; what the sources said may read differently)
+        self._record("home", new.to_payload())
+        pending = self.pending_plan_id
+        if pending is not None and self.plans[pending].get("home") != (list(new.enu) if new.enu else None):
+            self.pending_plan_id = None
+            self._stop_improvement(f"the home changed under plan {pending}")
+            self._set_plan_state(pending, "superseded", "the vehicle's home changed: " +
+                                 (f"now {new.claim.describe()}" if new.located else new.problem))
+        if not new.located:
+            self._await_home()
+        elif plan and self.scene.map_fields is not None and (self.scene.poi is not None
+                                                             or self.scene.rewards is not None):
+            if self.machine.state not in ("returning", "landing", "executing"):
+                self.request_plan(f"home located: {new.claim.describe()}")
+        else:
+            self._publish_state()
+
+    def _place_link(self) -> None:
+        """Put the link's frame where the home in force is (on the ground only)."""
+        link = self.link
+        placed = None if link is None or link.frame is None else tuple(link.frame.home_enu)
+        if link is not None and placed != self.home.enu:
+            link.place(self.home.enu)
+
+    def _await_home(self) -> None:
+        """No home: nothing is planned, and the state says why."""
+        reason = self.home.problem
+        if self.machine.state in ("planning", "awaiting_approval", "done", "failed"):
+            self._move("idle", reason)
+        elif self.machine.state in ("idle", "holding"):
+            self.machine.move(self.machine.state, reason)
+        else:
+            self._publish_state()
 
     def _scene_changed(self, what: str) -> None:
         if self.scene.map_fields is None:
@@ -429,10 +518,13 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
                 self.current_plan_id = plan_id
             if msg["state"] == "proposed":
                 self._set_plan_state(plan_id, "superseded", "the service restarted")
-        if self.home_enu is None and found.base is not None:
-            from vehicle.frames import scene_home_enu
-
-            self.home_enu = scene_home_enu(found.base)
+        last_home = self.journal.last("home")
+        if last_home is not None and isinstance(last_home["data"], dict) and last_home["data"].get("enu"):
+            try:
+                self.homes.journal = HomeClaim("journal", tuple(float(v) for v in last_home["data"]["enu"]))
+            except (TypeError, ValueError) as e:
+                self._record("resume_warning", {"seq": last_home["seq"], "kind": "home", "skipped": "the home",
+                                                "reason": str(e)})
         if previous_state not in STATES:
             self._record("resume_warning", {"seq": None, "kind": "state", "skipped": "the last state",
                                             "reason": f"unknown state {previous_state!r}: resuming as if airborne"})

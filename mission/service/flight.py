@@ -99,7 +99,8 @@ class FlightMixin:
         from vehicle.frames import scene_path_enu
 
         plan = self.plan_objects[plan_id]
-        scene = self.scene.derive(poi=self.scene.poi, max_cells=10**9)
+        home = self.home.cell  # located: approval needs it
+        scene = self.scene.derive(start=home, poi=self.scene.poi, anchor=home, max_cells=10**9)
         blocked = [list(c) for c in plan.cells if scene.grid.is_blocked(c)]
         if blocked:
             # Defence in depth: approving a superseded plan is refused and a map change under
@@ -139,6 +140,12 @@ class FlightMixin:
     def _route_may_be_flown(self, plan_id: str, link, scene, path) -> bool:
         """The check before the take-off: the link, the whole route from the vehicle's
         measured position (the first leg included), the state. Refuses the plan if not."""
+        self._update_home()  # a vehicle that connected since the plan may say where it is
+        if self._home_conflict or not self.home.located or \
+                self.plans[plan_id].get("home") != [float(v) for v in self.home.enu]:
+            why = self._home_conflict or self.home.problem or "the vehicle's home changed since the plan was made"
+            self._refuse_route(plan_id, f"plan {plan_id} is from another home: {why}")
+            return False
         here = link.telemetry.position_enu
         if not link.link_alive or here is None:
             self._refuse_route(plan_id, "no vehicle link" if not link.link_alive else "the vehicle reports no position")
@@ -214,7 +221,7 @@ class FlightMixin:
         position sample from the last tenths of a metre of the descent, let an ending command
         sent at once take the vehicle for airborne (``_may_be_airborne``). A vehicle landed on
         ground higher than home times out here and stays 'maybe airborne', the safe side."""
-        await _wait_until(lambda: not _above_home(link.telemetry, self.home_enu), timeout)
+        await _wait_until(lambda: not _above_home(link.telemetry), timeout)
 
 
 class _Outbound(FlightHooks):
@@ -252,7 +259,9 @@ class _Ending(FlightHooks):
             return "the vehicle reports no position"
         if s.scene.map_fields is None:
             return "no map in force to check the way back against (land where the vehicle is)"
-        return s._route_problem(s.scene.base, here, route)
+        if not s.home.located:
+            return f"no home to check the way back against: {s.home.problem}"
+        return s._route_problem(s.scene.at_home(s.home.cell), here, route)
 
     def return_refused(self, problem: str) -> bool:
         s = self.service

@@ -17,9 +17,10 @@ _SETTLE_S = 3.0
 _AIRBORNE_HEIGHT = 0.1
 
 
-def _above_home(t, home_enu) -> bool:
-    p = t.position_enu
-    return p is not None and home_enu is not None and p[2] - home_enu[2] > _AIRBORNE_HEIGHT
+def _above_home(t) -> bool:
+    """Higher than its home by the vehicle's own local position (map or no map)."""
+    p = t.position_ned
+    return p is not None and -p[2] > _AIRBORNE_HEIGHT
 
 
 async def _wait_until(condition, timeout: float, every: float = 0.05) -> bool:
@@ -63,9 +64,11 @@ class LinkMixin:
         finally:
             self._connecting = False
         t = link.telemetry
-        self._record("vehicle_connected", {"url": self.config.vehicle.url, "home_enu": list(self.home_enu),
+        self._record("vehicle_connected", {"url": self.config.vehicle.url,
+                                           "home_enu": list(self.home_enu) if self.home_enu else None,
                                            "in_air": t.in_air, "armed": t.armed, "mode": t.mode,
                                            "may_be_airborne": self._may_be_airborne()})
+        self._update_home()  # the vehicle may say where it is (GPS), or contradict a home
         if self._resuming:
             self._resume_with_vehicle()
 
@@ -116,11 +119,19 @@ class LinkMixin:
         off the ground, the vehicle confirms being armed and in the air."""
         def described() -> bool:
             t = link.telemetry
-            return t.mode != "unknown" and (not _above_home(t, self.home_enu) or (t.in_air and t.armed))
+            # the GPS's word (GPS_RAW_INT: the fix and its accuracy; GLOBAL_POSITION_INT: where)
+            # comes in messages of its own: a home that a fix may contradict waits for it (a
+            # vehicle without a GPS waits out the settle time once, at connection)
+            has_fix = t.gps_fix is not None and t.gps_fix >= 3
+            gps_said = t.gps_fix is not None and (not has_fix or (t.global_position is not None
+                                                                  and t.gps_uncertainty is not None))
+            return t.mode != "unknown" and (not _above_home(t) or (t.in_air and t.armed)) and gps_said
 
         if await _wait_until(described, min(self.config.vehicle.connect_timeout, _SETTLE_S)):
             return
         t = link.telemetry
+        if t.mode != "unknown" and (not _above_home(t) or (t.in_air and t.armed)):
+            return  # all but a valid GPS position, which may never come (indoors)
         self._record("vehicle_error", {"step": "telemetry", "error": (
             f"incomplete after {_SETTLE_S:g} s: mode {t.mode}, armed {t.armed}, in air {t.in_air}")})
 
@@ -156,7 +167,7 @@ class LinkMixin:
     def _may_be_airborne(self) -> bool:
         """In the air by its own word or by its altitude above home: the safety side, for
         deciding whether a restarted service must hold and ask."""
-        return self._airborne() or (self.link is not None and _above_home(self.link.telemetry, self.home_enu))
+        return self._airborne() or (self.link is not None and _above_home(self.link.telemetry))
 
     def _vehicle_active(self) -> bool:
         """The vehicle may be flying or about to: in the air (or above home), or a flight

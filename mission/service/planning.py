@@ -466,25 +466,32 @@ class PlanningMixin:
         self._stop_improvement(f"a new planning request ({reason})")
         if self._resuming and self.machine.state == "holding":
             return  # restarted in the air: plan from where the vehicle is, once the link says so
+        if not self.home.located or self._home_conflict:
+            self._await_home()  # never from a guessed home: the state says what is missing
+            return
         if self._planning_task is None or self._planning_task.done():
             self._planning_task = asyncio.create_task(self._plan_loop(), name="planning")
 
     def _planning_scene(self):
-        """The scene in force from where the vehicle is, its tether replayed to there."""
-        base = self.scene.base
-        start = list(base.start)
+        """The scene in force from where the vehicle is, its tether replayed to there, and
+        where that start came from (``start_source``: ``telemetry`` or ``pose`` when the
+        vehicle's position is known in the map, else the home's source)."""
+        home = self.home
+        base = self.scene.at_home(home.cell)
+        start, source = list(home.cell), home.source
         contacts = None
         pos = self._position()
         # wherever the vehicle is, in the air or landed away from home (a `land` command):
-        # a plan from the map's start would fly it there in a straight line first
+        # a plan from the home would fly it there in a straight line first
         if pos is not None:
             cell = base.world_to_cell(pos[: base.ndim])
             if all(0 <= c < n for c, n in zip(cell, base.shape)) and not base.grid.is_blocked(cell):
-                start = list(cell)
+                start, source = list(cell), self._position_source()
             if base.tether is not None:
                 contacts = self._contacts(base, start)
-        return self.scene.derive(start=start, poi=self.scene.poi, rewards=self.scene.rewards, contacts=contacts,
-                                 max_cells=self.config.planner.max_cells)
+        scene = self.scene.derive(start=start, poi=self.scene.poi, rewards=self.scene.rewards, contacts=contacts,
+                                  anchor=home.cell, max_cells=self.config.planner.max_cells)
+        return scene, source
 
     async def _plan_loop(self) -> None:
         from planner.scene import scene_to_dict
@@ -497,19 +504,21 @@ class PlanningMixin:
             # ends as `planning_failed` with its reason and a consistent state, never as a
             # planning task that died without a trace with the mission left in `planning`.
             try:
-                scene = self._planning_scene()
+                scene, start_source = self._planning_scene()
                 revision = P.scene_revision(scene)
                 self.revision = revision
                 if self.machine.state in ("idle", "awaiting_approval", "holding", "done", "failed"):
                     self.machine.move("planning", reason)
-                self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start)})
+                self._record("planning", {"scene_revision": revision, "reason": reason, "start": list(scene.start),
+                                          "start_source": start_source})
                 t0 = time.perf_counter()
                 scene_data = scene_to_dict(scene)
                 plan, greedy = await self.worker.plan(scene_data)
                 if seq != self._plan_seq:
                     self._record("plan_discarded", {"scene_revision": revision, "reason": "a newer scene arrived"})
                     continue
-                self._on_plan(plan, revision, time.perf_counter() - t0, greedy, scene_data=scene_data)
+                self._on_plan(plan, revision, time.perf_counter() - t0, greedy, scene_data=scene_data,
+                              start_source=start_source)
                 return
             except asyncio.CancelledError:
                 raise
@@ -553,14 +562,18 @@ class PlanningMixin:
             log.exception("reporting a planning failure")
 
     def _on_plan(self, plan, revision: str, elapsed: float, greedy=None, *, scene_data: dict | None = None,
-                 improved: str | None = None) -> None:
+                 improved: str | None = None, start_source: str | None = None) -> None:
         """A planning job's plan: checked finite, journaled, published, then approved by the
         policy or awaiting the operator. Awaiting the operator, with ``scene_data`` (the
         scene it was planned on), it is improved meanwhile (:meth:`_improve`); ``improved``
         is the reason of a plan that replaces its proposal so (the old one's and its own)."""
         plan_id = uuid.uuid4().hex[:10]
+        if improved and self.pending_plan_id in self.plans:  # the proposal's start, improved
+            start_source = self.plans[self.pending_plan_id].get("start_source")
         msg = P.plan_to_payload(plan, plan_id=plan_id, scene_revision=revision, time=time.time(), greedy=greedy,
-                                reason=f"{improved} over {self.pending_plan_id}" if improved else None)
+                                reason=f"{improved} over {self.pending_plan_id}" if improved else None,
+                                start_source=start_source or self.home.source, home_source=self.home.source,
+                                home=self.home.enu)
         # Nothing non-finite is journaled or published: the journal could not be read back
         # and the wire refuses it. The greedy comparison is only informative: drop it; a
         # non-finite plan is a failed planning job.

@@ -93,7 +93,7 @@ def _read_plans(journal, record, found: Resumed) -> None:
     """Every plan this version can still publish and fly, in its last journaled state."""
     for e in journal.entries("plan"):
         try:
-            msg = {k: v for k, v in _data_of(e).items() if k != "planning_s"}
+            msg = P.upgrade_plan({k: v for k, v in _data_of(e).items() if k != "planning_s"})
             plan = P.plan_from_payload(msg)[0]
         except Exception as err:  # not a plan this version can publish or fly
             _skip(record, e, f"plan {e['data'].get('id') if isinstance(e['data'], dict) else '?'}", err)

@@ -142,14 +142,15 @@ class SafetyMixin:
     def _track_tether(self, position) -> TetherTrack | None:
         """The modelled tether, moved to the vehicle's cell (None without a tethered map or
         a position). Rebuilt from the flown path when the map changes."""
-        if self.scene.map_fields is None or position is None:
+        if self.scene.map_fields is None or position is None or not self.home.located:
             return None
         try:
-            if self._tether_track is None or self._tether_track[0] != self.scene.map_hash:
-                base = self.scene.base
+            key = (self.scene.map_hash, self.home.cell)
+            if self._tether_track is None or self._tether_track[0] != key:
+                base = self.scene.at_home(self.home.cell)
                 if base.tether is None:
                     return None
-                self._tether_track = (self.scene.map_hash, TetherTrack(base, _dedupe(self._flown_cells(base))))
+                self._tether_track = (key, TetherTrack(base, _dedupe(self._flown_cells(base))))
             track = self._tether_track[1]
             # a bounded step per state message: a vehicle far off the map (a map origin 400
             # km away, a resolution of 1e-300 m) costs what a vehicle on it does
@@ -173,12 +174,13 @@ class SafetyMixin:
     def _path_problem(self) -> str:
         """Why the path being flown is no longer safe on the scene in force ('' if it is)."""
         cells = self._remaining_cells()
-        if not cells:
+        if not cells or not self.home.located:
             return ""
-        scene = self.scene.base
+        scene = self.scene.at_home(self.home.cell)
         return path_problem(scene, self._flown_cells(scene), cells)
 
     def _flown_cells(self, scene) -> list[tuple]:
+        """The cells of the flown path on ``scene`` (whose start is the vehicle's home)."""
         cells = [tuple(scene.start)]
         for p in self.flown:
             cells.append(scene.world_to_cell(p[: scene.ndim]))
@@ -233,11 +235,15 @@ class SafetyMixin:
 
     async def _monitor_loop(self) -> None:
         """Watch the vehicle against its plan (10 Hz): leaving the plan holds and replans."""
+        tick = 0
         while True:
             await asyncio.sleep(0.1)
+            tick += 1
             try:
                 self._check_battery()
                 self._check_deviation()
+                if tick % 5 == 0:  # twice a second: a GPS fix or a pose may place the home now
+                    self._update_home()
             except Exception as e:  # the watch must go on
                 log.exception("monitor")
                 self._record("monitor_error", {"error": repr(e), "state": self.machine.state})
@@ -283,6 +289,15 @@ class SafetyMixin:
         if d > limit and self.link.telemetry.in_air:
             self._safety_hold(f"the vehicle left its plan by {d:.2f} m (limit {limit:.2f} m)")
             self.request_plan("the vehicle left its plan")
+
+    def _position_source(self) -> str:
+        """Where :meth:`_position` takes the vehicle's position from: ``pose`` or
+        ``telemetry`` (the vehicle's own, through its home)."""
+        measured = self._measured_position()
+        fresh = self.pose is not None and time.monotonic() - self.pose[1] < 2.0
+        if fresh and (measured is None or _distance(self.pose[0], measured) <= self._pose_tolerance()):
+            return "pose"
+        return "telemetry"
 
     def _position(self):
         """Where the vehicle is: a fresh accepted external pose, unless the vehicle's own

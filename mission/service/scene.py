@@ -45,6 +45,7 @@ class SceneState:
     def __init__(self):
         self._map_fields: dict | None = None
         self._base = None
+        self._at_home = None
         self.map_hash: str | None = None
         self.poi = None
         self.rewards: np.ndarray | None = None
@@ -58,6 +59,7 @@ class SceneState:
     def map_fields(self, fields: dict | None) -> None:
         self._map_fields = fields
         self._base = None
+        self._at_home = None
 
     @property
     def base(self):
@@ -74,11 +76,21 @@ class SceneState:
         if base is not None:
             self._base = base
 
-    def derive(self, *, start=None, poi=None, rewards=None, contacts=None, max_cells: int):
+    def derive(self, *, start=None, poi=None, rewards=None, contacts=None, anchor=None, max_cells: int):
         """The map in force with this start, POI, rewards and tether contacts
         (:func:`derive_scene`)."""
         return derive_scene(self.base, self._map_fields, start=start, poi=poi, rewards=rewards, contacts=contacts,
-                            max_cells=max_cells)
+                            anchor=anchor, max_cells=max_cells)
+
+    def at_home(self, cell):
+        """The map in force with the vehicle's home ``cell`` as its start (and the
+        tether's anchor, when the map names none): the scene that the tether track and
+        the flown path are laid on. Built once per map and home."""
+        cell = tuple(int(c) for c in cell)
+        key = (self.map_hash, id(self._base), cell)
+        if self._at_home is None or self._at_home[0] != key:
+            self._at_home = (key, self.derive(start=cell, max_cells=10**9))
+        return self._at_home[1]
 
     def snapshot(self) -> dict:
         """What the checker thread needs of the scene in force (it reads nothing else)."""
@@ -246,7 +258,10 @@ def _check_map(msg: dict, config, poi, rewards, update: dict):
 
 def build_base(fields: dict):
     """The map ``fields`` as a Scene from the map's own start, without POI or rewards (the
-    one parse of a map; :func:`derive_scene` makes the rest from it).
+    one parse of a map; :func:`derive_scene` makes the rest from it). A map without a
+    start gets its first free cell here only because a Scene needs one: nothing is
+    planned from it (the service plans from the vehicle's located home,
+    :mod:`mission.service.home`).
 
     Raises
     ------
@@ -256,10 +271,13 @@ def build_base(fields: dict):
     return P.scene_from_payload(fields, start=map_start(fields), max_cells=10**9)
 
 
-def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, contacts=None, max_cells: int):
+def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, contacts=None, anchor=None,
+                 max_cells: int):
     """The scene :func:`mission.protocol.scene_from_payload` builds from the map ``fields``
     with this start, POI, rewards and tether contacts, made from the map's ``base`` scene
-    (:attr:`SceneState.base`) without parsing the map again; checked the same way.
+    (:attr:`SceneState.base`) without parsing the map again; checked the same way. A map
+    without a tether anchor has it at ``anchor`` (the vehicle's home: the reel stays
+    where the vehicle took off when it replans from elsewhere), else at ``start``.
 
     Raises
     ------
@@ -270,7 +288,10 @@ def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, cont
     tether = base.tether
     if tether is not None:
         # a map without an anchor has the tether tied at the vehicle's start (scene format)
-        anchor = tether.anchor if (fields.get("tether") or {}).get("anchor") is not None else start
+        if (fields.get("tether") or {}).get("anchor") is not None:
+            anchor = tether.anchor
+        elif anchor is None:
+            anchor = start
         tether = dataclasses.replace(tether, anchor=tuple(anchor), contacts=tether.contacts if contacts is None
                                      else tuple(tuple(int(v) for v in c) for c in contacts))
     values = None if rewards is None else np.asarray(rewards, dtype=np.float64)

@@ -210,9 +210,10 @@ def _feed_pose(client, position, stop: threading.Event) -> threading.Thread:
     return t
 
 
-def test_a_route_whose_first_leg_crosses_a_blocked_cell_is_refused_and_never_flown(tmp_path, untethered):
-    # A permissive pose tolerance lets a far pose through to the planner (the plausibility
-    # check is off in effect); the route check before the take-off must still refuse it.
+def test_a_far_pose_on_the_ground_is_a_home_that_contradicts_the_map_and_nothing_flies(tmp_path, untethered):
+    # A permissive pose tolerance lets a far pose through (the plausibility check is off in
+    # effect); on the ground a pose also says where the home is, and that home contradicts
+    # the map's start: nothing is planned from it, a plan made before is refused unflown.
     demo = untethered
     with MissionStack(demo, journal=str(tmp_path / "j.sqlite"),
                       settings=["vehicle.pose_tolerance=100", "vehicle.max_speed=1000", NO_IMPROVEMENT]) as st:
@@ -220,10 +221,41 @@ def test_a_route_whose_first_leg_crosses_a_blocked_cell_is_refused_and_never_flo
         stop = threading.Event()
         feeder = _feed_pose(c, (FAKE_POSE[0], FAKE_POSE[1], 0.0), stop)
         try:
-            time.sleep(0.5)
             st.publish_scene()
-            plan = c.wait_plan("proposed", timeout=30)
-            assert tuple(plan["path"][0]) == demo.world_to_cell(FAKE_POSE[:2])  # planned from the pose
+            state = c.wait("state", lambda m: "the external pose (1.00, 3.25)" in ((m.get("home") or {}).get("problem")
+                                                                                  or ""), timeout=30)
+            assert "the map's start" in state["home"]["problem"] and "disagree" in state["reason"]
+            for plan in {p["id"]: p for p in c.plans}.values():
+                assert plan["state"] == "superseded" or plan["state"] == "rejected", plan
+                assert not c.command("approve", plan["id"])["ok"]
+        finally:
+            stop.set()
+            feeder.join()
+        s = st.sim.state()
+        assert not s.armed and not s.in_air and not s.collisions
+        assert "takeoff" not in [e["kind"] for e in c.events]
+
+
+def test_a_route_whose_first_leg_crosses_a_blocked_cell_is_refused_and_never_flown(tmp_path, untethered):
+    # In the air the home stays put and a far pose (let through by a permissive tolerance)
+    # only moves the next plan's start; the route check from the vehicle's measured
+    # position, before any setpoint, must refuse the first leg through a blocked cell.
+    demo = untethered
+    with MissionStack(demo, journal=str(tmp_path / "j.sqlite"),
+                      settings=["vehicle.pose_tolerance=100", "vehicle.max_speed=1000", NO_IMPROVEMENT]) as st:
+        c = st.client
+        st.publish_scene()
+        first = c.wait_plan("proposed", timeout=30)
+        assert c.command("approve", first["id"])["ok"]
+        c.wait("state", lambda m: m["state"] == "holding" and m.get("reason") == "at the viewpoint", timeout=60)
+        stop = threading.Event()
+        mark_plans = len(c.plans)
+        feeder = _feed_pose(c, FAKE_POSE, stop)
+        try:
+            assert c.command("replan")["ok"]
+            plan = c.wait("plan", lambda p: p["state"] == "proposed"
+                          and tuple(p["path"][0]) == demo.world_to_cell(FAKE_POSE[:2]), timeout=30, since=mark_plans)
+            assert plan["start_source"] == "pose"  # planned from the pose
             mark = len(c.events)
             reply = c.command("approve", plan["id"])
         finally:
@@ -234,10 +266,8 @@ def test_a_route_whose_first_leg_crosses_a_blocked_cell_is_refused_and_never_flo
         assert "leg 1 " in refused["data"]["reason"] and "blocked cell" in refused["data"]["reason"], refused
         c.wait("plan", lambda p: p["id"] == plan["id"] and p["state"] == "rejected", 10)
         assert reply["ok"], reply
-        time.sleep(1.0)
-        s = st.sim.state()
-        assert not s.armed and not s.in_air and not s.collisions
-        assert "takeoff" not in [e["kind"] for e in c.events[mark:]]
+        assert not [e for e in c.events[mark:] if e["kind"] == "progress"]
+        assert not st.sim.state().collisions
         assert not _errors(c.events)
 
 

@@ -324,9 +324,10 @@ def _old_journal(path: Path) -> None:
 
 
 def test_the_old_plan_fails_only_on_its_infinite_reward():
-    P.plan_from_payload({k: v for k, v in _old_plan(1.5).items() if k != "planning_s"})
+    """Read back as the restart does: a ``plan/1`` upgraded to this version first."""
+    P.plan_from_payload(P.upgrade_plan({k: v for k, v in _old_plan(1.5).items() if k != "planning_s"}))
     with pytest.raises(P.ProtocolError, match="reward"):
-        P.plan_from_payload({k: v for k, v in _old_plan(math.inf).items() if k != "planning_s"})
+        P.plan_from_payload(P.upgrade_plan({k: v for k, v in _old_plan(math.inf).items() if k != "planning_s"}))
 
 
 @pytest.mark.slow

@@ -98,7 +98,7 @@ def test_export_mcap_channels_schemas_counts_times(tmp_path, capsys):
 
     schemas = {topic: summary.schemas[c.schema_id] for topic, c in topics.items()}
     assert all(s.encoding == "jsonschema" for s in schemas.values())
-    assert schemas["/vantage/plan"].name == "vantage.plan/1"
+    assert schemas["/vantage/plan"].name == "vantage.plan/2"
     assert schemas["/vantage/state"].name == "vantage.journal.state"
     assert schemas["/vantage/reply"].name == "vantage.journal.reply"  # an old entry does not fit vantage.reply/1
     assert schemas[POSE_TOPIC].name == "foxglove.PoseInFrame"

@@ -274,7 +274,7 @@ def test_roles_over_a_real_flight(pki, mission_stack_factory):
         assert counted == {"garbage": 1}, counted
 
         # a peer that is not the service cannot publish state or declare alive/service
-        fake = {"format": "vantage.state/1", "seq": 10**6, "state": "done"}
+        fake = {"format": P.format_of("state"), "seq": 10**6, "state": "done"}
         lidar.publish("state", fake)
         alice.session.put(prefix + "state", P.encode(fake))
         token = lidar.session.liveliness().declare_token(prefix + "alive/service")

@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from mission import protocol as P
 from mission.scenes import load_scene
 from mission.testing import MissionStack
 from ui.app import ConsoleApp
@@ -143,7 +144,7 @@ async def test_a_secured_console_shows_who_it_is_and_hears_only_the_service(tmp_
             await until(pilot, lambda: any("REFUSED" in line.text for line in app.model.log), 10, "the refusal")
             line = next(line for line in app.model.log if "REFUSED" in line.text)
             assert "tablet is observer; approve needs the operator role" in line.text
-            fake = {"format": "vantage.state/1", "seq": 10**6, "time": 0.0, "state": "done", "plan_id": None,
+            fake = {"format": P.format_of("state"), "seq": 10**6, "time": 0.0, "state": "done", "plan_id": None,
                     "pending_plan_id": None, "scene_revision": "x", "vehicle": None, "rejected": {}}
             st.client.publish("state", fake)
             token = st.client.session.liveliness().declare_token(st.config.prefix + "alive/service")

@@ -63,7 +63,7 @@ def state_payload(state: str = "awaiting_approval", *, pending: str | None = "p0
     if position is None:
         position = [*scene.cell_to_world(scene.start), 0.0]
     return {
-        "format": "vantage.state/1", "seq": seq, "time": 1_700_000_000.0, "state": state, "reason": "",
+        "format": P.format_of("state"), "seq": seq, "time": 1_700_000_000.0, "state": state, "reason": "",
         "plan_id": plan_id, "pending_plan_id": pending, "scene_revision": P.scene_revision(scene),
         "planning": False, "progress": list(progress),
         "vehicle": {"position": [float(c) for c in position], "velocity": [0.0, 0.0, 0.0], "yaw": yaw,
@@ -72,6 +72,9 @@ def state_payload(state: str = "awaiting_approval", *, pending: str | None = "p0
                     "tether_contacts_modelled": [[float(v) for v in p] for p in contacts],
                     "tether_length_modelled": modelled_length},
         "rejected": {"map": {}, "poi": {}, "pose": {}, "rewards": {}, "command": {}},
+        "home": {"enu": [*scene.cell_to_world(scene.start), 0.0], "cell": list(scene.start), "source": "map",
+                 "problem": None, "conflict": None, "claims": [
+                     {"source": "map", "enu": [*scene.cell_to_world(scene.start), 0.0], "vertical": True}]},
     }
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from planner.errors import VantageError
 
-__all__ = ["add_client_args", "client_settings", "UsageError", "check_output_path", "INTERRUPT"]
+__all__ = ["add_client_args", "client_settings", "UsageError", "check_output_path", "INTERRUPT", "point_option"]
 
 #: A command that said itself what a Ctrl-C left behind sets ``INTERRUPT["said"]``, and the
 #: command line then adds no second "interrupted" line.
@@ -35,6 +35,26 @@ def check_output_path(path, option: str) -> None:
         raise UsageError(f"{option} {path}: the file is not writable")
     if not p.exists() and not os.access(folder, os.W_OK | os.X_OK):
         raise UsageError(f"{option} {path}: the folder {str(folder)!r} is not writable")
+
+
+def point_option(sizes=(2, 3)):
+    """An argparse ``type`` for a point in map metres: ``X,Y`` (or ``X,Y,Z`` when 3 is one
+    of ``sizes``), finite numbers; a bad value is argparse's one-line exit 2."""
+    import argparse
+    import math
+
+    shape = " or ".join(",".join("XYZ"[:n]) for n in sizes)
+
+    def parse(text: str) -> list[float]:
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError:
+            values = []
+        if len(values) not in sizes or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"expected {shape} finite metres, got {text!r}")
+        return values
+
+    return parse
 
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"

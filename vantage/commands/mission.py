@@ -15,7 +15,7 @@ from mission import names
 from mission.config import ConfigError, ConnectError, ServiceConfig, apply_overrides, load_config, parse_policy
 from planner.errors import VantageError
 
-from .common import add_client_args, client_settings
+from .common import add_client_args, client_settings, point_option
 
 __all__ = ["register", "run_scenario", "ScenarioError", "demo_console"]
 
@@ -35,6 +35,10 @@ def register(sub) -> None:
     s.add_argument("--journal", metavar="PATH", help="shorthand for --set journal.path=PATH")
     s.add_argument("--vehicle-url", metavar="URL", help="shorthand for --set vehicle.url=URL")
     s.add_argument("--listen", metavar="ENDPOINT", help="shorthand for --set zenoh.listen=ENDPOINT")
+    s.add_argument("--start", type=point_option(), metavar="X,Y[,Z]",
+                   help="the vehicle's home, map ENU metres (on the ground), for this run: it comes before "
+                   "vehicle.home and the map's start, and must agree with every other source within a cell "
+                   "(docs/mission.md, The home)")
     s.add_argument("--insecure", action="store_true",
                    help="listen beyond loopback with no [security] (anyone who reaches the endpoint can "
                    "command the vehicle); said on stderr and in every state message")
@@ -138,7 +142,7 @@ def _serve(args) -> int:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stopping, sig.name)
-        service = MissionService(cfg, insecure=args.insecure)
+        service = MissionService(cfg, insecure=args.insecure, home_option=args.start)
         service.observers.append(on_entry)
         runner = asyncio.create_task(service.run(stop))
         await asyncio.wait({runner, asyncio.create_task(service.started.wait())},

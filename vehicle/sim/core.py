@@ -64,6 +64,16 @@ def _home(scene: Scene, start) -> tuple[float, float, float]:
     return tuple(float(v) for v in home)
 
 
+def _geo_of_home(scene: Scene, home_enu) -> GeoOrigin:
+    """Home's geodetic position: through the scene's ``geo`` reference when it has one."""
+    if scene.geo is None:
+        return GeoOrigin()
+    from planner.geo import enu_to_geodetic
+
+    lat, lon, alt = (float(v) for v in enu_to_geodetic(np.asarray(home_enu, dtype=np.float64), scene.geo))
+    return GeoOrigin(lat, lon, alt)
+
+
 class SimVehicle(Handlers, Flight, Telemetry):
     """The simulated vehicle. Start it with :meth:`start` (background thread) or
     :meth:`run` (this thread); stop it with :meth:`stop`. Thread-safe.
@@ -92,8 +102,10 @@ class SimVehicle(Handlers, Flight, Telemetry):
         Faults active from the start (or after their delay).
     params : dict, optional
         Overrides of :data:`DEFAULT_PARAMS`.
-    geo_origin : GeoOrigin
-        Geodetic position of home.
+    geo_origin : GeoOrigin, optional
+        Geodetic position of home. Default: where the scene's ``geo`` reference puts
+        home (so the vehicle's GPS places it in the map, as a real one's would), else
+        PX4 SITL's usual home.
     echo : callable, optional
         Called with a line of text for each event (the command line prints them).
     gcs_sysid : int, optional
@@ -143,10 +155,10 @@ class SimVehicle(Handlers, Flight, Telemetry):
             if k not in self.params:
                 raise ValueError(f"unknown parameter {k!r}; known: {', '.join(self.params)}")
             self.params[k] = float(v)
-        self.geo = geo_origin or GeoOrigin()
         self._echo = echo
         #: Map ENU position of the local NED origin (home, on the ground).
         self.home_enu = _home(scene, start)
+        self.geo = geo_origin or _geo_of_home(scene, self.home_enu)
         self._faults = FaultState(seed)
         self._initial_faults = [parse_fault(f) if isinstance(f, str) else f for f in faults]
         self._port = MavlinkPort(self.urls, self.system_id, self._faults, tlog, signing_key)

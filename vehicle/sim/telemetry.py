@@ -21,6 +21,9 @@ from .px4 import PREARM, PX4_MODES, SENSORS
 __all__ = ["Telemetry"]
 
 _TETHER = -1  # key of the tether values in the last-sent times
+#: Horizontal accuracy the simulated GPS reports (GPS_RAW_INT ``h_acc``, millimetres): an
+#: RTK-class fix, so that the service may place the vehicle in the map from it.
+_GPS_H_ACC_MM = 20
 
 
 class Telemetry:
@@ -131,7 +134,7 @@ class Telemetry:
     def _home_position(self):
         lat, lon, alt = self.geo.latitude, self.geo.longitude, self.geo.altitude
         return self._port.mav.home_position_encode(
-            int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0
+            round(lat * 1e7), round(lon * 1e7), round(alt * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0
         )
 
     def _landed_state(self) -> int:
@@ -178,7 +181,7 @@ class Telemetry:
         v = self.vel * self.speedup
         hdg = int(math.degrees(self.yaw) % 360 * 100)
         return self._port.mav.global_position_int_encode(
-            self._boot_ms(), int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-self.pos[2] * 1000),
+            self._boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(-self.pos[2] * 1000),
             int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), hdg,
         )  # fmt: skip
 
@@ -187,9 +190,10 @@ class Telemetry:
         lat, lon, alt = ned_to_geodetic(self.pos, self.geo)
         fix = mav.GPS_FIX_TYPE_NO_FIX if lost else mav.GPS_FIX_TYPE_3D_FIX
         return self._port.mav.gps_raw_int_encode(
-            int(time.time() * 1e6), fix, 0 if lost else int(lat * 1e7), 0 if lost else int(lon * 1e7),
+            int(time.time() * 1e6), fix, 0 if lost else round(lat * 1e7), 0 if lost else round(lon * 1e7),
             int(alt * 1000), 9999 if lost else 80, 9999 if lost else 120,
             int(np.linalg.norm(self.vel[:2]) * self.speedup * 100), 0, 0 if lost else 12,
+            0, 0 if lost else _GPS_H_ACC_MM, 0 if lost else 2 * _GPS_H_ACC_MM,
         )  # fmt: skip
 
     def _battery_status(self):
