@@ -107,10 +107,13 @@ def cell_marks(model, layer: int = 0):
         contacts = model.tether_contacts()
         if contacts is None:  # no vehicle snapshot with them: the map's own contacts
             contacts = [tuple(c) for c in tether.contacts]
-        path([tuple(tether.anchor), *contacts, tuple(end)], "tether")
-        for c in contacts:
-            put(c, "contact")
-        put(tether.anchor, "anchor")
+        anchored = model.home_cell() is not None or model.map_fields.get("start") is not None or \
+            (model.map_fields.get("tether") or {}).get("anchor") is not None
+        if anchored:  # (a map without a start, no home yet: where the reel is is not known)
+            path([tuple(tether.anchor), *contacts, tuple(end)], "tether")
+            for c in contacts:
+                put(c, "contact")
+            put(tether.anchor, "anchor")
     if plan is not None and plan["state"] in ("proposed",):
         path([tuple(c) for c in plan["path"]], "proposed")
         put(plan["path"][-1], "goal")

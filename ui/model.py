@@ -92,7 +92,7 @@ class ConsoleModel:
     revision: int = 0
     scene_seq: int = -1
     _scene: object = None
-    _scene_key: int = -1
+    _scene_key: tuple | None = None
     _scene_inputs: int = 0
 
     # -- feeding ----------------------------------------------------------------------------
@@ -200,9 +200,16 @@ class ConsoleModel:
         """
         if self.map_fields is None:
             return None
-        if self._scene_key != self._scene_inputs:
-            self._scene_key = self._scene_inputs
+        home = self.home_cell()
+        key = (self._scene_inputs, home)
+        if self._scene_key != key:
+            self._scene_key = key
+            # the vehicle's home as the service located it (the tether's anchor when the map
+            # names none); before the service says, the map's start; a map without one gets a
+            # placeholder only because a scene needs a start: the console draws no anchor there
             start = self.map_fields.get("start") or protocol._first_free(self.map_fields)
+            if home is not None and self._fits(home):
+                start = list(home)
             try:
                 self._scene = protocol.scene_from_payload(self.map_fields, start=start, poi=self.poi,
                                                           rewards=self.rewards)
@@ -210,6 +217,20 @@ class ConsoleModel:
                 self.note("refused", f"rewards do not fit the map: {e}", level="warn")
                 self._scene = protocol.scene_from_payload(self.map_fields, start=start, poi=self.poi)
         return self._scene
+
+    def _fits(self, cell) -> bool:
+        """Whether ``cell`` is a free cell of the map on screen (a home from a state that
+        came before a new map may not be)."""
+        try:
+            protocol.scene_from_payload(self.map_fields, start=list(cell))
+        except protocol.VantageError:
+            return False
+        return True
+
+    def home_cell(self) -> tuple[int, ...] | None:
+        """The vehicle's home cell as the service located it (``state.home.cell``), or None."""
+        cell = ((self.state or {}).get("home") or {}).get("cell")
+        return tuple(int(c) for c in cell) if cell else None
 
     @property
     def plan(self) -> dict | None:
