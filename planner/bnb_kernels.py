@@ -287,7 +287,7 @@ def _reachable(nb, v, on_path, out_of_reach, steps, queue):
 
 @njit(cache=True)
 def _count_reachable(steps):
-    K = 0
+    K = np.int64(0)  # typed: a literal 0 reaching _lb_table compiles it twice
     for x in range(steps.shape[0]):
         if steps[x] > 0:
             K += 1
@@ -357,10 +357,7 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, re
     if straight < 0:
         straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
     n = steps.shape[0]
-    K = 0
-    for x in range(n):
-        if steps[x] > 0:
-            K += 1
+    K = _count_reachable(steps)
     current = _risk_lb(M, acc, turns, length, tmax, cmax, 0.0, 0.0, 0.0)
     if K == 0:
         return max(reward / current, straight), straight, np.zeros((1, 1))
@@ -819,8 +816,11 @@ def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
     on_path[s] = True
     C[PATH_LEN] = 1
     _reachable(M[0], s, on_path, M[32], W[0], W[5])
-    root_ub, _, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s], -1.0)
-    _children(M, T, F, W, path, on_path, best_path, C, best_u, 0, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0,
+    # typed, not literal, constants: a literal argument makes numba compile a second copy
+    # of every kernel below (the root's), some 25 s of a cold compile
+    no_dir, zero = np.int64(-1), np.int64(0)
+    root_ub, _, _ = _bound(M, T, C, W, on_path, s, no_dir, acc0, zero, 0.0, top0, tmax0, cmax0, rewards[s], -1.0)
+    _children(M, T, F, W, path, on_path, best_path, C, best_u, zero, s, no_dir, acc0, zero, 0.0, top0, tmax0, cmax0,
               rewards[s])
     C[N_FRAMES] = 1
     C[NODES] = 1

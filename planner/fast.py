@@ -114,6 +114,9 @@ def _run(problem, all_labels):
     combination = COMBINATION_CODES[model.combination]
     state_cost = model.log_survival_flat if model.combination == "probabilistic" else model.state_risk_flat
     fz = np.array(model.fuzzy if model.fuzzy is not None else [0.0] * 20, dtype=np.float64)
+    # read-only, as the exact kernels' constant of the same name is to numba: one compiled
+    # copy of the risk kernels serves both planners (a writable one compiled them twice)
+    fz.setflags(write=False)
     codes = np.array([FAST_ELEMENTS[type(e)] for e in model.path_elements], dtype=np.int64)
     weights = np.array([float(w) for w in model.path_weights], dtype=np.float64)
     has_tether = model.tether_model is not None

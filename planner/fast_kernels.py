@@ -560,12 +560,12 @@ def _level(code, turns, length_cells, tmax, cmax, turns_ref, resolution, length_
            combination, fz):
     if combination == FUZZY:  # the element's membership function (RiskModel.fuzzy_level)
         if code == TURNS:
-            return _membership(turns, fz[0], fz[1])
+            return _membership(float(turns), fz[0], fz[1])
         if code == LENGTH:
             return _membership(length_cells * resolution, fz[2], fz[3])
         if code == TETHER_LENGTH:
             return _membership(tmax / max_length, fz[4], fz[5])
-        return _membership(cmax, fz[6], fz[7])
+        return _membership(float(cmax), fz[6], fz[7])
     if code == TURNS:
         return min(1.0, turns / turns_ref)
     if code == LENGTH:
