@@ -463,8 +463,8 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
                                  (f"now {new.claim.describe()}" if new.located else new.problem))
         if not new.located:
             self._await_home()
-        elif plan and self.scene.map_fields is not None and (self.scene.poi is not None
-                                                             or self.scene.rewards is not None):
+        elif plan and not self._resuming and self.scene.map_fields is not None and (
+                self.scene.poi is not None or self.scene.rewards is not None):  # (restarted: once the vehicle is heard)
             if self.machine.state not in ("returning", "landing", "executing"):
                 self.request_plan(f"home located: {new.claim.describe()}")
         else:
