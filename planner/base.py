@@ -89,7 +89,18 @@ class Problem:
             algorithm=algorithm,
             stats=dict(stats or {}),
             evaluation=evaluation,
+            tether=self._tether_summary(evaluation),
         )
+
+    def _tether_summary(self, evaluation) -> dict | None:
+        """:attr:`Plan.tether` of an evaluated path (None without a tether)."""
+        model = self.risk_model.tether_model
+        if model is None:
+            return None
+        kind = "exact" if model.exact else "extruded" if model.extruded_axis is not None else "route"
+        return {"length_bound": [float(x) for x in evaluation.tether_bound],
+                "length_estimate": [float(x) for x in evaluation.tether_length],
+                "max_length": float(self.risk_model.tether.max_length), "bound": kind}
 
 
 @dataclass
@@ -109,6 +120,14 @@ class Plan:
     algorithm : str
     stats : dict
         Planner statistics (times in seconds, counts).
+    tether : dict or None
+        With a tether: ``length_bound`` and ``length_estimate``, metres at every cell of
+        the path, and ``max_length``. The bound is never shorter than the real tether and is
+        what ``max_length`` is checked against; the estimate is what the tether risk
+        elements and the breakdown use. ``bound`` says what the bound is: ``"exact"`` (2-D:
+        both are the taut string's length), ``"extruded"`` (a 3-D world extruded along an
+        axis: the bound is the exact length, the estimate the cell rule) or ``"route"`` (3-D:
+        the laid polyline plus the route flown; docs/risk-model.md, "3-D: the bound").
     """
 
     cells: list
@@ -120,14 +139,16 @@ class Plan:
     algorithm: str
     stats: dict = field(default_factory=dict)
     evaluation: object = None
+    tether: dict | None = None
 
     @property
     def goal(self) -> tuple:
         return self.cells[-1]
 
     def to_dict(self) -> dict:
-        """JSON-ready summary: path, numbers, breakdown, stats."""
-        return {
+        """JSON-ready summary: path, numbers, breakdown, stats (and ``tether``, :attr:`tether`,
+        when the plan has one)."""
+        out = {
             "path": [list(c) for c in self.cells],
             "points": [[float(x) for x in p] for p in self.points],
             "reward": float(self.reward),
@@ -141,6 +162,9 @@ class Plan:
             "algorithm": self.algorithm,
             "stats": {k: _jsonable(v) for k, v in self.stats.items()},
         }
+        if self.tether is not None:
+            out["tether"] = {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in self.tether.items()}
+        return out
 
 
 def _jsonable(v):

@@ -23,7 +23,10 @@ The utility bound is the maximum over k of the ratio. Only vertices that the cur
 end can still reach without crossing the path count as "off the path"; that set is
 recomputed per node by a flood fill on the neighbour table. Cells farther from the
 tether's anchor than its maximum length are never reachable (the taut tether is at least
-that straight distance, and a longer tether refuses the move).
+that straight distance, and a longer tether refuses the move); in 3-D, where the bound on
+the tether refuses the move, nor are cells whose shortest route from the start is longer
+than the maximum less the laid polyline (unless the world is extruded, where the bound is
+the exact length, at least the straight distance).
 
 The paired bound (``bound="paired"``, the default) is the basic one made tighter in
 five ways, each an upper bound on every extension's utility on its own:
@@ -148,7 +151,7 @@ import numpy as np
 from . import fuzzy
 from .base import Planner, Problem
 from .errors import PlanningError
-from .reach import tether_reach
+from .reach import route_reach, tether_reach
 from .risk import Length, TetherContacts, TetherLength, Turns
 
 __all__ = ["BranchAndBound", "MONOTONE_COMBINATIONS"]
@@ -192,10 +195,13 @@ class _Bounder:
         self.turn_step = 1.0 if paired and self.turns_index >= 0 else 0.0
         self.buckets = buckets
         self.move_len = np.asarray(problem.grid.move_lengths, dtype=np.float64)
-        # cells no feasible path visits: the taut tether is at least the straight distance from
-        # its anchor (a polyline from it), so where that is over the maximum the move is refused
-        # (planner.reach: the geodesic from the anchor, at least the straight distance), and
-        # cells the anchor does not see have at least one contact wherever the vehicle went
+        # cells no feasible path visits: where every tether's bound is over the maximum, the
+        # move there is refused. The tether (2-D: the taut string, which is its own bound; 3-D:
+        # the estimate, and the exact length of an extruded world) is at least the geodesic from
+        # the anchor (planner.reach, at least the straight distance); the 3-D bound is also at
+        # most that exact length or else the laid polyline plus the route, at least the
+        # shortest route from the start (planner.reach.route_reach). And cells the anchor does
+        # not see have at least one contact wherever the vehicle went.
         self.out_of_reach = np.zeros(n, dtype=bool)
         self.reach_level = np.zeros(n)
         self.hidden = np.zeros(n, dtype=bool)
@@ -204,7 +210,13 @@ class _Bounder:
             geodesic, self.hidden = tether_reach(problem.grid.blocked, tm.cell(tm.anchor_id))
             least = geodesic * model.resolution
             max_length = float(model.tether.max_length)
-            self.out_of_reach = least > max_length + 2e-9  # rounding of the sums: 1e-14 m
+            least_bound = least
+            if not tm.exact:
+                laid = model.start(problem.start).bound.laid
+                route = route_reach(problem.neighbours, problem.grid.move_lengths, problem.start)
+                route = laid + route * model.resolution
+                least_bound = route if tm.extruded_axis is None else np.minimum(route, least)
+            self.out_of_reach = least_bound > max_length + 2e-9  # rounding of the sums: 1e-14 m
             self.reach_level = np.minimum(1.0, np.where(np.isfinite(least), least, max_length) / max_length)
         # the move back along each move (a simple path never makes it next)
         self.opposite = np.array([problem.grid.move_index(-m) for m in problem.grid.moves], dtype=np.int64)
@@ -1001,20 +1013,20 @@ class BranchAndBound(Planner):
         from . import fast_kernels as fk
 
         cfg = self.config
-        M, init_stack = _compiled_model(problem, bounder)
+        M, init_stack, (bound_rows, padded2) = _compiled_model(problem, bounder)
         n, D = problem.neighbours.shape
         has_tether = problem.risk_model.tether_model is not None
-        # the 2-D taut string sweeps the occupancy with a ring of blocked cells (fast_kernels)
-        padded = fk.tether_padded(M[22], M[23]) if has_tether and len(problem.grid.shape) == 2 else np.ones(
-            (1, 1), np.uint8)
-        state = _compiled_state(problem, bounder, M, init_stack, padded)
+        # the 2-D taut string sweeps the occupancy with a ring of blocked cells (fast_kernels); in
+        # an extruded 3-D world the bound's string sweeps the projection's
+        padded = fk.tether_padded(M[22], M[23]) if has_tether and len(problem.grid.shape) == 2 else padded2
+        state = _compiled_state(problem, bounder, M, len(init_stack) + len(bound_rows), padded)
         ints, bytes_, floats, pairs, padded, F, W, path, on_path, best_arr, C, best_box = state
         T = (ints, bytes_, floats, pairs, padded)
         best_box[0] = max(start_u, floor)
         best_arr[: len(start_path)] = start_path
         C[bk.BEST_LEN] = len(start_path)
         args = (M, T, F, W, path, on_path, best_arr, C, best_box)
-        root_ub = float(bk.start(*args, init_stack, int(problem.start)))
+        root_ub = float(bk.start(*args, init_stack, bound_rows, int(problem.start)))
 
         deadline = run.deadline
         node_limit = int(min(budget, np.iinfo(np.int64).max))
@@ -1053,8 +1065,9 @@ class BranchAndBound(Planner):
         return _Result(best_u, vertices, found, stopped, bk.pending_bound(F, C) if stopped else best_u, root_ub)
 
 
-def _compiled_state(problem: Problem, bounder: _Bounder, M, init_stack, padded):
-    """:func:`planner.bnb_kernels.new_state` for this problem and bounder."""
+def _compiled_state(problem: Problem, bounder: _Bounder, M, init_nodes: int, padded):
+    """:func:`planner.bnb_kernels.new_state` for this problem and bounder, with room for
+    ``init_nodes`` nodes at the start."""
     from . import bnb_kernels as bk
 
     n, D = problem.neighbours.shape
@@ -1062,7 +1075,7 @@ def _compiled_state(problem: Problem, bounder: _Bounder, M, init_stack, padded):
     if bounder.turn_walk:
         turn_walk = (turn_walk_horizon(n, D, bounder.turn_cap), bounder.turn_cap, bounder.turn_coef,
                      bounder.tlen_coef, bounder.end_cost, float(bounder.rewards_desc[0]), bounder.tcp_coef, bounder.mu)
-    return bk.new_state(n, D, len(init_stack), problem.risk_model.tether_model is not None,
+    return bk.new_state(n, D, init_nodes, problem.risk_model.tether_model is not None,
                         walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded, turn_walk)
 
 
@@ -1071,8 +1084,8 @@ def _compiled_table_builder(problem: Problem, bounder: _Bounder):
     the compiled kernel (bitwise the same numbers, 5-10x sooner), for :meth:`_Bounder.lagrange`."""
     from . import bnb_kernels as bk
 
-    M, init_stack = _compiled_model(problem, bounder)
-    state = _compiled_state(problem, bounder, M, init_stack, np.ones((1, 1), np.uint8))
+    M, init_stack, _ = _compiled_model(problem, bounder)
+    state = _compiled_state(problem, bounder, M, len(init_stack), np.ones((1, 1), np.uint8))
     W = state[6]
 
     def build(target: float, mu: np.ndarray) -> np.ndarray:
@@ -1122,10 +1135,11 @@ class _Result:
 
 
 def _compiled_model(problem: Problem, bounder: _Bounder):
-    """The ``M`` tuple of :mod:`planner.bnb_kernels` (its module docstring) and the start's
+    """The ``M`` tuple of :mod:`planner.bnb_kernels` (its module docstring), the start's
     tether stack (:func:`planner.fast.tether_stack_rows`' rows, anchor first; one row of
-    zeros without a tether)."""
-    from .fast import FAST_ELEMENTS, tether_stack_rows
+    zeros without a tether) and, for an extruded 3-D world, the bound's stack rows and the
+    projection's padded occupancy (:func:`planner.fast.bound_arrays`)."""
+    from .fast import FAST_ELEMENTS, bound_arrays, tether_stack_rows
 
     model = problem.risk_model
     p = model.params
@@ -1134,11 +1148,14 @@ def _compiled_model(problem: Problem, bounder: _Bounder):
     weighted = model.combination == "weighted"
     has_tether = model.tether_model is not None
     if has_tether:
-        init_stack = tether_stack_rows(model.tether_model, model.start(problem.start).stack)
+        label = model.start(problem.start)
+        init_stack = tether_stack_rows(model.tether_model, label.stack)
         max_length = float(model.tether.max_length)
+        bound_i, laid, padded2, coords2, bound_rows = bound_arrays(model.tether_model, label)
     else:
         init_stack = np.zeros((1, 5), dtype=np.int64)
         max_length = 1.0
+        bound_i, laid, padded2, coords2, bound_rows = bound_arrays(None, None)
     shape = np.array(grid.shape, dtype=np.int64)
     strides = np.array([int(np.prod(grid.shape[k + 1:])) for k in range(len(grid.shape))], dtype=np.int64)
     coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
@@ -1157,8 +1174,8 @@ def _compiled_model(problem: Problem, bounder: _Bounder):
          np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), shape, strides, coords,
          int(bounder.length_index), int(bounder.turns_index), bool(bounder.paired), float(bounder.turn_step),
          int(bounder.buckets), np.ascontiguousarray(bounder.opposite, dtype=np.int64),
-         np.ascontiguousarray(bounder.out_of_reach, dtype=np.bool_))
-    return M, init_stack
+         np.ascontiguousarray(bounder.out_of_reach, dtype=np.bool_), bound_i, float(laid), coords2)
+    return M, init_stack, (bound_rows, padded2)
 
 
 def _exp(x):

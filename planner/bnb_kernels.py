@@ -7,8 +7,9 @@ the plan are the reference's, bitwise; :mod:`planner.bnb` holds the driver and t
 of when these kernels may be used, tests/planner/test_exact_compiled.py checks it.
 
 Labels are flat scalars: vertex, incoming direction (-1 at the start), the state
-integral, turns, length (cells), the tether's top node, the longest tether so far
-(metres) and the most contacts so far. The tether itself is the persistent node list of
+integral, turns, length (cells), the tether's top node, the bound's top node (an extruded
+3-D world's 2-D string, :mod:`planner.fast_kernels`' module docstring; 0 otherwise), the
+longest tether so far (metres) and the most contacts so far. The tether itself is the persistent node list of
 :mod:`planner.fast_kernels`, stepped only by its :func:`~planner.fast_kernels.tether_init`,
 :func:`~planner.fast_kernels.tether_step` and :func:`~planner.fast_kernels.tether_push`
 (one place for the tether rule: the 2-D taut string, the 3-D cell rule); the risk is its
@@ -27,7 +28,9 @@ risk, or log-survival), state_inc (the bound's, >= 0), state_flat, rewards, gamm
 gamma, weighted, elem_code, elem_w, wsum, w_state, w_path, risk_floor, path_hazard,
 turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length, blocked, shape,
 strides, coords, length_index, turns_index, paired, turn_step, buckets, opposite (the
-reverse of each move), out_of_reach (cells beyond the tether's reach, _Bounder.out_of_reach).
+reverse of each move), out_of_reach (cells beyond the tether's reach, _Bounder.out_of_reach),
+bound_i, laid, coords2 (what bounds the tether in 3-D, :func:`planner.fast.bound_arrays`; its
+``padded2`` is ``T``'s occupancy in an extruded world, where the cell rule needs none).
 """
 
 from __future__ import annotations
@@ -57,8 +60,10 @@ _NO_FUZZY = np.zeros(20)
 def new_state(n, D, init_stack_len, has_tether, walk_layers, padded, turn_walk=None):
     """The search's arrays for ``n`` vertices and ``D`` moves (plain numpy; the kernels
     fill them), with ``walk_layers`` layers of the walk table; ``padded`` is the 2-D
-    occupancy the taut string sweeps (:func:`planner.fast_kernels.tether_padded`; one cell
-    otherwise), which sizes the push buffers too. The first five are the tether's ``T``."""
+    occupancy the taut string sweeps (:func:`planner.fast_kernels.tether_padded`: the map's
+    in 2-D, the projection's in an extruded 3-D world; one cell otherwise), which sizes the
+    push buffers too; ``init_stack_len`` counts the start's nodes (both stacks). The first
+    five are the tether's ``T``."""
     cap = init_stack_len + n * D + n + 8 if has_tether else 1
     push_cap = 4 * (padded.shape[0] + padded.shape[1]) + 16 if has_tether else 1
     ints, bytes_, floats, pairs = _tether_lists(cap, push_cap)
@@ -67,9 +72,9 @@ def new_state(n, D, init_stack_len, has_tether, walk_layers, padded, turn_walk=N
         ub=np.zeros((n + 1, D)), d=np.zeros((n + 1, D), np.int64), v=np.zeros((n + 1, D), np.int64),
         acc=np.zeros((n + 1, D)), turns=np.zeros((n + 1, D), np.int64), length=np.zeros((n + 1, D)),
         top=np.zeros((n + 1, D), np.int64), tmax=np.zeros((n + 1, D)), cmax=np.zeros((n + 1, D), np.int64),
-        reward=np.zeros((n + 1, D)))
+        reward=np.zeros((n + 1, D)), btop=np.zeros((n + 1, D), np.int64))
     F = tuple(frames[k] for k in ("count", "next", "mark", "ub", "d", "v", "acc", "turns", "length", "top", "tmax",
-                                  "cmax", "reward"))
+                                  "cmax", "reward", "btop"))
     # work arrays of the bound: BFS steps, Dijkstra distances, heap (room for every push),
     # BFS queue; the walk table, its entering costs and the target it was made for
     # and the turn-counting walk table (_Bounder.turn_walk_table; ``turn_walk``: its layers, the
@@ -120,13 +125,13 @@ def _tether_lists(cap, push_cap):
 
 
 @njit(cache=True)
-def _extend(M, T, C, u, last, acc, turns, length, top, tmax, cmax, v, d):
+def _extend(M, T, C, u, last, acc, turns, length, top, btop, tmax, cmax, v, d):
     """RiskModel.extend: the label after move ``d`` from ``u`` to ``v``; ``ok`` False when
-    the tether would be over its maximum (no node is made then)."""
+    the tether's bound would be over its maximum (no node is made then)."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach) = M
+     opposite, out_of_reach, bound_i, laid, coords2) = M
     step = move_len[d]
     if weighted:
         nacc = acc + state_cost[v] * step
@@ -135,6 +140,7 @@ def _extend(M, T, C, u, last, acc, turns, length, top, tmax, cmax, v, d):
     nturns = turns + (1 if last >= 0 and d != last else 0)
     nlength = length + step
     ntop = top
+    nbtop = btop
     ntmax = tmax
     ncmax = cmax
     if has_tether:
@@ -150,8 +156,17 @@ def _extend(M, T, C, u, last, acc, turns, length, top, tmax, cmax, v, d):
         ints[1] = tk
         bytes_[1] = tv
         C[TRI_COUNT] = tc
-        if tlen > max_length + 1e-9:
-            return False, nacc, nturns, nlength, ntop, ntmax, ncmax
+        bound = tlen
+        n_bpush = 0
+        if bound_i[0] != fk.BOUND_EXACT:  # TetherModel.bound_length
+            bound = laid + nlength * resolution
+            if bound_i[0] == fk.BOUND_EXTRUDED:
+                nbtop, n_bpush, flat, _ = fk.tether_plane_step(
+                    padded, pairs[0], ints[5], ints[3], floats[0], ints[4], btop, 2 * coords2[u, 0], 2 * coords2[u, 1],
+                    2 * coords2[v, 0], 2 * coords2[v, 1], pairs[1], ints[6], half)
+                bound = min(bound, fk.bound_lift(flat, 2 * coords[v, bound_i[1]], bound_i[2], half))
+        if bound > max_length + 1e-9:
+            return False, nacc, nturns, nlength, ntop, nbtop, ntmax, ncmax
         if n_push > 0:  # the push buffer holds them until the next tether_step
             point, below, cum, depth, turn, p2, ntop, count = fk.tether_push(
                 ints[2], ints[3], floats[0], ints[4], ints[5], pairs[0], C[N_NODES], ntop, n_push, u, pairs[1],
@@ -163,9 +178,20 @@ def _extend(M, T, C, u, last, acc, turns, length, top, tmax, cmax, v, d):
             ints[5] = turn
             pairs[0] = p2
             C[N_NODES] = count
+        if n_bpush > 0:  # the bound's corners (3-D: the push buffer is the bound's)
+            point, below, cum, depth, turn, p2, nbtop, count = fk.tether_push(
+                ints[2], ints[3], floats[0], ints[4], ints[5], pairs[0], C[N_NODES], nbtop, n_bpush, u, pairs[1],
+                ints[6], coords2, True, half)
+            ints[2] = point
+            ints[3] = below
+            floats[0] = cum
+            ints[4] = depth
+            ints[5] = turn
+            pairs[0] = p2
+            C[N_NODES] = count
         ntmax = max(tmax, tlen)
         ncmax = max(cmax, cnew)
-    return True, nacc, nturns, nlength, ntop, ntmax, ncmax
+    return True, nacc, nturns, nlength, ntop, nbtop, ntmax, ncmax
 
 
 @njit(cache=True)
@@ -174,7 +200,7 @@ def _risk(M, acc, turns, length, tmax, cmax):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach) = M
+     opposite, out_of_reach, bound_i, laid, coords2) = M
     return fk._risk(acc, turns, length, tmax, cmax, fk.WEIGHTED if weighted else fk.PROBABILISTIC, elem_code, elem_w,
                     wsum, w_state, w_path, risk_floor, path_hazard, _NO_FUZZY, turns_ref, resolution, length_ref,
                     max_length, contacts_ref)
@@ -187,7 +213,7 @@ def _risk_lb(M, acc, turns, length, tmax, cmax, d_state, d_len, d_turns):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach) = M
+     opposite, out_of_reach, bound_i, laid, coords2) = M
     if weighted:
         r_path = 0.0
         if wsum > 0:
@@ -319,7 +345,7 @@ def _dijkstra(nb, move_len, state_inc, v, on_path, out_of_reach, dist, hk, hs, h
 
 
 @njit(cache=True)
-def _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward):
+def _straight(M, T, C, on_path, v, last, acc, turns, length, top, btop, tmax, cmax, reward):
     """_Bounder.straight: the best utility of the straight continuations."""
     nb, gamma, rewards = M[0], M[7], M[5]
     if M[27] < 0:
@@ -329,12 +355,12 @@ def _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, re
     lo, hi = (last, last + 1) if last >= 0 else (0, D)
     for d in range(lo, hi):
         mark = C[N_NODES]
-        cu, cl, ca, ct, cn, cp, cx, cc, r = v, last, acc, turns, length, top, tmax, cmax, reward
+        cu, cl, ca, ct, cn, cp, cb, cx, cc, r = v, last, acc, turns, length, top, btop, tmax, cmax, reward
         while True:
             x = nb[cu, d]
             if x < 0 or on_path[x]:
                 break
-            ok, ca, ct, cn, cp, cx, cc = _extend(M, T, C, cu, cl, ca, ct, cn, cp, cx, cc, x, d)
+            ok, ca, ct, cn, cp, cb, cx, cc = _extend(M, T, C, cu, cl, ca, ct, cn, cp, cb, cx, cc, x, d)
             if not ok:
                 break
             cu, cl = x, d
@@ -345,17 +371,18 @@ def _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, re
 
 
 @njit(cache=True)
-def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, tmax, cmax, reward, straight):
+def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, btop, tmax, cmax, reward, straight):
     """_Bounder.bound (its docstring and the module docstring of planner.bnb), with the
     straight extensions' best utility (``straight``: already known, or < 0 to compute it)
     and the :func:`_lb_table`; ``W[0]`` holds the steps."""
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach) = M
+     opposite, out_of_reach, bound_i, laid, coords2) = M
     steps, dist, hk, hs, hl = W[0], W[1], W[2], W[3], W[4]
     if straight < 0:
-        straight = _straight(M, T, C, on_path, v, last, acc, turns, length, top, tmax, cmax, reward) if paired else 0.0
+        straight = (_straight(M, T, C, on_path, v, last, acc, turns, length, top, btop, tmax, cmax, reward)
+                    if paired else 0.0)
     n = steps.shape[0]
     K = 0
     for x in range(n):
@@ -444,7 +471,7 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach) = M
+     opposite, out_of_reach, bound_i, laid, coords2) = M
     if not weighted:
         return True
     steps = W[0]
@@ -720,12 +747,12 @@ def _walk_table(M, W, target):
 
 
 @njit(cache=True)
-def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, turns, length, top, tmax, cmax,
-              reward):
+def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, turns, length, top, btop, tmax,
+              cmax, reward):
     """BranchAndBound.solve's ``children``: the feasible children of the path's end, best
     bound first (ties by direction), as frame ``f``; updates the incumbent."""
     nb, rewards, gamma = M[0], M[5], M[7]
-    count, nxt, mark, kub, kd, kv, kacc, kturns, klen, ktop, ktmax, kcmax, kreward = F
+    count, nxt, mark, kub, kd, kv, kacc, kturns, klen, ktop, ktmax, kcmax, kreward, kbtop = F
     steps = W[0]
     queue = W[5]
     mark[f] = C[N_NODES]
@@ -735,7 +762,7 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
         w = nb[v, d]
         if w < 0 or on_path[w]:
             continue
-        ok, a2, t2, l2, p2, x2, c2 = _extend(M, T, C, v, last, acc, turns, length, top, tmax, cmax, w, d)
+        ok, a2, t2, l2, p2, b2, x2, c2 = _extend(M, T, C, v, last, acc, turns, length, top, btop, tmax, cmax, w, d)
         if not ok:
             continue
         r = gamma * reward + rewards[w]
@@ -753,19 +780,19 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
         # goes first here (with the straight extensions and the table it needs), and the
         # bound is computed only for a child that passes it: the same decisions.
         if M[8]:  # weighted: the test applies
-            straight = _straight(M, T, C, on_path, w, d, a2, t2, l2, p2, x2, c2, r) if M[28] else 0.0
+            straight = _straight(M, T, C, on_path, w, d, a2, t2, l2, p2, b2, x2, c2, r) if M[28] else 0.0
             tab = _lb_table(M, t2, l2, x2, c2, _count_reachable(steps), M[29])
             if not _may_beat(M, W, tab, w, d, a2, t2, l2, x2, c2, r, straight, best_u[0]):
                 on_path[w] = False
                 C[PRUNED] += 1
                 continue
-            ub, _, _ = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r, straight)
+            ub, _, _ = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, b2, x2, c2, r, straight)
             on_path[w] = False
             if ub * (1 + 1e-9) <= best_u[0]:
                 C[PRUNED] += 1
                 continue
         else:
-            ub, _, _ = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, x2, c2, r, -1.0)
+            ub, _, _ = _bound(M, T, C, W, on_path, w, d, a2, t2, l2, p2, b2, x2, c2, r, -1.0)
             on_path[w] = False
             if ub * (1 + 1e-9) <= best_u[0]:  # (the Dinkelbach test is for the weighted combination)
                 C[PRUNED] += 1
@@ -780,6 +807,7 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
             kturns[f, i] = kturns[f, i - 1]
             klen[f, i] = klen[f, i - 1]
             ktop[f, i] = ktop[f, i - 1]
+            kbtop[f, i] = kbtop[f, i - 1]
             ktmax[f, i] = ktmax[f, i - 1]
             kcmax[f, i] = kcmax[f, i - 1]
             kreward[f, i] = kreward[f, i - 1]
@@ -791,6 +819,7 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
         kturns[f, i] = t2
         klen[f, i] = l2
         ktop[f, i] = p2
+        kbtop[f, i] = b2
         ktmax[f, i] = x2
         kcmax[f, i] = c2
         kreward[f, i] = r
@@ -800,27 +829,33 @@ def _children(M, T, F, W, path, on_path, best_path, C, best_u, f, v, last, acc, 
 
 
 @njit(cache=True, nogil=True)
-def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, s):
+def start(M, T, F, W, path, on_path, best_path, C, best_u, init_stack, bound_rows, s):
     """Set up the search from the start vertex ``s`` (the incumbent already in
-    ``best_path``/``best_u``): the root's bound (returned) and its children as frame 0."""
+    ``best_path``/``best_u``), the tether's stack ``init_stack`` and, in an extruded 3-D
+    world, the bound's ``bound_rows`` (:func:`planner.fast.bound_arrays`): the root's bound
+    (returned) and its children as frame 0."""
     rewards = M[5]
     state_cost = M[2]
     has_tether = M[20]
     top0 = 0
+    btop0 = 0
     tmax0 = 0.0
     cmax0 = 0
     if has_tether:
         ints, bytes_, floats, pairs, padded = T
         n_nodes, top0, tmax0, cmax0 = fk.tether_init(init_stack, s, ints[2], ints[3], floats[0], ints[4], ints[5],
                                                      pairs[0], M[25], 0.5 * M[17])
+        if M[33][0] == fk.BOUND_EXTRUDED:
+            n_nodes, btop0 = fk.tether_rows_into(bound_rows, n_nodes, ints[2], ints[3], floats[0], ints[4], ints[5],
+                                                 pairs[0], 0.5 * M[17])
         C[N_NODES] = n_nodes
     acc0 = state_cost[s]
     path[0] = s
     on_path[s] = True
     C[PATH_LEN] = 1
     _reachable(M[0], s, on_path, M[32], W[0], W[5])
-    root_ub, _, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0, rewards[s], -1.0)
-    _children(M, T, F, W, path, on_path, best_path, C, best_u, 0, s, -1, acc0, 0, 0.0, top0, tmax0, cmax0,
+    root_ub, _, _ = _bound(M, T, C, W, on_path, s, -1, acc0, 0, 0.0, top0, btop0, tmax0, cmax0, rewards[s], -1.0)
+    _children(M, T, F, W, path, on_path, best_path, C, best_u, 0, s, -1, acc0, 0, 0.0, top0, btop0, tmax0, cmax0,
               rewards[s])
     C[N_FRAMES] = 1
     C[NODES] = 1
@@ -832,7 +867,7 @@ def resume(M, T, F, W, path, on_path, best_path, C, best_u, node_limit, pause_at
     """Run the depth-first loop until it finishes (FINISHED), reaches ``node_limit``
     nodes (NODE_LIMIT) or ``pause_at`` nodes (PAUSED: call again to go on); a stopped or
     paused search leaves the child it was about to expand pending."""
-    count, nxt, mark, kub, kd, kv, kacc, kturns, klen, ktop, ktmax, kcmax, kreward = F
+    count, nxt, mark, kub, kd, kv, kacc, kturns, klen, ktop, ktmax, kcmax, kreward, kbtop = F
     while C[N_FRAMES] > 0:
         f = C[N_FRAMES] - 1
         i = nxt[f]
@@ -859,7 +894,7 @@ def resume(M, T, F, W, path, on_path, best_path, C, best_u, node_limit, pause_at
         on_path[w] = True
         C[NODES] += 1
         _children(M, T, F, W, path, on_path, best_path, C, best_u, f + 1, w, kd[f, i], kacc[f, i], kturns[f, i],
-                  klen[f, i], ktop[f, i], ktmax[f, i], kcmax[f, i], kreward[f, i])
+                  klen[f, i], ktop[f, i], kbtop[f, i], ktmax[f, i], kcmax[f, i], kreward[f, i])
         C[N_FRAMES] += 1
     return FINISHED
 

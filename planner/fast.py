@@ -11,7 +11,9 @@ same floating-point operations in the same order; so it returns the same plan, b
 With a tether, each label carries its contact-point stack (a persistent linked list
 shared between labels); the step is :func:`planner.fast_kernels.tether_sweep` in 2-D (the
 taut string's exact sweep) and :func:`planner.fast_kernels.tether_cell_step` in 3-D (the
-cell rule, its segment and triangle tests cached per search).
+cell rule, its segment and triangle tests cached per search). In 3-D a move is made only
+when the tether's bound fits (:func:`bound_arrays`): the route's length, and in an
+extruded world the projection's taut string too, on its own stack.
 
 It may be used only when the risk model is the built-in one and every active path
 element is a built-in it implements (:data:`FAST_ELEMENTS`); state elements are always
@@ -60,7 +62,7 @@ from .errors import PlanningError
 from .risk import Length, RiskModel, TetherContacts, TetherLength, Turns
 
 __all__ = ["FAST_ELEMENTS", "COMBINATION_CODES", "fast_path_available", "directional_search", "label_risks",
-           "expanded_graph", "expanded_search", "tether_stack_rows"]
+           "expanded_graph", "expanded_search", "tether_stack_rows", "bound_arrays"]
 
 #: Built-in path elements the compiled search implements, by element class.
 FAST_ELEMENTS = {Turns: 0, Length: 1, TetherLength: 2, TetherContacts: 3}
@@ -118,11 +120,14 @@ def _run(problem, all_labels):
     weights = np.array([float(w) for w in model.path_weights], dtype=np.float64)
     has_tether = model.tether_model is not None
     if has_tether:
-        stack = tether_stack_rows(model.tether_model, model.start(start).stack)
+        label = model.start(start)
+        stack = tether_stack_rows(model.tether_model, label.stack)
         max_length = float(model.tether.max_length)
+        bound = bound_arrays(model.tether_model, label)
     else:
         stack = np.zeros((1, 5), dtype=np.int64)
         max_length = 1.0
+        bound = bound_arrays(None, None)
     grid = problem.grid
     coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
     return fast_kernels.directional_search(
@@ -132,7 +137,38 @@ def _run(problem, all_labels):
         float(p.w_state), float(p.w_path), float(p.risk_floor), float(p.path_hazard), fz, float(p.turns_ref),
         float(model.resolution), float(p.length_ref), float(p.contacts_ref), has_tether, max_length,
         np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), np.array(grid.shape, dtype=np.int64), coords,
-        stack, bool(all_labels))
+        stack, bool(all_labels), *bound)
+
+
+def bound_arrays(tm, label) -> tuple:
+    """What bounds the tether in the compiled searches, for the model ``tm`` (None: no
+    tether) and the start's label: ``(bound_i, laid, padded2, coords2, bound_rows)``.
+
+    ``bound_i`` = (kind, axis, anchor's doubled coordinate along it): kind 0 in 2-D (the
+    taut length is exact), 1 in 3-D (the bounding curve, ``laid`` metres at the start plus
+    the route), 2 in a 3-D world extruded along ``axis`` (also the projection's taut string,
+    lifted); then, for kind 2, the projection's occupancy with its blocked ring
+    (:func:`planner.fast_kernels.tether_padded`), every vertex's projected cell and the
+    bound's 2-D stack at the start (:func:`tether_stack_rows`); one-cell placeholders
+    otherwise."""
+    bound_i = np.zeros(3, dtype=np.int64)
+    laid = 0.0
+    padded2 = np.ones((1, 1), dtype=np.uint8)
+    coords2 = np.zeros((1, 2), dtype=np.int64)
+    rows = np.zeros((1, 5), dtype=np.int64)
+    if tm is not None and not tm.exact:
+        bound_i[0] = 1
+        laid = float(label.bound.laid)
+        if tm.extruded_axis is not None:
+            k = tm.extruded_axis
+            plane = tm.plane
+            bound_i[:] = (2, k, 2 * int(tm.anchor[k]))
+            padded2 = np.ones((plane.shape[0] + 2, plane.shape[1] + 2), dtype=np.uint8)
+            padded2[1:-1, 1:-1] = plane.blocked
+            coords2 = np.ascontiguousarray(
+                np.array(np.unravel_index(tm._plane_of, plane.shape)).T, dtype=np.int64)
+            rows = tether_stack_rows(plane, label.bound.plane)
+    return bound_i, laid, padded2, coords2, rows
 
 
 def tether_stack_rows(tm, stack) -> np.ndarray:

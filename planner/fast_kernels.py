@@ -16,12 +16,20 @@ for the other combinations).
 
 The tether is stepped by three functions that other compiled searches call too (exact's
 branch and bound): :func:`tether_init` (the start's stack as nodes),
-:func:`tether_step` (one move: the 2-D taut string's :func:`tether_sweep` or the 3-D cell
-rule :func:`tether_cell_step`, then the length) and :func:`tether_push` (the new contact
+:func:`tether_step` (one move: the 2-D taut string's :func:`tether_plane_step` or the 3-D
+cell rule :func:`tether_cell_step`, then the length) and :func:`tether_push` (the new contact
 points as nodes, once the move is kept); below them :func:`tether_first_catch`,
-:func:`tether_piece` (one straight piece's length) and :func:`tether_padded` (the
-occupancy the sweep takes). :func:`planner.fast.tether_stack_rows` turns a Python stack
-into the node rows :func:`tether_init` takes.
+:func:`tether_sweep`, :func:`tether_piece` (one straight piece's length) and
+:func:`tether_padded` (the occupancy the sweep takes). :func:`planner.fast.tether_stack_rows`
+turns a Python stack into the node rows :func:`tether_init` takes.
+
+In 3-D a move is kept only when the tether's **bound** fits (TetherModel.bound_length, the
+same operations): ``laid + length * resolution`` (``bound_i[0]`` = 1, the route), and in a
+world extruded along axis ``bound_i[1]`` (``bound_i[0]`` = 2) at most the projection's taut
+string lifted by :func:`bound_lift` (``bound_i[2]`` the anchor's doubled coordinate along
+the axis), stepped by :func:`tether_plane_step` on its own nodes in the same node arrays
+(:func:`tether_rows_into` writes the start's). In 2-D (``bound_i[0]`` = 0) the bound is the
+taut length.
 """
 
 from __future__ import annotations
@@ -34,10 +42,13 @@ from .jit import njit
 
 __all__ = ["directional_search", "expanded_lower_stage", "tether_init", "tether_step", "tether_push",
            "tether_grow", "tether_push_into", "tether_first_catch", "tether_sweep", "tether_piece",
-           "tether_cell_step", "tether_padded"]
+           "tether_cell_step", "tether_padded", "tether_plane_step", "tether_rows_into", "bound_lift"]
 
 TURNS, LENGTH, TETHER_LENGTH, TETHER_CONTACTS = 0, 1, 2, 3
 WEIGHTED, PROBABILISTIC, FUZZY = 0, 1, 2
+#: What bounds the tether (``bound_i[0]``): its taut length (2-D), the route, the route and the
+#: extruded world's exact length.
+BOUND_EXACT, BOUND_ROUTE, BOUND_EXTRUDED = 0, 1, 2
 
 
 # -- a binary heap keyed by (risk, push sequence) ------------------------------------------
@@ -546,6 +557,34 @@ def tether_piece(ax, ay, az, bx, by, bz, half):
     return math.sqrt(float(s)) * half
 
 
+@njit(cache=True)
+def tether_plane_step(padded, node_p2, node_turn, node_below, node_cum, node_depth, top, x0, y0, x1, y1, push_p2,
+                      push_turn, half):
+    """The 2-D taut string's move from (x0, y0) to (x1, y1) (doubled coordinates;
+    :func:`tether_sweep`), then its length and contact count (TetherModel.step, .length
+    and .contacts): ``(new_top, n_push, length, contacts)``. Nothing is written to the nodes.
+    A zero move changes nothing."""
+    new_top, n_push = tether_sweep(padded, node_p2, node_turn, node_below, top, x0, y0, x1, y1, push_p2, push_turn)
+    tlen = node_cum[new_top]
+    px = node_p2[new_top, 0]
+    py = node_p2[new_top, 1]
+    for k in range(n_push):
+        tlen = tlen + tether_piece(px, py, 0, push_p2[k, 0], push_p2[k, 1], 0, half)
+        px = push_p2[k, 0]
+        py = push_p2[k, 1]
+    tlen = tlen + tether_piece(px, py, 0, x1, y1, 0, half)
+    return new_top, n_push, tlen, node_depth[new_top] + n_push
+
+
+@njit(cache=True, inline="always")
+def bound_lift(flat, height2, anchor2, half):
+    """The 3-D length of a taut string in a world extruded along an axis: the projection's
+    taut length ``flat`` (metres) unfolded over the offset along the axis (doubled
+    coordinates of the vehicle and the anchor), TetherModel.bound_length's operations."""
+    dz = float(abs(height2 - anchor2)) * half
+    return math.sqrt(flat * flat + dz * dz)
+
+
 # -- the directional dynamical search (Alg. 2) and selection (Alg. 3) ---------------------
 
 
@@ -621,14 +660,17 @@ def _risk(acc, turns, length_cells, tmax, cmax, combination, elem_code, elem_w, 
 
 def directional_search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                        w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
-                       contacts_ref, has_tether, max_length, blocked, shape, coords, init_stack, all_labels):
+                       contacts_ref, has_tether, max_length, blocked, shape, coords, init_stack, all_labels,
+                       bound_i=None, laid=0.0, padded2=None, coords2=None, bound_rows=None):
     """Alg. 2 over (vertex, incoming direction) labels, then Alg. 3's selection.
 
     Parameters are the arrays and scalars of :class:`planner.risk.RiskModel`
     (``state_cost`` is ``log_survival_flat`` when ``combination`` is probabilistic, else
     ``state_risk_flat``; ``fz`` the fuzzy parameters;
     ``init_stack`` is the tether stack at the start, anchor first, one row per entry:
-    ``(cell id or -1, turn, doubled x, y, z)``, :func:`planner.fast.tether_stack_rows`).
+    ``(cell id or -1, turn, doubled x, y, z)``, :func:`planner.fast.tether_stack_rows`;
+    ``bound_i``, ``laid``, ``padded2``, ``coords2`` and ``bound_rows`` say what bounds the
+    tether in 3-D, :func:`planner.fast.bound_arrays`: the module docstring).
 
     Returns
     -------
@@ -645,9 +687,13 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, combinat
         return _search_free(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                             w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                             all_labels)
+    if bound_i is None:  # 2-D: the taut length is the bound
+        bound_i, padded2, coords2, bound_rows = (np.zeros(3, np.int64), np.ones((1, 1), np.uint8),
+                                                 np.zeros((1, 2), np.int64), np.zeros((1, 5), np.int64))
     return _search_tethered(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                             w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
-                            contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels)
+                            contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels,
+                            (bound_i, float(laid), padded2, coords2, bound_rows))
 
 
 @njit(cache=True, nogil=True)
@@ -657,17 +703,19 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, combination, e
     return _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state,
                    w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, 1.0, False, 1.0,
                    np.zeros(1, np.uint8), np.ones(1, np.int64), np.zeros((1, 1), np.int64), np.zeros((1, 5), np.int64),
-                   all_labels)
+                   all_labels, (np.zeros(3, np.int64), 0.0, np.ones((1, 1), np.uint8), np.zeros((1, 2), np.int64),
+                                np.zeros((1, 5), np.int64)))
 
 
 @njit(cache=True, nogil=True)
 def _search_tethered(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                      w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
-                     contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels):
-    """The search with a tether: each label carries its contact-point stack."""
+                     contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels, bound):
+    """The search with a tether: each label carries its contact-point stack (and in an
+    extruded 3-D world the bound's)."""
     return _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state,
                    w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, contacts_ref, True,
-                   max_length, blocked, shape, coords, init_stack, all_labels)
+                   max_length, blocked, shape, coords, init_stack, all_labels, bound)
 
 
 @njit(cache=True)
@@ -777,6 +825,26 @@ def tether_init(init_stack, start, node_point, node_below, node_cum, node_depth,
 
 
 @njit(cache=True, inline="always")
+def tether_rows_into(rows, base, node_point, node_below, node_cum, node_depth, node_turn, node_p2, half):
+    """Write a stack's rows (:func:`planner.fast.tether_stack_rows`, anchor first) as the
+    nodes ``base..base + len - 1`` (the arrays must have room); returns the node count and
+    the top node."""
+    for k in range(rows.shape[0]):
+        m = base + k
+        node_point[m] = rows[k, 0]
+        node_turn[m] = rows[k, 1]
+        for c in range(3):
+            node_p2[m, c] = rows[k, 2 + c]
+        node_below[m] = m - 1 if k > 0 else -1
+        node_depth[m] = k
+        node_cum[m] = 0.0 if k == 0 else node_cum[m - 1] + tether_piece(
+            node_p2[m - 1, 0], node_p2[m - 1, 1], node_p2[m - 1, 2], node_p2[m, 0], node_p2[m, 1], node_p2[m, 2],
+            half)
+    n_nodes = base + rows.shape[0]
+    return n_nodes, n_nodes - 1
+
+
+@njit(cache=True, inline="always")
 def tether_step(top, u, v, node_point, node_below, node_cum, node_depth, node_turn, node_p2, seg_keys, seg_vals,
                 seg_count, tri_keys, tri_vals, tri_count, blocked, shape, strides, coords, padded, push_p2, push_turn,
                 exact, half):
@@ -792,17 +860,9 @@ def tether_step(top, u, v, node_point, node_below, node_cum, node_depth, node_tu
     vz = 2 * coords[v, 2] if ndim == 3 else 0
     if exact:
         # the taut string's sweep (TetherModel.step), then its length
-        new_top, n_push = tether_sweep(padded, node_p2, node_turn, node_below, top, 2 * coords[u, 0],
-                                       2 * coords[u, 1], 2 * coords[v, 0], 2 * coords[v, 1], push_p2, push_turn)
-        tlen = node_cum[new_top]
-        px = node_p2[new_top, 0]
-        py = node_p2[new_top, 1]
-        for k in range(n_push):
-            tlen = tlen + tether_piece(px, py, 0, push_p2[k, 0], push_p2[k, 1], 0, half)
-            px = push_p2[k, 0]
-            py = push_p2[k, 1]
-        tlen = tlen + tether_piece(px, py, 0, 2 * coords[v, 0], 2 * coords[v, 1], 0, half)
-        cnew = node_depth[new_top] + n_push
+        new_top, n_push, tlen, cnew = tether_plane_step(padded, node_p2, node_turn, node_below, node_cum, node_depth,
+                                                        top, 2 * coords[u, 0], 2 * coords[u, 1], 2 * coords[v, 0],
+                                                        2 * coords[v, 1], push_p2, push_turn, half)
     else:
         # 3-D cells: unwind, then wrap (TetherModel._cell_step), then the length
         (new_top, free, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
@@ -895,11 +955,14 @@ def tether_push_into(node_point, node_below, node_cum, node_depth, node_turn, no
 @njit(cache=True, inline="always")
 def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state, w_path,
             risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length,
-            blocked, shape, coords, init_stack, all_labels):
+            blocked, shape, coords, init_stack, all_labels, bound):
     """The one search of both entry points; with ``has_tether`` each label carries its
     contact-point stack (TetherModel.step and .length on a persistent linked list of
     nodes: :func:`tether_init`, :func:`tether_step`, :func:`tether_push`), and a move whose
-    tether would be longer than ``max_length`` is not made.
+    tether's bound would be longer than ``max_length`` is not made (the module docstring;
+    in an extruded 3-D world each label also carries the bound's 2-D stack, its top node in
+    ``lab_btop``). ``bound`` is ``(bound_i, laid, padded2, coords2, bound_rows)``, one
+    argument: a call of more than 30 arguments is one numba cannot inline.
 
     Long on purpose: it is the hot loop of the compiled planner, and splitting it into
     numba functions that are not inlined costs a call per relaxation.
@@ -938,7 +1001,11 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
     lab_top = np.zeros(NT, np.int64)
     lab_tmax = np.zeros(NT)
     lab_cmax = np.zeros(NT, np.int64)
-    cap = 1024 if has_tether else 1
+    bound_i, laid, padded2, coords2, bound_rows = bound
+    bmode = bound_i[0] if has_tether else BOUND_EXACT
+    extruded = bmode == BOUND_EXTRUDED
+    lab_btop = np.zeros(NT if extruded else 1, np.int64)
+    cap = max(1024, 2 * (init_stack.shape[0] + bound_rows.shape[0])) if has_tether else 1
     node_point = np.empty(cap, np.int64)
     node_below = np.empty(cap, np.int64)
     node_cum = np.empty(cap)
@@ -963,7 +1030,8 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
     exact = has_tether and ndim == 2
     half = 0.5 * resolution
     padded = tether_padded(blocked, shape) if exact else np.ones((1, 1), np.uint8)
-    cap = 4 * (shape[0] + shape[1]) + 16 if exact else 1
+    # the push buffer: the 2-D string's, or in 3-D the bound's (the cell rule pushes a vertex)
+    cap = 4 * (shape[0] + shape[1]) + 16 if exact else 4 * (padded2.shape[0] + padded2.shape[1]) + 16 if extruded else 1
     push_p2 = np.zeros((cap, 2), np.int64)
     push_turn = np.zeros(cap, np.int64)
 
@@ -978,6 +1046,12 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
         lab_top[s_id] = top0
         lab_tmax[s_id] = tmax0
         lab_cmax[s_id] = cmax0
+        if extruded:
+            n_nodes, btop0 = tether_rows_into(bound_rows, n_nodes, node_point, node_below, node_cum, node_depth,
+                                              node_turn, node_p2, half)
+            lab_btop[s_id] = btop0
+    axis = bound_i[1]
+    anchor2 = bound_i[2]
     risk[s_id] = _risk(acc[s_id], zero, 0.0, tmax0, cmax0, combination, elem_code, elem_w, wsum, w_state, w_path,
                        risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, max_length, contacts_ref)
     if weighted:
@@ -1028,13 +1102,24 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
             ncmax = zero
             new_top = 0
             n_push = 0
+            new_btop = 0
+            n_bpush = 0
             if has_tether:
                 (new_top, n_push, tlen, cnew, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
                  tri_count) = tether_step(lab_top[lid], u, v, node_point, node_below, node_cum, node_depth,
                                           node_turn, node_p2, seg_keys, seg_vals, seg_count, tri_keys, tri_vals,
                                           tri_count, blocked, shape, strides, coords, padded, push_p2, push_turn,
                                           exact, half)
-                if tlen > max_length + 1e-9:
+                bound = tlen
+                if bmode != BOUND_EXACT:  # TetherModel.bound_length
+                    bound = laid + nlength * resolution
+                    if extruded:
+                        new_btop, n_bpush, flat, _ = tether_plane_step(
+                            padded2, node_p2, node_turn, node_below, node_cum, node_depth, lab_btop[lid],
+                            2 * coords2[u, 0], 2 * coords2[u, 1], 2 * coords2[v, 0], 2 * coords2[v, 1], push_p2,
+                            push_turn, half)
+                        bound = min(bound, bound_lift(flat, 2 * coords[v, axis], anchor2, half))
+                if bound > max_length + 1e-9:
                     continue
                 ntmax = max(lab_tmax[lid], tlen)
                 ncmax = max(lab_cmax[lid], cnew)
@@ -1078,6 +1163,16 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
                 lab_top[tid] = new_top
                 lab_tmax[tid] = ntmax
                 lab_cmax[tid] = ncmax
+                if extruded:
+                    if n_bpush > 0:  # the bound's corners, as the 2-D string's
+                        if n_nodes + n_bpush > node_point.shape[0]:
+                            (node_point, node_below, node_cum, node_depth, node_turn,
+                             node_p2) = tether_grow(node_point, node_below, node_cum, node_depth, node_turn, node_p2,
+                                                    n_nodes, n_nodes + n_bpush)
+                        new_btop, n_nodes = tether_push_into(node_point, node_below, node_cum, node_depth, node_turn,
+                                                             node_p2, n_nodes, new_btop, n_bpush, u, push_p2,
+                                                             push_turn, coords2, True, half)
+                    lab_btop[tid] = new_btop
             if hsize == hk.shape[0]:
                 hk, hs, hl = _heap_grow(hk, hs, hl)
             hsize = _heap_push(hk, hs, hl, hsize, nr, seq, tid)

@@ -1,5 +1,7 @@
 """Lower bounds on the tether at every cell: how long it must be there, and whether it
-must touch an obstacle (for the exact planner's bounds, :mod:`planner.bnb`).
+must touch an obstacle (for the exact planner's bounds, :mod:`planner.bnb`); and
+:func:`route_reach`, the shortest route to every cell, which the 3-D bound on the tether
+(the laid polyline plus the route) is at least.
 
 Whatever way the vehicle went, its taut tether is a curve from the anchor to the
 vehicle in the closed free space (the complement of the blocked cells' open boxes inside
@@ -25,7 +27,7 @@ import heapq
 
 import numpy as np
 
-__all__ = ["tether_reach", "segments_blocked", "obstacle_boxes"]
+__all__ = ["tether_reach", "route_reach", "segments_blocked", "obstacle_boxes"]
 
 #: Segment-box tests the 2-D geodesic may take (segments x blocked cells); past that the
 #: straight distance is used (still a lower bound, looser).
@@ -151,3 +153,29 @@ def tether_reach(blocked: np.ndarray, anchor) -> tuple[np.ndarray, np.ndarray]:
         best = np.where(ok, np.minimum(best, via), best)
     dist[targets] = best
     return dist, hidden
+
+
+def route_reach(neighbours: np.ndarray, move_lengths: np.ndarray, start: int) -> np.ndarray:
+    """Per vertex: the length in cells of the shortest route from ``start`` along the legal
+    moves (``neighbours[v, d]``, -1 where none; ``move_lengths[d]`` cells), ``inf`` where no
+    route reaches it. Dijkstra, each distance summed along its route from the start, as a
+    search sums a path's length."""
+    n, D = neighbours.shape
+    dist = np.full(n, np.inf)
+    dist[start] = 0.0
+    out = dist.tolist()
+    nb = neighbours.tolist()
+    steps = [float(x) for x in move_lengths]
+    heap = [(0.0, int(start))]
+    while heap:
+        du, u = heapq.heappop(heap)
+        if du > out[u]:
+            continue
+        for d, w in enumerate(nb[u]):
+            if w < 0:
+                continue
+            dw = du + steps[d]
+            if dw < out[w]:
+                out[w] = dw
+                heapq.heappush(heap, (dw, w))
+    return np.array(out)

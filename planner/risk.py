@@ -339,10 +339,11 @@ _BUILTIN_PATH = (Turns, Length, TetherLength, TetherContacts)
 #: Elements active by default, in breakdown order.
 DEFAULT_STATE_ELEMENTS = ("proximity", "visibility", "altitude")
 DEFAULT_PATH_ELEMENTS = ("turns", "length", "tether_length", "tether_contacts")
-#: The breakdown rows of the tether elements carry this ``note`` in 3-D, where the tether is
-#: the rule with contacts at the vehicle's cells: usually longer than the real string, but
-#: not always (docs/risk-model.md, "3-D (not exact, and not a bound)").
-TETHER_3D_NOTE = "3-D tether: an estimate, not a bound"
+#: The breakdown rows of the tether elements carry this ``note`` in 3-D, where their tether
+#: is the rule with contacts at the vehicle's cells: usually longer than the real string,
+#: but not always; ``max_length`` is checked with the bound, which is never shorter
+#: (docs/risk-model.md, "3-D: the bound").
+TETHER_3D_NOTE = "3-D tether: an estimate; the limit is checked with a provable bound"
 
 
 @dataclass(frozen=True)
@@ -350,7 +351,11 @@ class Label:
     """The incremental evaluator's state at the end of a partial path.
 
     ``state_acc`` is the integrated state risk S (weighted, fuzzy) or the log-survival of the
-    state hazards (probabilistic); ``elements`` holds each path element's state.
+    state hazards (probabilistic); ``elements`` holds each path element's state. With a
+    tether, ``stack`` and ``tether_length`` are the estimate (exact in 2-D),
+    ``tether_bound`` the bound checked against ``max_length`` (metres) and ``bound`` its
+    state (:class:`planner.tether.BoundState`; None in 2-D, where the bound is the
+    length).
     """
 
     vertex: int
@@ -359,6 +364,8 @@ class Label:
     elements: tuple
     stack: tuple | None
     tether_length: float
+    tether_bound: float = 0.0
+    bound: tuple | None = None
 
 
 @dataclass
@@ -378,7 +385,12 @@ class Evaluation:
     turn_at : list of int
         Path indices where a turn happens.
     tether_length, contacts : list
-        Tether length (metres) and contact count at each path index (tethered scenes).
+        Tether length (metres) and contact count at each path index (tethered scenes): in
+        3-D the estimate's (the cell rule), exact in 2-D.
+    tether_bound : list
+        The bound on the tether's length at each path index, metres (tethered scenes):
+        never shorter than the real string; what ``max_length`` is checked against (2-D:
+        ``tether_length``).
     """
 
     risk: float
@@ -387,6 +399,7 @@ class Evaluation:
     turn_at: list = field(default_factory=list)
     tether_length: list = field(default_factory=list)
     contacts: list = field(default_factory=list)
+    tether_bound: list = field(default_factory=list)
 
 
 class RiskModel:
@@ -459,29 +472,38 @@ class RiskModel:
         """The label of the unit path at ``vertex`` (default: the scene's start)."""
         if vertex is None:
             vertex = self.grid.index(self.scene.start)
-        stack, tlen = None, 0.0
+        stack, tlen, tbound, bound = None, 0.0, 0.0, None
         if self.tether_model is not None:
             tm = self.tether_model
             at_start = vertex == self.grid.index(self.scene.start)
             contacts = [tm.index(c) for c in self.tether.contacts] if at_start else []
             stack = tm.initial(vertex, contacts)
-            tlen = tm.length(stack, vertex)
+            tlen = tbound = tm.length(stack, vertex)
+            if not tm.exact:
+                laid = [tm.index(c) for c in self.tether.bound_polyline] if at_start else []
+                bound = tm.bound_initial(vertex, laid)
+                tbound = tm.bound_length(bound, stack, vertex)
         if self.combination != "probabilistic":
             acc = float(self.state_risk_flat[vertex])
         else:
             acc = float(self.log_survival_flat[vertex])
         elements = tuple(e.initial(vertex, stack, tlen) for e in self.path_elements)
-        return Label(vertex, -1, acc, elements, stack, tlen)
+        return Label(vertex, -1, acc, elements, stack, tlen, tbound, bound)
 
     def extend(self, label: Label, v: int, d: int) -> Label | None:
         """The label after one more legal move ``d`` to vertex ``v``; ``None`` when the
-        tether would exceed its maximum length."""
+        tether's bound would exceed its maximum length (2-D: the exact length; 3-D: the
+        bound, :meth:`planner.tether.TetherModel.bound_length`)."""
         step = float(self.move_lengths[d])
-        stack, tlen = label.stack, 0.0
-        if self.tether_model is not None:
-            stack = self.tether_model.step(stack, label.vertex, v)
-            tlen = self.tether_model.length(stack, v)
-            if tlen > self.tether.max_length + 1e-9:
+        stack, tlen, tbound, bound = label.stack, 0.0, 0.0, None
+        tm = self.tether_model
+        if tm is not None:
+            stack = tm.step(stack, label.vertex, v)
+            tlen = tbound = tm.length(stack, v)
+            if not tm.exact:
+                bound = tm.bound_step(label.bound, label.vertex, v, step)
+                tbound = tm.bound_length(bound, stack, v)
+            if tbound > self.tether.max_length + 1e-9:
                 return None
         if self.combination != "probabilistic":
             acc = label.state_acc + float(self.state_risk_flat[v]) * step
@@ -489,7 +511,7 @@ class RiskModel:
             acc = label.state_acc + step * float(self.log_survival_flat[v])
         ctx = StepContext(label.vertex, v, d, step, stack, tlen)
         elements = tuple(e.step(s, ctx) for e, s in zip(self.path_elements, label.elements))
-        return Label(v, d, acc, elements, stack, tlen)
+        return Label(v, d, acc, elements, stack, tlen, tbound, bound)
 
     def path_levels(self, label: Label) -> list[float]:
         """Each path element's level in [0, 1]: its own normalisation, or with the fuzzy
@@ -606,7 +628,8 @@ class RiskModel:
             d = self.grid.move_index(np.subtract(self.grid.cell(b), self.grid.cell(a)))
             label = self.extend(label, b, d)
             if label is None:
-                raise InfeasiblePath(f"the tether would be beyond its maximum of {self.tether.max_length} m "
+                what = "the tether" if self.tether_model.exact else "the tether's bound"
+                raise InfeasiblePath(f"{what} would be beyond its maximum of {self.tether.max_length} m "
                                      f"at path[{k}] = {list(self.grid.cell(b))}")
             out.append(self.risk(label))
         return out
@@ -661,18 +684,20 @@ class RiskModel:
             "turns": min(1.0, len(turn_at) / p.turns_ref),
             "length": min(1.0, length_cells * self.resolution / p.length_ref),
         }
-        lengths, contacts = [], []
+        lengths, contacts, bounds = [], [], []
         if self.tether_model is not None:
             tm = self.tether_model
-            start_id = grid.index(self.scene.start)
-            given = [tm.index(c) for c in self.tether.contacts] if ids[0] == start_id else []
-            replay = tm.replay(ids, given, flat=True)
-            lengths, contacts = list(replay.lengths), list(replay.counts)
-            over = [k for k, x in enumerate(lengths) if x > self.tether.max_length + 1e-9]
+            at_start = ids[0] == grid.index(self.scene.start)
+            given = [tm.index(c) for c in self.tether.contacts] if at_start else []
+            laid = [tm.index(c) for c in self.tether.bound_polyline] if at_start else []
+            replay = tm.replay(ids, given, flat=True, bound_contacts=laid)
+            lengths, contacts, bounds = list(replay.lengths), list(replay.counts), list(replay.bounds)
+            over = [k for k, x in enumerate(bounds) if x > self.tether.max_length + 1e-9]
             if over:
                 k = over[0]
                 where = list(grid.cell(ids[k]))
-                raise InfeasiblePath(f"the tether would be {lengths[k]:.3f} m at path[{k}] = {where}, "
+                what = "the tether" if tm.exact else "the tether's bound"
+                raise InfeasiblePath(f"{what} would be {bounds[k]:.3f} m at path[{k}] = {where}, "
                                      f"beyond its maximum of {self.tether.max_length} m")
             measures["tether_length"] = max(lengths)
             measures["tether_contacts"] = float(max(contacts))
@@ -695,4 +720,4 @@ class RiskModel:
             levels.append(level)
             values.append(value)
         total = self._combine(acc, levels)
-        return Evaluation(total, self._rows(acc, levels, values), r_state, turn_at, lengths, contacts)
+        return Evaluation(total, self._rows(acc, levels, values), r_state, turn_at, lengths, contacts, bounds)

@@ -6,9 +6,9 @@ the leg from the measured position to the first waypoint is not: a plan made fro
 wrong start (a bad pose, a stale position, a changed map) may put a wall between the two.
 :func:`route_problem` checks every straight leg, the first one included, against the map
 (every cell it passes through free and inside the grid), the tether (never longer than
-its maximum along the route, by the taut-tether model of :mod:`planner.tether`) and the
-altitude. It is pure: the mission service and ``vantage fly`` call it before sending
-anything to the vehicle.
+its maximum along the route: in 2-D the taut string of :mod:`planner.tether`, in 3-D its
+bound, which is never shorter than the real tether) and the altitude. It is pure: the
+mission service and ``vantage fly`` call it before sending anything to the vehicle.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def _fmt(point) -> str:
     return "(" + ", ".join(f"{float(v):.2f}" for v in point) + ")"
 
 
-def route_problem(scene, points, *, contacts=None, altitude: float | None = None) -> str:
+def route_problem(scene, points, *, contacts=None, bound_contacts=None, altitude: float | None = None) -> str:
     """Why flying the straight legs through ``points`` is unsafe on ``scene`` ('' if safe).
 
     Parameters
@@ -49,6 +49,13 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
         The tether's contact points (anchor side first) with the vehicle at
         ``points[0]``; default: the scene's ``tether.contacts`` if the vehicle is at the
         start cell, else none (the tether straight from the anchor).
+    bound_contacts : sequence of cells, optional
+        3-D: the cells of the bounding curve between the anchor and ``points[0]`` (the laid
+        polyline and the route flown since, :attr:`planner.tether.TetherReplay.bound_contacts`),
+        which the bound starts from; default: the scene's ``tether.bound_contacts`` or
+        ``contacts`` (as ``contacts``) when ``contacts`` is not given, else ``contacts``.
+        A vehicle that has flown since the tether was laid must say so here: the laid
+        polyline alone bounds the tether only until the vehicle moves.
     altitude : float, optional
         For a 2-D scene, the flight altitude in metres above the map origin: it must be
         >= 0 and, with a tether, no more than the tether's maximum length.
@@ -58,8 +65,8 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
     str
         '' when every cell each leg touches (closed cell boxes, :func:`segment_cells`,
         plus a dense sampling of the first leg, which starts off a cell centre) is inside
-        the grid and free, the tether stays within its maximum length (or, if it is
-        already longer at ``points[0]``, never gets longer) along the route and
+        the grid and free, the tether (3-D: its bound) stays within its maximum length
+        (or, if it is already longer at ``points[0]``, never gets longer) along the route and
         the altitude is within limits; otherwise the first problem found, naming the leg,
         the cells and the numbers.
 
@@ -108,7 +115,12 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
         return ""
     t = scene.tether
     if contacts is None:
-        contacts = t.contacts if tuple(cells[0]) == tuple(scene.start) else ()
+        at_start = tuple(cells[0]) == tuple(scene.start)
+        contacts = t.contacts if at_start else ()
+        if bound_contacts is None:
+            bound_contacts = t.bound_polyline if at_start else ()
+    if bound_contacts is None:
+        bound_contacts = contacts
     # every cell the legs pass, in order, and the leg each one ends
     route, legs = [tuple(cells[0])], [0]
     for k in range(1, len(cells)):
@@ -116,18 +128,20 @@ def route_problem(scene, points, *, contacts=None, altitude: float | None = None
         route.extend(line[1:])
         legs.extend([k] * (len(line) - 1))
     try:
-        replay = TetherModel.for_scene(scene, blocked).replay(route, contacts)
+        replay = TetherModel.for_scene(scene, blocked).replay(route, contacts, bound_contacts=bound_contacts)
     except (ValueError, IndexError) as e:
         return f"the tether's shape at the vehicle's measured position is unknown: {e}"
     # A vehicle already beyond the limit (a shorter tether in a new map) may still fly
-    # routes that never make it longer: the way back, above all.
-    initial = replay.lengths[0]
+    # routes that never make it longer: the way back, above all (in 2-D; a 3-D bound grows
+    # with every move unless the world is extruded).
+    initial = replay.bounds[0]
     limit = max(float(t.max_length), initial)
-    longest = replay.longest
-    where = legs[replay.lengths.index(longest)]
+    longest = replay.longest_bound
+    where = legs[replay.bounds.index(longest)]
     if longest > limit + 1e-9:
         over = f"its maximum length of {t.max_length:g} m"
         if limit > t.max_length:
             over += f" and its {initial:.2f} m at the measured position"
-        return f"the tether would reach {longest:.2f} m on leg {where}, over {over}"
+        what = "the tether would reach" if scene.ndim == 2 else "the tether's bound would reach"
+        return f"{what} {longest:.2f} m on leg {where}, over {over}"
     return ""

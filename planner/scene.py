@@ -88,12 +88,23 @@ class Poi:
 
 @dataclass(frozen=True)
 class TetherSpec:
-    """Tether fixed at ``anchor`` (cell), at most ``max_length`` metres, currently bent
-    around ``contacts`` (cells, anchor side first)."""
+    """Tether fixed at ``anchor`` (cell), at most ``max_length`` metres, laid along the
+    polyline anchor -> ``contacts`` (cells, anchor side first) -> start (in 3-D the cells
+    are the estimate's contact points); in 3-D ``bound_contacts``, when given, are the
+    cells of the bounding curve anchor -> bound_contacts -> start the tether was laid and
+    flown along (:attr:`planner.tether.TetherReplay.bound_contacts`), which the bound
+    starts from instead."""
 
     anchor: tuple[int, ...]
     max_length: float
     contacts: tuple[tuple[int, ...], ...] = ()
+    bound_contacts: tuple[tuple[int, ...], ...] = ()
+
+    @property
+    def bound_polyline(self) -> tuple[tuple[int, ...], ...]:
+        """The cells of the bounding curve between the anchor and the start:
+        ``bound_contacts`` if given, else ``contacts``."""
+        return self.bound_contacts or self.contacts
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,12 +194,16 @@ class Scene:
         rel = (np.asarray(point, dtype=np.float64)[: self.ndim] - self.origin_array) / self.resolution
         return tuple(int(v) for v in np.floor(rel + 0.5))
 
-    def with_start(self, start, contacts=None) -> Scene:
+    def with_start(self, start, contacts=None, bound_contacts=None) -> Scene:
         """The same scene with the vehicle at another cell (and the tether's contact
-        points as given), validated."""
+        points and bounding curve as given; new ``contacts`` without ``bound_contacts``
+        drop the old bounding curve, which ended at the old start), validated."""
         tether = self.tether
-        if tether is not None and contacts is not None:
-            tether = dataclasses.replace(tether, contacts=tuple(tuple(c) for c in contacts))
+        if tether is not None and (contacts is not None or bound_contacts is not None):
+            changes = {"bound_contacts": tuple(tuple(c) for c in (bound_contacts or ()))}
+            if contacts is not None:
+                changes["contacts"] = tuple(tuple(c) for c in contacts)
+            tether = dataclasses.replace(tether, **changes)
         scene = dataclasses.replace(self, start=tuple(int(c) for c in start), tether=tether)
         scene.validate()
         return scene
@@ -273,16 +288,23 @@ class Scene:
                              f"{t.max_length!r} m; the vehicle could not reach it")
         for k, c in enumerate(t.contacts):
             _check_cell(f"tether.contacts[{k}]", c, b)
+        if t.bound_contacts and b.ndim == 2:
+            raise SceneError("tether.bound_contacts", "is for 3-D scenes only: a 2-D tether is exact (give its "
+                             "shape in tether.contacts)")
+        for k, c in enumerate(t.bound_contacts):
+            _check_cell(f"tether.bound_contacts[{k}]", c, b)
         from .tether import TetherModel
 
         try:
-            length = TetherModel.for_scene(self, b).replay([self.start], t.contacts).longest
+            replay = TetherModel.for_scene(self, b).replay([self.start], t.contacts, bound_contacts=t.bound_polyline)
         except ValueError as e:
             raise SceneError("tether", f"{e}; the tether's shape at the start is unknown") from None
+        length = replay.longest_bound
         if length > t.max_length + 1e-9:
+            what = "the tether" if b.ndim == 2 else "the tether's bound"
             raise SceneError(
                 "tether.max_length",
-                f"the tether at the start is already {length:.3f} m, beyond {t.max_length} m",
+                f"{what} at the start is already {length:.3f} m, beyond {t.max_length} m",
             )
 
     def _check_poi_distance(self) -> None:
@@ -547,8 +569,9 @@ def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | Non
         if not isinstance(t, dict):
             raise SceneError("tether", f"must be an object, got {_short(t)}")
         for key in t:
-            if key not in ("anchor", "max_length", "contacts"):
-                raise SceneError(f"tether.{key}", "unknown field; known fields: anchor, max_length, contacts")
+            if key not in ("anchor", "max_length", "contacts", "bound_contacts"):
+                raise SceneError(f"tether.{key}",
+                                 "unknown field; known fields: anchor, max_length, contacts, bound_contacts")
         if "max_length" not in t:
             raise SceneError("tether.max_length", "is required (metres)")
         anchor = _cell("tether.anchor", t["anchor"]) if t.get("anchor") is not None else start
@@ -556,7 +579,11 @@ def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | Non
         if not isinstance(contacts, list):
             raise SceneError("tether.contacts", f"must be a list of cells, got {_short(contacts)}")
         contacts = tuple(_cell(f"tether.contacts[{k}]", c) for k, c in enumerate(contacts))
-        tether = TetherSpec(anchor, _number("tether.max_length", t["max_length"]), contacts)
+        bound_contacts = t.get("bound_contacts", [])
+        if not isinstance(bound_contacts, list):
+            raise SceneError("tether.bound_contacts", f"must be a list of cells, got {_short(bound_contacts)}")
+        bound_contacts = tuple(_cell(f"tether.bound_contacts[{k}]", c) for k, c in enumerate(bound_contacts))
+        tether = TetherSpec(anchor, _number("tether.max_length", t["max_length"]), contacts, bound_contacts)
     altitude = _number("altitude", data.get("altitude", DEFAULT_ALTITUDE))
     if blocked.ndim == 3 and "altitude" in data:
         # 3-D scenes fly their cells' heights; an altitude given anyway must be one of them
@@ -648,6 +675,8 @@ def scene_to_dict(scene: Scene) -> dict:
         out["tether"] = {"anchor": list(scene.tether.anchor), "max_length": scene.tether.max_length}
         if scene.tether.contacts:
             out["tether"]["contacts"] = [list(c) for c in scene.tether.contacts]
+        if scene.tether.bound_contacts:
+            out["tether"]["bound_contacts"] = [list(c) for c in scene.tether.bound_contacts]
     if scene.geo is not None:
         out["geo"] = scene.geo.to_dict()
     return out

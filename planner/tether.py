@@ -27,11 +27,19 @@ a plane domain the locally shortest path of a homotopy class is the shortest one
 (docs/risk-model.md, "The tether model", has the argument). Cells outside the grid count as
 blocked.
 
-**3-D (not exact, and not a bound).** The contact points are the vehicle's cells (the
-previous rule: unwind when the segment ``below -> vehicle`` and the triangle ``below, top,
-vehicle`` touch no blocked closed cell, wrap by pushing the previous cell). It is usually
-longer than the string kept taut, but not always: a string wound round a floating obstacle
-stays wound, and the rule can lift it off (docs/risk-model.md has the measurements).
+**3-D: an estimate, and a bound.** The contact points are the vehicle's cells (the
+cell rule: unwind when the segment ``below -> vehicle`` and the triangle ``below, top,
+vehicle`` touch no blocked closed cell, wrap by pushing the previous cell). That is the
+*estimate*: usually longer than the string kept taut, but not always (a string wound round
+a floating obstacle stays wound, and the rule can lift it off). What decides whether a route
+fits the tether is the **bound** (:meth:`TetherModel.bound_initial`,
+:meth:`~TetherModel.bound_step`, :meth:`~TetherModel.bound_length`): never shorter than
+the real string. In general it is the length of the *bounding curve*, the laid polyline
+followed by the route flown (pulling a string tight never lengthens it); in a world
+*extruded* along an axis (every line of cells along it all blocked or all free: full-height
+walls and pillars, shelves spanning the room) it is exact, the 2-D taut string of the
+projection unfolded over the offset along that axis, ``sqrt(L_2D^2 + d^2)``
+(docs/risk-model.md, "3-D: the bound", has both proofs).
 
 Lengths are the sums of the straight pieces anchor -> contacts -> vehicle, in metres.
 
@@ -44,12 +52,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from fractions import Fraction
+from typing import NamedTuple
 
 import numpy as np
 
 from .geometry import segment_cells, triangle_cells
 
-__all__ = ["TetherModel", "TetherReplay"]
+__all__ = ["TetherModel", "TetherReplay", "BoundState", "extruded_axis"]
 
 #: Most first-catch answers a model keeps (each a few hundred bytes).
 _CATCH_CACHE_SIZE = 200_000
@@ -74,6 +83,14 @@ class TetherReplay:
         Cells of a polyline anchor -> cells -> last cell that is laid like the tether (in
         its homotopy class, every segment free): what a scene's ``tether.contacts`` takes
         to give this tether's shape (:meth:`TetherModel.initial`).
+    bounds : tuple of float
+        The bound at every cell of the route, metres: never shorter than the real string
+        (2-D: ``lengths``, which are exact; 3-D: :meth:`TetherModel.bound_length`).
+    bound_contacts : tuple of tuple of int
+        3-D: the cells of the bounding curve between the anchor and the route's last cell
+        (the laid polyline, then the route, collinear pieces merged): what a scene's
+        ``tether.bound_contacts`` takes to resume the bound from here (its length is
+        ``bounds``' general term at the last cell). () in 2-D, where the tether is exact.
     """
 
     model: TetherModel
@@ -81,11 +98,19 @@ class TetherReplay:
     lengths: tuple[float, ...]
     counts: tuple[int, ...]
     scene_contacts: tuple[tuple[int, ...], ...] = ()
+    bounds: tuple[float, ...] = ()
+    bound_contacts: tuple[tuple[int, ...], ...] = ()
 
     @property
     def longest(self) -> float:
-        """The longest taut length on the way, metres."""
+        """The longest taut length on the way, metres (3-D: the estimate's)."""
         return max(self.lengths)
+
+    @property
+    def longest_bound(self) -> float:
+        """The longest the bound gets on the way, metres: what ``max_length`` is checked
+        against."""
+        return max(self.bounds)
 
     @property
     def contact_points(self) -> np.ndarray:
@@ -100,6 +125,54 @@ def _sign(x) -> int:
 
 def _cross(a, b) -> int:
     return a[0] * b[1] - a[1] * b[0]
+
+
+class BoundState(NamedTuple):
+    """The bound's state at one cell of a route (:meth:`TetherModel.bound_initial`).
+
+    ``laid`` is the length of the bounding curve up to the route's first cell, metres;
+    ``route`` the length of the route since, cells (the sum of its moves' lengths, in
+    order); ``plane`` the 2-D model's stack on the projection in a world extruded along an
+    axis (:func:`extruded_axis`), else None."""
+
+    laid: float
+    route: float
+    plane: tuple | None
+
+
+def extruded_axis(blocked: np.ndarray) -> int | None:
+    """The axis a 3-D occupancy is extruded along, or None: every line of cells along it
+    entirely blocked or entirely free (the cells outside the grid count as blocked, so the
+    free space is then (the 2-D free space of the projection) x (the grid's extent along
+    the axis)). The vertical axis (2) first when several qualify; any one gives the same
+    exact tether (docs/risk-model.md, "3-D: the bound")."""
+    if blocked.ndim != 3:
+        return None
+    for k in (2, 0, 1):
+        if np.array_equal(blocked.all(axis=k), blocked.any(axis=k)):
+            return k
+    return None
+
+
+def merge_collinear(cells) -> list[tuple[int, ...]]:
+    """A polyline through cell centres with repeated cells dropped and every vertex where
+    the polyline runs straight on (the same direction before and after) removed: the same
+    curve, the same length, fewer vertices."""
+    out: list[tuple[int, ...]] = []
+    for c in cells:
+        c = tuple(int(v) for v in c)
+        if out and c == out[-1]:
+            continue
+        if len(out) >= 2:
+            a, b = out[-2], out[-1]
+            u = [y - x for x, y in zip(a, b)]
+            w = [y - x for x, y in zip(b, c)]
+            cross = any(u[i] * w[j] != u[j] * w[i] for i in range(len(u)) for j in range(i + 1, len(u)))
+            if not cross and sum(x * y for x, y in zip(u, w)) > 0:
+                out[-1] = c
+                continue
+        out.append(c)
+    return out
 
 
 @dataclass(eq=False)
@@ -144,6 +217,20 @@ class TetherModel:
             pad = np.ones((self.shape[0] + 2, self.shape[1] + 2), dtype=bool)
             pad[1:-1, 1:-1] = self.blocked
             self._padded = pad
+        #: 3-D: the axis the world is extruded along (:func:`extruded_axis`), where the bound
+        #: is exact; None otherwise and in 2-D.
+        self.extruded_axis = extruded_axis(np.asarray(self.blocked))
+        #: the 2-D model of the projection along that axis (None unless extruded)
+        self.plane = None
+        if self.extruded_axis is not None:
+            k = self.extruded_axis
+            keep = [a for a in range(3) if a != k]
+            self.plane = TetherModel(np.asarray(self.blocked).any(axis=k), self.resolution,
+                                     tuple(int(self.anchor[a]) for a in keep), self.max_length)
+            coords = np.unravel_index(np.arange(int(np.prod(self.shape))), self.shape)
+            self._plane_of = np.ravel_multi_index((coords[keep[0]], coords[keep[1]]), self.plane.shape)
+            self._height2 = 2 * coords[k]  # doubled coordinate along the axis
+            self._anchor_height2 = 2 * int(self.anchor[k])
 
     @classmethod
     def for_scene(cls, scene, blocked=None) -> TetherModel:
@@ -400,17 +487,87 @@ class TetherModel:
         """Number of contact points (the anchor is not one)."""
         return len(stack) - 1
 
-    def replay(self, route, contacts=(), *, flat: bool = False) -> TetherReplay:
-        """The tether stepped along ``route`` (cells, in the order the vehicle passes
-        them) from the stack :meth:`initial` gives at its first cell with ``contacts``.
+    # -- the bound -----------------------------------------------------------------------
+    def polyline_length(self, cells) -> float:
+        """Length in metres of the polyline through the centres of ``cells`` (flat ids),
+        summed piece by piece from the first (:meth:`length`'s arithmetic)."""
+        pts = [self._point2(v, True) for v in cells]
+        half = self._half
+        total = 0.0
+        for a, b in zip(pts[:-1], pts[1:]):
+            s = 0
+            for x, y in zip(a, b):
+                s += (x - y) * (x - y)
+            total = total + math.sqrt(float(s)) * half
+        return total
 
-        With ``flat``, ``route`` and ``contacts`` are flat cell ids, else cells.
+    def bound_initial(self, vehicle: int, polyline=()) -> BoundState:
+        """The bound's state for a vehicle at ``vehicle`` whose tether was laid (and has
+        been flown since) along the bounding curve anchor -> ``polyline`` (flat cell ids)
+        -> vehicle: the real string is at most that long (pulling only shortens it).
 
         Raises
         ------
         ValueError
-            When the first configuration touches a blocked cell (:meth:`initial`), or the
-            route is empty.
+            When a segment of that polyline touches a blocked cell.
+        """
+        cells = (self.anchor_id, *(int(c) for c in polyline), int(vehicle))
+        for u, v in zip(cells[:-1], cells[1:]):
+            if not self.segment_free(u, v):
+                raise ValueError(
+                    f"tether segment {self.cell(u)} -> {self.cell(v)} passes through a blocked cell"
+                )
+        plane = None
+        if self.plane is not None:
+            of = self._plane_of
+            plane = self.plane.initial(int(of[cells[-1]]), [int(of[c]) for c in cells[1:-1]])
+        return BoundState(self.polyline_length(cells), 0.0, plane)
+
+    def bound_step(self, state: BoundState, previous: int, vehicle: int, step: float | None = None) -> BoundState:
+        """The bound's state after the vehicle moves from cell ``previous`` to ``vehicle``
+        (flat ids, a legal move); ``step`` is the move's length in cells (default: the
+        distance between the two centres; the searches pass their move length, the same
+        number)."""
+        if step is None:
+            a, b = self._point2(previous, True), self._point2(vehicle, True)
+            step = math.sqrt(float(sum((x - y) * (x - y) for x, y in zip(a, b)) // 4))
+        plane = state.plane
+        if plane is not None:
+            of = self._plane_of
+            plane = self.plane.step(plane, int(of[previous]), int(of[vehicle]))
+        return BoundState(state.laid, state.route + step, plane)
+
+    def bound_length(self, state: BoundState, stack: tuple[int, ...], vehicle: int) -> float:
+        """The bound on the tether's length with the vehicle at ``vehicle``, metres: never
+        shorter than the real string.
+
+        2-D: the taut length of ``stack`` (exact). 3-D: the bounding curve's length,
+        ``laid + route * resolution``; in an extruded world also at most the exact length,
+        ``sqrt(L_2D^2 + d^2)`` (the 2-D taut length of the projection and the offset from
+        the anchor along the axis), which it is."""
+        if self.exact:
+            return self.length(stack, vehicle)
+        general = state.laid + state.route * self.resolution
+        if state.plane is None:
+            return general
+        flat = self.plane.length(state.plane, int(self._plane_of[vehicle]))
+        dz = float(abs(int(self._height2[vehicle]) - self._anchor_height2)) * self._half
+        return min(general, math.sqrt(flat * flat + dz * dz))
+
+    def replay(self, route, contacts=(), *, flat: bool = False, bound_contacts=None) -> TetherReplay:
+        """The tether stepped along ``route`` (cells, in the order the vehicle passes
+        them) from the stack :meth:`initial` gives at its first cell with ``contacts``, and
+        its bound from the bounding curve anchor -> ``bound_contacts`` -> the first cell
+        (default: ``contacts``, the polyline the tether was laid along).
+
+        With ``flat``, ``route``, ``contacts`` and ``bound_contacts`` are flat cell ids,
+        else cells.
+
+        Raises
+        ------
+        ValueError
+            When the first configuration touches a blocked cell (:meth:`initial`,
+            :meth:`bound_initial`), or the route is empty.
         ValueError, IndexError
             When a cell is not one of the model's (outside the grid, wrong dimension).
         """
@@ -418,15 +575,32 @@ class TetherModel:
         if not ids:
             raise ValueError("a tether replay needs at least one cell")
         given = [int(v) for v in contacts] if flat else [self.index(c) for c in contacts]
+        if bound_contacts is None:
+            laid = given
+        else:
+            laid = [int(v) for v in bound_contacts] if flat else [self.index(c) for c in bound_contacts]
         stack = self.initial(ids[0], given)
         cells = (self.anchor_id, *given)  # the homotopic polyline on cells
         lengths, counts = [self.length(stack, ids[0])], [len(stack) - 1]
+        bound = None if self.exact else self.bound_initial(ids[0], laid)
+        bounds = [lengths[0] if self.exact else self.bound_length(bound, stack, ids[0])]
         for a, b in zip(ids[:-1], ids[1:]):
             stack = self.step(stack, a, b)
             if self.exact:
                 cells = self._cell_step(cells, a, b)
             lengths.append(self.length(stack, b))
             counts.append(len(stack) - 1)
+            if self.exact:
+                bounds.append(lengths[-1])
+            else:
+                bound = self.bound_step(bound, a, b)
+                bounds.append(self.bound_length(bound, stack, b))
         if not self.exact:
             cells = stack
-        return TetherReplay(self, stack, tuple(lengths), tuple(counts), tuple(self.cell(v) for v in cells[1:]))
+        curve = ()
+        if not self.exact:
+            merged = merge_collinear(self.cell(v) for v in (self.anchor_id, *laid, *ids))
+            # the last route cell ends the curve (a curve back at the anchor keeps its end)
+            curve = tuple(merged[1:-1]) if len(merged) > 1 else ()
+        return TetherReplay(self, stack, tuple(lengths), tuple(counts), tuple(self.cell(v) for v in cells[1:]),
+                            tuple(bounds), curve)

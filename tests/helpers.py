@@ -102,7 +102,7 @@ def oracle_risk(scene, path):
             stack = tm.step(stack, a, b)
             tl.append(tm.length(stack, b))
             cp.append(len(stack) - 1)
-        if max(tl) > scene.tether.max_length + 1e-9:
+        if max(_bound_lengths(scene, path, tl, lengths)) > scene.tether.max_length + 1e-9:
             return math.inf
         frac = max(tl) / scene.tether.max_length
         elems["tether_length"] = (level(frac, 1.0, p.fuzzy_tlen_lo, p.fuzzy_tlen_hi) if fuzzy else min(1.0, frac),
@@ -163,6 +163,39 @@ def oracle_sugeno(p, S, P):
     if state <= hi:
         return sugeno(state)
     return sugeno(hi) + (state - hi) / (hi - mid) * (sugeno(hi) - sugeno(mid))
+
+
+def _bound_lengths(scene, path, estimate, lengths):
+    """The bound the tether's maximum is checked against at every cell of ``path`` (the
+    scene laid no contacts), from docs/risk-model.md, "3-D: the bound": 2-D, the taut
+    length ``estimate``; 3-D, the straight piece from the anchor to the start plus the route
+    (``lengths``, cells), and in a world extruded along an axis at most the 2-D taut string
+    of the projection unfolded over the height."""
+    if scene.ndim == 2:
+        return estimate
+    from planner.tether import TetherModel
+
+    res = scene.resolution
+    anchor = tuple(scene.tether.anchor)
+    out, route = [], 0.0
+    for k in range(len(path)):
+        if k:
+            route += lengths[k - 1]
+        out.append((math.dist(anchor, path[0]) + route) * res)
+    b = scene.blocked
+    for axis in (2, 0, 1):
+        if (b.all(axis=axis) == b.any(axis=axis)).all():
+            keep = [a for a in range(3) if a != axis]
+            plane = TetherModel(b.any(axis=axis), res, tuple(anchor[a] for a in keep), 1e9)
+            ids = [plane.index(tuple(c[a] for a in keep)) for c in path]
+            stack = plane.initial(ids[0])
+            for k, c in enumerate(path):
+                if k:
+                    stack = plane.step(stack, ids[k - 1], ids[k])
+                lifted = math.hypot(plane.length(stack, ids[k]), (c[axis] - anchor[axis]) * res)
+                out[k] = min(out[k], lifted)
+            break
+    return out
 
 
 def oracle_reward(scene, path):
