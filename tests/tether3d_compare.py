@@ -1,11 +1,15 @@
 """The 3-D tether model against the oracle (tests/tether_oracle3d.py) on random walks.
 
-``python -m tests.tether3d_compare WORLD SEED WALKS MOVES STEPWISE EVERY [simple]``: WORLD
-``boxes`` (6 x 6 x 5, 1-4 floating boxes) or ``voxel`` (8 x 8 x 6, 15 % blocked); every
-EVERY-th cell of each walk is compared with the oracle's tether kept taut (pulled tight after
-every 1/STEPWISE of a move; 0: the whole laid curve at once), and at every cell the model's
-string is checked to stay out of the blocked cells (sampled, 1e-6 inside). ``simple``: walks
-that never revisit a cell, like the paths the planners score (they stop when stuck).
+``python -m tests.tether3d_compare WORLD SEED WALKS MOVES STEPWISE EVERY [simple] [bound]``:
+WORLD ``boxes`` (6 x 6 x 5, 1-4 floating boxes), ``voxel`` (8 x 8 x 6, 15 % blocked),
+``pillars`` (8 x 8 x 4, 35 % of the columns blocked over the whole height: extruded along
+z) or ``shelves`` (6 x 8 x 6, 30 % of the lines along x blocked over the whole length:
+extruded along x); every EVERY-th cell of each walk is compared with the oracle's tether kept
+taut (pulled tight after every 1/STEPWISE of a move; 0: the whole laid curve at once), and at
+every cell the model's string is checked to stay out of the blocked cells (sampled, 1e-6
+inside). ``simple``: walks that never revisit a cell, like the paths the planners score
+(they stop when stuck). ``bound``: compare the bound (``TetherReplay.bounds``, what
+``tether.max_length`` is checked against) instead of the estimate (``lengths``).
 
 Prints one line of counts: walks, cells compared, cells where the model differs from the
 oracle by more than 1e-6 relative, cells and walks where it is *shorter* (the unsafe side:
@@ -41,6 +45,23 @@ def _box_world(rng, shape, boxes):
     return b
 
 
+def _extruded_world(rng, shape, density, axis):
+    """Every line of cells along ``axis`` all blocked (with probability ``density``) or all free."""
+    flat = rng.random(tuple(n for a, n in enumerate(shape) if a != axis)) < density
+    return np.repeat(np.expand_dims(flat, axis), shape[axis], axis=axis)
+
+
+def world(kind, rng):
+    """One random world of the kind (the module docstring)."""
+    if kind == "boxes":
+        return _box_world(rng, (6, 6, 5), int(rng.integers(1, 5)))
+    if kind == "pillars":
+        return _extruded_world(rng, (8, 8, 4), 0.35, 2)
+    if kind == "shelves":
+        return _extruded_world(rng, (6, 8, 6), 0.3, 0)
+    return rng.random((8, 8, 6)) < 0.15
+
+
 def free_string(blocked, pts, samples=257):
     for a, b in zip(pts[:-1], pts[1:]):
         for t in np.linspace(0, 1, samples):
@@ -58,17 +79,14 @@ def _oracle_lengths(oracle, cells, key, stepwise):
     return CACHE[key]
 
 
-def run(kind, seed, cases, moves, stepwise, every, simple=False):
+def run(kind, seed, cases, moves, stepwise, every, simple=False, bound=False):
     rng = np.random.default_rng(seed)
     stats = dict(walks=0, compared=0, differ_walks=0, differ=0, shorter=0, shorter_walks=0, unfree_walks=0, undet=0)
     ratios = []
     worst = (0.0, None)
     bad = []
     for w in range(cases):
-        if kind == "boxes":
-            blocked = _box_world(rng, (6, 6, 5), int(rng.integers(1, 5)))
-        else:
-            blocked = rng.random((8, 8, 6)) < 0.15
+        blocked = world(kind, rng)
         cells = _walk(blocked, rng, moves, revisit=not simple)
         if len(cells) < 3:
             continue
@@ -106,7 +124,7 @@ def run(kind, seed, cases, moves, stepwise, every, simple=False):
                 except Undetermined:
                     stats["undet"] += 1
                     continue
-            got = r.lengths[k]
+            got = r.bounds[k] if bound else r.lengths[k]
             stats["compared"] += 1
             if ref > 0:
                 ratios.append(got / ref)
@@ -136,7 +154,8 @@ if __name__ == "__main__":
     if path and os.path.exists(path):
         with open(path, "rb") as f:
             CACHE.update(pickle.load(f))
-    s, bad = run(kind, seed, cases, moves, stepwise, every, simple=sys.argv[7:8] == ["simple"])
+    s, bad = run(kind, seed, cases, moves, stepwise, every, simple="simple" in sys.argv[7:],
+                 bound="bound" in sys.argv[7:])
     if path:
         with open(path, "wb") as f:
             pickle.dump(CACHE, f)

@@ -284,21 +284,22 @@ _BAR_ROUTE = [(0, 1, 3), (1, 2, 3), (1, 3, 2), (1, 4, 3), (0, 4, 3), (0, 4, 2), 
               (2, 1, 2)]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15: the 3-D rule (contacts at the vehicle's cells) is not an upper "
-                   "bound: it lifts the string off the bar across a free triangle through the cells' centres "
-                   "(2.24 m at the end, the string kept taut is 7.90 m)")
 def test_the_3d_tether_is_never_shorter_than_the_string_kept_taut_round_a_floating_bar():
     # the safe side for tether.max_length: a modelled tether shorter than the real one passes
-    # paths the real tether cannot fly
+    # paths the real tether cannot fly. The limit is checked with the bound, never shorter; the
+    # estimate (the cell rule, for the risk terms) lifts the string off the bar across a free
+    # triangle through the cells' centres and stays short (2.24 m at the end against 7.90 m)
     from tests.tether_oracle3d import taut_lengths_3d
 
     blocked = np.zeros((6, 6, 5), dtype=bool)
     blocked[2:4, 3, 2] = True
     kept = taut_lengths_3d(blocked, _BAR_ROUTE, stepwise=16)
     assert kept[-1] == pytest.approx(7.9042898640, rel=1e-9)  # the oracle itself (64 steps a move agree)
-    got = TetherModel(blocked, 1.0, _BAR_ROUTE[0], 1e3).replay(_BAR_ROUTE).lengths
-    shorter = [(k, round(got[k], 4), round(kept[k], 4)) for k in range(len(got)) if got[k] < kept[k] * (1 - 1e-6)]
+    replay = TetherModel(blocked, 1.0, _BAR_ROUTE[0], 1e3).replay(_BAR_ROUTE)
+    shorter = [(k, round(replay.bounds[k], 4), round(kept[k], 4)) for k in range(len(kept))
+               if replay.bounds[k] < kept[k] * (1 - 1e-9)]
     assert not shorter
+    assert replay.lengths[-1] == pytest.approx(math.sqrt(5)) and replay.lengths[-1] < kept[-1]  # the estimate
 
 
 def test_the_3d_tether_rows_say_they_are_an_estimate():

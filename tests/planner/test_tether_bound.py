@@ -1,0 +1,403 @@
+"""The bound on the 3-D tether (docs/risk-model.md, "3-D: the bound"): its premises, that it
+is never below the string kept taut (tests/tether_oracle3d.py), exact in extruded worlds,
+resumable from a scene, and the one thing every planner and the route check hold the tether
+to."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planner import Problem, get_planner
+from planner.errors import InfeasiblePath, SceneError
+from planner.geometry import segment_cells
+from planner.risk import RiskModel
+from planner.route import route_problem
+from planner.scene import scene_from_dict, scene_to_dict
+from planner.tether import TetherModel, extruded_axis, merge_collinear
+from tests.planner.test_tether_oracle3d import _walk
+from tests.tether3d_compare import _box_world, _extruded_world
+from tests.tether_oracle import HomotopyOracle
+from tests.tether_oracle3d import Undetermined, taut_lengths_3d
+
+#: A string kept taut is shorter than the curve it was pulled from; the oracle's lengths are
+#: exact to rounding (its module docstring).
+REL = 1e-9
+
+
+def _scene(blocked, start, max_length, connectivity=26, anchor=None, contacts=(), bound_contacts=()):
+    tether = {"max_length": max_length, "contacts": [list(c) for c in contacts],
+              "bound_contacts": [list(c) for c in bound_contacts]}
+    if anchor is not None:
+        tether["anchor"] = list(anchor)
+    return scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0,
+                            "occupancy": np.asarray(blocked, dtype=int).tolist(), "start": list(start),
+                            "connectivity": connectivity, "tether": tether})
+
+
+# -- the premises of the proof ----------------------------------------------------------------
+def test_the_bounding_curve_is_the_laid_polyline_then_the_route_and_is_free():
+    """The bound's curve (TetherReplay.bound_contacts, anchor first, the route's last cell
+    last) is the laid polyline followed by the route with collinear pieces merged: every
+    piece free in the closed-box sense, and its length is the bound."""
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(30):
+        blocked = _box_world(rng, (6, 6, 5), int(rng.integers(1, 5)))
+        cells = _walk(blocked, rng, 25)
+        if len(cells) < 4:
+            continue
+        tm = TetherModel(blocked, 1.0, cells[0], 1e3)
+        contacts, route = cells[1:2], cells[2:]  # laid anchor -> cells[1] -> cells[2], then flown
+        r = tm.replay(route, contacts)
+        curve = [cells[0], *r.bound_contacts, route[-1]]
+        for a, b in zip(curve[:-1], curve[1:]):
+            assert not any(blocked[tuple(c)] for c in segment_cells(a, b))
+            assert a != b
+        # the same curve as the laid polyline and the route: the same vertices once merged
+        assert curve == merge_collinear([cells[0], *contacts, *route])
+        length = sum(math.dist(a, b) for a, b in zip(curve[:-1], curve[1:]))
+        laid = math.dist(cells[0], cells[1]) + math.dist(cells[1], cells[2])
+        flown = [sum(math.dist(a, b) for a, b in zip(route[:k], route[1:k + 1])) for k in range(len(route))]
+        assert r.bounds[-1] == pytest.approx(length, rel=1e-12)
+        assert r.bounds == pytest.approx([laid + f for f in flown], rel=1e-12)
+        # and the estimate (the cell rule's polyline through some of those vertices) is never longer
+        assert all(e <= b + 1e-9 for e, b in zip(r.lengths, r.bounds))
+        checked += 1
+    assert checked >= 20
+
+
+def test_merging_keeps_every_turn_and_drops_only_straight_on_vertices():
+    assert merge_collinear([(0, 0, 0), (1, 1, 0), (2, 2, 0), (2, 2, 0), (3, 3, 1)]) == [(0, 0, 0), (2, 2, 0),
+                                                                                        (3, 3, 1)]
+    # a way back along the same line is a turn (its length counts twice)
+    assert merge_collinear([(0, 0, 0), (2, 0, 0), (1, 0, 0)]) == [(0, 0, 0), (2, 0, 0), (1, 0, 0)]
+    assert merge_collinear([(1, 1, 1)]) == [(1, 1, 1)]
+
+
+def _lines_uniform(blocked, axis):
+    """Every line of cells along ``axis`` all blocked or all free, by brute force."""
+    moved = np.moveaxis(blocked, axis, -1).reshape(-1, blocked.shape[axis])
+    return all(line.all() or not line.any() for line in moved)
+
+
+def test_extruded_worlds_are_detected_exactly():
+    rng = np.random.default_rng(2)
+    seen = {0: 0, 1: 0, 2: 0, None: 0}
+    for trial in range(300):
+        shape = tuple(int(x) for x in rng.integers(1, 6, 3))
+        if trial % 3 == 0:
+            blocked = rng.random(shape) < 0.3
+        else:
+            blocked = _extruded_world(rng, shape, 0.3, int(rng.integers(3)))
+            if trial % 3 == 2:  # one cell flipped: usually no longer extruded
+                blocked[tuple(int(rng.integers(n)) for n in shape)] ^= True
+        axis = extruded_axis(blocked)
+        expected = [k for k in (2, 0, 1) if _lines_uniform(blocked, k)]
+        assert axis == (expected[0] if expected else None)
+        seen[axis] += 1
+    assert min(seen.values()) >= 10
+    assert extruded_axis(np.zeros((4, 4), dtype=bool)) is None  # 2-D is exact anyway
+
+
+# -- never below the string kept taut ------------------------------------------------------------
+def _never_below(kind, seed, walks, moves, simple=True, stepwise=16):
+    rng = np.random.default_rng(seed)
+    cells_compared = 0
+    ratios = []
+    for _ in range(walks):
+        if kind == "boxes":
+            blocked = _box_world(rng, (6, 6, 5), int(rng.integers(1, 5)))
+        else:
+            blocked = rng.random((8, 8, 6)) < 0.15
+        cells = _walk(blocked, rng, moves, revisit=not simple)
+        if len(cells) < 3:
+            continue
+        try:
+            kept = taut_lengths_3d(blocked, cells, stepwise=stepwise)
+        except Undetermined:
+            continue
+        bounds = TetherModel(blocked, 1.0, cells[0], 1e3).replay(cells).bounds
+        for k in range(1, len(cells)):
+            assert bounds[k] >= kept[k] * (1 - REL), (blocked.tolist(), cells[: k + 1], bounds[k], kept[k])
+            ratios.append(bounds[k] / kept[k])
+            cells_compared += 1
+    return cells_compared, ratios
+
+
+def test_the_bound_is_never_below_the_string_kept_taut_in_box_worlds():
+    """Floating boxes, bars and overhangs (the sets of tests/tether3d_compare.py): at every
+    cell; docs/risk-model.md records the same check on 21,374 cells."""
+    compared, _ = _never_below("boxes", 31, 6, 14)
+    assert compared >= 60
+
+
+@pytest.mark.slow
+def test_the_bound_is_never_below_the_string_kept_taut_at_length():
+    compared, ratios = _never_below("boxes", 32, 40, 30)
+    more, more_ratios = _never_below("voxel", 33, 20, 30)
+    assert compared + more >= 1000 and min(ratios + more_ratios) >= 1 - REL
+
+
+# -- exact in extruded worlds --------------------------------------------------------------------
+def _unrolled(blocked, axis, anchor, cells):
+    """sqrt(L_2D^2 + d^2) at every cell, L_2D from the 2-D homotopy oracle (tests/tether_oracle.py,
+    nothing of planner.tether) on the projected route, consecutive repeats dropped."""
+    keep = [a for a in range(3) if a != axis]
+    oracle = HomotopyOracle(blocked.any(axis=axis))
+    out = []
+    proj = [tuple(anchor[a] for a in keep)]
+    for c in cells:
+        p = tuple(c[a] for a in keep)
+        if p != proj[-1]:
+            proj.append(p)
+        flat = oracle.shortest(proj) if len(proj) > 1 else 0.0
+        out.append(math.hypot(flat, c[axis] - anchor[axis]))
+    return out
+
+
+@pytest.mark.parametrize("axis", [2, 0])
+def test_the_bound_is_exact_in_extruded_worlds(axis):
+    """Pillars (extruded along z) and shelves (along x): the bound is the 2-D taut string
+    of the projection unfolded over the offset, at every cell, including moves along the
+    axis alone (a zero move in the projection), and the oracle's string kept taut agrees."""
+    rng = np.random.default_rng(40 + axis)
+    checked = bent = along = 0
+    for walk in range(12):
+        shape = (8, 8, 4) if axis == 2 else (5, 7, 6)
+        blocked = _extruded_world(rng, shape, 0.35, axis)
+        cells = _walk(blocked, rng, 20)
+        if len(cells) < 3:
+            continue
+        tm = TetherModel(blocked, 1.0, cells[0], 1e3)
+        assert tm.extruded_axis == axis
+        r = tm.replay(cells)
+        expected = _unrolled(blocked, axis, cells[0], cells)
+        assert r.bounds == pytest.approx(expected, rel=REL, abs=1e-12)
+        if walk < 4:  # the oracle is the slow part
+            kept = taut_lengths_3d(blocked, cells, stepwise=4)
+            assert r.bounds == pytest.approx(kept, rel=1e-7, abs=1e-12)
+        checked += 1
+        flown = [sum(math.dist(x, y) for x, y in zip(cells[:k], cells[1:k + 1])) for k in range(len(cells))]
+        bent += any(b < f - 1e-9 for b, f in zip(r.bounds, flown))  # exact, below the general bound
+        along += any(all(a[j] == b[j] for j in range(3) if j != axis) for a, b in zip(cells[:-1], cells[1:]))
+    assert checked >= 10 and bent >= 5 and along >= 3
+
+
+def test_a_2d_tether_is_its_own_bound():
+    blocked = np.zeros((6, 6), dtype=bool)
+    blocked[2, :4] = True
+    tm = TetherModel(blocked, 1.0, (0, 2), 100.0)
+    r = tm.replay([(0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (3, 4), (3, 3), (3, 2)])
+    assert r.bounds == r.lengths and r.bound_contacts == ()
+
+
+# -- the floating bar, the worst case of the cell rule ---------------------------------------------
+def test_the_bound_holds_round_a_floating_bar_where_the_estimate_is_short():
+    from tests.planner.test_tether import _BAR_ROUTE
+
+    blocked = np.zeros((6, 6, 5), dtype=bool)
+    blocked[2:4, 3, 2] = True
+    r = TetherModel(blocked, 1.0, _BAR_ROUTE[0], 1e3).replay(_BAR_ROUTE)
+    kept = 7.9042898640  # the string kept taut at the end (test_tether.py's oracle run)
+    assert r.lengths[-1] == pytest.approx(math.sqrt(5)) and r.lengths[-1] < kept  # the estimate
+    flown = sum(math.dist(a, b) for a, b in zip(_BAR_ROUTE[:-1], _BAR_ROUTE[1:]))
+    assert r.bounds[-1] == pytest.approx(flown, rel=1e-12) and r.bounds[-1] >= kept
+
+
+# -- resuming from a scene ---------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["boxes", "pillars"])
+def test_the_bound_resumes_from_the_bounding_curves_cells(kind):
+    """A scene made where the vehicle is (``tether.contacts`` the estimate's cells,
+    ``tether.bound_contacts`` the bounding curve's) gives the same bound on the rest of the
+    route as the whole route replayed from the anchor."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(20):
+        blocked = (_box_world(rng, (6, 6, 5), int(rng.integers(1, 5))) if kind == "boxes"
+                   else _extruded_world(rng, (7, 7, 3), 0.3, 2))
+        cells = _walk(blocked, rng, 24, revisit=False)
+        if len(cells) < 8:
+            continue
+        tm = TetherModel(blocked, 1.0, cells[0], 1e3)
+        whole = tm.replay(cells)
+        cut = len(cells) // 2
+        first = tm.replay(cells[: cut + 1])
+        scene = _scene(blocked, cells[cut], 1e3, anchor=cells[0], contacts=first.scene_contacts,
+                       bound_contacts=first.bound_contacts)
+        assert scene_from_dict(scene_to_dict(scene)).tether == scene.tether
+        t = scene.tether
+        rest = TetherModel.for_scene(scene).replay(cells[cut:], t.contacts, bound_contacts=t.bound_polyline)
+        assert rest.bounds == pytest.approx(whole.bounds[cut:], rel=1e-12)
+        assert rest.lengths == pytest.approx(whole.lengths[cut:], rel=1e-12)  # the estimate goes on too
+        # the planner's evaluator starts there as well
+        ev = RiskModel(scene).evaluate(cells[cut:])
+        assert ev.tether_bound == pytest.approx(whole.bounds[cut:], rel=1e-12)
+        checked += 1
+    assert checked >= 8
+
+
+def test_the_scene_checks_bound_contacts():
+    blocked = np.zeros((5, 5, 3), dtype=bool)
+    blocked[2, 2, :] = True
+    with pytest.raises(SceneError, match="bound_contacts"):
+        _scene(blocked, (4, 4, 1), 50.0, anchor=(0, 0, 1), bound_contacts=[(2, 2, 1)])  # blocked
+    with pytest.raises(SceneError, match="tether"):
+        _scene(blocked, (4, 4, 1), 50.0, anchor=(0, 0, 1), bound_contacts=[(4, 0, 1), (0, 4, 1)])  # through the pillar
+    floating = np.zeros((5, 5, 3), dtype=bool)
+    floating[2, 2, 2] = True  # not extruded: the bound is the bounding curve
+    with pytest.raises(SceneError, match="bound at the start is already 12.000 m"):
+        _scene(floating, (4, 0, 1), 10.0, anchor=(0, 0, 1), bound_contacts=[(4, 0, 1), (0, 0, 1)])
+    with pytest.raises(SceneError, match="3-D scenes only"):
+        scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", "..."],
+                         "start": [0, 0], "tether": {"max_length": 5, "bound_contacts": [[1, 1]]}})
+    with pytest.raises(SceneError, match="tether.bound_contacts"):
+        scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": [[[0]]],
+                         "start": [0, 0, 0], "tether": {"max_length": 5, "bound_contacts": 3}})
+    scene = _scene(floating, (4, 0, 1), 10.0, anchor=(0, 0, 1), bound_contacts=[(4, 4, 1)])
+    assert RiskModel(scene).start().tether_bound == pytest.approx(4 * math.sqrt(2) + 4)
+    # in an empty room (extruded along every axis) the bound is exact: the straight string
+    empty = _scene(np.zeros((5, 5, 3), dtype=bool), (4, 0, 1), 10.0, anchor=(0, 0, 1), bound_contacts=[(4, 4, 1)])
+    assert RiskModel(empty).start().tether_bound == pytest.approx(4.0)
+    moved = scene.with_start((3, 0, 1), contacts=[])
+    assert moved.tether.bound_contacts == ()  # it ended at the old start
+
+
+# -- what the planners and the route check hold the tether to ------------------------------------
+def _bar_scene(max_length):
+    """A floating bar in a small room and a route round it: the estimate stays short
+    (the cell rule lifts the string off the bar), the flown length does not."""
+    blocked = np.zeros((6, 6, 5), dtype=bool)
+    blocked[2:4, 3, 2] = True
+    return _scene(blocked, (0, 1, 3), max_length, anchor=(0, 1, 3))
+
+
+def test_evaluate_refuses_a_path_whose_bound_is_over_the_limit():
+    from tests.planner.test_tether import _BAR_ROUTE
+
+    path = list(dict.fromkeys(_BAR_ROUTE))[:12]  # a simple prefix
+    model = RiskModel(_bar_scene(1e3))
+    ev = model.evaluate(path)
+    assert max(ev.tether_length) < max(ev.tether_bound)
+    limit = 0.5 * (max(ev.tether_length) + max(ev.tether_bound))
+    with pytest.raises(InfeasiblePath, match="bound"):
+        RiskModel(_bar_scene(limit)).evaluate(path)
+    tight = RiskModel(_bar_scene(limit))
+    label = tight.start()
+    for a, b in zip(path[:-1], path[1:]):
+        d = tight.grid.move_index(np.subtract(b, a))
+        label = tight.extend(label, tight.grid.index(b), d)
+        if label is None:
+            break
+    assert label is None
+
+
+def test_the_route_check_holds_a_3d_tether_to_its_bound():
+    from tests.planner.test_tether import _BAR_ROUTE
+
+    cells = list(dict.fromkeys(_BAR_ROUTE))[:12]
+    ev = RiskModel(_bar_scene(1e3)).evaluate(cells)
+    limit = 0.5 * (max(ev.tether_length) + max(ev.tether_bound))
+    scene = _bar_scene(limit)
+    points = [scene.cell_to_world(c) for c in cells]
+    assert "tether's bound would reach" in route_problem(scene, points)
+    # flown already: the bounding curve so far counts
+    far = _bar_scene(1e3)
+    r = TetherModel.for_scene(far).replay(cells[:6])
+    here = [far.cell_to_world(c) for c in cells[5:7]]
+    free = route_problem(_bar_scene(r.bounds[-1] + 1.5), here, contacts=r.scene_contacts,
+                         bound_contacts=r.bound_contacts)
+    assert free == ""
+    assert "bound would reach" in route_problem(_bar_scene(r.bounds[-1] + 0.5), here, contacts=r.scene_contacts,
+                                                bound_contacts=r.bound_contacts)
+
+
+def test_a_plan_carries_the_bound_and_the_estimate_at_every_cell():
+    from planner.risk import TETHER_3D_NOTE
+    from vantage.commands.plan import tether_line
+
+    scene = _bar_scene(20.0)
+    problem = Problem(scene)
+    path = [(0, 1, 3), (1, 2, 3), (1, 3, 2), (1, 4, 3)]
+    plan = problem.plan_from_vertices([problem.grid.index(c) for c in path], "approx")
+    t = plan.to_dict()["tether"]
+    assert set(t) == {"length_bound", "length_estimate", "max_length", "bound"}
+    assert len(t["length_bound"]) == len(t["length_estimate"]) == len(path)
+    assert t["bound"] == "route" and t["max_length"] == 20.0
+    assert t["length_bound"][-1] == pytest.approx(math.sqrt(2) + math.sqrt(2) + math.sqrt(2))
+    assert t["length_estimate"] == plan.evaluation.tether_length
+    assert {r["element"]: r.get("note") for r in plan.breakdown}["tether_length"] == TETHER_3D_NOTE
+    assert tether_line(t).startswith("tether     bound 4.243 m (limit 20 m) (laid + route), estimate ")
+    flat = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["....", "...."],
+                            "start": [0, 0], "tether": {"max_length": 5}})
+    p2 = Problem(flat)
+    plan2 = p2.plan_from_vertices([p2.grid.index(c) for c in [(0, 0), (1, 1), (1, 2)]], "approx")
+    assert plan2.tether["length_bound"] == plan2.tether["length_estimate"] and plan2.tether["bound"] == "exact"
+    assert tether_line(plan2.tether) == "tether     2.236 m (limit 5 m), exact"  # taut: straight
+    assert "tether" not in Problem(scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0,
+                                                    "occupancy": ["..."], "start": [0, 0]})).plan_from_vertices(
+        [0], "approx").to_dict()
+
+
+def _tight_scenes():
+    """3-D scenes whose tether the bound holds in: random clutter (the route's length counts)
+    and extruded worlds (exact), small enough for exact to finish."""
+    from tests.helpers import random_scene
+
+    out = []
+    for seed in range(6):
+        scene = random_scene(seed, (4, 4, 3), 26, obstacles=0.2, tether=1.0 + 0.2 * seed)
+        out.append(scene)
+        b = np.broadcast_to(scene.blocked.any(axis=2, keepdims=True), scene.blocked.shape)
+        if not b[tuple(scene.start)]:
+            data = scene_to_dict(scene)
+            data["occupancy"] = b.astype(int).tolist()
+            out.append(scene_from_dict(data))
+    return out
+
+
+def test_the_compiled_and_python_engines_hold_the_tether_to_the_same_bound():
+    """With tethers short enough for the bound to refuse moves, the compiled searches give
+    the Python engines' plans (approx and exact, the same nodes), every plan within the
+    bound; extruded worlds among them (their bound on its own stack in the kernels)."""
+    extruded = constrained = 0
+    for scene in _tight_scenes():
+        problem = Problem(scene)
+        model = problem.risk_model
+        a = get_planner("approx", engine="compiled").solve(problem)
+        b = get_planner("approx-python").solve(problem)
+        assert (a.cells, a.risk) == (b.cells, b.risk)
+        e = get_planner("exact", engine="compiled").solve(problem)
+        f = get_planner("exact", engine="python").solve(problem)
+        assert (e.cells, e.risk, e.stats["nodes"]) == (f.cells, f.risk, f.stats["nodes"])
+        for plan in (a, e):
+            assert max(plan.tether["length_bound"]) <= scene.tether.max_length + 1e-9
+        extruded += model.tether_model.extruded_axis is not None
+        # moves the estimate allows and the bound refuses
+        start = model.start()
+        for d, v in enumerate(problem.neighbours[problem.start]):
+            if v >= 0 and model.extend(start, int(v), d) is None:
+                constrained += 1
+        loose = RiskModel(scene_from_dict({**scene_to_dict(scene), "tether": {"max_length": 1e3}}))
+        constrained += a.cells != get_planner("approx-python").solve(Problem(loose.scene, loose)).cells
+    assert extruded >= 3 and constrained >= 3
+
+
+def test_the_exact_planner_leaves_out_cells_beyond_the_bounds_reach():
+    """bnb's out_of_reach in 3-D: the laid polyline plus the shortest route from the start is
+    over the limit there, so no feasible path reaches them."""
+    from planner.bnb import _Bounder
+
+    scene = _bar_scene(3.0)
+    problem = Problem(scene)
+    bounder = _Bounder(problem)
+    far = np.flatnonzero(bounder.out_of_reach & ~scene.blocked.ravel())
+    assert len(far) > 0
+    start = np.array(scene.start)
+    coords = np.array(np.unravel_index(far, scene.shape)).T
+    # the straight distance from the anchor would leave most of them in
+    assert (np.linalg.norm(coords - start, axis=1) <= 3.0).sum() > 0
+    plan = get_planner("exact", engine="python").solve(problem)
+    assert not set(problem.grid.index(c) for c in plan.cells) & set(far.tolist())
