@@ -343,7 +343,7 @@ DEFAULT_PATH_ELEMENTS = ("turns", "length", "tether_length", "tether_contacts")
 #: is the rule with contacts at the vehicle's cells: usually longer than the real string,
 #: but not always; ``max_length`` is checked with the bound, which is never shorter
 #: (docs/risk-model.md, "3-D: the bound").
-TETHER_3D_NOTE = "3-D tether: an estimate; the limit is checked with a provable bound"
+TETHER_3D_NOTE = "3-D tether: estimate; limit checked with bound"
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,7 @@ import numpy as np
 
 from .geometry import segment_cells, triangle_cells
 
-__all__ = ["TetherModel", "TetherReplay", "BoundState", "extruded_axis"]
+__all__ = ["TetherModel", "TetherReplay", "BoundState", "extruded_axis", "merge_collinear"]
 
 #: Most first-catch answers a model keeps (each a few hundred bytes).
 _CATCH_CACHE_SIZE = 200_000
@@ -599,8 +599,9 @@ class TetherModel:
             cells = stack
         curve = ()
         if not self.exact:
+            # the bounding curve, anchor and last cell left out (a curve that never left the
+            # anchor is the anchor alone: no cells between)
             merged = merge_collinear(self.cell(v) for v in (self.anchor_id, *laid, *ids))
-            # the last route cell ends the curve (a curve back at the anchor keeps its end)
             curve = tuple(merged[1:-1]) if len(merged) > 1 else ()
         return TetherReplay(self, stack, tuple(lengths), tuple(counts), tuple(self.cell(v) for v in cells[1:]),
                             tuple(bounds), curve)

@@ -14,8 +14,8 @@ inside). ``simple``: walks that never revisit a cell, like the paths the planner
 Prints one line of counts: walks, cells compared, cells where the model differs from the
 oracle by more than 1e-6 relative, cells and walks where it is *shorter* (the unsafe side:
 ``tether.max_length`` would pass a tether that is really longer) and the worst such cell,
-and the model / oracle length ratio's median, 90th percentile and maximum; then the first
-finding of each walk (kind, walk, cell[, model, oracle]).
+and the model / oracle length ratio's median, 90th percentile and maximum (and its minimum,
+unrounded); then the first finding of each walk (kind, walk, cell[, model, oracle]).
 
 The oracle is the slow part (seconds a walk of 40 moves at STEPWISE 16, more in voxel worlds): set
 VANTAGE_ORACLE_CACHE to a file to keep its lengths between runs."""
@@ -143,6 +143,7 @@ def run(kind, seed, cases, moves, stepwise, every, simple=False, bound=False):
     q = np.quantile(ratios, [0.5, 0.9, 1.0]) if ratios else [float("nan")] * 3
     stats["worst_shorter"] = f"{100 * worst[0]:.0f}% {worst[1]}" if worst[1] else "none"
     stats["ratio_median_p90_max"] = tuple(round(float(v), 3) for v in q)
+    stats["ratio_min"] = float(min(ratios)) if ratios else float("nan")
     return stats, bad
 
 

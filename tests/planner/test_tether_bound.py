@@ -329,7 +329,7 @@ def test_a_plan_carries_the_bound_and_the_estimate_at_every_cell():
     assert t["length_bound"][-1] == pytest.approx(math.sqrt(2) + math.sqrt(2) + math.sqrt(2))
     assert t["length_estimate"] == plan.evaluation.tether_length
     assert {r["element"]: r.get("note") for r in plan.breakdown}["tether_length"] == TETHER_3D_NOTE
-    assert tether_line(t).startswith("tether     bound 4.243 m (limit 20 m) (laid + route), estimate ")
+    assert tether_line(t).startswith("tether     bound 4.243 m (limit 20 m, laid + route), estimate ")
     flat = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["....", "...."],
                             "start": [0, 0], "tether": {"max_length": 5}})
     p2 = Problem(flat)
@@ -401,3 +401,53 @@ def test_the_exact_planner_leaves_out_cells_beyond_the_bounds_reach():
     assert (np.linalg.norm(coords - start, axis=1) <= 3.0).sum() > 0
     plan = get_planner("exact", engine="python").solve(problem)
     assert not set(problem.grid.index(c) for c in plan.cells) & set(far.tolist())
+
+
+def test_the_compiled_bound_steps_match_the_tether_model():
+    """fast_kernels.tether_plane_step / bound_lift / tether_rows_into on random walks in
+    extruded worlds (moves along the axis alone included), against TetherModel.bound_length,
+    bitwise: the bound's 2-D string on its own nodes, sharing the arrays with another stack."""
+    from planner import fast_kernels as fk
+    from planner.fast import bound_arrays
+
+    steps = pushes = 0
+    rng = np.random.default_rng(9)
+    for trial in range(16):
+        axis = (2, 0, 1)[trial % 3]
+        blocked = _extruded_world(rng, (6, 5, 4), 0.3, axis)
+        cells = _walk(blocked, rng, 30)
+        if len(cells) < 3:
+            continue
+        scene = _scene(blocked, cells[0], 1e3, anchor=cells[0])
+        model = RiskModel(scene)
+        tm = model.tether_model
+        label = model.start()
+        bound_i, laid, padded2, coords2, rows = bound_arrays(tm, label)
+        assert tuple(bound_i[:2]) == (fk.BOUND_EXTRUDED, axis)
+        half = 0.5 * tm.resolution
+        cap = 4
+        point, below, cum = np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros(cap)
+        depth, turn, p2 = np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros((cap, 3), np.int64)
+        point[0] = 7  # another stack's node first: the bound's start at an offset
+        n_nodes, top = fk.tether_rows_into(rows, 1, point, below, cum, depth, turn, p2, half)
+        assert below[1] == -1
+        push_p2, push_turn = np.zeros((64, 2), np.int64), np.zeros(64, np.int64)
+        coords = np.array(np.unravel_index(np.arange(blocked.size), blocked.shape)).T
+        ids = [tm.index(c) for c in cells]
+        route = 0.0
+        for u, v in zip(ids[:-1], ids[1:]):
+            step = math.dist(coords[u], coords[v])
+            label = model.extend(label, v, model.grid.move_index(coords[v] - coords[u]))
+            route = route + step
+            new_top, n_push, flat, _ = fk.tether_plane_step(padded2, p2, turn, below, cum, depth, top,
+                                                           2 * coords2[u, 0], 2 * coords2[u, 1], 2 * coords2[v, 0],
+                                                           2 * coords2[v, 1], push_p2, push_turn, half)
+            bound = min(laid + route * tm.resolution, fk.bound_lift(flat, 2 * coords[v, axis], bound_i[2], half))
+            assert bound == label.tether_bound
+            point, below, cum, depth, turn, p2, top, n_nodes = fk.tether_push(
+                point, below, cum, depth, turn, p2, n_nodes, new_top, n_push, u, push_p2, push_turn, coords2, True,
+                half)
+            assert depth[top] == len(label.bound.plane) - 1
+            steps += 1
+            pushes += n_push
+    assert steps >= 200 and pushes >= 20

@@ -173,11 +173,11 @@ def tether_line(tether: dict) -> str:
     gets along the path against the limit, and the longest estimate; in 2-D both are the
     taut string's exact length."""
     bound, estimate = max(tether["length_bound"]), max(tether["length_estimate"])
-    limit = f"(limit {tether['max_length']:g} m)"
+    limit = f"limit {tether['max_length']:g} m"
     if tether.get("bound") == "exact":
-        return f"tether     {bound:.3f} m {limit}, exact"
-    how = "exact, extruded world" if tether.get("bound") == "extruded" else "laid + route"
-    return f"tether     bound {bound:.3f} m {limit} ({how}), estimate {estimate:.3f} m"
+        return f"tether     {bound:.3f} m ({limit}), exact"
+    how = "exact: extruded world" if tether.get("bound") == "extruded" else "laid + route"
+    return f"tether     bound {bound:.3f} m ({limit}, {how}), estimate {estimate:.3f} m"
 
 
 def _with_settings(scene, settings: list[str]):
