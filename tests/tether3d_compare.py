@@ -10,6 +10,7 @@ every cell the model's string is checked to stay out of the blocked cells (sampl
 inside). ``simple``: walks that never revisit a cell, like the paths the planners score
 (they stop when stuck). ``bound``: compare the bound (``TetherReplay.bounds``, what
 ``tether.max_length`` is checked against) instead of the estimate (``lengths``).
+``python -m tests.tether3d_compare plans``: the same along approx's plans (:func:`plans`).
 
 Prints one line of counts: walks, cells compared, cells where the model differs from the
 oracle by more than 1e-6 relative, cells and walks where it is *shorter* (the unsafe side:
@@ -147,7 +148,42 @@ def run(kind, seed, cases, moves, stepwise, every, simple=False, bound=False):
     return stats, bad
 
 
+def plans(seeds=40):
+    """The bound and the estimate against the string kept taut along the planners' paths:
+    approx's plan of demo-3d, and of random 7 x 7 x 4 26-connected scenes (20 % blocked,
+    0.5 m cells, the tether anchored at the start); returns per set the (bound, estimate) /
+    kept-taut ratios at every cell after the first."""
+    from mission.scenes import load_scene
+    from planner import Problem, get_planner
+    from tests.helpers import random_scene
+
+    def ratios(scene):
+        plan = get_planner("approx").solve(Problem(scene))
+        cells = [tuple(c) for c in plan.cells]
+        if len(cells) < 2:
+            return []
+        kept = taut_lengths_3d(scene.blocked, cells, stepwise=16)
+        b, e = plan.tether["length_bound"], plan.tether["length_estimate"]
+        res = scene.resolution
+        return [(b[k] / (kept[k] * res), e[k] / (kept[k] * res)) for k in range(1, len(cells))]
+
+    out = {"demo-3d": ratios(load_scene("demo-3d")), "random": []}
+    for seed in range(seeds):
+        try:
+            out["random"] += ratios(random_scene(seed, (7, 7, 4), 26, obstacles=0.2, tether=1e3))
+        except Undetermined:
+            continue
+    return out
+
+
 if __name__ == "__main__":
+    if sys.argv[1] == "plans":
+        for name, r in plans().items():
+            b, e = np.array([x for x, _ in r]), np.array([y for _, y in r])
+            print(name, "cells", len(r), "bound / kept taut median p90 max", np.round(np.quantile(b, [0.5, 0.9, 1]), 3),
+                  "estimate / kept taut", np.round(np.quantile(e, [0.5, 0.9, 1]), 3), "at the end", round(b[-1], 3),
+                  round(e[-1], 3))
+        sys.exit(0)
     kind = sys.argv[1]
     seed, cases, moves, stepwise, every = (int(v) for v in sys.argv[2:7])
     t = time.time()
