@@ -106,9 +106,10 @@ def path_problem(scene, flown_cells: list, cells: list) -> str:
         from planner.tether import TetherModel
 
         try:
-            longest = TetherModel.for_scene(scene).replay(_dedupe(flown_cells + cells)).longest
+            replay = TetherModel.for_scene(scene).replay(_dedupe(flown_cells + cells))
         except (ValueError, IndexError):
             return "the tether's shape along the path is unknown on the new map"
+        longest = replay.longest_bound  # in 3-D the provable bound, never the estimate
         if longest > scene.tether.max_length + 1e-9:
             return f"the tether would reach {longest:.2f} m, over its limit of {scene.tether.max_length:g} m"
     return ""
@@ -186,18 +187,20 @@ class SafetyMixin:
             cells.append(scene.world_to_cell(p[: scene.ndim]))
         return cells
 
-    def _contacts(self, scene, start) -> list | None:
+    def _contacts(self, scene, start):
         """The tether's shape with the vehicle at ``start``, replayed along the flown path on
-        ``scene``, as the scene format's ``tether.contacts`` (cells of a polyline laid like
-        the tether, :attr:`planner.tether.TetherReplay.scene_contacts`); None when its shape
-        is unknown there."""
+        ``scene``: ``(contacts, bound_contacts)`` as the scene format's ``tether.contacts``
+        (cells of a polyline laid like the tether, :attr:`planner.tether.TetherReplay.scene_contacts`)
+        and ``tether.bound_contacts`` (3-D: the bounding curve, laid polyline and route
+        flown, which the next leg's bound starts from: a winding is never forgotten); None
+        when its shape is unknown there."""
         from planner.tether import TetherModel
 
         try:
             replay = TetherModel.for_scene(scene).replay(_dedupe(self._flown_cells(scene) + [tuple(start)]))
         except (ValueError, IndexError):
             return None
-        return list(replay.scene_contacts)
+        return list(replay.scene_contacts), list(replay.bound_contacts)
 
     def _route_problem(self, scene, here, path_enu) -> str:
         """Why flying from ``here`` (the vehicle's measured map ENU position) through
@@ -205,11 +208,13 @@ class SafetyMixin:
         :func:`planner.route.route_problem` with the tether's contacts from the flown path."""
         from planner.route import route_problem
 
-        contacts = None
+        contacts = bound = None
         if scene.tether is not None:
-            contacts = self._contacts(scene, scene.world_to_cell(np.asarray(here)[: scene.ndim]))
+            shape = self._contacts(scene, scene.world_to_cell(np.asarray(here)[: scene.ndim]))
+            if shape is not None:
+                contacts, bound = shape
         altitude = float(path_enu[0][2]) if scene.ndim == 2 and len(path_enu) else None
-        return route_problem(scene, [here, *path_enu], contacts=contacts, altitude=altitude)
+        return route_problem(scene, [here, *path_enu], contacts=contacts, bound_contacts=bound, altitude=altitude)
 
     def _safety_hold(self, reason: str) -> None:
         """Stop the flight now and hold, before any replan result."""

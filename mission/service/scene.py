@@ -76,11 +76,12 @@ class SceneState:
         if base is not None:
             self._base = base
 
-    def derive(self, *, start=None, poi=None, rewards=None, contacts=None, anchor=None, max_cells: int):
+    def derive(self, *, start=None, poi=None, rewards=None, contacts=None, bound_contacts=None, anchor=None,
+               max_cells: int):
         """The map in force with this start, POI, rewards and tether contacts
         (:func:`derive_scene`)."""
         return derive_scene(self.base, self._map_fields, start=start, poi=poi, rewards=rewards, contacts=contacts,
-                            anchor=anchor, max_cells=max_cells)
+                            bound_contacts=bound_contacts, anchor=anchor, max_cells=max_cells)
 
     def at_home(self, cell):
         """The map in force with the vehicle's home ``cell`` as its start (and the
@@ -271,8 +272,8 @@ def build_base(fields: dict):
     return P.scene_from_payload(fields, start=map_start(fields), max_cells=10**9)
 
 
-def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, contacts=None, anchor=None,
-                 max_cells: int):
+def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, contacts=None, bound_contacts=None,
+                 anchor=None, max_cells: int):
     """The scene :func:`mission.protocol.scene_from_payload` builds from the map ``fields``
     with this start, POI, rewards and tether contacts, made from the map's ``base`` scene
     (:attr:`SceneState.base`) without parsing the map again; checked the same way. A map
@@ -292,8 +293,11 @@ def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, cont
             anchor = tether.anchor
         elif anchor is None:
             anchor = start
-        tether = dataclasses.replace(tether, anchor=tuple(anchor), contacts=tether.contacts if contacts is None
-                                     else tuple(tuple(int(v) for v in c) for c in contacts))
+        changes = {"anchor": tuple(anchor)}
+        if contacts is not None:  # the shape replayed to here: its bounding curve with it (3-D)
+            changes["contacts"] = tuple(tuple(int(v) for v in c) for c in contacts)
+            changes["bound_contacts"] = tuple(tuple(int(v) for v in c) for c in (bound_contacts or ()))
+        tether = dataclasses.replace(tether, **changes)
     values = None if rewards is None else np.asarray(rewards, dtype=np.float64)
     scene = dataclasses.replace(base, start=start, poi=poi, rewards=values, tether=tether)
     return scene.validate(max_cells=max_cells)
