@@ -1011,7 +1011,9 @@ class BranchAndBound(Planner):
         and sizes the next slice to take about 20 ms."""
         from . import bnb_kernels as bk
         from . import fast_kernels as fk
+        from .warmup import ensure
 
+        ensure("exact")  # compiled once per cache folder, not in every process at once
         cfg = self.config
         M, init_stack, (bound_rows, padded2) = _compiled_model(problem, bounder)
         n, D = problem.neighbours.shape
@@ -1079,11 +1081,20 @@ def _compiled_state(problem: Problem, bounder: _Bounder, M, init_nodes: int, pad
                         walk_horizon(n, D) if bounder.paired and bounder.weighted else 1, padded, turn_walk)
 
 
+def build_compiled_tables(problem: Problem) -> None:
+    """Build the compiled turn-walk table once (:mod:`planner.warmup`: its kernel runs only
+    on hard searches, which a tiny warm-up problem never is)."""
+    bounder = _Bounder(problem)
+    _compiled_table_builder(problem, bounder)(0.0, bounder.mu)
+
+
 def _compiled_table_builder(problem: Problem, bounder: _Bounder):
     """``builder(target, mu) -> F[p, y, d, t]``: :meth:`_Bounder.turn_walk_table` made by
     the compiled kernel (bitwise the same numbers, 5-10x sooner), for :meth:`_Bounder.lagrange`."""
     from . import bnb_kernels as bk
+    from .warmup import ensure
 
+    ensure("exact")
     M, init_stack, _ = _compiled_model(problem, bounder)
     state = _compiled_state(problem, bounder, M, len(init_stack), np.ones((1, 1), np.uint8))
     W = state[6]

@@ -106,10 +106,12 @@ def label_risks(problem) -> np.ndarray:
 
 def _run(problem, all_labels):
     from . import fast_kernels
+    from .warmup import ensure
 
     model = problem.risk_model
     if not fast_path_available(model):
         raise PlanningError("the compiled search implements only the built-in risk elements")
+    ensure("tethered" if model.tether_model is not None else "free")
     p = model.params
     nb = np.ascontiguousarray(problem.neighbours, dtype=np.int64)
     start = problem.start
@@ -274,7 +276,9 @@ def expanded_search(problem, all_labels: bool = False) -> tuple[list[int], dict]
     from scipy.sparse.csgraph import dijkstra
 
     from . import fast_kernels
+    from .warmup import ensure
 
+    ensure("free")
     model = problem.risk_model
     t0 = time.perf_counter()
     graph, source, offset = expanded_graph(problem)

@@ -52,7 +52,9 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
         out = _los_numpy(blocked, cells.astype(np.float64), target, target_cell, n)
     else:
         from .los_kernel import los_kernel
+        from .warmup import ensure
 
+        ensure("line_of_sight")
         out = np.zeros(len(cells), dtype=np.bool_)
         los_kernel(np.ascontiguousarray(blocked).ravel(), shape, strides, cells.astype(np.float64), target,
                    target_cell, n, out)

@@ -120,16 +120,19 @@ wait $pid || true
 @pytest.mark.slow
 def test_with_nowhere_writable_the_kernels_compile_in_the_process():
     """No cache folder can be written at all (every candidate is under /proc, which not
-    even root can write): `vantage warmup` still compiles, in the process, and says so."""
+    even root can write): the compiled engine still plans, its kernels compiled in the
+    process (the free search's: the smallest family, a few seconds), and says so."""
+    import json
+
     code = ("import tempfile\n"
             "tempfile.tempdir = '/proc'\n"
             "from vantage.cli import main\n"
-            "raise SystemExit(main(['warmup']))")
+            "raise SystemExit(main(['plan', 'paper-corridors', '--engine', 'compiled', '--json']))")
     env = {**os.environ, "NUMBA_CACHE_DIR": "/proc/vantage", "VANTAGE_CACHE_DIR": "/proc/vantage",
            "XDG_CACHE_HOME": "/proc/vantage", "HOME": "/proc/vantage"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "kernels ready" in r.stdout and "compiled" in r.stdout
+    assert json.loads(r.stdout)["stats"]["engine"] == "compiled"
     assert "compiling the planner's kernels" in r.stderr and "nowhere writable" in r.stderr, r.stderr
 
 
@@ -165,10 +168,10 @@ def test_a_warm_small_plan_does_not_load_numba(tmp_path):
     search. The same plan as `--engine compiled`, which does load the kernels."""
     import json
 
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
-    warm = subprocess.run([sys.executable, "-m", "vantage", "warmup"], capture_output=True, text=True, timeout=600,
-                          env=env, cwd=ROOT)
-    assert warm.returncode == 0, warm.stderr
+    from planner.warmup import ensure
+
+    ensure("free")  # in the suite's own cache folder: built once for every test process
+    env = dict(os.environ)
     code = ("import json, sys\n"
             "from vantage.cli import main\n"
             "rc = main(sys.argv[1:])\n"

@@ -132,7 +132,8 @@ def _plan(args) -> int:
     stop = threading.Event()
     planner = get_planner(args.algorithm, **_plan_options(args, stop))
     problem = Problem(scene)
-    python_first = args.algorithm in ("approx", "exact") and planner.python_first(problem)
+    python_first = args.algorithm in ("approx", "exact") and (args.engine == "python" or (
+        args.engine in (None, "auto") and planner.python_first(problem)))
     kernels = ("fast_kernels", "bnb_kernels") if args.algorithm == "exact" else ("fast_kernels",)
     cold = (_announce_compile("plan", kernels) if args.algorithm in ("approx", "exact") and not python_first
             else None)
@@ -203,30 +204,20 @@ def _with_settings(scene, settings: list[str]):
 
 
 def warm_up() -> dict:
-    """Compile (or load) every kernel: the free and the tethered directional search, the
-    expanded lower stage and the POI line of sight, on a small scene, and the exact
-    planner's compiled branch and bound (one set of kernels for every scene). Returns
-    seconds per part and the cache's location."""
+    """Compile (or load) every kernel family (:data:`planner.warmup.FAMILIES`: the free and
+    the tethered directional search, the POI line of sight, the exact planner's branch and
+    bound), each once per cache folder. Returns seconds per family (compiling, or loading
+    from the cache) and the cache's location."""
     import time
 
-    from planner import Problem, cachedir, get_planner, scene_from_dict
-
-    base = {"format": "vantage.scene/1", "resolution": 0.5, "occupancy": ["......", "..#...", "......", "......"],
-            "start": [0, 0], "connectivity": 8, "poi": {"position": [2.5, 1.5]}}
-    from planner.reward import load_line_of_sight
+    from planner import cachedir
+    from planner.warmup import FAMILIES, ensure
 
     out = {}
-    for name, extra in (("free", {}), ("tethered", {"tether": {"anchor": [0, 0], "max_length": 10.0}})):
+    for family in FAMILIES:
         t0 = time.monotonic()
-        get_planner("approx", engine="compiled").solve(Problem(scene_from_dict({**base, **extra})))
-        out[name] = time.monotonic() - t0
-    t0 = time.monotonic()
-    load_line_of_sight()
-    out["line_of_sight"] = time.monotonic() - t0
-    t0 = time.monotonic()
-    tethered = Problem(scene_from_dict({**base, "tether": {"anchor": [0, 0], "max_length": 10.0}}))
-    get_planner("exact", engine="compiled", node_limit=20).solve(tethered)
-    out["exact"] = time.monotonic() - t0
+        compiled = ensure(family)
+        out[family] = (time.monotonic() - t0, compiled is not None)
     out["cache"] = cachedir.cache_state()
     return out
 
@@ -234,8 +225,10 @@ def warm_up() -> dict:
 def _warmup(args) -> int:
     cold = _announce_compile("warmup", ("fast_kernels", "bnb_kernels"))
     times = warm_up()
-    print(f"kernels ready: {times['free']:.1f} s (free), {times['tethered']:.1f} s (tethered), "
-          f"{times['exact']:.1f} s (exact); "
+    parts = ", ".join(f"{times[f][0]:.1f} s ({f}{'' if times[f][1] else ', loaded'})"
+                      for f in ("free", "tethered", "line_of_sight", "exact"))
+    total = sum(times[f][0] for f in ("free", "tethered", "line_of_sight", "exact"))
+    print(f"kernels ready: {parts}; {total:.1f} s in all; "
           f"{'compiled' if cold is not None else 'loaded from the cache'}; cache: {times['cache']}")
     return 0
 
