@@ -114,4 +114,19 @@ def format_plan(scene, plan) -> str:
         out.append(f"  {row['element']:<16} {row['contribution']:8.4f}   level {row['risk']:.3f}  {shown}{note}")
     stats = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in plan.stats.items())
     out.append(f"stats      {stats}")
+    if getattr(plan, "tether", None) is not None:
+        out.append(tether_line(plan.tether))
     return "\n".join(out)
+
+
+def tether_line(tether: dict) -> str:
+    """The plan's tether in one line (:attr:`planner.Plan.tether`): the longest the bound
+    gets along the path against the limit, and the longest estimate; in 2-D both are the
+    taut string's exact length."""
+    bound, estimate = max(tether["length_bound"]), max(tether["length_estimate"])
+    limit = f"limit {tether['max_length']:g} m"
+    if tether.get("bound") == "exact":
+        return f"tether     {bound:.3f} m ({limit}), exact"
+    how = "exact: extruded world" if tether.get("bound") == "extruded" else "laid + route"
+    return f"tether     bound {bound:.3f} m ({limit}, {how}), estimate {estimate:.3f} m"
+

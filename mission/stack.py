@@ -144,8 +144,10 @@ class MissionStack:
         With ``security``: the identity of the stack's own client (``client``), which
         publishes the scene and waits for plans (so a feeder and an observer at least).
     sim_options : dict, optional
-        Further options of the simulated vehicle (:class:`vehicle.sim.SimVehicle`), e.g.
-        ``{"signing_key": key}``.
+        Further options of the simulated vehicle (those :class:`vehicle.sim.process.SimProcess`
+        forwards), e.g. ``{"signing_key": key}``. The vehicle runs in a process of its own:
+        ``stack.sim`` is its :class:`~vehicle.sim.process.SimProcess` (``state()``,
+        ``inject()``, ``clear()``, ``counters()``, ``home_enu``).
     link_timeout : float
         The service's ``vehicle.link_timeout``: 1.9 s, not the product's 1 s, because the
         simulator, MAVSDK and the service share this machine's cores, and on a loaded one
@@ -180,11 +182,15 @@ class MissionStack:
         self.client: MissionClient | None = None
 
     def start(self) -> MissionStack:
-        from vehicle.loopback import running_sim  # at first use: it loads pymavlink and the simulator
+        from vehicle.loopback import sim_pair_urls
+        from vehicle.sim.process import SimProcess  # at first use: it loads the simulator's module
 
         try:
-            self.sim, ground = self._stack.enter_context(running_sim(self.scene, speedup=self.speedup,
-                                                                          **self.sim_options))
+            # the simulator in a process of its own, as PX4's SITL: its clocks share no
+            # interpreter with the service, MAVSDK and a console (docs/vehicle.md)
+            vehicle_url, ground = sim_pair_urls(vehicle_listens=True)
+            self.sim = self._stack.enter_context(SimProcess(self.scene, vehicle_url, speedup=self.speedup,
+                                                            **self.sim_options))
             self.config = service_config(self.journal, ground, approval=self.approval,
                                          hold_seconds=self.hold_seconds, speed=self.speed, worker=self.worker)
             self.config.mission.max_bytes = self.max_bytes

@@ -450,7 +450,8 @@ def test_the_service_flies_over_a_signed_mavlink_link(tmp_path, mission_stack_fa
                                   settings=[f"vehicle.signing_key={path}"])
     stack.publish_scene()
     stack.client.wait_state("done", timeout=120)
-    assert stack.sim._port.packets_unsigned == 0 and stack.sim._port.packets_received > 50
+    counters = stack.sim.counters()
+    assert counters["packets_unsigned"] == 0 and counters["packets_received"] > 50
     bad = tmp_path / "bad.key"
     bad.write_text("not hex\n")
     cfg = ServiceConfig()

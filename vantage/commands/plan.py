@@ -159,26 +159,12 @@ def _plan(args) -> int:
     else:
         print(render_map(scene, plan))
         print(format_plan(scene, plan))
-        if plan.tether is not None:
-            print(tether_line(plan.tether))
     if args.export:
         greedy = greedy_plan(problem) if ".svg" in formats else None
         for path in write_exports(args.export, scene, plan, greedy=greedy, risk_model=problem.risk_model):
             # after --json, stdout holds only the JSON object
             print(f"wrote {path} ({FORMATS[export_format(path)]})", file=sys.stderr if args.json else sys.stdout)
     return 0
-
-
-def tether_line(tether: dict) -> str:
-    """The plan's tether in one line (:attr:`planner.Plan.tether`): the longest the bound
-    gets along the path against the limit, and the longest estimate; in 2-D both are the
-    taut string's exact length."""
-    bound, estimate = max(tether["length_bound"]), max(tether["length_estimate"])
-    limit = f"limit {tether['max_length']:g} m"
-    if tether.get("bound") == "exact":
-        return f"tether     {bound:.3f} m ({limit}), exact"
-    how = "exact: extruded world" if tether.get("bound") == "extruded" else "laid + route"
-    return f"tether     bound {bound:.3f} m ({limit}, {how}), estimate {estimate:.3f} m"
 
 
 def _with_settings(scene, settings: list[str]):

@@ -196,6 +196,20 @@ def _stdin_lines(sim: SimVehicle):
             yield line.decode(errors="replace")
 
 
+def state_to_dict(sim: SimVehicle) -> dict:
+    """The whole :class:`~vehicle.sim.core.SimState` of ``sim`` and its link counters, as
+    JSON-ready data (the ``state`` command's answer; :class:`~vehicle.sim.process.SimProcess`
+    reads it back)."""
+    from dataclasses import asdict
+
+    s = asdict(sim.state())
+    port = sim._port
+    s.update(home_enu=list(sim.home_enu), counters={"packets_received": port.packets_received,
+                                                     "packets_unsigned": port.packets_unsigned,
+                                                     "refused": sim.refused})
+    return s
+
+
 def _stdin_control(sim: SimVehicle, out) -> None:
     """Read run-time commands from stdin: ``fault SPEC``, ``clear NAME``, ``status``,
     ``quit``. Replies are one line each (``status`` answers JSON).
@@ -231,11 +245,14 @@ def _stdin_control(sim: SimVehicle, out) -> None:
                         }
                     )
                 )
+            elif words[0] == "state" and len(words) <= 2:
+                sim.sync()  # after the fault commands before it
+                out("state " + json.dumps(dict(state_to_dict(sim), id=words[1] if len(words) == 2 else None)))
             elif words[0] == "quit":
                 sim.stop()
                 return
             else:
-                out("error: commands are 'fault NAME[=V][@T]', 'clear NAME|all', 'status', 'quit'")
+                out("error: commands are 'fault NAME[=V][@T]', 'clear NAME|all', 'status', 'state [ID]', 'quit'")
         except ValueError as e:
             out(f"error: {e}")
 
@@ -250,12 +267,18 @@ def run_cli(scene: Scene, args: argparse.Namespace) -> int:
 
     sim = sim_from_args(scene, args, echo=lambda t: out(f"[{time.strftime('%H:%M:%S')}] {t}"))
     home = ", ".join(f"{v:.2f}" for v in sim.home_enu)
-    out(
+    banner = (
         f"simulated vehicle {sim.system_id} on {', '.join(sim.urls)}: home (map ENU) {home}, "
         f"cell {list(sim.cell)}, speed-up {sim.speedup:g}"
         + (f", commands only from system {sim.gcs_sysid}" if sim.gcs_sysid is not None else "")
         + (", MAVLink signing on" if key_set(args) else "")
     )
+
+    def announce() -> None:  # once the port is open and the starting faults are in force
+        if sim.wait_ready():
+            out(banner)
+
+    threading.Thread(target=announce, daemon=True).start()
     previous = (
         signal.signal(signal.SIGTERM, lambda *_: sim.stop())
         if threading.current_thread() is threading.main_thread()

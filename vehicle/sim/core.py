@@ -242,6 +242,11 @@ class SimVehicle(Handlers, Flight, Telemetry):
             raise RuntimeError(f"simulated vehicle did not start on {', '.join(self.urls)}") from self._error
         return self
 
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        """Wait until the MAVLink port is open and the starting faults are in force (True),
+        or the vehicle failed to start or ``timeout`` s passed (False)."""
+        return self._ready.wait(timeout) and self._error is None
+
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the loop, close the port and the log; idempotent."""
         self._stop.set()
@@ -272,6 +277,15 @@ class SimVehicle(Handlers, Flight, Telemetry):
         """Switch a fault on now (or after its delay)."""
         f = parse_fault(fault) if isinstance(fault, str) else fault
         self._control.put(("inject", f))
+
+    def sync(self, timeout: float = 5.0) -> bool:
+        """Wait until the loop has taken every fault command given before this call (they
+        are queued for the loop); False when it did not within ``timeout`` s (stopped)."""
+        if self._thread is None and not self._ready.is_set():
+            return True  # not running: nothing is queued for a loop
+        done = threading.Event()
+        self._control.put(("sync", done))
+        return done.wait(timeout)
 
     def clear(self, name: str) -> None:
         """Switch a fault off (``"all"`` clears every fault)."""
@@ -352,6 +366,8 @@ class SimVehicle(Handlers, Flight, Telemetry):
                     self._apply_fault(arg, now)
                 elif action == "clear":
                     self._faults.clear(arg)
+                elif action == "sync":
+                    arg.set()
 
     def _receive_all(self) -> None:
         for link, msg in self._port.receive():

@@ -26,7 +26,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "MPC_LAND_SPEED": 0.5,  # landing descent rate, m/s
     "MPC_XY_P": 1.5,  # position loop gain, 1/s
     "NAV_ACC_RAD": 0.15,  # mission acceptance radius, m
-    "COM_OF_LOSS_T": 0.5,  # offboard setpoint timeout, WALL seconds
+    "COM_OF_LOSS_T": 1.0,  # offboard setpoint timeout, WALL seconds (PX4's default, commander_params.yaml)
     "COM_DISARM_LAND": 2.0,  # auto-disarm after landing, s
     "COM_DISARM_PRFLT": 10.0,  # auto-disarm when armed but not taking off, WALL seconds
     "BAT_LOW_THR": 0.15,  # low battery warning, fraction
