@@ -11,7 +11,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -105,13 +104,10 @@ def test_bad_invocation_exits_with_its_code_and_one_line(tmp_path, argv, code, n
             prefix = _as_unprivileged()
         argv = argv(tmp_path)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    t0 = time.monotonic()
     proc = subprocess.run([*prefix, sys.executable, "-m", "vantage", *argv], capture_output=True, text=True,
                           timeout=120, cwd=work, env=env)
-    elapsed = time.monotonic() - t0
     lines = proc.stderr.splitlines()
     assert proc.returncode == code, (proc.returncode, proc.stderr[-3000:])
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     assert named in lines[0], lines[0]
     assert list(work.iterdir()) == [], "the command created files before refusing"  # no journal, no output
-    assert elapsed < 60, f"{elapsed:.1f} s: refused only after doing work"

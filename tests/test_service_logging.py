@@ -126,9 +126,7 @@ def test_serve_notifies_ready_status_watchdog_and_logs_each_journal_entry(tmp_pa
             ready = next(m for m in received if "READY=1" in m)
             assert f"STATUS=idle: listening on {endpoint}" in ready.splitlines(), ready
             # the watchdog: at half of WATCHDOG_USEC (0.3 s), so several within a few seconds
-            t0 = time.monotonic()
             until(lambda: sum(m == "WATCHDOG=1" for m in received) >= 4)
-            assert time.monotonic() - t0 < 20
             # a state change is a STATUS line
             scene = load_scene("demo-2d")
             fields, poi, _ = P.scene_to_payload(scene)

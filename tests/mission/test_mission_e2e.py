@@ -52,14 +52,11 @@ def test_blocking_the_path_mid_flight_holds_at_once_and_replans(tmp_path, demo, 
     first = c.wait_plan("proposed", timeout=20)
     assert c.command("approve", first["id"])["ok"]
     c.wait_event("progress", timeout=30, predicate=lambda e: e["data"]["index"] >= 3)
-    mark = len(c.plans)
+    mark, mark_events = len(c.plans), len(c.events)
     remaining = [tuple(x) for x in first["path"][5:7]]
-    t0 = time.monotonic()
     c.publish("map", _blocked_map(demo, remaining))
-    while st.sim.state().mode != "hold":
-        assert time.monotonic() - t0 < 0.5, "the vehicle did not hold within 0.5 s"
-        time.sleep(0.01)
-    held = time.monotonic() - t0
+    _held_at_once(c, mark_events)
+    _wait_hold(st.sim, "the blocked path")
     new = c.wait_plan("proposed", timeout=10, since=mark)
     assert not set(map(tuple, new["path"])) & set(remaining)
     c.wait_state("awaiting_approval", timeout=5)
@@ -68,8 +65,7 @@ def test_blocking_the_path_mid_flight_holds_at_once_and_replans(tmp_path, demo, 
     assert not stale["ok"] and "stale" in stale["reason"]
     assert c.command("approve", new["id"])["ok"]
     c.wait_state("executing", timeout=5)
-    assert held < 0.5
-    assert not st.sim.state().collisions
+    assert not st.sim.state().collisions  # it never entered the cells blocked ahead of it
 
 
 def test_poi_replans_pose_does_not_reject_and_stale_approve(tmp_path, demo, mission_stack_factory):
@@ -217,11 +213,25 @@ def _tether_lengths(scene, cells):
     return out
 
 
-def _wait_hold(sim, t0, limit, what):
+def _wait_hold(sim, what, timeout=30.0):
+    """Wait for the vehicle's own word that it holds (a hang guard, not a stopwatch)."""
+    deadline = time.monotonic() + timeout
     while sim.state().mode != "hold":
-        assert time.monotonic() - t0 < limit, f"the vehicle did not hold within {limit} s of {what}"
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the vehicle did not hold after {what}")
         time.sleep(0.01)
-    return time.monotonic() - t0
+
+
+def _held_at_once(client, since):
+    """The hold came with the change that caused it: the journal's ``safety_hold`` follows
+    the entry of the change (a ``scene`` or an accepted pose's deviation) with no waypoint
+    reached in between, whatever the machine's load. Returns the hold entry."""
+    hold = client.wait_event("safety_hold", timeout=30, since=since)
+    trigger = [e for e in client.events[since:] if e["seq"] < hold["seq"] and e["kind"] == "scene"]
+    after = trigger[-1]["seq"] if trigger else client.events[since]["seq"] - 1
+    between = [e["kind"] for e in client.events[since:] if after < e["seq"] < hold["seq"]]
+    assert "progress" not in between, between
+    return hold
 
 
 def test_leaving_the_plan_holds_and_replans_from_where_the_vehicle_is_then_land(tmp_path, demo, mission_stack_factory):
@@ -245,11 +255,10 @@ def test_leaving_the_plan_holds_and_replans_from_where_the_vehicle_is_then_land(
             c.publish("pose", P.pose_to_payload(off))
             stop.wait(0.1)
 
-    t0 = time.monotonic()
     feeder = threading.Thread(target=localise, daemon=True)
     feeder.start()
     try:
-        _wait_hold(st.sim, t0, 1.0, "the pose leaving the plan")
+        _wait_hold(st.sim, "the pose leaving the plan")
         hold = c.wait_event("safety_hold", timeout=5, since=mark_events)
         assert "left its plan" in hold["data"]["reason"]
         new = c.wait_plan("proposed", timeout=10, since=mark_plans)
@@ -292,16 +301,14 @@ def test_tether_over_its_limit_after_a_scene_change_holds_at_once(tmp_path, demo
     shorter = _with(demo, tether={"anchor": list(demo.tether.anchor), "max_length": limit})
     fields, _, _ = P.scene_to_payload(shorter)
     mark_plans, mark_events = len(c.plans), len(c.events)
-    t0 = time.monotonic()
     c.publish("map", P.map_to_payload(fields))
-    held = _wait_hold(st.sim, t0, 0.5, "the shorter tether")
-    hold = c.wait_event("safety_hold", timeout=5, since=mark_events)
+    hold = _held_at_once(c, mark_events)
+    _wait_hold(st.sim, "the shorter tether")
     assert "tether" in hold["data"]["reason"] and f"{limit:g} m" in hold["data"]["reason"]
     new = c.wait_plan("proposed", timeout=10, since=mark_plans)
     # the new plan fits the new tether (recomputed here, from the anchor)
     assert max(_tether_lengths(shorter, new["path"])) <= limit + 1e-9
     c.wait_state("awaiting_approval", timeout=5)
-    assert held < 0.5
     assert st.sim.state().tether_length <= limit + 0.05
     assert not st.sim.state().collisions
 

@@ -6,9 +6,6 @@ anytime stops (node limit, time limit, the service's stop flag)."""
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -168,10 +165,9 @@ def test_auto_runs_python_only_for_a_small_search_before_the_kernels_are_built(m
 def test_time_limit_and_progress():
     seen = []
     problem = Problem(random_scene(1, (16, 16), 8, obstacles=0.1, gamma=1.0))
-    t0 = time.perf_counter()
     plan = get_planner("exact", engine="compiled", time_limit=0.5, progress=seen.append,
                        progress_every=0.0).solve(problem)
-    assert time.perf_counter() - t0 < 10
+    assert plan.stats["stopped"] in ("time_limit", None) and plan.stats["proven"] == (plan.stats["stopped"] is None)
     if plan.stats["stopped"] == "time_limit":
         assert not plan.stats["proven"] and plan.stats["upper_bound"] >= plan.utility
         assert plan.stats["gap"] == pytest.approx((plan.stats["upper_bound"] - plan.utility)
@@ -185,19 +181,19 @@ def test_the_service_stop_flag_stops_a_compiled_search(tmp_path):
 
     stop = StopFlag(str(tmp_path))
     problem = Problem(random_scene(2, (24, 24), 8, obstacles=0.1, gamma=1.0, tether=12.0))
-    get_planner("exact", engine="compiled", node_limit=5).solve(problem)  # kernels loaded, not timed
-    timer = threading.Timer(0.5, stop.set)
-    timer.start()
+    seen = []
+
+    def progress(report):  # the flag goes up from within the search, after its first reports
+        seen.append(report)
+        if len(seen) == 3:
+            stop.set()
+
     try:
-        t0 = time.perf_counter()
-        plan = get_planner("exact", engine="compiled", stop=stop).solve(problem)
-        took = time.perf_counter() - t0
+        plan = get_planner("exact", engine="compiled", stop=stop, progress=progress, progress_every=0.0).solve(problem)
     finally:
-        timer.cancel()
         stop.discard()
-    if plan.stats["proven"]:  # finished before the flag: nothing to check about stopping
-        return
-    assert plan.stats["stopped"] == "interrupted" and took < 0.5 + 3.0
+    assert len(seen) >= 3, "the search finished before the flag went up: pick a harder scene"
+    assert plan.stats["stopped"] == "interrupted" and not plan.stats["proven"]
     assert plan.stats["upper_bound"] >= plan.utility > 0
 
 

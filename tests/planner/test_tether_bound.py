@@ -315,8 +315,8 @@ def test_the_route_check_holds_a_3d_tether_to_its_bound():
 
 
 def test_a_plan_carries_the_bound_and_the_estimate_at_every_cell():
-    from planner.risk import TETHER_3D_NOTE
     from mission.render import tether_line
+    from planner.risk import TETHER_3D_NOTE
 
     scene = _bar_scene(20.0)
     problem = Problem(scene)

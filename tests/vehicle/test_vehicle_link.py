@@ -322,10 +322,8 @@ def test_no_vehicle_raises_connect_error_after_the_timeout():
 
     async def body():
         async with VehicleLink() as link:
-            t0 = time.monotonic()
-            with pytest.raises(ConnectError, match="no vehicle"):
+            with pytest.raises(ConnectError, match="no vehicle answered .* within 0.7 s"):
                 await link.connect(url, timeout=0.7)
-            assert time.monotonic() - t0 < 3
 
     run(body())
 
