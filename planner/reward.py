@@ -56,8 +56,10 @@ def line_of_sight(blocked: np.ndarray, target, samples_per_cell: int = 4) -> np.
 
         ensure("line_of_sight")
         out = np.zeros(len(cells), dtype=np.bool_)
-        los_kernel(np.ascontiguousarray(blocked).ravel(), shape, strides, cells.astype(np.float64), target,
-                   target_cell, n, out)
+        # C-ordered, as the warm-up's (np.argwhere's rows are a transposed, F-ordered array:
+        # numba would compile a second copy for that layout)
+        los_kernel(np.ascontiguousarray(blocked).ravel(), shape, strides, np.ascontiguousarray(cells, dtype=np.float64),
+                   target, target_cell, n, out)
     visible[tuple(cells.T)] = out
     return visible
 
