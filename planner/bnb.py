@@ -24,9 +24,10 @@ end can still reach without crossing the path count as "off the path"; that set 
 recomputed per node by a flood fill on the neighbour table. Cells farther from the
 tether's anchor than its maximum length are never reachable (the taut tether is at least
 that straight distance, and a longer tether refuses the move); in 3-D, where the bound on
-the tether refuses the move, nor are cells whose shortest route from the start is longer
-than the maximum less the laid polyline (unless the world is extruded, where the bound is
-the exact length, at least the straight distance).
+the tether refuses the move, nor are cells whose shortest route from the start, flown there
+and back, is longer than the maximum less the laid polyline and the reserve (unless the
+world is extruded, where the bound is the exact length, at least the straight distance, and
+no way home is budgeted).
 
 The paired bound (``bound="paired"``, the default) is the basic one made tighter in
 five ways, each an upper bound on every extension's utility on its own:
@@ -199,9 +200,10 @@ class _Bounder:
         # move there is refused. The tether (2-D: the taut string, which is its own bound; 3-D:
         # the estimate, and the exact length of an extruded world) is at least the geodesic from
         # the anchor (planner.reach, at least the straight distance); the 3-D bound is also at
-        # most that exact length or else the laid polyline plus the route, at least the
-        # shortest route from the start (planner.reach.route_reach). And cells the anchor does
-        # not see have at least one contact wherever the vehicle went.
+        # most that exact length or else the laid polyline plus the route, held to the maximum
+        # with the way home (the route again and the reserve), at least the shortest route from
+        # the start (planner.reach.route_reach). And cells the anchor does not see have at least
+        # one contact wherever the vehicle went.
         self.out_of_reach = np.zeros(n, dtype=bool)
         self.reach_level = np.zeros(n)
         self.hidden = np.zeros(n, dtype=bool)
@@ -212,10 +214,13 @@ class _Bounder:
             max_length = float(model.tether.max_length)
             least_bound = least
             if not tm.exact:
-                laid = model.start(problem.start).bound.laid
+                start = model.start(problem.start).bound
                 route = route_reach(problem.neighbours, problem.grid.move_lengths, problem.start)
-                route = laid + route * model.resolution
-                least_bound = route if tm.extruded_axis is None else np.minimum(route, least)
+                bound = start.laid + route * model.resolution
+                if tm.bound_kind == "route":  # with the way home (TetherModel.home_bound)
+                    least_bound = bound + (start.reserve + route * model.resolution)
+                else:
+                    least_bound = np.minimum(bound, least)
             self.out_of_reach = least_bound > max_length + 2e-9  # rounding of the sums: 1e-14 m
             self.reach_level = np.minimum(1.0, np.where(np.isfinite(least), least, max_length) / max_length)
         # the move back along each move (a simple path never makes it next)
@@ -1151,11 +1156,11 @@ def _compiled_model(problem: Problem, bounder: _Bounder):
         label = model.start(problem.start)
         init_stack = tether_stack_rows(model.tether_model, label.stack)
         max_length = float(model.tether.max_length)
-        bound_i, laid, padded2, coords2, bound_rows = bound_arrays(model.tether_model, label)
+        bound_i, laid, reserve, padded2, coords2, bound_rows = bound_arrays(model.tether_model, label)
     else:
         init_stack = np.zeros((1, 5), dtype=np.int64)
         max_length = 1.0
-        bound_i, laid, padded2, coords2, bound_rows = bound_arrays(None, None)
+        bound_i, laid, reserve, padded2, coords2, bound_rows = bound_arrays(None, None)
     shape = np.array(grid.shape, dtype=np.int64)
     strides = np.array([int(np.prod(grid.shape[k + 1:])) for k in range(len(grid.shape))], dtype=np.int64)
     coords = np.ascontiguousarray(np.array(np.unravel_index(np.arange(grid.size), grid.shape)).T, dtype=np.int64)
@@ -1174,7 +1179,7 @@ def _compiled_model(problem: Problem, bounder: _Bounder):
          np.ascontiguousarray(grid.blocked.ravel(), dtype=np.uint8), shape, strides, coords,
          int(bounder.length_index), int(bounder.turns_index), bool(bounder.paired), float(bounder.turn_step),
          int(bounder.buckets), np.ascontiguousarray(bounder.opposite, dtype=np.int64),
-         np.ascontiguousarray(bounder.out_of_reach, dtype=np.bool_), bound_i, float(laid), coords2)
+         np.ascontiguousarray(bounder.out_of_reach, dtype=np.bool_), bound_i, float(laid), coords2, float(reserve))
     return M, init_stack, (bound_rows, padded2)
 
 

@@ -30,7 +30,8 @@ turns_ref, resolution, length_ref, contacts_ref, has_tether, max_length, blocked
 strides, coords, length_index, turns_index, paired, turn_step, buckets, opposite (the
 reverse of each move), out_of_reach (cells beyond the tether's reach, _Bounder.out_of_reach),
 bound_i, laid, coords2 (what bounds the tether in 3-D, :func:`planner.fast.bound_arrays`; its
-``padded2`` is ``T``'s occupancy in an extruded world, where the cell rule needs none).
+``padded2`` is ``T``'s occupancy in an extruded world, where the cell rule needs none),
+reserve (the way home owed at the start where the bound is the route, metres).
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def _extend(M, T, C, u, last, acc, turns, length, top, btop, tmax, cmax, v, d):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach, bound_i, laid, coords2) = M
+     opposite, out_of_reach, bound_i, laid, coords2, reserve) = M
     step = move_len[d]
     if weighted:
         nacc = acc + state_cost[v] * step
@@ -158,13 +159,15 @@ def _extend(M, T, C, u, last, acc, turns, length, top, btop, tmax, cmax, v, d):
         C[TRI_COUNT] = tc
         bound = tlen
         n_bpush = 0
-        if bound_i[0] != fk.BOUND_EXACT:  # TetherModel.bound_length
+        if bound_i[0] != fk.BOUND_EXACT:  # TetherModel.bound_length, then home_bound
             bound = laid + nlength * resolution
             if bound_i[0] == fk.BOUND_EXTRUDED:
                 nbtop, n_bpush, flat, _ = fk.tether_plane_step(
                     padded, pairs[0], ints[5], ints[3], floats[0], ints[4], btop, 2 * coords2[u, 0], 2 * coords2[u, 1],
                     2 * coords2[v, 0], 2 * coords2[v, 1], pairs[1], ints[6], half)
                 bound = min(bound, fk.bound_lift(flat, 2 * coords[v, bound_i[1]], bound_i[2], half))
+            else:  # the way home: back along the path, then the reserve
+                bound = bound + (reserve + nlength * resolution)
         if bound > max_length + 1e-9:
             return False, nacc, nturns, nlength, ntop, nbtop, ntmax, ncmax
         if n_push > 0:  # the push buffer holds them until the next tether_step
@@ -200,7 +203,7 @@ def _risk(M, acc, turns, length, tmax, cmax):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach, bound_i, laid, coords2) = M
+     opposite, out_of_reach, bound_i, laid, coords2, reserve) = M
     return fk._risk(acc, turns, length, tmax, cmax, fk.WEIGHTED if weighted else fk.PROBABILISTIC, elem_code, elem_w,
                     wsum, w_state, w_path, risk_floor, path_hazard, _NO_FUZZY, turns_ref, resolution, length_ref,
                     max_length, contacts_ref)
@@ -213,7 +216,7 @@ def _risk_lb(M, acc, turns, length, tmax, cmax, d_state, d_len, d_turns):
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach, bound_i, laid, coords2) = M
+     opposite, out_of_reach, bound_i, laid, coords2, reserve) = M
     if weighted:
         r_path = 0.0
         if wsum > 0:
@@ -378,7 +381,7 @@ def _bound(M, T, C, W, on_path, v, last, acc, turns, length, top, btop, tmax, cm
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach, bound_i, laid, coords2) = M
+     opposite, out_of_reach, bound_i, laid, coords2, reserve) = M
     steps, dist, hk, hs, hl = W[0], W[1], W[2], W[3], W[4]
     if straight < 0:
         straight = (_straight(M, T, C, on_path, v, last, acc, turns, length, top, btop, tmax, cmax, reward)
@@ -468,7 +471,7 @@ def _may_beat(M, W, tab, v, last, acc, turns, length, tmax, cmax, reward, straig
     (nb, move_len, state_cost, state_inc, state_flat, rewards, gamma_pow, gamma, weighted, elem_code, elem_w,
      wsum, w_state, w_path, risk_floor, path_hazard, turns_ref, resolution, length_ref, contacts_ref, has_tether,
      max_length, blocked, shape, strides, coords, length_index, turns_index, paired, turn_step, buckets,
-     opposite, out_of_reach, bound_i, laid, coords2) = M
+     opposite, out_of_reach, bound_i, laid, coords2, reserve) = M
     if not weighted:
         return True
     steps = W[0]

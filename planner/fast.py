@@ -12,8 +12,9 @@ With a tether, each label carries its contact-point stack (a persistent linked l
 shared between labels); the step is :func:`planner.fast_kernels.tether_sweep` in 2-D (the
 taut string's exact sweep) and :func:`planner.fast_kernels.tether_cell_step` in 3-D (the
 cell rule, its segment and triangle tests cached per search). In 3-D a move is made only
-when the tether's bound fits (:func:`bound_arrays`): the route's length, and in an
-extruded world the projection's taut string too, on its own stack.
+when the tether's bound fits (:func:`bound_arrays`): the route's length with the way home
+(the route again and the reserve), and in an extruded world the projection's taut string,
+on its own stack.
 
 It may be used only when the risk model is the built-in one and every active path
 element is a built-in it implements (:data:`FAST_ELEMENTS`); state elements are always
@@ -145,23 +146,26 @@ def _run(problem, all_labels):
 
 def bound_arrays(tm, label) -> tuple:
     """What bounds the tether in the compiled searches, for the model ``tm`` (None: no
-    tether) and the start's label: ``(bound_i, laid, padded2, coords2, bound_rows)``.
+    tether) and the start's label: ``(bound_i, laid, reserve, padded2, coords2, bound_rows)``.
 
     ``bound_i`` = (kind, axis, anchor's doubled coordinate along it): kind 0 in 2-D (the
     taut length is exact), 1 in 3-D (the bounding curve, ``laid`` metres at the start plus
-    the route), 2 in a 3-D world extruded along ``axis`` (also the projection's taut string,
-    lifted); then, for kind 2, the projection's occupancy with its blocked ring
+    the route, held to the maximum with the way home: ``reserve`` metres plus the route,
+    :meth:`planner.tether.TetherModel.home_bound`), 2 in a 3-D world extruded along
+    ``axis`` (also the projection's taut string, lifted; no way home budgeted); then, for
+    kind 2, the projection's occupancy with its blocked ring
     (:func:`planner.fast_kernels.tether_padded`), every vertex's projected cell and the
     bound's 2-D stack at the start (:func:`tether_stack_rows`); one-cell placeholders
     otherwise."""
     bound_i = np.zeros(3, dtype=np.int64)
-    laid = 0.0
+    laid = reserve = 0.0
     padded2 = np.ones((1, 1), dtype=np.uint8)
     coords2 = np.zeros((1, 2), dtype=np.int64)
     rows = np.zeros((1, 5), dtype=np.int64)
     if tm is not None and not tm.exact:
         bound_i[0] = 1
         laid = float(label.bound.laid)
+        reserve = float(label.bound.reserve)
         if tm.extruded_axis is not None:
             k = tm.extruded_axis
             plane = tm.plane
@@ -171,7 +175,7 @@ def bound_arrays(tm, label) -> tuple:
             coords2 = np.ascontiguousarray(
                 np.array(np.unravel_index(tm._plane_of, plane.shape)).T, dtype=np.int64)
             rows = tether_stack_rows(plane, label.bound.plane)
-    return bound_i, laid, padded2, coords2, rows
+    return bound_i, laid, reserve, padded2, coords2, rows
 
 
 def tether_stack_rows(tm, stack) -> np.ndarray:

@@ -23,8 +23,9 @@ points as nodes, once the move is kept); below them :func:`tether_first_catch`,
 :func:`tether_padded` (the occupancy the sweep takes). :func:`planner.fast.tether_stack_rows`
 turns a Python stack into the node rows :func:`tether_init` takes.
 
-In 3-D a move is kept only when the tether's **bound** fits (TetherModel.bound_length, the
-same operations): ``laid + length * resolution`` (``bound_i[0]`` = 1, the route), and in a
+In 3-D a move is kept only when the tether's **bound** fits (TetherModel.bound_length and
+home_bound, the same operations): ``laid + length * resolution`` with the way home,
+``+ (reserve + length * resolution)`` (``bound_i[0]`` = 1, the route), and in a
 world extruded along axis ``bound_i[1]`` (``bound_i[0]`` = 2) at most the projection's taut
 string lifted by :func:`bound_lift` (``bound_i[2]`` the anchor's doubled coordinate along
 the axis), stepped by :func:`tether_plane_step` on its own nodes in the same node arrays
@@ -661,7 +662,7 @@ def _risk(acc, turns, length_cells, tmax, cmax, combination, elem_code, elem_w, 
 def directional_search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                        w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                        contacts_ref, has_tether, max_length, blocked, shape, coords, init_stack, all_labels,
-                       bound_i=None, laid=0.0, padded2=None, coords2=None, bound_rows=None):
+                       bound_i=None, laid=0.0, reserve=0.0, padded2=None, coords2=None, bound_rows=None):
     """Alg. 2 over (vertex, incoming direction) labels, then Alg. 3's selection.
 
     Parameters are the arrays and scalars of :class:`planner.risk.RiskModel`
@@ -669,8 +670,8 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, combinat
     ``state_risk_flat``; ``fz`` the fuzzy parameters;
     ``init_stack`` is the tether stack at the start, anchor first, one row per entry:
     ``(cell id or -1, turn, doubled x, y, z)``, :func:`planner.fast.tether_stack_rows`;
-    ``bound_i``, ``laid``, ``padded2``, ``coords2`` and ``bound_rows`` say what bounds the
-    tether in 3-D, :func:`planner.fast.bound_arrays`: the module docstring).
+    ``bound_i``, ``laid``, ``reserve``, ``padded2``, ``coords2`` and ``bound_rows`` say what
+    bounds the tether in 3-D, :func:`planner.fast.bound_arrays`: the module docstring).
 
     Returns
     -------
@@ -693,7 +694,7 @@ def directional_search(nb, step_len, state_cost, rewards, gamma, start, combinat
     return _search_tethered(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum,
                             w_state, w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref,
                             contacts_ref, max_length, blocked, shape, coords, init_stack, all_labels,
-                            (bound_i, float(laid), padded2, coords2, bound_rows))
+                            (bound_i, float(laid), float(reserve), padded2, coords2, bound_rows))
 
 
 @njit(cache=True, nogil=True)
@@ -703,8 +704,8 @@ def _search_free(nb, step_len, state_cost, rewards, gamma, start, combination, e
     return _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_code, elem_w, wsum, w_state,
                    w_path, risk_floor, path_hazard, fz, turns_ref, resolution, length_ref, 1.0, False, 1.0,
                    np.zeros(1, np.uint8), np.ones(1, np.int64), np.zeros((1, 1), np.int64), np.zeros((1, 5), np.int64),
-                   all_labels, (np.zeros(3, np.int64), 0.0, np.ones((1, 1), np.uint8), np.zeros((1, 2), np.int64),
-                                np.zeros((1, 5), np.int64)))
+                   all_labels, (np.zeros(3, np.int64), 0.0, 0.0, np.ones((1, 1), np.uint8),
+                                np.zeros((1, 2), np.int64), np.zeros((1, 5), np.int64)))
 
 
 @njit(cache=True, nogil=True)
@@ -961,7 +962,7 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
     nodes: :func:`tether_init`, :func:`tether_step`, :func:`tether_push`), and a move whose
     tether's bound would be longer than ``max_length`` is not made (the module docstring;
     in an extruded 3-D world each label also carries the bound's 2-D stack, its top node in
-    ``lab_btop``). ``bound`` is ``(bound_i, laid, padded2, coords2, bound_rows)``, one
+    ``lab_btop``). ``bound`` is ``(bound_i, laid, reserve, padded2, coords2, bound_rows)``, one
     argument: a call of more than 30 arguments is one numba cannot inline.
 
     Long on purpose: it is the hot loop of the compiled planner, and splitting it into
@@ -1001,7 +1002,7 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
     lab_top = np.zeros(NT, np.int64)
     lab_tmax = np.zeros(NT)
     lab_cmax = np.zeros(NT, np.int64)
-    bound_i, laid, padded2, coords2, bound_rows = bound
+    bound_i, laid, reserve, padded2, coords2, bound_rows = bound
     bmode = bound_i[0] if has_tether else BOUND_EXACT
     extruded = bmode == BOUND_EXTRUDED
     lab_btop = np.zeros(NT if extruded else 1, np.int64)
@@ -1111,7 +1112,7 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
                                           tri_count, blocked, shape, strides, coords, padded, push_p2, push_turn,
                                           exact, half)
                 bound = tlen
-                if bmode != BOUND_EXACT:  # TetherModel.bound_length
+                if bmode != BOUND_EXACT:  # TetherModel.bound_length, then home_bound
                     bound = laid + nlength * resolution
                     if extruded:
                         new_btop, n_bpush, flat, _ = tether_plane_step(
@@ -1119,6 +1120,8 @@ def _search(nb, step_len, state_cost, rewards, gamma, start, combination, elem_c
                             2 * coords2[u, 0], 2 * coords2[u, 1], 2 * coords2[v, 0], 2 * coords2[v, 1], push_p2,
                             push_turn, half)
                         bound = min(bound, bound_lift(flat, 2 * coords[v, axis], anchor2, half))
+                    else:  # the way home: back along the path, then the reserve
+                        bound = bound + (reserve + nlength * resolution)
                 if bound > max_length + 1e-9:
                     continue
                 ntmax = max(lab_tmax[lid], tlen)

@@ -353,9 +353,11 @@ class Label:
     ``state_acc`` is the integrated state risk S (weighted, fuzzy) or the log-survival of the
     state hazards (probabilistic); ``elements`` holds each path element's state. With a
     tether, ``stack`` and ``tether_length`` are the estimate (exact in 2-D),
-    ``tether_bound`` the bound checked against ``max_length`` (metres) and ``bound`` its
-    state (:class:`planner.tether.BoundState`; None in 2-D, where the bound is the
-    length).
+    ``tether_bound`` the bound (metres) and ``bound`` its state
+    (:class:`planner.tether.BoundState`; None in 2-D, where the bound is the length);
+    ``home_bound`` what is checked against ``max_length``: the bound once the vehicle has
+    flown back home along the path (:meth:`planner.tether.TetherModel.home_bound`; the
+    bound itself in 2-D and in an extruded world).
     """
 
     vertex: int
@@ -366,6 +368,7 @@ class Label:
     tether_length: float
     tether_bound: float = 0.0
     bound: tuple | None = None
+    home_bound: float = 0.0
 
 
 @dataclass
@@ -389,8 +392,19 @@ class Evaluation:
         3-D the estimate's (the cell rule), exact in 2-D.
     tether_bound : list
         The bound on the tether's length at each path index, metres (tethered scenes):
-        never shorter than the real string; what ``max_length`` is checked against (2-D:
-        ``tether_length``).
+        never shorter than the real string (2-D: ``tether_length``).
+    tether_home_bound : list
+        At each path index, the bound once the vehicle has flown home from there back along
+        the path and the scene's ``tether.reserve``, metres (tethered scenes): what
+        ``max_length`` is checked against (:meth:`planner.tether.TetherModel.home_bound`;
+        ``tether_bound`` in 2-D and in an extruded world, which need no budget).
+    tether_way_home : list
+        At each path index, the way home budgeted, metres: the reserve plus the path flown
+        so far (``tether_home_bound - tether_bound`` but computed on its own; zeros in 2-D
+        and in an extruded world).
+    tether_reserve : float
+        The way home owed from the path's first cell that the check budgets, metres (0 in
+        2-D and in an extruded world).
     """
 
     risk: float
@@ -400,6 +414,9 @@ class Evaluation:
     tether_length: list = field(default_factory=list)
     contacts: list = field(default_factory=list)
     tether_bound: list = field(default_factory=list)
+    tether_home_bound: list = field(default_factory=list)
+    tether_way_home: list = field(default_factory=list)
+    tether_reserve: float = 0.0
 
 
 class RiskModel:
@@ -472,38 +489,41 @@ class RiskModel:
         """The label of the unit path at ``vertex`` (default: the scene's start)."""
         if vertex is None:
             vertex = self.grid.index(self.scene.start)
-        stack, tlen, tbound, bound = None, 0.0, 0.0, None
+        stack, tlen, tbound, bound, home = None, 0.0, 0.0, None, 0.0
         if self.tether_model is not None:
             tm = self.tether_model
             at_start = vertex == self.grid.index(self.scene.start)
             contacts = [tm.index(c) for c in self.tether.contacts] if at_start else []
             stack = tm.initial(vertex, contacts)
-            tlen = tbound = tm.length(stack, vertex)
+            tlen = tbound = home = tm.length(stack, vertex)
             if not tm.exact:
                 laid = [tm.index(c) for c in self.tether.bound_polyline] if at_start else []
-                bound = tm.bound_initial(vertex, laid)
+                bound = tm.bound_initial(vertex, laid, self.tether.reserve if at_start else 0.0)
                 tbound = tm.bound_length(bound, stack, vertex)
+                home = tm.home_bound(bound, tbound)
         if self.combination != "probabilistic":
             acc = float(self.state_risk_flat[vertex])
         else:
             acc = float(self.log_survival_flat[vertex])
         elements = tuple(e.initial(vertex, stack, tlen) for e in self.path_elements)
-        return Label(vertex, -1, acc, elements, stack, tlen, tbound, bound)
+        return Label(vertex, -1, acc, elements, stack, tlen, tbound, bound, home)
 
     def extend(self, label: Label, v: int, d: int) -> Label | None:
         """The label after one more legal move ``d`` to vertex ``v``; ``None`` when the
-        tether's bound would exceed its maximum length (2-D: the exact length; 3-D: the
-        bound, :meth:`planner.tether.TetherModel.bound_length`)."""
+        tether could not come home within its maximum length by its bound (2-D: the exact
+        length; 3-D: :meth:`planner.tether.TetherModel.home_bound`, the bound with the way
+        back along the path and the reserve where the bound is the route)."""
         step = float(self.move_lengths[d])
-        stack, tlen, tbound, bound = label.stack, 0.0, 0.0, None
+        stack, tlen, tbound, bound, home = label.stack, 0.0, 0.0, None, 0.0
         tm = self.tether_model
         if tm is not None:
             stack = tm.step(stack, label.vertex, v)
-            tlen = tbound = tm.length(stack, v)
+            tlen = tbound = home = tm.length(stack, v)
             if not tm.exact:
                 bound = tm.bound_step(label.bound, label.vertex, v, step)
                 tbound = tm.bound_length(bound, stack, v)
-            if tbound > self.tether.max_length + 1e-9:
+                home = tm.home_bound(bound, tbound)
+            if home > self.tether.max_length + 1e-9:
                 return None
         if self.combination != "probabilistic":
             acc = label.state_acc + float(self.state_risk_flat[v]) * step
@@ -511,7 +531,7 @@ class RiskModel:
             acc = label.state_acc + step * float(self.log_survival_flat[v])
         ctx = StepContext(label.vertex, v, d, step, stack, tlen)
         elements = tuple(e.step(s, ctx) for e, s in zip(self.path_elements, label.elements))
-        return Label(v, d, acc, elements, stack, tlen, tbound, bound)
+        return Label(v, d, acc, elements, stack, tlen, tbound, bound, home)
 
     def path_levels(self, label: Label) -> list[float]:
         """Each path element's level in [0, 1]: its own normalisation, or with the fuzzy
@@ -628,7 +648,9 @@ class RiskModel:
             d = self.grid.move_index(np.subtract(self.grid.cell(b), self.grid.cell(a)))
             label = self.extend(label, b, d)
             if label is None:
-                what = "the tether" if self.tether_model.exact else "the tether's bound"
+                tm = self.tether_model
+                what = {"exact": "the tether", "extruded": "the tether's bound"}.get(
+                    tm.bound_kind, "the tether's bound with the way home")
                 raise InfeasiblePath(f"{what} would be beyond its maximum of {self.tether.max_length} m "
                                      f"at path[{k}] = {list(self.grid.cell(b))}")
             out.append(self.risk(label))
@@ -684,21 +706,28 @@ class RiskModel:
             "turns": min(1.0, len(turn_at) / p.turns_ref),
             "length": min(1.0, length_cells * self.resolution / p.length_ref),
         }
-        lengths, contacts, bounds = [], [], []
+        lengths, contacts, bounds, homes, ways, reserve = [], [], [], [], [], 0.0
         if self.tether_model is not None:
             tm = self.tether_model
             at_start = ids[0] == grid.index(self.scene.start)
             given = [tm.index(c) for c in self.tether.contacts] if at_start else []
             laid = [tm.index(c) for c in self.tether.bound_polyline] if at_start else []
-            replay = tm.replay(ids, given, flat=True, bound_contacts=laid)
+            budget = tm.bound_kind == "route"  # the way home is budgeted
+            reserve = float(self.tether.reserve) if at_start and budget else 0.0
+            replay = tm.replay(ids, given, flat=True, bound_contacts=laid, reserve=reserve)
             lengths, contacts, bounds = list(replay.lengths), list(replay.counts), list(replay.bounds)
-            over = [k for k, x in enumerate(bounds) if x > self.tether.max_length + 1e-9]
+            homes, ways = list(replay.home_bounds), list(replay.ways_home)
+            over = [k for k, x in enumerate(homes) if x > self.tether.max_length + 1e-9]
             if over:
                 k = over[0]
                 where = list(grid.cell(ids[k]))
-                what = "the tether" if tm.exact else "the tether's bound"
-                raise InfeasiblePath(f"{what} would be {bounds[k]:.3f} m at path[{k}] = {where}, "
-                                     f"beyond its maximum of {self.tether.max_length} m")
+                if budget:
+                    what = (f"the tether's bound with the way home would be {homes[k]:.3f} m (bound "
+                            f"{bounds[k]:.3f} m + way home {ways[k]:.3f} m)")
+                else:
+                    what = "the tether" if tm.exact else "the tether's bound"
+                    what = f"{what} would be {bounds[k]:.3f} m"
+                raise InfeasiblePath(f"{what} at path[{k}] = {where}, beyond its maximum of {self.tether.max_length} m")
             measures["tether_length"] = max(lengths)
             measures["tether_contacts"] = float(max(contacts))
             levels_by_name["tether_length"] = min(1.0, max(lengths) / self.tether.max_length)
@@ -720,4 +749,5 @@ class RiskModel:
             levels.append(level)
             values.append(value)
         total = self._combine(acc, levels)
-        return Evaluation(total, self._rows(acc, levels, values), r_state, turn_at, lengths, contacts, bounds)
+        return Evaluation(total, self._rows(acc, levels, values), r_state, turn_at, lengths, contacts, bounds, homes,
+                          ways, reserve)

@@ -93,12 +93,16 @@ class TetherSpec:
     are the estimate's contact points); in 3-D ``bound_contacts``, when given, are the
     cells of the bounding curve anchor -> bound_contacts -> start the tether was laid and
     flown along (:attr:`planner.tether.TetherReplay.bound_contacts`), which the bound
-    starts from instead."""
+    starts from instead; in 3-D ``reserve`` is the way home the vehicle owes already from
+    the start (metres: the flown route back to the home, which it returns along,
+    :attr:`planner.tether.TetherReplay.reserve`), which a plan's way back adds to where
+    the bound is the route (docs/risk-model.md, "3-D: the bound")."""
 
     anchor: tuple[int, ...]
     max_length: float
     contacts: tuple[tuple[int, ...], ...] = ()
     bound_contacts: tuple[tuple[int, ...], ...] = ()
+    reserve: float = 0.0
 
     @property
     def bound_polyline(self) -> tuple[tuple[int, ...], ...]:
@@ -194,13 +198,16 @@ class Scene:
         rel = (np.asarray(point, dtype=np.float64)[: self.ndim] - self.origin_array) / self.resolution
         return tuple(int(v) for v in np.floor(rel + 0.5))
 
-    def with_start(self, start, contacts=None, bound_contacts=None) -> Scene:
+    def with_start(self, start, contacts=None, bound_contacts=None, reserve=None) -> Scene:
         """The same scene with the vehicle at another cell (and the tether's contact
-        points and bounding curve as given; new ``contacts`` without ``bound_contacts``
-        drop the old bounding curve, which ended at the old start), validated."""
+        points, bounding curve and reserve as given, metres: a replay's
+        ``scene_contacts``, ``bound_contacts`` and ``reserve``), validated. New ``contacts``
+        or ``bound_contacts`` drop what is not given of the old bounding curve and
+        reserve, which ended at the old start."""
         tether = self.tether
-        if tether is not None and (contacts is not None or bound_contacts is not None):
-            changes = {"bound_contacts": tuple(tuple(c) for c in (bound_contacts or ()))}
+        if tether is not None and (contacts is not None or bound_contacts is not None or reserve is not None):
+            changes = {"bound_contacts": tuple(tuple(c) for c in (bound_contacts or ())),
+                       "reserve": float(reserve or 0.0)}
             if contacts is not None:
                 changes["contacts"] = tuple(tuple(c) for c in contacts)
             tether = dataclasses.replace(tether, **changes)
@@ -293,10 +300,16 @@ class Scene:
                              "shape in tether.contacts)")
         for k, c in enumerate(t.bound_contacts):
             _check_cell(f"tether.bound_contacts[{k}]", c, b)
+        if not (isinstance(t.reserve, (int, float)) and math.isfinite(t.reserve)) or t.reserve < 0:
+            raise SceneError("tether.reserve", f"must be a number of metres >= 0, got {t.reserve!r}")
+        if t.reserve and b.ndim == 2:
+            raise SceneError("tether.reserve", "is for 3-D scenes only: a 2-D tether is exact, and coming back "
+                             "along the flown path never makes it longer than it was there")
         from .tether import TetherModel
 
         try:
-            replay = TetherModel.for_scene(self, b).replay([self.start], t.contacts, bound_contacts=t.bound_polyline)
+            replay = TetherModel.for_scene(self, b).replay([self.start], t.contacts, bound_contacts=t.bound_polyline,
+                                                           reserve=t.reserve)
         except ValueError as e:
             raise SceneError("tether", f"{e}; the tether's shape at the start is unknown") from None
         length = replay.longest_bound
@@ -306,6 +319,11 @@ class Scene:
                 "tether.max_length",
                 f"{what} at the start is already {length:.3f} m, beyond {t.max_length} m",
             )
+        home = replay.longest_home_bound
+        if home > t.max_length + 1e-9:
+            raise SceneError("tether.reserve", f"the tether's bound at the start, {length:.3f} m, and the way home, "
+                             f"{t.reserve:.3f} m, make {home:.3f} m, beyond {t.max_length} m: the vehicle could "
+                             "not come back")
 
     def _check_poi_distance(self) -> None:
         """The POI lies within :data:`MAX_COORDINATE` and at most one map diagonal (at
@@ -569,9 +587,9 @@ def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | Non
         if not isinstance(t, dict):
             raise SceneError("tether", f"must be an object, got {_short(t)}")
         for key in t:
-            if key not in ("anchor", "max_length", "contacts", "bound_contacts"):
+            if key not in ("anchor", "max_length", "contacts", "bound_contacts", "reserve"):
                 raise SceneError(f"tether.{key}",
-                                 "unknown field; known fields: anchor, max_length, contacts, bound_contacts")
+                                 "unknown field; known fields: anchor, max_length, contacts, bound_contacts, reserve")
         if "max_length" not in t:
             raise SceneError("tether.max_length", "is required (metres)")
         anchor = _cell("tether.anchor", t["anchor"]) if t.get("anchor") is not None else start
@@ -583,7 +601,8 @@ def scene_from_dict(data, *, max_cells: int = DEFAULT_MAX_CELLS, name: str | Non
         if not isinstance(bound_contacts, list):
             raise SceneError("tether.bound_contacts", f"must be a list of cells, got {_short(bound_contacts)}")
         bound_contacts = tuple(_cell(f"tether.bound_contacts[{k}]", c) for k, c in enumerate(bound_contacts))
-        tether = TetherSpec(anchor, _number("tether.max_length", t["max_length"]), contacts, bound_contacts)
+        reserve = _number("tether.reserve", t.get("reserve", 0.0))
+        tether = TetherSpec(anchor, _number("tether.max_length", t["max_length"]), contacts, bound_contacts, reserve)
     altitude = _number("altitude", data.get("altitude", DEFAULT_ALTITUDE))
     if blocked.ndim == 3 and "altitude" in data:
         # 3-D scenes fly their cells' heights; an altitude given anyway must be one of them
@@ -677,6 +696,8 @@ def scene_to_dict(scene: Scene) -> dict:
             out["tether"]["contacts"] = [list(c) for c in scene.tether.contacts]
         if scene.tether.bound_contacts:
             out["tether"]["bound_contacts"] = [list(c) for c in scene.tether.bound_contacts]
+        if scene.tether.reserve:
+            out["tether"]["reserve"] = scene.tether.reserve
     if scene.geo is not None:
         out["geo"] = scene.geo.to_dict()
     return out

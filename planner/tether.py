@@ -91,6 +91,20 @@ class TetherReplay:
         (the laid polyline, then the route, collinear pieces merged): what a scene's
         ``tether.bound_contacts`` takes to resume the bound from here (its length is
         ``bounds``' general term at the last cell). () in 2-D, where the tether is exact.
+    home_bounds : tuple of float
+        At every cell of the route, the bound on the tether once the vehicle has flown back
+        from there along the route and then the ``reserve`` it was given, home, metres
+        (:meth:`TetherModel.home_bound`): ``bounds`` plus that way home where the bound is
+        the route (3-D, not extruded); ``bounds`` itself in 2-D and in an extruded world,
+        where retracing never lengthens the string beyond what it was at each cell.
+    ways_home : tuple of float
+        The way home budgeted at every cell of the route, metres (:meth:`TetherModel.way_home`:
+        the given reserve plus the route so far) where the bound is the route; zeros in 2-D
+        and in an extruded world.
+    reserve : float
+        The way home owed at the route's last cell, metres, for a scene's
+        ``tether.reserve`` to resume from there: the given reserve plus the route's length
+        where the bound is the route; 0 in 2-D and in an extruded world, which need none.
     """
 
     model: TetherModel
@@ -100,6 +114,9 @@ class TetherReplay:
     scene_contacts: tuple[tuple[int, ...], ...] = ()
     bounds: tuple[float, ...] = ()
     bound_contacts: tuple[tuple[int, ...], ...] = ()
+    home_bounds: tuple[float, ...] = ()
+    ways_home: tuple[float, ...] = ()
+    reserve: float = 0.0
 
     @property
     def longest(self) -> float:
@@ -111,6 +128,13 @@ class TetherReplay:
         """The longest the bound gets on the way, metres: what ``max_length`` is checked
         against."""
         return max(self.bounds)
+
+    @property
+    def longest_home_bound(self) -> float:
+        """The longest :attr:`home_bounds` gets, metres: what ``max_length`` is checked
+        against when the route is flown out and back (its last cell's, where it grows with
+        the route)."""
+        return max(self.home_bounds)
 
     @property
     def contact_points(self) -> np.ndarray:
@@ -133,11 +157,14 @@ class BoundState(NamedTuple):
     ``laid`` is the length of the bounding curve up to the route's first cell, metres;
     ``route`` the length of the route since, cells (the sum of its moves' lengths, in
     order); ``plane`` the 2-D model's stack on the projection in a world extruded along an
-    axis (:func:`extruded_axis`), else None."""
+    axis (:func:`extruded_axis`), else None; ``reserve`` the way home owed from the route's
+    first cell, metres (the flown route back to the home, a scene's ``tether.reserve``),
+    which :meth:`TetherModel.home_bound` adds."""
 
     laid: float
     route: float
     plane: tuple | None
+    reserve: float = 0.0
 
 
 def extruded_axis(blocked: np.ndarray) -> int | None:
@@ -231,6 +258,14 @@ class TetherModel:
             self._plane_of = np.ravel_multi_index((coords[keep[0]], coords[keep[1]]), self.plane.shape)
             self._height2 = 2 * coords[k]  # doubled coordinate along the axis
             self._anchor_height2 = 2 * int(self.anchor[k])
+
+    @property
+    def bound_kind(self) -> str:
+        """What the bound is: ``"exact"`` (2-D, the taut string), ``"extruded"`` (3-D
+        extruded along an axis: the exact length) or ``"route"`` (3-D otherwise: the laid
+        polyline plus the route flown, where a route that comes back along itself must
+        budget its way home, :meth:`home_bound`)."""
+        return "exact" if self.exact else "extruded" if self.plane is not None else "route"
 
     @classmethod
     def for_scene(cls, scene, blocked=None) -> TetherModel:
@@ -501,10 +536,12 @@ class TetherModel:
             total = total + math.sqrt(float(s)) * half
         return total
 
-    def bound_initial(self, vehicle: int, polyline=()) -> BoundState:
+    def bound_initial(self, vehicle: int, polyline=(), reserve: float = 0.0) -> BoundState:
         """The bound's state for a vehicle at ``vehicle`` whose tether was laid (and has
         been flown since) along the bounding curve anchor -> ``polyline`` (flat cell ids)
         -> vehicle: the real string is at most that long (pulling only shortens it).
+        ``reserve`` is the way home from ``vehicle`` the vehicle owes already (metres,
+        :meth:`home_bound`).
 
         Raises
         ------
@@ -521,7 +558,7 @@ class TetherModel:
         if self.plane is not None:
             of = self._plane_of
             plane = self.plane.initial(int(of[cells[-1]]), [int(of[c]) for c in cells[1:-1]])
-        return BoundState(self.polyline_length(cells), 0.0, plane)
+        return BoundState(self.polyline_length(cells), 0.0, plane, float(reserve))
 
     def bound_step(self, state: BoundState, previous: int, vehicle: int, step: float | None = None) -> BoundState:
         """The bound's state after the vehicle moves from cell ``previous`` to ``vehicle``
@@ -535,7 +572,7 @@ class TetherModel:
         if plane is not None:
             of = self._plane_of
             plane = self.plane.step(plane, int(of[previous]), int(of[vehicle]))
-        return BoundState(state.laid, state.route + step, plane)
+        return BoundState(state.laid, state.route + step, plane, state.reserve)
 
     def bound_length(self, state: BoundState, stack: tuple[int, ...], vehicle: int) -> float:
         """The bound on the tether's length with the vehicle at ``vehicle``, metres: never
@@ -554,11 +591,34 @@ class TetherModel:
         dz = float(abs(int(self._height2[vehicle]) - self._anchor_height2)) * self._half
         return min(general, math.sqrt(flat * flat + dz * dz))
 
-    def replay(self, route, contacts=(), *, flat: bool = False, bound_contacts=None) -> TetherReplay:
+    def way_home(self, state: BoundState) -> float:
+        """The way home from the vehicle along the route flown so far and then the
+        reserve, metres: ``reserve + route * resolution``."""
+        return state.reserve + state.route * self.resolution
+
+    def home_bound(self, state: BoundState, bound: float) -> float:
+        """The bound on the tether once the vehicle has flown home from here the way it
+        came (the route back, then the reserve), metres, given ``bound``, this cell's
+        :meth:`bound_length`: what ``max_length`` is held to on a route that must come
+        back along itself.
+
+        Where the bound is the route (3-D, not extruded) it is ``bound +``
+        :meth:`way_home`: retracing adds exactly the retraced length to the bounding
+        curve. In 2-D and in an extruded world it is ``bound`` itself: retracing gives at
+        every cell the string it had there on the way out (the geodesic of the retracted
+        homotopy class), which the way out was checked for (docs/risk-model.md, "3-D: the
+        bound")."""
+        if self.bound_kind != "route":
+            return bound
+        return bound + self.way_home(state)
+
+    def replay(self, route, contacts=(), *, flat: bool = False, bound_contacts=None,
+               reserve: float = 0.0) -> TetherReplay:
         """The tether stepped along ``route`` (cells, in the order the vehicle passes
         them) from the stack :meth:`initial` gives at its first cell with ``contacts``, and
         its bound from the bounding curve anchor -> ``bound_contacts`` -> the first cell
-        (default: ``contacts``, the polyline the tether was laid along).
+        (default: ``contacts``, the polyline the tether was laid along), with ``reserve``
+        metres of way home owed from the first cell (:meth:`home_bound`).
 
         With ``flat``, ``route``, ``contacts`` and ``bound_contacts`` are flat cell ids,
         else cells.
@@ -582,8 +642,11 @@ class TetherModel:
         stack = self.initial(ids[0], given)
         cells = (self.anchor_id, *given)  # the homotopic polyline on cells
         lengths, counts = [self.length(stack, ids[0])], [len(stack) - 1]
-        bound = None if self.exact else self.bound_initial(ids[0], laid)
+        bound = None if self.exact else self.bound_initial(ids[0], laid, reserve)
         bounds = [lengths[0] if self.exact else self.bound_length(bound, stack, ids[0])]
+        budget = self.bound_kind == "route"  # the way home adds to the bound
+        ways = [self.way_home(bound) if budget else 0.0]
+        homes = [self.home_bound(bound, bounds[0]) if budget else bounds[0]]
         for a, b in zip(ids[:-1], ids[1:]):
             stack = self.step(stack, a, b)
             if self.exact:
@@ -595,6 +658,12 @@ class TetherModel:
             else:
                 bound = self.bound_step(bound, a, b)
                 bounds.append(self.bound_length(bound, stack, b))
+            if budget:
+                ways.append(self.way_home(bound))
+                homes.append(self.home_bound(bound, bounds[-1]))
+            else:
+                ways.append(0.0)
+                homes.append(bounds[-1])
         if not self.exact:
             cells = stack
         curve = ()
@@ -604,4 +673,4 @@ class TetherModel:
             merged = merge_collinear(self.cell(v) for v in (self.anchor_id, *laid, *ids))
             curve = tuple(merged[1:-1]) if len(merged) > 1 else ()
         return TetherReplay(self, stack, tuple(lengths), tuple(counts), tuple(self.cell(v) for v in cells[1:]),
-                            tuple(bounds), curve)
+                            tuple(bounds), curve, tuple(homes), tuple(ways), ways[-1])

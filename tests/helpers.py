@@ -166,11 +166,12 @@ def oracle_sugeno(p, S, P):
 
 
 def _bound_lengths(scene, path, estimate, lengths):
-    """The bound the tether's maximum is checked against at every cell of ``path`` (the
-    scene laid no contacts), from docs/risk-model.md, "3-D: the bound": 2-D, the taut
-    length ``estimate``; 3-D, the straight piece from the anchor to the start plus the route
-    (``lengths``, cells), and in a world extruded along an axis at most the 2-D taut string
-    of the projection unfolded over the height."""
+    """What the tether's maximum is checked against at every cell of ``path`` (the scene
+    laid no contacts), from docs/risk-model.md, "3-D: the bound": 2-D, the taut length
+    ``estimate``; 3-D, the straight piece from the anchor to the start plus the route
+    (``lengths``, cells) and the way home (the route again and ``tether.reserve``), or in
+    a world extruded along an axis the 2-D taut string of the projection unfolded over the
+    height (at most the straight piece and the route; no way home)."""
     if scene.ndim == 2:
         return estimate
     from planner.tether import TetherModel
@@ -183,18 +184,24 @@ def _bound_lengths(scene, path, estimate, lengths):
             route += lengths[k - 1]
         out.append((math.dist(anchor, path[0]) + route) * res)
     b = scene.blocked
-    for axis in (2, 0, 1):
-        if (b.all(axis=axis) == b.any(axis=axis)).all():
-            keep = [a for a in range(3) if a != axis]
-            plane = TetherModel(b.any(axis=axis), res, tuple(anchor[a] for a in keep), 1e9)
-            ids = [plane.index(tuple(c[a] for a in keep)) for c in path]
-            stack = plane.initial(ids[0])
-            for k, c in enumerate(path):
-                if k:
-                    stack = plane.step(stack, ids[k - 1], ids[k])
-                lifted = math.hypot(plane.length(stack, ids[k]), (c[axis] - anchor[axis]) * res)
-                out[k] = min(out[k], lifted)
-            break
+    extruded = [axis for axis in (2, 0, 1) if (b.all(axis=axis) == b.any(axis=axis)).all()]
+    if not extruded:
+        back, route = [], 0.0
+        for k in range(len(path)):
+            if k:
+                route += lengths[k - 1]
+            back.append(scene.tether.reserve + route * res)
+        return [x + y for x, y in zip(out, back)]
+    axis = extruded[0]
+    keep = [a for a in range(3) if a != axis]
+    plane = TetherModel(b.any(axis=axis), res, tuple(anchor[a] for a in keep), 1e9)
+    ids = [plane.index(tuple(c[a] for a in keep)) for c in path]
+    stack = plane.initial(ids[0])
+    for k, c in enumerate(path):
+        if k:
+            stack = plane.step(stack, ids[k - 1], ids[k])
+        lifted = math.hypot(plane.length(stack, ids[k]), (c[axis] - anchor[axis]) * res)
+        out[k] = min(out[k], lifted)
     return out
 
 
