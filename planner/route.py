@@ -7,8 +7,11 @@ wrong start (a bad pose, a stale position, a changed map) may put a wall between
 :func:`route_problem` checks every straight leg, the first one included, against the map
 (every cell it passes through free and inside the grid), the tether (never longer than
 its maximum along the route: in 2-D the taut string of :mod:`planner.tether`, in 3-D its
-bound, which is never shorter than the real tether) and the altitude. It is pure: the
-mission service and ``vantage fly`` call it before sending anything to the vehicle.
+bound, which is never shorter than the real tether; on a route out, where that bound is the
+route, with the way home along the route and the reserve added, so that the vehicle can
+come back along itself) and the altitude. It is pure: the mission service and
+``vantage fly`` call it before sending anything to the vehicle (``returning=True`` for the
+way home itself).
 """
 
 from __future__ import annotations
@@ -34,7 +37,8 @@ def _fmt(point) -> str:
     return "(" + ", ".join(f"{float(v):.2f}" for v in point) + ")"
 
 
-def route_problem(scene, points, *, contacts=None, bound_contacts=None, altitude: float | None = None) -> str:
+def route_problem(scene, points, *, contacts=None, bound_contacts=None, reserve: float | None = None,
+                  returning: bool = False, altitude: float | None = None) -> str:
     """Why flying the straight legs through ``points`` is unsafe on ``scene`` ('' if safe).
 
     Parameters
@@ -56,6 +60,18 @@ def route_problem(scene, points, *, contacts=None, bound_contacts=None, altitude
         ``contacts`` (as ``contacts``) when ``contacts`` is not given, else ``contacts``.
         A vehicle that has flown since the tether was laid must say so here: the laid
         polyline alone bounds the tether only until the vehicle moves.
+    reserve : float, optional
+        3-D: the way home from ``points[0]`` the vehicle owes already, metres (the length of
+        the flown route back to the home, :attr:`planner.tether.TetherReplay.reserve`);
+        default: the scene's ``tether.reserve`` when ``contacts`` is not given and the
+        vehicle is at the start cell, else 0. A vehicle away from its home must say so here.
+    returning : bool
+        Whether the route is the way home itself (the flown path retraced). An outbound
+        route (False, the default) must leave the tether enough to come back along itself:
+        where the bound is the route (3-D, not extruded) it is checked with the way home,
+        the route back and ``reserve`` (:meth:`planner.tether.TetherModel.home_bound`); the
+        way home is checked on its own bound. In 2-D and extruded worlds the two are the
+        same check: retracing a route never lengthens the tether beyond what it was.
     altitude : float, optional
         For a 2-D scene, the flight altitude in metres above the map origin: it must be
         >= 0 and, with a tether, no more than the tether's maximum length.
@@ -65,10 +81,10 @@ def route_problem(scene, points, *, contacts=None, bound_contacts=None, altitude
     str
         '' when every cell each leg touches (closed cell boxes, :func:`segment_cells`,
         plus a dense sampling of the first leg, which starts off a cell centre) is inside
-        the grid and free, the tether (3-D: its bound) stays within its maximum length
-        (or, if it is already longer at ``points[0]``, never gets longer) along the route and
-        the altitude is within limits; otherwise the first problem found, naming the leg,
-        the cells and the numbers.
+        the grid and free, the tether (3-D: its bound, on an outbound route with the way
+        home) stays within its maximum length (or, if it is already longer at ``points[0]``,
+        never gets longer) along the route and the altitude is within limits; otherwise the
+        first problem found, naming the leg, the cells and the numbers.
 
     Examples
     --------
@@ -119,8 +135,14 @@ def route_problem(scene, points, *, contacts=None, bound_contacts=None, altitude
         contacts = t.contacts if at_start else ()
         if bound_contacts is None:
             bound_contacts = t.bound_polyline if at_start else ()
+        if reserve is None:
+            reserve = t.reserve if at_start else 0.0
     if bound_contacts is None:
         bound_contacts = contacts
+    if reserve is None:
+        reserve = 0.0
+    if not (math.isfinite(reserve) and reserve >= 0):
+        return f"the way home owed at the measured position, {reserve!r} m, is not a length"
     # every cell the legs pass, in order, and the leg each one ends
     route, legs = [tuple(cells[0])], [0]
     for k in range(1, len(cells)):
@@ -128,20 +150,30 @@ def route_problem(scene, points, *, contacts=None, bound_contacts=None, altitude
         route.extend(line[1:])
         legs.extend([k] * (len(line) - 1))
     try:
-        replay = TetherModel.for_scene(scene, blocked).replay(route, contacts, bound_contacts=bound_contacts)
+        replay = TetherModel.for_scene(scene, blocked).replay(route, contacts, bound_contacts=bound_contacts,
+                                                              reserve=float(reserve))
     except (ValueError, IndexError) as e:
         return f"the tether's shape at the vehicle's measured position is unknown: {e}"
     # A vehicle already beyond the limit (a shorter tether in a new map) may still fly
     # routes that never make it longer: the way back, above all (in 2-D; a 3-D bound grows
     # with every move unless the world is extruded).
-    initial = replay.bounds[0]
-    limit = max(float(t.max_length), initial)
-    longest = replay.longest_bound
-    where = legs[replay.bounds.index(longest)]
-    if longest > limit + 1e-9:
-        over = f"its maximum length of {t.max_length:g} m"
-        if limit > t.max_length:
-            over += f" and its {initial:.2f} m at the measured position"
-        what = "the tether would reach" if scene.ndim == 2 else "the tether's bound would reach"
-        return f"{what} {longest:.2f} m on leg {where}, over {over}"
+    # the bound on the way out, then (an outbound route where the bound is the route) with the
+    # way home: the first names the leg where the tether itself runs out
+    checks = [(replay.bounds, False)]
+    if not returning and replay.model.bound_kind == "route":
+        checks.append((replay.home_bounds, True))
+    for checked, home in checks:
+        initial = checked[0]
+        limit = max(float(t.max_length), initial)
+        longest = max(checked)
+        k = checked.index(longest)
+        if longest > limit + 1e-9:
+            over = f"its maximum length of {t.max_length:g} m"
+            if limit > t.max_length:
+                over += f" and its {initial:.2f} m at the measured position"
+            if home:
+                return (f"flown back home from leg {legs[k]}, the tether's bound would reach {longest:.2f} m "
+                        f"(bound {replay.bounds[k]:.2f} m + way home {replay.ways_home[k]:.2f} m), over {over}")
+            what = "the tether would reach" if scene.ndim == 2 else "the tether's bound would reach"
+            return f"{what} {longest:.2f} m on leg {legs[k]}, over {over}"
     return ""
