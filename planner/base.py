@@ -97,10 +97,15 @@ class Problem:
         model = self.risk_model.tether_model
         if model is None:
             return None
-        kind = "exact" if model.exact else "extruded" if model.extruded_axis is not None else "route"
-        return {"length_bound": [float(x) for x in evaluation.tether_bound],
-                "length_estimate": [float(x) for x in evaluation.tether_length],
-                "max_length": float(self.risk_model.tether.max_length), "bound": kind}
+        kind = model.bound_kind
+        out = {"length_bound": [float(x) for x in evaluation.tether_bound],
+               "length_estimate": [float(x) for x in evaluation.tether_length],
+               "max_length": float(self.risk_model.tether.max_length), "bound": kind,
+               "reserve": float(evaluation.tether_reserve)}
+        if kind == "route":
+            out["way_home"] = [float(x) for x in evaluation.tether_way_home]
+            out["home_bound"] = [float(x) for x in evaluation.tether_home_bound]
+        return out
 
 
 @dataclass
@@ -128,6 +133,12 @@ class Plan:
         both are the taut string's length), ``"extruded"`` (a 3-D world extruded along an
         axis: the bound is the exact length, the estimate the cell rule) or ``"route"`` (3-D:
         the laid polyline plus the route flown; docs/risk-model.md, "3-D: the bound").
+        ``reserve`` is the way home the vehicle owed at the start (the scene's
+        ``tether.reserve``, metres; 0 unless ``bound`` is ``"route"``). With ``"route"``,
+        where coming back along the path lengthens the bound by the way home, also
+        ``way_home`` (metres at every cell: ``reserve`` plus the path flown to it) and
+        ``home_bound`` (the bound once flown home from there, ``length_bound + way_home``):
+        what ``max_length`` is checked against; otherwise ``length_bound`` is.
     """
 
     cells: list

@@ -171,13 +171,22 @@ def _plan(args) -> int:
 def tether_line(tether: dict) -> str:
     """The plan's tether in one line (:attr:`planner.Plan.tether`): the longest the bound
     gets along the path against the limit, and the longest estimate; in 2-D both are the
-    taut string's exact length."""
+    taut string's exact length. Where the bound is the route, the bound at the cell where
+    coming home along the path costs most, plus that way home (and the reserve owed at
+    the start, when there is one), which together are what the limit holds."""
     bound, estimate = max(tether["length_bound"]), max(tether["length_estimate"])
     limit = f"limit {tether['max_length']:g} m"
     if tether.get("bound") == "exact":
         return f"tether     {bound:.3f} m ({limit}), exact"
-    how = "exact: extruded world" if tether.get("bound") == "extruded" else "laid + route"
-    return f"tether     bound {bound:.3f} m ({limit}, {how}), estimate {estimate:.3f} m"
+    if tether.get("bound") == "extruded":
+        return f"tether     bound {bound:.3f} m ({limit}, exact: extruded world), estimate {estimate:.3f} m"
+    home = tether["home_bound"]
+    k = home.index(max(home))
+    way = f"way home {tether['way_home'][k]:.3f} m"
+    if tether.get("reserve"):
+        way += f" ({tether['reserve']:.3f} m owed at the start)"
+    return (f"tether     bound {tether['length_bound'][k]:.3f} m + {way} = {home[k]:.3f} m ({limit}, laid + route), "
+            f"estimate {estimate:.3f} m")
 
 
 def _with_settings(scene, settings: list[str]):
