@@ -308,10 +308,10 @@ def test_the_route_check_holds_a_3d_tether_to_its_bound():
     r = TetherModel.for_scene(far).replay(cells[:6])
     here = [far.cell_to_world(c) for c in cells[5:7]]
     free = route_problem(_bar_scene(r.bounds[-1] + 1.5), here, contacts=r.scene_contacts,
-                         bound_contacts=r.bound_contacts)
+                         bound_contacts=r.bound_contacts, returning=True)
     assert free == ""
     assert "bound would reach" in route_problem(_bar_scene(r.bounds[-1] + 0.5), here, contacts=r.scene_contacts,
-                                                bound_contacts=r.bound_contacts)
+                                                bound_contacts=r.bound_contacts, returning=True)
 
 
 def test_a_plan_carries_the_bound_and_the_estimate_at_every_cell():
@@ -323,18 +323,22 @@ def test_a_plan_carries_the_bound_and_the_estimate_at_every_cell():
     path = [(0, 1, 3), (1, 2, 3), (1, 3, 2), (1, 4, 3)]
     plan = problem.plan_from_vertices([problem.grid.index(c) for c in path], "approx")
     t = plan.to_dict()["tether"]
-    assert set(t) == {"length_bound", "length_estimate", "max_length", "bound"}
-    assert len(t["length_bound"]) == len(t["length_estimate"]) == len(path)
-    assert t["bound"] == "route" and t["max_length"] == 20.0
+    assert set(t) == {"length_bound", "length_estimate", "max_length", "bound", "reserve", "way_home", "home_bound"}
+    assert {len(t[k]) for k in ("length_bound", "length_estimate", "way_home", "home_bound")} == {len(path)}
+    assert t["bound"] == "route" and t["max_length"] == 20.0 and t["reserve"] == 0.0
     assert t["length_bound"][-1] == pytest.approx(math.sqrt(2) + math.sqrt(2) + math.sqrt(2))
+    assert t["way_home"][-1] == pytest.approx(3 * math.sqrt(2))  # back along the path
+    assert t["home_bound"] == [b + w for b, w in zip(t["length_bound"], t["way_home"])]
     assert t["length_estimate"] == plan.evaluation.tether_length
     assert {r["element"]: r.get("note") for r in plan.breakdown}["tether_length"] == TETHER_3D_NOTE
-    assert tether_line(t).startswith("tether     bound 4.243 m (limit 20 m, laid + route), estimate ")
+    assert tether_line(t).startswith("tether     bound 4.243 m + way home 4.243 m = 8.485 m (limit 20 m, laid + "
+                                     "route), estimate ")
     flat = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["....", "...."],
                             "start": [0, 0], "tether": {"max_length": 5}})
     p2 = Problem(flat)
     plan2 = p2.plan_from_vertices([p2.grid.index(c) for c in [(0, 0), (1, 1), (1, 2)]], "approx")
     assert plan2.tether["length_bound"] == plan2.tether["length_estimate"] and plan2.tether["bound"] == "exact"
+    assert plan2.tether["reserve"] == 0.0 and "home_bound" not in plan2.tether  # the way back needs no budget
     assert tether_line(plan2.tether) == "tether     2.236 m (limit 5 m), exact"  # taut: straight
     assert "tether" not in Problem(scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0,
                                                     "occupancy": ["..."], "start": [0, 0]})).plan_from_vertices(
@@ -374,6 +378,7 @@ def test_the_compiled_and_python_engines_hold_the_tether_to_the_same_bound():
         assert (e.cells, e.risk, e.stats["nodes"]) == (f.cells, f.risk, f.stats["nodes"])
         for plan in (a, e):
             assert max(plan.tether["length_bound"]) <= scene.tether.max_length + 1e-9
+            assert max(plan.tether.get("home_bound", [0.0])) <= scene.tether.max_length + 1e-9
         extruded += model.tether_model.extruded_axis is not None
         # moves the estimate allows and the bound refuses
         start = model.start()
@@ -422,7 +427,8 @@ def test_the_compiled_bound_steps_match_the_tether_model():
         model = RiskModel(scene)
         tm = model.tether_model
         label = model.start()
-        bound_i, laid, padded2, coords2, rows = bound_arrays(tm, label)
+        bound_i, laid, reserve, padded2, coords2, rows = bound_arrays(tm, label)
+        assert reserve == 0.0
         assert tuple(bound_i[:2]) == (fk.BOUND_EXTRUDED, axis)
         half = 0.5 * tm.resolution
         cap = 4
@@ -451,3 +457,202 @@ def test_the_compiled_bound_steps_match_the_tether_model():
             steps += 1
             pushes += n_push
     assert steps >= 200 and pushes >= 20
+
+
+# -- the way home (the bound is the route: 3-D, not extruded) ------------------------------------
+def _corridor(max_length, reserve=0.0, connectivity=6):
+    """A 5 x 2 x 2 room (1 m cells) with one cell blocked under the ceiling, so not extruded:
+    the bound is the route. The best view is 4 m from the start along the floor."""
+    blocked = np.zeros((5, 2, 2), dtype=bool)
+    blocked[2, 1, 1] = True
+    rewards = np.full(blocked.shape, 0.05)
+    rewards[:, 0, 0] = [0.05, 0.1, 0.2, 0.3, 1.0]
+    return scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": blocked.astype(int).tolist(),
+                            "rewards": rewards.tolist(), "start": [0, 0, 0], "connectivity": connectivity,
+                            "tether": {"max_length": max_length, "reserve": reserve}})
+
+
+_FLOOR = [(0, 0, 0), (1, 0, 0), (2, 0, 0), (3, 0, 0), (4, 0, 0)]
+
+
+def _plans(problem, bruteforce=True):
+    """Every engine's plan (bruteforce only where it is quick: the simple paths of a 26-connected
+    room with a long tether number half a million)."""
+    plans = {"approx": get_planner("approx", engine="compiled").solve(problem),
+             "approx-python": get_planner("approx-python").solve(problem),
+             "exact": get_planner("exact", engine="compiled").solve(problem),
+             "exact-python": get_planner("exact", engine="python").solve(problem)}
+    if bruteforce:
+        plans["bruteforce"] = get_planner("bruteforce").solve(problem)
+    return plans
+
+
+@pytest.mark.parametrize("connectivity", [6, 26])
+def test_a_path_that_fits_out_but_not_back_is_refused_by_every_engine(connectivity):
+    """4 m out along the floor fits a 6 m tether by the bound, out and back (8 m) does not: every
+    engine, compiled and Python, refuses it and returns the same plan, whose bound with the way
+    home is within the limit; with a longer tether they all fly there."""
+    from planner.greedy import greedy_plan
+    from tests.helpers import oracle_risk
+
+    loose, tight = _corridor(20.0, connectivity=connectivity), _corridor(6.0, connectivity=connectivity)
+    assert TetherModel.for_scene(tight).bound_kind == "route"
+    for name, plan in _plans(Problem(loose), bruteforce=connectivity == 6).items():
+        assert plan.cells == _FLOOR, name
+    assert greedy_plan(Problem(loose)).cells == _FLOOR
+    ev = RiskModel(loose).evaluate(_FLOOR)
+    assert ev.tether_bound[-1] == 4.0 and ev.tether_way_home[-1] == 4.0 and ev.tether_home_bound[-1] == 8.0
+    # the tight scene: out fits (4 <= 6), out and back does not (8 > 6)
+    with pytest.raises(InfeasiblePath, match="with the way home would be 8.000 m"):
+        RiskModel(tight).evaluate(_FLOOR)
+    assert oracle_risk(tight, _FLOOR) == math.inf and oracle_risk(tight, _FLOOR[:4]) < math.inf
+    model = RiskModel(tight)
+    label = model.start()
+    for a, b in zip(_FLOOR[:-1], _FLOOR[1:]):
+        label = model.extend(label, model.grid.index(b), model.grid.move_index(np.subtract(b, a)))
+        if b != _FLOOR[-1]:
+            assert label is not None and label.home_bound == 2 * b[0]
+    assert label is None
+    problem = Problem(tight)
+    plans = _plans(problem)
+    first = plans["approx-python"]
+    for name, plan in plans.items():
+        assert (plan.cells, plan.risk) == (first.cells, first.risk), name
+        assert max(plan.tether["home_bound"]) <= 6.0 + 1e-9 and _FLOOR[-1] not in plan.cells
+    assert plans["exact"].stats["nodes"] == plans["exact-python"].stats["nodes"]
+    assert first.cells == _FLOOR[:4] and first.tether["home_bound"][-1] == 6.0  # the limit, exactly
+    assert greedy_plan(problem) is None  # the best view is out of reach there and back
+    # a reserve owed at the start takes its share
+    owed = Problem(_corridor(6.0, reserve=1.5, connectivity=connectivity))
+    plans = _plans(owed)
+    for name, plan in plans.items():
+        assert plan.cells == _FLOOR[:3], name
+        assert plan.tether["reserve"] == 1.5 and plan.tether["way_home"] == [1.5, 2.5, 3.5]
+        assert plan.tether["home_bound"] == [1.5, 3.5, 5.5]
+
+
+def test_the_route_check_budgets_the_way_home_out_but_not_back():
+    """route_problem on the way out holds the bound with the way home to the limit (the
+    service's check before take-off); the way home itself (returning=True) only its bound.
+    A route out whose return would fail is refused before it is flown."""
+    scene = _corridor(6.0)
+    world = [scene.cell_to_world(c) for c in _FLOOR]
+    problem = route_problem(scene, world)
+    assert problem.startswith("flown back home from leg 4, the tether's bound would reach 8.00 m "
+                              "(bound 4.00 m + way home 4.00 m), over its maximum length of 6 m"), problem
+    assert route_problem(scene, world, returning=True) == ""  # by its bound alone it fits
+    out = TetherModel.for_scene(scene).replay(_FLOOR)
+    back = route_problem(scene, world[::-1], contacts=out.scene_contacts, bound_contacts=out.bound_contacts,
+                         returning=True)
+    assert "tether's bound would reach 8.00 m" in back  # the return it would have stranded the vehicle on
+    # 3 m out: out and back is 6 m, the limit, and the return then passes its own check
+    assert route_problem(scene, world[:4]) == ""
+    out = TetherModel.for_scene(scene).replay(_FLOOR[:4])
+    assert out.home_bounds[-1] == 6.0 and out.reserve == 3.0
+    assert route_problem(scene, world[3::-1], contacts=out.scene_contacts, bound_contacts=out.bound_contacts,
+                         returning=True) == ""
+    # the reserve: the scene's at the start, or given
+    assert "way home 3.50 m" in route_problem(scene, world[:4], reserve=0.5)
+    assert "way home 3.50 m" in route_problem(_corridor(6.0, reserve=0.5), world[:4])
+    assert route_problem(_corridor(6.0, reserve=0.5), world[:4], reserve=0.0) == ""
+    assert "not a length" in route_problem(scene, world[:2], reserve=-1.0)
+
+
+@pytest.mark.parametrize("kind", ["boxes", "pillars"])
+def test_the_reserve_from_a_replay_resumes_the_way_home(kind):
+    """A scene made where the vehicle is, with the replay's ``bound_contacts`` and ``reserve``,
+    gives the rest of the route the same bound with the way home as the whole route from
+    the anchor; in an extruded world no reserve is needed (0)."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(20):
+        blocked = (_box_world(rng, (6, 6, 5), int(rng.integers(1, 5))) if kind == "boxes"
+                   else _extruded_world(rng, (7, 7, 3), 0.3, 2))
+        cells = _walk(blocked, rng, 24, revisit=False)
+        if len(cells) < 8:
+            continue
+        tm = TetherModel(blocked, 1.0, cells[0], 1e3)
+        whole = tm.replay(cells)
+        cut = len(cells) // 2
+        first = tm.replay(cells[: cut + 1])
+        if tm.bound_kind == "extruded":
+            assert first.reserve == 0.0 and whole.home_bounds == whole.bounds
+        else:
+            flown = sum(math.dist(a, b) for a, b in zip(cells[:cut], cells[1 : cut + 1]))
+            assert first.reserve == pytest.approx(flown, rel=1e-12)
+        start = _scene(blocked, cells[0], 1e3)
+        scene = start.with_start(cells[cut], contacts=first.scene_contacts, bound_contacts=first.bound_contacts,
+                                 reserve=first.reserve)
+        assert scene.tether.reserve == first.reserve
+        assert scene_from_dict(scene_to_dict(scene)).tether == scene.tether
+        t = scene.tether
+        rest = TetherModel.for_scene(scene).replay(cells[cut:], t.contacts, bound_contacts=t.bound_polyline,
+                                                   reserve=t.reserve)
+        assert rest.home_bounds == pytest.approx(whole.home_bounds[cut:], rel=1e-12)
+        assert rest.reserve == pytest.approx(whole.reserve, rel=1e-12)
+        ev = RiskModel(scene).evaluate(cells[cut:])
+        assert ev.tether_home_bound == pytest.approx(whole.home_bounds[cut:], rel=1e-12)
+        checked += 1
+    assert checked >= 8
+
+
+def test_a_replan_in_flight_keeps_the_way_home():
+    """Flown 2 m out, then planned again from there with the replay's reserve: the new plan
+    goes only as far as the whole trip out and back allows (3 m on a 6 m tether), as the
+    plan from home would have."""
+    home = _corridor(6.0)
+    flown = TetherModel.for_scene(home).replay(_FLOOR[:3])
+    scene = home.with_start(_FLOOR[2], contacts=flown.scene_contacts, bound_contacts=flown.bound_contacts,
+                            reserve=flown.reserve)
+    assert (scene.tether.reserve, scene.tether.bound_contacts) == (2.0, ())  # straight from the anchor
+    for name, plan in _plans(Problem(scene)).items():
+        assert plan.cells == _FLOOR[2:4], name
+        assert plan.tether["home_bound"] == [4.0, 6.0]
+    # further out than the way home allows: no scene to plan in
+    gone = TetherModel.for_scene(home).replay(_FLOOR[:5])
+    with pytest.raises(SceneError, match="tether.reserve"):
+        home.with_start(_FLOOR[4], contacts=gone.scene_contacts, bound_contacts=gone.bound_contacts,
+                        reserve=gone.reserve)
+    moved = scene.with_start(_FLOOR[1], contacts=[])
+    assert moved.tether.reserve == 0.0  # it was owed from the old start
+
+
+def test_the_scene_checks_the_reserve():
+    with pytest.raises(SceneError, match="tether.reserve"):
+        _corridor(6.0, reserve=-0.5)
+    with pytest.raises(SceneError, match="tether.reserve"):
+        _corridor(6.0, reserve="far")
+    with pytest.raises(SceneError, match="could not come back"):
+        _corridor(6.0, reserve=6.5)
+    with pytest.raises(SceneError, match="3-D scenes only"):
+        scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", "..."],
+                         "start": [0, 0], "tether": {"max_length": 5, "reserve": 1.0}})
+    flat = scene_from_dict({"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", "..."],
+                            "start": [0, 0], "tether": {"max_length": 5, "reserve": 0}})
+    assert flat.tether.reserve == 0.0 and "reserve" not in scene_to_dict(flat)["tether"]
+    assert scene_to_dict(_corridor(6.0, reserve=0.5))["tether"]["reserve"] == 0.5
+
+
+def test_2d_and_extruded_tethers_need_no_way_home():
+    """Retracing a route gives the string it had at every cell on the way out in 2-D and in
+    extruded worlds: the check is the bound itself, a reserve there changes nothing."""
+    blocked = np.zeros((5, 2, 2), dtype=bool)
+    blocked[2, 1, :] = True  # a full-height pillar: extruded
+    rewards = np.full(blocked.shape, 0.05)
+    rewards[:, 0, 0] = [0.05, 0.1, 0.2, 0.3, 1.0]
+    data = {"format": "vantage.scene/1", "resolution": 1.0, "occupancy": blocked.astype(int).tolist(),
+            "rewards": rewards.tolist(), "start": [0, 0, 0], "connectivity": 6, "tether": {"max_length": 4.5}}
+    pillar = scene_from_dict(data)
+    owed = scene_from_dict({**data, "tether": {"max_length": 4.5, "reserve": 3.0}})
+    assert TetherModel.for_scene(pillar).bound_kind == "extruded"
+    for scene in (pillar, owed):
+        ev = RiskModel(scene).evaluate(_FLOOR)
+        assert ev.tether_home_bound == ev.tether_bound and ev.tether_reserve == 0.0
+        plan = get_planner("approx-python").solve(Problem(scene))
+        assert plan.cells == _FLOOR and "home_bound" not in plan.tether
+        world = [scene.cell_to_world(c) for c in _FLOOR]
+        assert route_problem(scene, world) == route_problem(scene, world, returning=True) == ""
+    r = TetherModel.for_scene(owed).replay(_FLOOR, reserve=3.0)
+    assert r.reserve == 0.0 and r.home_bounds == r.bounds and set(r.ways_home) == {0.0}
+    flat = TetherModel(np.zeros((5, 2), dtype=bool), 1.0, (0, 0), 10.0).replay([(0, 0), (1, 0), (2, 1)])
+    assert flat.reserve == 0.0 and flat.home_bounds == flat.bounds
