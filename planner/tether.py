@@ -39,7 +39,11 @@ followed by the route flown (pulling a string tight never lengthens it); in a wo
 *extruded* along an axis (every line of cells along it all blocked or all free: full-height
 walls and pillars, shelves spanning the room) it is exact, the 2-D taut string of the
 projection unfolded over the offset along that axis, ``sqrt(L_2D^2 + d^2)``
-(docs/risk-model.md, "3-D: the bound", has both proofs).
+(docs/risk-model.md, "3-D: the bound", has both proofs). Where the bound is the route, it
+never shrinks, so a vehicle that comes home along its route lengthens it by the way home:
+:meth:`TetherModel.home_bound`, the bound plus the route flown and the reserve owed from
+before it, is what a route out is held to (2-D and extruded worlds need nothing: retracing
+gives the same string at every cell).
 
 Lengths are the sums of the straight pieces anchor -> contacts -> vehicle, in metres.
 
