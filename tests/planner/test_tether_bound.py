@@ -480,6 +480,7 @@ def _plans(problem, bruteforce=True):
     room with a long tether number half a million)."""
     plans = {"approx": get_planner("approx", engine="compiled").solve(problem),
              "approx-python": get_planner("approx-python").solve(problem),
+             "approx-reference": get_planner("approx-reference").solve(problem),
              "exact": get_planner("exact", engine="compiled").solve(problem),
              "exact-python": get_planner("exact", engine="python").solve(problem)}
     if bruteforce:
