@@ -72,7 +72,7 @@ def compare(old: list[dict], new: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _scenes_3d(name: str, tether: float):
+def _scenes_3d(name: str, tether: float, seeds: int):
     from planner.scene import scene_from_dict, scene_to_dict
 
     if name == "demo-3d":
@@ -82,15 +82,15 @@ def _scenes_3d(name: str, tether: float):
         data["tether"] = {**data["tether"], "max_length": tether}
         yield 0, scene_from_dict(data)
         return
-    for seed in range(40):
+    for seed in range(seeds):
         yield seed, grid_scene((7, 7, 4), 26, obstacles=0.2, seed=seed, resolution=0.5, tether=tether, start="random")
 
 
-def measure_3d() -> list[dict]:
+def measure_3d(sets=SETS_3D, seeds: int = 40) -> list[dict]:
     out = []
-    for name, tethers in SETS_3D:
+    for name, tethers in sets:
         for tether in tethers:
-            for seed, scene in _scenes_3d(name, tether):
+            for seed, scene in _scenes_3d(name, tether, seeds):
                 plan = get_planner("approx").solve(Problem(scene))
                 cells = [tuple(c) for c in plan.cells]
                 flown = sum(math.dist(a, b) for a, b in zip(cells[:-1], cells[1:])) * scene.resolution

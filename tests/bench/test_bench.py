@@ -53,3 +53,19 @@ def test_exact_bounds_rows_compare_aspiration_in_the_same_run():
             assert on["utility"] == pytest.approx(off["utility"], rel=1e-12)
     table = exact_bounds.summary(rows)
     assert "| 12x12-8c | compiled | paired | on |" in table and "| 12x12-8c | compiled | paired | off |" in table
+
+
+def test_the_3d_tether_plans_compare_counts_the_plans_that_could_not_come_home():
+    """bench.tether_plans measure-3d / compare-3d, the source of docs/risk-model.md's table of
+    the way home: one run against itself changes nothing; a plan whose way home is over its
+    tether is counted."""
+    from bench.tether_plans import compare_3d, measure_3d
+
+    runs = measure_3d(sets=(("random", (3.0,)), ("demo-3d", (3.0,))), seeds=2)
+    assert [r["set"] for r in runs] == ["random", "random", "demo-3d"]
+    assert all(r["home"] <= r["tether"] + 1e-9 for r in runs)
+    same = compare_3d(runs, runs)
+    assert "random tether 3 m: plans 2, changed 0, old plans that could not come home by the bound 0" in same
+    old = [dict(r, home=r["tether"] + 1.0, path=[]) if r["set"] == "demo-3d" else r for r in runs]
+    assert "demo-3d tether 3 m: plans 1, changed 1, old plans that could not come home by the bound 1 (new 0)" in (
+        compare_3d(old, runs))
