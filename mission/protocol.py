@@ -261,6 +261,25 @@ SCHEMAS: dict[str, dict] = {
                             "type": ["string", "null"]},
             "home": {"description": "the vehicle's home in force, map ENU metres",
                      "type": ["array", "null"], "items": _NUM, "minItems": 3, "maxItems": 3},
+            "tether": {
+                "description": "with a tether: metres at every path vertex: length_bound (never shorter than the "
+                               "real taut tether), length_estimate (the risk term's), in 3-D route mode way_home and "
+                               "home_bound (bound + way home along the path: what max_length holds); bound says how "
+                               "it is bounded (exact 2-D, extruded 3-D, route: laid + route), reserve the way home "
+                               "owed at the start (docs/risk-model.md)",
+                "type": ["object", "null"],
+                "required": ["length_bound", "length_estimate", "max_length", "bound", "reserve"],
+                "additionalProperties": False,
+                "properties": {
+                    "length_bound": {"type": "array", "items": _NUM, "minItems": 1},
+                    "length_estimate": {"type": "array", "items": _NUM, "minItems": 1},
+                    "way_home": {"type": "array", "items": _NUM, "minItems": 1},
+                    "home_bound": {"type": "array", "items": _NUM, "minItems": 1},
+                    "max_length": _NUM,
+                    "bound": {"type": "string", "enum": ["exact", "extruded", "route"]},
+                    "reserve": _NUM,
+                },
+            },
             "greedy": {
                 "type": "object",
                 "required": ["path", "reward", "risk", "utility", "risk_breakdown"],
@@ -896,6 +915,7 @@ def plan_to_payload(plan, *, plan_id: str, scene_revision: str, state: str = "pr
     msg["start_source"] = start_source
     msg["home_source"] = home_source
     msg["home"] = None if home is None else [float(v) for v in home]
+    msg["tether"] = d.get("tether")
     if greedy is not None and all(math.isfinite(v) for v in (greedy.reward, greedy.risk, greedy.utility)):
         g = greedy.to_dict()
         msg["greedy"] = {k: g[k] for k in ("path", "reward", "risk", "utility", "risk_breakdown")}
@@ -913,7 +933,7 @@ def upgrade_plan(msg: dict) -> dict:
     does not say where its start came from: ``start_source`` None)."""
     if isinstance(msg, dict) and msg.get("format") == "vantage.plan/1":
         msg = dict(msg, format=format_of("plan"))
-        for key in ("start_source", "home_source", "home"):
+        for key in ("start_source", "home_source", "home", "tether"):
             msg.setdefault(key, None)
     return msg
 
@@ -933,6 +953,7 @@ def plan_from_payload(msg: dict):
         breakdown=list(msg["risk_breakdown"]),
         algorithm=msg["algorithm"],
         stats=dict(msg.get("stats", {})),
+        tether=msg.get("tether"),
     )
     return plan, msg["id"], msg["scene_revision"], msg["state"]
 

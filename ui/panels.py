@@ -61,18 +61,24 @@ class PlanCard(Static):
             zs = [c[2] for c in plan["path"]]
             t.append(f"layers {min(zs)}..{max(zs)}  path z: {' '.join(map(str, zs[:12]))}\n", style="dim")
         total = plan["risk"] or 1.0
+        tether = plan.get("tether")
         for row in plan["risk_breakdown"]:
             share = row.get("contribution", 0.0) / total
             bar = "█" * int(round(8 * share))
             value = "" if row.get("kind") == "floor" else f" {_num(row.get('value'), '.2f')} {row.get('unit', '')}"
+            if tether and row.get("element") == "tether_length" and tether.get("bound") == "exact":
+                value = f" {_num(row.get('value'), '.2f')}/{tether['max_length']:g} m"  # exact: the bound itself
             # 15: the longest element name, tether_contacts, whole
             t.append(f"{row.get('element', '?')[:15]:<15}{row.get('contribution', 0.0):6.3f} ")
             t.append(f"{bar:<8}", style="red" if share > 0.5 else "yellow")
             t.append(f"{value}\n", style="dim")
         # the rows' notes (the 3-D tether's) each once, on a line of their own that the
         # card's width does not cut
-        for note in sorted({str(row["note"]) for row in plan["risk_breakdown"] if row.get("note")}):
-            t.append(f"{note}\n", style="yellow")
+        if tether and tether.get("bound") != "exact":  # 3-D: the bound the limit holds, beside the limit
+            t.append(bound_line(tether) + "\n", style="yellow")
+        else:
+            for note in sorted({str(row["note"]) for row in plan["risk_breakdown"] if row.get("note")}):
+                t.append(f"{note}\n", style="yellow")
         greedy = model.greedy()
         if greedy:
             d_reward = greedy["reward"] - plan["reward"]
@@ -90,6 +96,17 @@ class PlanCard(Static):
         if line:
             t.append(f"\n{line}", style="cyan")
         self.update(t)
+
+
+def bound_line(tether: dict) -> str:
+    """A 3-D plan's tether on one short line of the card: the provable bound (with the way
+    home, where the route bounds it) against the limit; the risk rows show the estimate."""
+    limit = f"{tether['max_length']:g} m"
+    if tether.get("bound") == "route" and tether.get("home_bound"):
+        home = tether["home_bound"]
+        k = home.index(max(home))
+        return f"bound {tether['length_bound'][k]:.2f}+home {tether['way_home'][k]:.2f}={home[k]:.2f}/{limit}"
+    return f"bound {max(tether['length_bound']):.2f}/{limit} (exact)"
 
 
 def improving_line(state: dict | None, plan: dict) -> str | None:

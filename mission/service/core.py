@@ -111,7 +111,8 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self.current_plan_id: str | None = None  # approved, being flown
         self.pending_plan_id: str | None = None  # proposed, awaiting approval
         self.progress = (0, 0)
-        self.flown: list[tuple[float, float, float]] = []
+        self.flown: list[tuple[float, float, float]] = []  # the way out, which the way home retraces
+        self.track: list[tuple[float, float, float]] = []  # every point flown since home, back legs too: the tether's
         self.require_operator = False
         self.link = None
         self.homes = HomeWatch(config.vehicle.home, option=home_option)
@@ -513,6 +514,7 @@ class MissionService(CommandsMixin, PlanningMixin, FlightMixin, SafetyMixin, Lin
         self.scene.poi, self.scene.rewards = found.poi, found.rewards
         self.plans, self.plan_objects = found.plans, found.plan_objects
         self.flown.extend(found.flown)
+        self.track.extend(found.track)
         for plan_id, msg in self.plans.items():
             if msg["state"] == "approved":
                 self.current_plan_id = plan_id

@@ -203,6 +203,7 @@ class FlightMixin:
             if not await self._flight(link, ending).back(self.flown, self.home_enu, land_only=land_only):
                 return  # the return was refused: holding, asking for the next plan
             self.flown.clear()
+            self.track.clear()
             await self._position_settled(link)
             self.machine.move("done", "landed")
         except asyncio.CancelledError:
@@ -261,7 +262,7 @@ class _Ending(FlightHooks):
             return "no map in force to check the way back against (land where the vehicle is)"
         if not s.home.located:
             return f"no home to check the way back against: {s.home.problem}"
-        return s._route_problem(s.scene.at_home(s.home.cell), here, route)
+        return s._route_problem(s.scene.at_home(s.home.cell), here, route, returning=True)
 
     def return_refused(self, problem: str) -> bool:
         s = self.service

@@ -23,6 +23,16 @@ def _above_home(t) -> bool:
     return p is not None and -p[2] > _AIRBORNE_HEIGHT
 
 
+def returned_to(flown: list, track: list, point) -> None:
+    """The vehicle, on its way back along ``flown``, reached ``point``: the tether's record
+    (``track``, every point flown in order) gets it, and the way home still to fly is the
+    flown path up to it (a return cut short and a new leg from there must not go back out
+    to the old viewpoint first)."""
+    track.append(point)
+    while flown and flown[-1] != point:
+        flown.pop()
+
+
 async def _wait_until(condition, timeout: float, every: float = 0.05) -> bool:
     """Look at ``condition()`` every ``every`` seconds until it holds (True) or ``timeout``
     seconds have passed (False)."""
@@ -139,11 +149,17 @@ class LinkMixin:
         from vehicle.link import LinkDown, LinkUp, ModeChange, Progress, StatusMessage
 
         if isinstance(event, Progress):
+            point = tuple(event.position_enu)
             if self.machine.state == "executing":
                 self.progress = (event.index, event.total)
-                self.flown.append(tuple(event.position_enu))
+                self.flown.append(point)
+                self.track.append(point)
                 self._record("progress", {"plan_id": self.current_plan_id, "index": event.index,
-                                          "total": event.total, "position": list(event.position_enu)})
+                                          "total": event.total, "position": list(point)})
+            elif self.machine.state == "returning":
+                returned_to(self.flown, self.track, point)
+                self._record("progress", {"plan_id": None, "index": event.index, "total": event.total,
+                                          "position": list(point), "returning": True})
             return
         kind = {LinkDown: "link_down", LinkUp: "link_up", ModeChange: "mode", StatusMessage: "vehicle_status"}.get(
             type(event), "vehicle_event")

@@ -479,7 +479,7 @@ class PlanningMixin:
         home = self.home
         base = self.scene.at_home(home.cell)
         start, source = list(home.cell), home.source
-        contacts = bound = None
+        shape = {}
         pos = self._position()
         # wherever the vehicle is, in the air or landed away from home (a `land` command):
         # a plan from the home would fly it there in a straight line first
@@ -488,11 +488,9 @@ class PlanningMixin:
             if all(0 <= c < n for c, n in zip(cell, base.shape)) and not base.grid.is_blocked(cell):
                 start, source = list(cell), self._position_source()
             if base.tether is not None:
-                shape = self._contacts(base, start)
-                if shape is not None:
-                    contacts, bound = shape
-        scene = self.scene.derive(start=start, poi=self.scene.poi, rewards=self.scene.rewards, contacts=contacts,
-                                  bound_contacts=bound, anchor=home.cell, max_cells=self.config.planner.max_cells)
+                shape = self._contacts(base, start) or {}
+        scene = self.scene.derive(start=start, poi=self.scene.poi, rewards=self.scene.rewards, anchor=home.cell,
+                                  max_cells=self.config.planner.max_cells, **shape)
         return scene, source
 
     async def _plan_loop(self) -> None:

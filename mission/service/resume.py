@@ -34,7 +34,8 @@ class Resumed:
     base: object = None  #: the map's Scene (built once here; None without a map)
     plans: dict[str, dict] = dataclasses.field(default_factory=dict)  #: id -> plan payload, state as journaled
     plan_objects: dict[str, object] = dataclasses.field(default_factory=dict)
-    flown: list[tuple[float, float, float]] = dataclasses.field(default_factory=list)
+    flown: list[tuple[float, float, float]] = dataclasses.field(default_factory=list)  #: the way out
+    track: list[tuple[float, float, float]] = dataclasses.field(default_factory=list)  #: every point flown, in order
     landed: bool = True  #: no take-off since the last landing (or none at all)
 
 
@@ -124,4 +125,10 @@ def _read_flown(journal, record, found: Resumed) -> None:
         except Exception as err:  # a waypoint the return path cannot use
             _skip(record, e, "a flown waypoint", err)
             continue
-        found.flown.append(point)
+        if e["data"].get("returning"):
+            from .link import returned_to
+
+            returned_to(found.flown, found.track, point)
+        else:
+            found.flown.append(point)
+            found.track.append(point)

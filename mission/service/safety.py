@@ -109,7 +109,7 @@ def path_problem(scene, flown_cells: list, cells: list) -> str:
             replay = TetherModel.for_scene(scene).replay(_dedupe(flown_cells + cells))
         except (ValueError, IndexError):
             return "the tether's shape along the path is unknown on the new map"
-        longest = replay.longest_bound  # in 3-D the provable bound, never the estimate
+        longest = replay.longest_home_bound  # in 3-D the provable bound with the way home, never the estimate
         if longest > scene.tether.max_length + 1e-9:
             return f"the tether would reach {longest:.2f} m, over its limit of {scene.tether.max_length:g} m"
     return ""
@@ -181,40 +181,46 @@ class SafetyMixin:
         return path_problem(scene, self._flown_cells(scene), cells)
 
     def _flown_cells(self, scene) -> list[tuple]:
-        """The cells of the flown path on ``scene`` (whose start is the vehicle's home)."""
+        """The cells the vehicle flew through since home, in order, the way back's included
+        (the tether's record), on ``scene`` (whose start is the vehicle's home)."""
         cells = [tuple(scene.start)]
-        for p in self.flown:
+        for p in self.track:
             cells.append(scene.world_to_cell(p[: scene.ndim]))
         return cells
 
-    def _contacts(self, scene, start):
-        """The tether's shape with the vehicle at ``start``, replayed along the flown path on
-        ``scene``: ``(contacts, bound_contacts)`` as the scene format's ``tether.contacts``
-        (cells of a polyline laid like the tether, :attr:`planner.tether.TetherReplay.scene_contacts`)
-        and ``tether.bound_contacts`` (3-D: the bounding curve, laid polyline and route
-        flown, which the next leg's bound starts from: a winding is never forgotten); None
-        when its shape is unknown there."""
+    def _contacts(self, scene, start) -> dict | None:
+        """The tether's shape with the vehicle at ``start``, replayed from home (``scene``'s
+        start, the tether laid as the map says) along the flown path: the scene format's
+        ``tether`` fields for a scene planned from ``start`` (``contacts``: a polyline laid
+        like the tether, :attr:`planner.tether.TetherReplay.scene_contacts`;
+        ``bound_contacts`` and ``reserve``, 3-D: the bounding curve flown so far, which the
+        next leg's bound starts from so that no winding is ever forgotten, and the way home
+        it owes), as keyword arguments; None when its shape is unknown there."""
         from planner.tether import TetherModel
 
+        t = scene.tether
         try:
-            replay = TetherModel.for_scene(scene).replay(_dedupe(self._flown_cells(scene) + [tuple(start)]))
+            replay = TetherModel.for_scene(scene).replay(_dedupe(self._flown_cells(scene) + [tuple(start)]),
+                                                         t.contacts, bound_contacts=t.bound_polyline,
+                                                         reserve=t.reserve)
         except (ValueError, IndexError):
             return None
-        return list(replay.scene_contacts), list(replay.bound_contacts)
+        return {"contacts": list(replay.scene_contacts), "bound_contacts": list(replay.bound_contacts),
+                "reserve": float(replay.reserve)}
 
-    def _route_problem(self, scene, here, path_enu) -> str:
+    def _route_problem(self, scene, here, path_enu, *, returning: bool = False) -> str:
         """Why flying from ``here`` (the vehicle's measured map ENU position) through
-        ``path_enu`` is unsafe on ``scene`` (the scene in force, from the map's start):
-        :func:`planner.route.route_problem` with the tether's contacts from the flown path."""
+        ``path_enu`` is unsafe on ``scene`` (the scene in force, from the vehicle's home):
+        :func:`planner.route.route_problem` with the tether's shape from the flown path. An
+        outbound route (``returning`` False) must leave the 3-D bound room for the way
+        home along the flown path; the way home itself is held to its bound alone."""
         from planner.route import route_problem
 
-        contacts = bound = None
+        shape = {}
         if scene.tether is not None:
-            shape = self._contacts(scene, scene.world_to_cell(np.asarray(here)[: scene.ndim]))
-            if shape is not None:
-                contacts, bound = shape
+            shape = self._contacts(scene, scene.world_to_cell(np.asarray(here)[: scene.ndim])) or {}
         altitude = float(path_enu[0][2]) if scene.ndim == 2 and len(path_enu) else None
-        return route_problem(scene, [here, *path_enu], contacts=contacts, bound_contacts=bound, altitude=altitude)
+        return route_problem(scene, [here, *path_enu], altitude=altitude, returning=returning, **shape)
 
     def _safety_hold(self, reason: str) -> None:
         """Stop the flight now and hold, before any replan result."""

@@ -76,12 +76,12 @@ class SceneState:
         if base is not None:
             self._base = base
 
-    def derive(self, *, start=None, poi=None, rewards=None, contacts=None, bound_contacts=None, anchor=None,
-               max_cells: int):
-        """The map in force with this start, POI, rewards and tether contacts
+    def derive(self, *, start=None, poi=None, rewards=None, contacts=None, bound_contacts=None, reserve=None,
+               anchor=None, max_cells: int):
+        """The map in force with this start, POI, rewards and tether shape
         (:func:`derive_scene`)."""
         return derive_scene(self.base, self._map_fields, start=start, poi=poi, rewards=rewards, contacts=contacts,
-                            bound_contacts=bound_contacts, anchor=anchor, max_cells=max_cells)
+                            bound_contacts=bound_contacts, reserve=reserve, anchor=anchor, max_cells=max_cells)
 
     def at_home(self, cell):
         """The map in force with the vehicle's home ``cell`` as its start (and the
@@ -273,7 +273,7 @@ def build_base(fields: dict):
 
 
 def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, contacts=None, bound_contacts=None,
-                 anchor=None, max_cells: int):
+                 reserve=None, anchor=None, max_cells: int):
     """The scene :func:`mission.protocol.scene_from_payload` builds from the map ``fields``
     with this start, POI, rewards and tether contacts, made from the map's ``base`` scene
     (:attr:`SceneState.base`) without parsing the map again; checked the same way. A map
@@ -294,9 +294,10 @@ def derive_scene(base, fields: dict, *, start=None, poi=None, rewards=None, cont
         elif anchor is None:
             anchor = start
         changes = {"anchor": tuple(anchor)}
-        if contacts is not None:  # the shape replayed to here: its bounding curve with it (3-D)
+        if contacts is not None:  # the shape replayed to here: its bounding curve and way home with it (3-D)
             changes["contacts"] = tuple(tuple(int(v) for v in c) for c in contacts)
             changes["bound_contacts"] = tuple(tuple(int(v) for v in c) for c in (bound_contacts or ()))
+            changes["reserve"] = float(reserve or 0.0)
         tether = dataclasses.replace(tether, **changes)
     values = None if rewards is None else np.asarray(rewards, dtype=np.float64)
     scene = dataclasses.replace(base, start=start, poi=poi, rewards=values, tether=tether)

@@ -411,12 +411,11 @@ def test_the_keys_are_the_same_in_the_help_the_readme_and_docs():
 
 
 @sync
-async def test_the_card_says_a_3d_tether_is_an_estimate():
-    # a plan of demo-3d through the protocol: its tether rows carry the planner's note
-    # (docs/risk-model.md: the 3-D tether is the cell rule, not an upper bound), once, on a
-    # line of its own that the card's width does not cut
+async def test_the_card_shows_a_3d_tethers_bound_beside_its_limit():
+    # a plan of demo-3d through the protocol (a floating obstacle: the route bounds the
+    # tether): the card shows the bound with the way home along the path against the
+    # limit, the numbers the planner held to it (the risk rows carry the estimate)
     from mission.scenes import load_scene
-    from planner.risk import TETHER_3D_NOTE
     from tests.planner.test_tether import _three_cells_on
     from tests.ui.test_ui_payloads import payloads_of
     from ui.app import ConsoleApp
@@ -429,6 +428,12 @@ async def test_the_card_says_a_3d_tether_is_an_estimate():
         model.apply(topic, P.encode(msg))
     msg = P.plan_to_payload(plan, plan_id="p0001", scene_revision=P.scene_revision(scene), state="proposed")
     msg["stats"] = {}
+    tether = msg["tether"]
+    assert tether["bound"] == "route"
+    home = max(tether["home_bound"])
+    k = tether["home_bound"].index(home)
+    expected = (f"bound {tether['length_bound'][k]:.2f}+home {tether['way_home'][k]:.2f}={home:.2f}/"
+                f"{scene.tether.max_length:g} m")
     model.apply("plan", P.encode(msg))
     model.apply("state", P.encode(state_payload()))
     model.set_alive(True)
@@ -436,4 +441,4 @@ async def test_the_card_says_a_3d_tether_is_an_estimate():
     async with app.run_test(size=(120, 40)) as pilot:
         await pilot.pause()
         text = screen_text(app)
-        assert TETHER_3D_NOTE in text and text.count(TETHER_3D_NOTE) == 1
+        assert expected in text, text
