@@ -10,6 +10,7 @@ command line's choices); ``PLANNERS`` holds every planner imported so far.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import TYPE_CHECKING, ClassVar
@@ -210,9 +211,17 @@ class Planner:
             known = ", ".join(sorted(self.options)) or "none"
             raise PlanningError(f"planner {self.name!r} has no option {sorted(unknown)[0]!r} (options: {known})")
         self.config = {**self.options, **options}
+        if "engine" in self.options and "engine" not in options and os.environ.get(ENGINE_ENV):
+            self.config["engine"] = os.environ[ENGINE_ENV]  # a deployment's (or a test tier's) default
 
     def solve(self, problem: Problem) -> Plan:
         raise NotImplementedError
+
+
+#: Environment variable naming the engine approx and exact use when a caller names none
+#: (``compiled``, ``auto`` or ``python``; unset: each planner's own default, compiled for
+#: approx, auto for exact): ``python`` never loads numba, for a machine that cannot compile.
+ENGINE_ENV = "VANTAGE_ENGINE"
 
 
 def planner_names() -> list[str]:

@@ -847,7 +847,10 @@ class BranchAndBound(Planner):
         best_path = [start]
         seed_stats = {}
         if self.config["seed"]:
-            seed_plan = get_planner(self.config["seed"]).solve(problem)
+            # the Python engine's search seeded by the Python engine's approx (the same plan):
+            # no kernel is loaded, or compiled, for a search that asked for none
+            python = self.config.get("engine") == "python" and self.config["seed"] == "approx"
+            seed_plan = get_planner(self.config["seed"], **({"engine": "python"} if python else {})).solve(problem)
             seed_stats = {"seed": self.config["seed"], "seed_utility": seed_plan.utility}
             if seed_plan.utility > best_u:
                 best_u = seed_plan.utility

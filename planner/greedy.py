@@ -16,9 +16,11 @@ from .base import Plan, Problem, get_planner
 __all__ = ["greedy_plan"]
 
 
-def greedy_plan(problem: Problem) -> Plan | None:
+def greedy_plan(problem: Problem, engine: str | None = None) -> Plan | None:
     """The approx planner's minimum-risk path to the highest-reward cell, scored on the
     real rewards; ``None`` when no cell has a reward or the best one is unreachable.
+    ``engine`` is approx's (``auto``, ``compiled`` or ``python``: the same path; default
+    approx's own).
 
     With a reward of 1 at the best cell and 0 elsewhere, every candidate of approx's
     lower stage other than the paths through that cell scores 0, and the path that ends
@@ -33,7 +35,7 @@ def greedy_plan(problem: Problem) -> Plan | None:
     one_hot.flat[best] = 1.0
     target_scene = dataclasses.replace(problem.scene, rewards=one_hot, poi=None)
     target = Problem(target_scene, risk_model=problem.risk_model)
-    plan = get_planner("approx").solve(target)
+    plan = get_planner("approx", **({} if engine is None else {"engine": engine})).solve(target)
     vertices = [problem.grid.index(c) for c in plan.cells]
     if vertices[-1] != best:
         return None

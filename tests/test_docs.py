@@ -40,6 +40,7 @@ def test_readme_quick_start_runs_the_demo_mission():
     assert second.strip() in ci
 
 
+@pytest.mark.slow
 def test_readme_plan_example_is_what_plan_prints():
     proc = subprocess.run([sys.executable, "-m", "vantage", "plan", "demo-2d"], capture_output=True, text=True,
                           timeout=300, cwd=ROOT)
@@ -52,6 +53,7 @@ def test_readme_plan_example_is_what_plan_prints():
     assert "|   SooooooooG   |" in proc.stdout
 
 
+@pytest.mark.slow
 def test_plan_json_has_the_promised_fields():
     proc = subprocess.run([sys.executable, "-m", "vantage", "plan", "demo-2d", "--json"], capture_output=True,
                           text=True, timeout=300, cwd=ROOT)
@@ -61,6 +63,7 @@ def test_plan_json_has_the_promised_fields():
     assert out["path"][0] == [3, 2]
 
 
+@pytest.mark.slow
 def test_count_paths_last_line_is_a_bare_integer(tmp_path):
     scene = {"format": "vantage.scene/1", "resolution": 1.0, "occupancy": ["...", "..."], "start": [0, 0],
              "connectivity": 4}

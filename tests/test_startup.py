@@ -25,6 +25,7 @@ def _loaded_after(code: str) -> list[str]:
     return r.stdout.split()
 
 
+@pytest.mark.slow
 def test_help_and_scenes_load_no_heavy_library():
     """`vantage --help` and `vantage scenes` build the whole parser (every subcommand) and
     import none of numpy, numba, scipy, pymavlink, mavsdk, textual, zenoh..."""

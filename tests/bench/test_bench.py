@@ -55,6 +55,7 @@ def test_exact_bounds_rows_compare_aspiration_in_the_same_run():
     assert "| 12x12-8c | compiled | paired | on |" in table and "| 12x12-8c | compiled | paired | off |" in table
 
 
+@pytest.mark.slow
 def test_the_3d_tether_plans_compare_counts_the_plans_that_could_not_come_home():
     """bench.tether_plans measure-3d / compare-3d, the source of docs/risk-model.md's table of
     the way home: one run against itself changes nothing; a plan whose way home is over its

@@ -22,11 +22,11 @@ from vantage.cli import main
 SVG = "{http://www.w3.org/2000/svg}"
 
 
-@pytest.fixture(scope="module", params=["demo-2d", "demo-3d"])
+@pytest.fixture(scope="module", params=["demo-2d", pytest.param("demo-3d", marks=pytest.mark.slow)])
 def planned(request):
     scene = load_scene(request.param)
     problem = Problem(scene)
-    plan = plan_scene(scene, problem=problem)
+    plan = plan_scene(scene, problem=problem, engine="python")  # the same plan as the compiled engine's
     return scene, problem, plan
 
 
@@ -125,7 +125,7 @@ def test_qgc_plan_parses_as_qgroundcontrols_format_and_matches_the_plan(planned,
 
 def test_picture_parses_and_has_the_plans_polyline(planned, tmp_path):
     scene, problem, plan = planned
-    greedy = greedy_plan(problem)
+    greedy = greedy_plan(problem, engine="python")
     path = tmp_path / "plan.svg"
     write_exports([path], scene, plan, greedy=greedy, risk_model=problem.risk_model)
     root = ET.parse(path).getroot()
@@ -171,7 +171,7 @@ def _without_geo(name="demo-2d"):
 
 def test_mission_files_need_the_geo_reference_the_picture_does_not(tmp_path):
     scene = _without_geo()
-    plan = plan_scene(scene)
+    plan = plan_scene(scene, engine="python")
     for name in ("a.plan", "a.waypoints"):
         with pytest.raises(SceneError) as info:
             write_exports([tmp_path / "a.svg", tmp_path / name], scene, plan)
@@ -212,6 +212,7 @@ def test_cli_exports_every_format(tmp_path, capsys):
     assert all(f.stat().st_mode & 0o777 == 0o666 & ~mask for f in files)  # ordinary files, not private
 
 
+@pytest.mark.slow
 def test_cli_refuses_unknown_format_and_missing_geo_with_one_line(tmp_path):
     scene = tmp_path / "nogeo.json"
     scene.write_text(json.dumps(scene_to_dict(_without_geo())))

@@ -132,6 +132,7 @@ def _snapshot(folder: Path) -> dict:
 # -- readers: show and export -------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", [*CORRUPTIONS, "empty", "missing"])
 def test_readers_refuse_every_corruption_in_one_line(tmp_path, pristine, how):
     path = _damaged(pristine, tmp_path, how)
@@ -145,6 +146,7 @@ def test_readers_refuse_every_corruption_in_one_line(tmp_path, pristine, how):
     assert _snapshot(tmp_path) == before, "a reader changed or created a file"
 
 
+@pytest.mark.slow
 def test_readers_open_read_only_and_leave_no_file_behind(tmp_path, pristine):
     path = tmp_path / "journal.sqlite"
     shutil.copyfile(pristine, path)
@@ -354,6 +356,7 @@ def test_serve_restarts_over_an_old_journal_holding_an_infinite_reward(tmp_path)
         assert "Traceback" not in err.read_text()
 
 
+@pytest.mark.slow
 def test_export_of_an_old_journal_is_strict_json_and_says_what_it_replaced(tmp_path):
     path = tmp_path / "journal.sqlite"
     _old_journal(path)
@@ -397,6 +400,7 @@ def _original(pristine: Path) -> dict:
         return {e["seq"]: e for e in j.entries()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["zeroed_pages", "truncated", "garbage_header"])
 def test_recover_salvages_the_readable_entries_into_a_new_journal(tmp_path, pristine, how):
     src = _damaged(pristine, tmp_path, how)
@@ -431,6 +435,7 @@ def test_recover_salvages_the_readable_entries_into_a_new_journal(tmp_path, pris
         assert j.append("state", {"to": "idle"})["seq"] == 1502
 
 
+@pytest.mark.slow
 def test_recover_refuses_what_it_cannot_read_and_an_existing_destination(tmp_path, pristine):
     src = _damaged(pristine, tmp_path, "not_sqlite")
     _one_error_line(_cli("journal", "recover", src, tmp_path / "new.sqlite"), "nothing can be salvaged")
@@ -461,6 +466,7 @@ def test_recover_in_process_counts_lost_blobs(tmp_path, pristine):
 # -- bounded growth -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_blobs_are_stored_once_and_pruned_while_every_entry_stays(tmp_path):
     path = tmp_path / "j.sqlite"
     with Journal(path, keep_scenes=3, prune_every=2) as j:

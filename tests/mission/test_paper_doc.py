@@ -14,6 +14,7 @@ from mission.data import make_paper_doc
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_paper_doc_is_up_to_date():
     stale = []
     for rel, text in make_paper_doc.render().items():

@@ -93,6 +93,7 @@ def test_the_less_tortuous_corridor_has_the_lower_risk(corridors):
     assert rm0.evaluate(straight).risk == pytest.approx(rm0.evaluate(twisty).risk, abs=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", ["approx", "approx-reference", "exact", "bruteforce"])
 def test_the_planners_choose_the_less_tortuous_corridor(corridors, algorithm):
     scene, (straight, _) = corridors
@@ -107,8 +108,10 @@ def test_the_planners_choose_the_less_tortuous_corridor(corridors, algorithm):
 def gap():
     scene = load_scene("paper-approx-gap")
     problem = Problem(scene)
-    plans = {name: get_planner(name).solve(problem) for name in ("approx", "approx-reference", "exact", "bruteforce")}
-    plans["approx-all-labels"] = get_planner("approx", all_labels=True).solve(problem)
+    # the Python engines (the compiled ones give the same plans, tests/planner)
+    plans = {name: get_planner(name, **({"engine": "python"} if name in ("approx", "exact") else {})).solve(problem)
+             for name in ("approx", "approx-reference", "exact", "bruteforce")}
+    plans["approx-all-labels"] = get_planner("approx", all_labels=True, engine="python").solve(problem)
     return scene, plans
 
 

@@ -209,6 +209,7 @@ def test_ros_message_adapters_round_trip():
 # -- the command line ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_vantage_ros_without_ros_exits_2_with_one_line():
     code = ("import sys; sys.modules['rclpy'] = None; from vantage.cli import main; "
             "sys.exit(main(['ros', '--connect', 'tcp/127.0.0.1:9']))")

@@ -133,6 +133,7 @@ def test_the_default_leaves_bundled_2d_plans_unchanged(name):
     assert (default.utility, default.risk) == (without.utility, without.risk)
 
 
+@pytest.mark.slow
 def test_demo_3d_plan_is_the_same_with_altitude_on():
     """Why it stays off in 3-D too: proximity already counts the floor and the ceiling."""
     scene = load_scene("demo-3d")

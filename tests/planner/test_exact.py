@@ -65,6 +65,7 @@ def test_progress_is_reported():
     assert all(p["upper_bound"] >= p["utility"] for p in seen)
 
 
+@pytest.mark.slow
 def test_cli_exact_json_stats_and_limits():
     proc = subprocess.run([sys.executable, "-m", "vantage", "plan", "demo-2d", "-a", "exact", "--node-limit", "200",
                            "--json"], capture_output=True, text=True, timeout=120, cwd=ROOT)
@@ -171,6 +172,7 @@ def test_paired_bound_is_admissible_at_random_nodes(seed, case, gamma, combinati
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.5, 0.9, 1.0]),
        combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]))
+@pytest.mark.slow
 def test_paired_exact_equals_bruteforce(seed, case, gamma, combination):
     shape, conn, tether = case
     problem = Problem(random_scene(seed, shape, conn, tether=tether, gamma=gamma, combination=combination))

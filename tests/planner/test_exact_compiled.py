@@ -43,6 +43,7 @@ def _both(problem, **options):
 @given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.0, 0.3, 0.9, 1.0]),
        combination=st.sampled_from(["weighted", "probabilistic"]), bound=st.sampled_from(["paired", "basic"]),
        seed_with=st.sampled_from(["approx", None]), obstacles=st.sampled_from([0.0, 0.15, 0.3]))
+@pytest.mark.slow
 def test_compiled_equals_python(seed, case, gamma, combination, bound, seed_with, obstacles):
     shape, conn, tether = case
     scene = random_scene(seed, shape, conn, obstacles=obstacles, tether=tether, gamma=gamma,
@@ -53,6 +54,7 @@ def test_compiled_equals_python(seed, case, gamma, combination, bound, seed_with
 @SETTINGS
 @given(seed=st.integers(0, 100_000), case=st.sampled_from(CASES), gamma=st.sampled_from([0.3, 0.9, 1.0]),
        combination=st.sampled_from(["weighted", "probabilistic"]), after=st.sampled_from([0, 2, 10]))
+@pytest.mark.slow
 def test_compiled_equals_python_with_aspiration(seed, case, gamma, combination, after):
     """The restarts against raised floors (forced early) run the same searches in both engines."""
     import planner.bnb as bnb
@@ -120,6 +122,7 @@ class _Detour(PathElement):
         return min(1.0, state / 20)
 
 
+@pytest.mark.slow
 def test_engine_choice():
     scene = random_scene(5, (4, 4), 8, tether=3.0)
     problem = Problem(scene)
@@ -143,6 +146,7 @@ def test_engine_choice():
         get_planner("exact", engine="fast").solve(problem)
 
 
+@pytest.mark.slow
 def test_auto_runs_python_only_for_a_small_search_before_the_kernels_are_built(monkeypatch):
     from planner import cachedir
     from planner.bnb import BranchAndBound
@@ -162,6 +166,7 @@ def test_auto_runs_python_only_for_a_small_search_before_the_kernels_are_built(m
     assert planner.solve(small).stats["engine"] == "compiled"
 
 
+@pytest.mark.slow
 def test_time_limit_and_progress():
     seen = []
     problem = Problem(random_scene(1, (16, 16), 8, obstacles=0.1, gamma=1.0))
@@ -175,6 +180,7 @@ def test_time_limit_and_progress():
     assert all(p["upper_bound"] >= p["utility"] and set(p) >= {"nodes", "gap", "elapsed"} for p in seen)
 
 
+@pytest.mark.slow
 def test_the_service_stop_flag_stops_a_compiled_search(tmp_path):
     """mission's StopFlag (a file a worker process sees) is looked at between slices."""
     from mission.service.planning import StopFlag
@@ -197,6 +203,7 @@ def test_the_service_stop_flag_stops_a_compiled_search(tmp_path):
     assert plan.stats["upper_bound"] >= plan.utility > 0
 
 
+@pytest.mark.slow
 def test_compiled_state_is_per_solve():
     """Two solves in a row (and a problem solved twice) give the same answer: nothing of one
     search is left in the next."""

@@ -119,6 +119,7 @@ def test_custom_path_element_falls_back_to_python():
     assert fast_path_available(RiskModel(scene))
 
 
+@pytest.mark.slow
 def test_compiled_geometry_matches_the_tether_model():
     from planner import fast_kernels as fk
 
@@ -138,6 +139,7 @@ def test_compiled_geometry_matches_the_tether_model():
             assert fk._triangle_blocked(flat, dims, strides, ca, cb, cc) == (not tm.triangle_free(a, b, c))
 
 
+@pytest.mark.slow
 def test_compiled_tether_sweep_matches_the_tether_model():
     """fast_kernels.tether_sweep on an array stack (node_below[k] = k - 1), the way a
     depth-first search would call it, against TetherModel.step and .length, bitwise."""
@@ -192,6 +194,7 @@ def _chain(node_p2, node_turn, node_below, top):
     return rows[::-1]
 
 
+@pytest.mark.slow
 def test_compiled_tether_step_functions_match_the_tether_model():
     """fast_kernels.tether_init / tether_step / tether_push, the three functions a compiled
     search steps the tether with (approx's here, exact's branch and bound), on random walks
@@ -310,6 +313,7 @@ def _expanded_distances(problem):
 @SETTINGS
 @given(seed=st.integers(0, 100_000), case=st.sampled_from([((6, 6), 4), ((6, 6), 8), ((3, 4, 3), 6),
                                                           ((3, 3, 3), 18), ((3, 3, 3), 26)]))
+@pytest.mark.slow
 def test_expanded_graph_is_a_relaxation_of_the_directional_search(seed, case):
     from planner.fast import label_risks
 
@@ -327,6 +331,7 @@ def test_expanded_graph_is_a_relaxation_of_the_directional_search(seed, case):
 @given(seed=st.integers(0, 100_000), case=st.sampled_from([((5, 5), 4), ((5, 5), 8), ((3, 3, 2), 6),
                                                           ((3, 2, 2), 26)]),
        all_labels=st.booleans())
+@pytest.mark.slow
 def test_expanded_graph_equals_directional_search_on_trees(seed, case, all_labels):
     from planner.fast import label_risks
 

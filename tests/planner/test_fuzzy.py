@@ -104,6 +104,7 @@ def test_combine_never_decreases_in_either_input_in_floating_point(cfg, s, ds, p
 @FAST
 @given(cfg=fuzzy_configs(), s=st.floats(0.0, 1e3), p=unit, x=st.floats(-5.0, 50.0), lo=st.floats(0.0, 10.0),
        width=st.floats(1e-3, 20.0))
+@pytest.mark.slow
 def test_compiled_copies_are_bitwise_the_python_functions(cfg, s, p, x, lo, width):
     from planner import fast_kernels
 
@@ -176,7 +177,7 @@ def test_breakdown_is_the_shapley_split_and_adds_up():
                                                              p.fuzzy_tlen_lo, p.fuzzy_tlen_hi)
 
 
-@pytest.mark.parametrize("name", ["demo-2d", "demo-3d"])
+@pytest.mark.parametrize("name", ["demo-2d", pytest.param("demo-3d", marks=pytest.mark.slow)])
 def test_bundled_scenes_order_sensibly_with_fuzzy(name):
     """The defaults' check: with fuzzy the plan still beats the greedy choice, which takes
     on more risk (the narrow passage in demo-2d) for its reward; and fuzzy charges that

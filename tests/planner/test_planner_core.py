@@ -134,6 +134,7 @@ def _all_simple_paths_best(scene):
                                                           ((4, 3), 4, 2.0), ((2, 2, 2), 6, None),
                                                           ((2, 2, 2), 26, None), ((3, 3), 8, 1.6)]),
        combination=st.sampled_from(["weighted", "probabilistic", "fuzzy"]))
+@pytest.mark.slow
 def test_exact_planners_reach_the_independent_optimum(seed, case, combination):
     shape, conn, tether = case
     scene = random_scene(seed, shape, conn, tether=tether, combination=combination)
@@ -243,6 +244,7 @@ def test_demo_plan_avoids_the_narrow_passage_to_the_best_viewpoint():
     assert greedy_utility < plan.utility
 
 
+@pytest.mark.slow
 def test_3d_demo_plans_a_legal_path():
     scene = load_scene("demo-3d")
     plan = plan_scene(scene, "approx")

@@ -9,10 +9,13 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
+
 from planner import plan_scene
 from tests.helpers import random_scene
 
 
+@pytest.mark.slow
 def test_the_searches_are_compiled_to_release_the_gil():
     """The kernels a search runs in, every one of them marked ``nogil`` (the rule, read
     from numba's own options: no stopwatch)."""
@@ -23,6 +26,7 @@ def test_the_searches_are_compiled_to_release_the_gil():
         assert kernel.targetoptions.get("nogil"), kernel.py_func.__qualname__
 
 
+@pytest.mark.slow
 def test_a_search_in_a_thread_does_not_stop_the_other_threads(monkeypatch):
     """The other threads run while it does: a ticker thread counts its ticks while the
     compiled search itself runs (the kernel call alone, timed from inside the worker).
@@ -32,7 +36,7 @@ def test_a_search_in_a_thread_does_not_stop_the_other_threads(monkeypatch):
     from planner import fast_kernels
 
     scene = random_scene(3, shape=(150, 150), connectivity=8, tether=1e3)
-    plan_scene(random_scene(3, shape=(6, 6), connectivity=8, tether=1e3), "approx")  # compiled before it
+    plan_scene(random_scene(3, shape=(6, 6), connectivity=8, tether=1e3), "approx", engine="compiled")  # loaded
     kernel = fast_kernels._search_tethered
     span = {}
 
@@ -44,7 +48,7 @@ def test_a_search_in_a_thread_does_not_stop_the_other_threads(monkeypatch):
             span["end"] = time.perf_counter()
 
     monkeypatch.setattr(fast_kernels, "_search_tethered", timed)
-    worker = threading.Thread(target=plan_scene, args=(scene, "approx"))
+    worker = threading.Thread(target=plan_scene, args=(scene, "approx"), kwargs={"engine": "compiled"})
     ticks = []
     worker.start()
     while worker.is_alive():

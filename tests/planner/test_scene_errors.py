@@ -151,6 +151,7 @@ def run_cli(*args, cwd=None):
                           timeout=120, cwd=cwd)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("data,field,value", CASES[:6], ids=[c[1] for c in CASES[:6]])
 def test_cli_bad_scene_exits_2_with_one_line(tmp_path, data, field, value):
     path = tmp_path / "bad.json"
@@ -161,6 +162,7 @@ def test_cli_bad_scene_exits_2_with_one_line(tmp_path, data, field, value):
     assert len(lines) == 1 and field in lines[0] and "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow
 def test_cli_not_json_and_missing_file(tmp_path):
     path = tmp_path / "broken.json"
     path.write_text("{ not json")

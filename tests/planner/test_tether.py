@@ -284,6 +284,7 @@ _BAR_ROUTE = [(0, 1, 3), (1, 2, 3), (1, 3, 2), (1, 4, 3), (0, 4, 3), (0, 4, 2), 
               (2, 1, 2)]
 
 
+@pytest.mark.slow
 def test_the_3d_tether_is_never_shorter_than_the_string_kept_taut_round_a_floating_bar():
     # the safe side for tether.max_length: a modelled tether shorter than the real one passes
     # paths the real tether cannot fly. The limit is checked with the bound, never shorter; the

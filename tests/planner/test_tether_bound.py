@@ -362,6 +362,7 @@ def _tight_scenes():
     return out
 
 
+@pytest.mark.slow
 def test_the_compiled_and_python_engines_hold_the_tether_to_the_same_bound():
     """With tethers short enough for the bound to refuse moves, the compiled searches give
     the Python engines' plans (approx and exact, the same nodes), every plan within the
@@ -408,6 +409,7 @@ def test_the_exact_planner_leaves_out_cells_beyond_the_bounds_reach():
     assert not set(problem.grid.index(c) for c in plan.cells) & set(far.tolist())
 
 
+@pytest.mark.slow
 def test_the_compiled_bound_steps_match_the_tether_model():
     """fast_kernels.tether_plane_step / bound_lift / tether_rows_into on random walks in
     extruded worlds (moves along the axis alone included), against TetherModel.bound_length,
@@ -488,6 +490,7 @@ def _plans(problem, bruteforce=True):
     return plans
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("connectivity", [6, 26])
 def test_a_path_that_fits_out_but_not_back_is_refused_by_every_engine(connectivity):
     """4 m out along the floor fits a 6 m tether by the bound, out and back (8 m) does not: every
@@ -597,6 +600,7 @@ def test_the_reserve_from_a_replay_resumes_the_way_home(kind):
     assert checked >= 8
 
 
+@pytest.mark.slow
 def test_a_replan_in_flight_keeps_the_way_home():
     """Flown 2 m out, then planned again from there with the replay's reserve: the new plan
     goes only as far as the whole trip out and back allows (3 m on a 6 m tether), as the

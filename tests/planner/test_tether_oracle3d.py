@@ -236,6 +236,7 @@ def _pillar_agreement(seed, cases, **kw):
     return checked, bent
 
 
+@pytest.mark.slow
 def test_pillar_worlds_agree_with_the_2d_oracle_unfolded():
     """A world of pillars is (2-D free space) x height: the taut string is the 2-D taut
     string of the projected route, unfolded, sqrt(L2D^2 + dz^2)."""
@@ -268,11 +269,13 @@ def _random_properties(seed, cases, shape, density, moves, stepwise=0):
     return done, undetermined
 
 
+@pytest.mark.slow
 def test_random_3d_worlds_give_free_taut_strings():
     done, undetermined = _random_properties(3, 40, (10, 10, 6), 0.2, 20)
     assert done >= 35 and undetermined == 0
 
 
+@pytest.mark.slow
 def test_random_3d_worlds_kept_taut_give_free_taut_strings():
     done, undetermined = _random_properties(4, 15, (10, 10, 6), 0.2, 20, stepwise=1)
     assert done >= 12 and undetermined == 0
@@ -328,6 +331,7 @@ def test_stepwise_pulling_agrees_with_the_2d_oracle_on_pillar_worlds():
     assert checked >= 10 and bent >= 3
 
 
+@pytest.mark.slow
 def test_stepwise_and_whole_pulling_can_differ_in_3d():
     """A seeded walk where the slack laid curve, pulled tight at once, catches on a wrap
     that the string kept taut along the way never makes: both are verified taut strings,

@@ -44,6 +44,7 @@ def test_two_cold_processes_compile_a_family_once(tmp_path):
     assert list(tmp_path.rglob("los_kernel.los_kernel-*.nbi"))
 
 
+@pytest.mark.slow
 def test_every_kernel_a_plan_calls_is_in_a_family():
     """With the families built, real plans (2-D and 3-D, tethered and not, approx and
     exact) compile nothing: every kernel they call came from a family, and with one
