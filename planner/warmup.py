@@ -5,9 +5,9 @@ cache folder (:mod:`planner.cachedir`); a second process finds it there and load
 processes that start cold at once (a service and its improvement worker, ``vantage
 warmup`` in a unit's ExecStartPre while the unit's service starts, the workers of a test
 run) would each compile the same kernels, minutes of CPU for nothing. So the kernels are
-compiled in families, each on a tiny problem of its own, under one lock per cache folder
-(``compile.lock``, an ``flock``): the first process compiles, the others wait and then load
-what it saved.
+compiled in families, each on a tiny problem of its own, under a lock per family in the
+cache folder (``compile-<family>.lock``, an ``flock``): the first process compiles, the
+others wait and then load what it saved.
 
 * :data:`FAMILIES` - the families, in the order ``vantage warmup`` builds them.
 * :func:`ensure` - the family ready in this process (compiled or loaded), at most one
@@ -28,7 +28,7 @@ import time
 
 from .cachedir import CACHE_DIR, kernels_cached
 
-__all__ = ["FAMILIES", "ensure", "cached", "compile_lock"]
+__all__ = ["FAMILIES", "ensure", "cached", "compile_lock", "build_all"]
 
 #: family -> (module, a function whose cached code says the family is built), in build order.
 FAMILIES = {
@@ -50,8 +50,9 @@ def cached(family: str) -> bool:
 
 
 @contextlib.contextmanager
-def compile_lock():
-    """Hold this cache folder's compile lock (nothing without a writable cache folder:
+def compile_lock(family: str):
+    """Hold this cache folder's compile lock of ``family`` (one lock a family: two
+    processes may build two families at once; nothing without a writable cache folder:
     then every process compiles its own, and nothing is shared to wait for)."""
     with _PROCESS_LOCK:
         if CACHE_DIR is None:
@@ -60,7 +61,7 @@ def compile_lock():
         import fcntl
 
         CACHE_DIR.mkdir(parents=True, exist_ok=True)
-        fd = os.open(CACHE_DIR / "compile.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(CACHE_DIR / f"compile-{family}.lock", os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             try:
@@ -81,7 +82,7 @@ def ensure(family: str) -> float | None:
     if cached(family):
         _READY.add(family)  # the first real call loads it
         return None
-    with compile_lock():
+    with compile_lock(family):
         if cached(family):  # built by another process while this one waited
             _READY.add(family)
             return None
@@ -93,6 +94,13 @@ def ensure(family: str) -> float | None:
             _BUILDING.family = None
         _READY.add(family)
         return time.monotonic() - t0
+
+
+def build_all(order=("tethered", "free", "line_of_sight", "exact")) -> dict:
+    """Every family ready, in ``order`` (the service's first, the exact planner's last):
+    ``{family: seconds compiling, or None when loaded}``. For a process started to build
+    them ahead of the ones that will need them (``vantage warmup``, a test run)."""
+    return {family: ensure(family) for family in order}
 
 
 def _scenes(tethered: bool):

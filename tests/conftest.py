@@ -38,6 +38,8 @@ def _guarded() -> str | None:
 
 def pytest_configure(config):
     if not _unit_run(config):
+        if not hasattr(config, "workerinput") and config.getoption("collectonly") is False:
+            _build_kernels_ahead(config)
         return
     popen = subprocess.Popen.__init__
 
@@ -82,6 +84,28 @@ def pytest_configure(config):
     from planner.base import ENGINE_ENV
 
     os.environ[ENGINE_ENV] = "python"
+
+
+def _build_kernels_ahead(config) -> None:
+    """The whole run (both tiers): the kernel families are built once, by a process of
+    their own started now, beside the first tests, in the order the tests need them (the
+    service's families first); a test that needs one waits for its lock and loads it
+    (:mod:`planner.warmup`). Nothing when the cache holds them already."""
+    import sys
+
+    from planner import warmup
+
+    if all(warmup.cached(f) for f in warmup.FAMILIES):
+        return
+    proc = subprocess.Popen([sys.executable, "-c", "from planner.warmup import build_all; build_all()"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    config.add_cleanup(lambda: _stop(proc))
+
+
+def _stop(proc) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
 
 
 @pytest.hookimpl(tryfirst=True)

@@ -241,13 +241,43 @@ _NATIVE_POOL = None
 
 
 def _native_pool():
-    """The threads MAVSDK's blocking calls run on (see :meth:`VehicleLink._add_connection`)."""
+    """The threads MAVSDK's blocking calls run on (see :meth:`VehicleLink._add_connection`
+    and :class:`_Tracked`): enough for a command waiting for its acknowledgement beside the
+    20 Hz setpoints."""
     global _NATIVE_POOL
     if _NATIVE_POOL is None:
         import concurrent.futures
 
-        _NATIVE_POOL = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="mavsdk-native")
+        _NATIVE_POOL = concurrent.futures.ThreadPoolExecutor(8, thread_name_prefix="mavsdk-native")
     return _NATIVE_POOL
+
+
+class _Tracked:
+    """A MAVSDK asyncio plugin whose blocking calls run on the link's native threads, each
+    remembered until it returns. MAVSDK's own wrappers hand them to the loop's executor,
+    where a call goes on after the task awaiting it is cancelled (a take-off waits up to
+    seconds for its acknowledgement): destroying the plugin then is a use after free, a
+    segmentation fault seen when a service stopped during a take-off. :meth:`VehicleLink.close`
+    waits for these calls first. Subscriptions (``subscribe_*``) pass through untouched."""
+
+    def __init__(self, plugin, calls: list):
+        self._async = plugin
+        self._plugin = plugin._plugin
+        self._calls = calls
+
+    def __getattr__(self, name):
+        attr = getattr(self._async, name)
+        if name.startswith("subscribe_") or not asyncio.iscoroutinefunction(attr):
+            return attr
+        blocking = getattr(self._plugin, name)
+
+        async def call(*args, **kwargs):
+            future = _native_pool().submit(blocking, *args, **kwargs)
+            self._calls.append(future)
+            future.add_done_callback(lambda f: self._calls.remove(f) if f in self._calls else None)
+            return await asyncio.wrap_future(future)
+
+        return call
 
 
 class VehicleLink:
@@ -455,11 +485,12 @@ class VehicleLink:
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-        self._action = ActionAsync(system)
-        self._offboard = OffboardAsync(system)
-        self._telemetry = TelemetryAsync(system)
-        self._mission = MissionRawAsync(system)
-        self._direct = MavlinkDirectAsync(system)
+        calls = self._native_calls
+        self._action = _Tracked(ActionAsync(system), calls)
+        self._offboard = _Tracked(OffboardAsync(system), calls)
+        self._telemetry = _Tracked(TelemetryAsync(system), calls)
+        self._mission = _Tracked(MissionRawAsync(system), calls)
+        self._direct = _Tracked(MavlinkDirectAsync(system), calls)
 
     @staticmethod
     def _mavsdk_log_line(level, message, file, line) -> bool:
@@ -475,6 +506,11 @@ class VehicleLink:
                 await t
         self._tasks.clear()
         if self._sdk is not None:
+            # a command still waiting on its thread (a take-off's acknowledgement, a few seconds
+            # at most) returns first: destroying the plugin under it would crash the process
+            for call in list(self._native_calls):
+                with contextlib.suppress(BaseException):
+                    call.result(timeout=10.0)
             for name in ("_action", "_offboard", "_telemetry", "_mission", "_direct"):
                 plugin = self.__dict__.pop(name, None)
                 if plugin is not None:

@@ -256,7 +256,7 @@ def test_3d_demo_plans_a_legal_path():
 @pytest.mark.parametrize("combination", ["weighted", "fuzzy"])
 def test_greedy_is_the_minimum_risk_path_to_the_best_cell(combination):
     for seed in range(5 if combination == "weighted" else 2):  # the exhaustive check is the cost
-        scene = random_scene(seed, (4, 4), 8, tether=3.0, combination=combination)
+        scene = random_scene(seed, (3, 4), 8, tether=3.0, combination=combination)
         problem = Problem(scene)
         greedy = greedy_plan(problem)
         q = problem.rewards

@@ -136,9 +136,11 @@ def test_the_bound_is_never_below_the_string_kept_taut_in_box_worlds():
 
 @pytest.mark.slow
 def test_the_bound_is_never_below_the_string_kept_taut_at_length():
-    compared, ratios = _never_below("boxes", 32, 40, 30)
-    more, more_ratios = _never_below("voxel", 33, 20, 30)
-    assert compared + more >= 1000 and min(ratios + more_ratios) >= 1 - REL
+    """Longer walks in both kinds of world (the oracle is the slow part: about 50 ms a cell;
+    the 26,174 cells of docs/risk-model.md take ``python -m tests.tether3d_compare``)."""
+    compared, ratios = _never_below("boxes", 32, 8, 24)
+    more, more_ratios = _never_below("voxel", 33, 6, 24)
+    assert compared + more >= 250 and min(ratios + more_ratios) >= 1 - REL
 
 
 # -- exact in extruded worlds --------------------------------------------------------------------

@@ -262,8 +262,12 @@ def run_cli(scene: Scene, args: argparse.Namespace) -> int:
     ``quit`` on stdin; print events on stdout. Returns the exit code."""
     import signal
 
-    def out(text: str) -> None:
-        print(text, flush=True)
+    lock = threading.Lock()
+
+    def out(text: str) -> None:  # from the vehicle's thread and the control thread: whole lines
+        with lock:
+            sys.stdout.write(text + "\n")
+            sys.stdout.flush()
 
     sim = sim_from_args(scene, args, echo=lambda t: out(f"[{time.strftime('%H:%M:%S')}] {t}"))
     home = ", ".join(f"{v:.2f}" for v in sim.home_enu)

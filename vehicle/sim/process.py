@@ -122,11 +122,15 @@ class SimProcess:
         for line in self.proc.stdout:
             line = line.rstrip("\n")
             if line.startswith("state "):
-                answer = json.loads(line[6:])
-                with self._answered:
-                    self._answers[str(answer.pop("id"))] = answer
-                    self._answered.notify_all()
-                continue
+                try:
+                    answer = json.loads(line[6:])
+                except ValueError:  # not an answer after all: keep it as output, keep reading
+                    answer = None
+                if isinstance(answer, dict) and "id" in answer:
+                    with self._answered:
+                        self._answers[str(answer.pop("id"))] = answer
+                        self._answered.notify_all()
+                    continue
             self.output.append(line)
             self.lines.put(line)
         with self._answered:  # the process is gone: nobody waits for an answer
